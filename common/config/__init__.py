@@ -1,0 +1,122 @@
+"""The run's whole config: one frozen pydantic model composed of sections, with a stable digest.
+
+A config is loaded from JSON (or built from defaults), optionally changed by `key.sub=value`
+overrides, validated, and identified by the SHA-256 of its canonical JSON form.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any
+
+from pydantic import Field, ValidationError
+
+from common.config.base import Section
+from common.config.controller import NetworkConfig, TrajectoryConfig
+from common.config.evaluation import ScoreConfig, TrialConfig
+from common.config.evolution import EvolutionConfig
+from common.config.pneumatics import PneumaticConfig
+from common.config.world import WorldConfig
+
+__all__ = [
+    "ConfigError",
+    "EvolutionConfig",
+    "NetworkConfig",
+    "PneumaticConfig",
+    "RunConfig",
+    "ScoreConfig",
+    "TrajectoryConfig",
+    "TrialConfig",
+    "WorldConfig",
+    "apply_overrides",
+    "load_config",
+]
+
+
+class ConfigError(ValueError):
+    """A config that fails validation; the message names each bad field."""
+
+
+class RunConfig(Section):
+    """Everything that defines a run, apart from its database."""
+
+    seed: int = Field(default=20070214, ge=0, lt=2**63)
+    world: WorldConfig = WorldConfig()
+    pneumatics: PneumaticConfig = PneumaticConfig()
+    trajectory: TrajectoryConfig = TrajectoryConfig()
+    network: NetworkConfig = NetworkConfig()
+    trial: TrialConfig = TrialConfig()
+    score: ScoreConfig = ScoreConfig()
+    evolution: EvolutionConfig = EvolutionConfig()
+
+    def canonical_json(self) -> str:
+        """The config as sorted, compact JSON: the form that is stored and digested."""
+        return json.dumps(self.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+
+    def digest(self) -> str:
+        """SHA-256 hex digest of the canonical JSON: the config's identity on the wire."""
+        return hashlib.sha256(self.canonical_json().encode()).hexdigest()
+
+
+def _explain(err: ValidationError, source: str) -> ConfigError:
+    lines = []
+    for e in err.errors():
+        loc = ".".join(str(p) for p in e["loc"]) or "(top level)"
+        lines.append(f"  {loc}: {e['msg']}")
+    return ConfigError(f"invalid config ({source}):\n" + "\n".join(lines))
+
+
+def validate_config(data: dict[str, Any], source: str = "config") -> RunConfig:
+    """Build a RunConfig from plain data, raising ConfigError that names every bad field."""
+    try:
+        return RunConfig.model_validate(data)
+    except ValidationError as err:
+        raise _explain(err, source) from None
+
+
+def _parse_value(text: str) -> Any:
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def apply_overrides(cfg: RunConfig, overrides: list[str]) -> RunConfig:
+    """Apply `a.b.c=value` overrides (value parsed as JSON, else a string) to a config."""
+    data = cfg.model_dump(mode="json")
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"override {item!r} is not of the form key=value")
+        key, _, raw = item.partition("=")
+        parts = key.strip().split(".")
+        node: Any = data
+        for i, part in enumerate(parts):
+            if not isinstance(node, dict) or part not in node:
+                where = ".".join(parts[:i]) or "the config"
+                known = ", ".join(sorted(node)) if isinstance(node, dict) else "none"
+                raise ConfigError(f"unknown config key {key!r}: {where} has no {part!r} (keys: {known})")
+            if i == len(parts) - 1:
+                node[part] = _parse_value(raw)
+            else:
+                node = node[part]
+    return validate_config(data, "after --set overrides")
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> RunConfig:
+    """Load a JSON config file (or the defaults when path is None) and apply overrides."""
+    if path is None:
+        cfg = RunConfig()
+    else:
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError(f"config file {str(p)!r} does not exist")
+        try:
+            data = json.loads(p.read_text())
+        except json.JSONDecodeError as err:
+            raise ConfigError(f"config file {str(p)!r} is not valid JSON: {err}") from None
+        if not isinstance(data, dict):
+            raise ConfigError(f"config file {str(p)!r} must hold a JSON object")
+        cfg = validate_config(data, str(p))
+    return apply_overrides(cfg, overrides or []) if overrides else cfg

@@ -1,0 +1,58 @@
+"""Config of the simulated world: physics rates, solver, ground, sensors, the fall test."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field, field_validator, model_validator
+
+from common.config.base import Section
+
+DEFAULT_URDF = Path(__file__).resolve().parents[2] / "urdf" / "dexter.urdf"
+
+
+class WorldConfig(Section):
+    """PyBullet world settings. The controller runs every control_dt_s, physics every 1/physics_hz."""
+
+    urdf_path: str = Field(default="", description="robot URDF; empty means the shipped dexter.urdf")
+    physics_hz: int = Field(default=500, gt=0, le=20000)
+    control_dt_s: float = Field(default=0.01, gt=0.0, le=0.1)
+    solver_iterations: int = Field(default=10, ge=1, le=500)
+    gravity_m_s2: float = Field(default=9.81, ge=0.0, le=30.0)
+    ground_friction: float = Field(default=0.9, ge=0.0, le=5.0)
+    foot_friction: float = Field(default=0.9, ge=0.0, le=5.0)
+    imu_accel_noise_m_s2: float = Field(default=0.0, ge=0.0)
+    imu_gyro_noise_rad_s: float = Field(default=0.0, ge=0.0)
+    joint_angle_noise_rad: float = Field(default=0.0, ge=0.0)
+    fall_torso_height_m: float = Field(default=0.75, gt=0.0, description="torso COM below this is a fall")
+    fall_tilt_rad: float = Field(default=0.9, gt=0.0, le=3.2, description="torso tilt beyond this is a fall")
+    max_joint_speed_rad_s: float = Field(default=60.0, gt=0.0, description="beyond this: diverged")
+
+    @field_validator("urdf_path")
+    @classmethod
+    def _urdf_exists(cls, v: str) -> str:
+        if v and not Path(v).is_file():
+            raise ValueError(f"URDF file {v!r} does not exist")
+        return v
+
+    @model_validator(mode="after")
+    def _control_is_whole_multiple(self) -> WorldConfig:
+        ratio = self.control_dt_s * self.physics_hz
+        if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+            raise ValueError(
+                f"control_dt_s={self.control_dt_s} is not a whole multiple of the physics step "
+                f"1/physics_hz={1.0 / self.physics_hz:g} s"
+            )
+        return self
+
+    @property
+    def physics_dt_s(self) -> float:
+        return 1.0 / self.physics_hz
+
+    @property
+    def steps_per_control(self) -> int:
+        return round(self.control_dt_s * self.physics_hz)
+
+    @property
+    def urdf(self) -> Path:
+        return Path(self.urdf_path) if self.urdf_path else DEFAULT_URDF
