@@ -1,0 +1,54 @@
+"""Evaluation job and result: what the master asks of a worker and what comes back.
+
+These are pydantic models so that both ends validate what they receive; on the wire they travel
+as msgpack (see common/wire.py). A genome travels as raw little-endian float32 bytes.
+"""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict, Field
+
+PROTOCOL_VERSION = 1
+N_TRIALS = 5
+
+
+class Message(BaseModel):
+    """Base of every message: frozen, unknown fields refused, carries the protocol version."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+    protocol: int = PROTOCOL_VERSION
+
+
+class EvalJob(Message):
+    """Evaluate one genome on one deme's test, once per trial seed."""
+
+    run_id: str = Field(min_length=1, max_length=200)
+    job_id: str = Field(min_length=1, max_length=200)
+    generation: int = Field(ge=0)
+    deme: int = Field(ge=0)
+    genome: bytes
+    trial_seeds: tuple[int, ...] = Field(min_length=1, max_length=64)
+    config_digest: str = Field(min_length=64, max_length=64)
+
+
+class TrialResult(Message):
+    """One trial: how long the robot survived, why it stopped, the score terms and their total."""
+
+    seed: int
+    time_survived_s: float
+    test_length_s: float
+    fell: bool
+    diverged: bool
+    terms: dict[str, float]
+    total: float
+
+
+class EvalResult(Message):
+    """The five trials of a job and their mean total, the individual's score."""
+
+    run_id: str
+    job_id: str
+    score: float
+    trials: tuple[TrialResult, ...]
+    worker: str = ""
+    wall_time_s: float = 0.0
