@@ -15,7 +15,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from common.robot import JOINT_KINDS, LEGS, LINK_KINDS, TORSO_LINK  # noqa: E402
+from common.robot import JOINT_KINDS, LEGS, LINK_KINDS, TORSO_LINK
 
 OUT = Path(__file__).with_name("dexter.urdf")
 

@@ -1,0 +1,331 @@
+"""One simulated world: PyBullet rigid bodies plus the pneumatic actuator bank. It only measures.
+
+Each World owns its own BulletClient (DIRECT unless a GUI is asked for); there is no global client.
+Physics runs at world.physics_hz; the actuator kernel runs every physics step and the controller
+command is held for control_dt_s (paper 2.2: a new command every 10 ms).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+import pybullet as pb
+import pybullet_data
+from pybullet_utils.bullet_client import BulletClient
+
+from common.config import PneumaticConfig, WorldConfig
+from common.robot import FOOT_LINK_INDICES, LINKS, N_JOINTS, joints_to_actuators
+from worker.actuators import ActuatorBank
+from worker.sensors import Imu, controller_inputs, imu_reading, quat_to_matrix, tilt_rad
+
+Vec = npt.NDArray[np.float64]
+_FOOT_SET = frozenset(FOOT_LINK_INDICES)
+_ALL_LINKS = list(range(len(LINKS)))
+
+
+@dataclass(frozen=True, slots=True)
+class Measurement:
+    """What the task needs to judge one control tick (all positions in m, world frame)."""
+
+    time_s: float
+    q: Vec  # joint angles, rad
+    qdot: Vec  # joint velocities, rad/s
+    torso_pos: Vec  # torso COM
+    torso_rpy: tuple[float, float, float]  # roll, pitch, yaw, rad
+    com: Vec  # whole-body COM
+    feet_centre: Vec  # mean of the two foot COMs
+    foot_contacts: tuple[bool, bool]  # left, right
+    inputs: Vec  # controller inputs, common.robot.CONTROLLER_INPUTS order
+    imu: Imu
+    fallen: bool
+    diverged: bool
+
+
+class World:
+    """A biped on a flat plane with pneumatic actuators; stepping, sensing, pushing, snapshots."""
+
+    def __init__(
+        self,
+        world_cfg: WorldConfig,
+        pneu_cfg: PneumaticConfig,
+        *,
+        gui: bool = False,
+        seed: int = 0,
+    ) -> None:
+        urdf = world_cfg.urdf
+        if not Path(urdf).is_file():
+            raise FileNotFoundError(f"robot URDF {str(urdf)!r} does not exist")
+        self.cfg = world_cfg
+        self.client = BulletClient(connection_mode=pb.GUI if gui else pb.DIRECT)
+        self.actuators = ActuatorBank(pneu_cfg, world_cfg.physics_dt_s)
+        self._noise = np.random.default_rng(seed)
+        self._masses = np.zeros(0)
+        self._load()
+
+    # -- construction -------------------------------------------------------------------------
+    def _load(self) -> None:
+        """(Re)build the world from nothing; used at construction and before a restore."""
+        c, cfg = self.client, self.cfg
+        c.resetSimulation()
+        c.setGravity(0.0, 0.0, -cfg.gravity_m_s2)
+        c.setPhysicsEngineParameter(
+            fixedTimeStep=cfg.physics_dt_s,
+            numSolverIterations=cfg.solver_iterations,
+            numSubSteps=0,
+            deterministicOverlappingPairs=1,
+        )
+        c.setAdditionalSearchPath(pybullet_data.getDataPath())
+        self.plane = c.loadURDF("plane.urdf")
+        self.robot = c.loadURDF(
+            str(cfg.urdf), [0.0, 0.0, 1.5], flags=pb.URDF_USE_INERTIA_FROM_FILE
+        )
+        c.changeDynamics(self.plane, -1, lateralFriction=cfg.ground_friction)
+        for link in FOOT_LINK_INDICES:
+            c.changeDynamics(self.robot, link, lateralFriction=cfg.foot_friction)
+        for j in range(N_JOINTS):
+            # No joint damping from PyBullet: the actuator model has its own friction.
+            c.changeDynamics(self.robot, j, linearDamping=0.0, angularDamping=0.0, jointDamping=0.0)
+        c.changeDynamics(self.robot, -1, linearDamping=0.0, angularDamping=0.0)
+        # PyBullet's default velocity motors would fight the actuators; switch them off.
+        c.setJointMotorControlArray(
+            self.robot, list(range(N_JOINTS)), pb.VELOCITY_CONTROL, forces=[0.0] * N_JOINTS
+        )
+        if self._masses.size == 0:
+            masses = [c.getDynamicsInfo(self.robot, i)[0] for i in range(-1, N_JOINTS)]
+            self._masses = np.array(masses)
+        self.time_s = 0.0
+        self._last_vel = np.zeros(3)
+        self._accel = np.zeros(3)
+        self._push_force = np.zeros(3)
+        self._push_steps_left = 0
+        self._lowering: int | None = None
+        self._torques = np.zeros(N_JOINTS)
+
+    @property
+    def total_mass_kg(self) -> float:
+        return float(self._masses.sum())
+
+    # -- placing the robot --------------------------------------------------------------------
+    def place(self, q: Vec, height_m: float | None = None, yaw_rad: float = 0.0) -> None:
+        """Put the robot upright with joint angles q, its lowest sole height_m above the plane."""
+        c = self.client
+        for j in range(N_JOINTS):
+            c.resetJointState(self.robot, j, float(q[j]), 0.0)
+        orn = c.getQuaternionFromEuler([0.0, 0.0, yaw_rad])
+        c.resetBasePositionAndOrientation(self.robot, [0.0, 0.0, 1.5], orn)
+        c.resetBaseVelocity(self.robot, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+        lowest = min(self._sole_height(link) for link in FOOT_LINK_INDICES)
+        drop = lowest - (0.0 if height_m is None else height_m)
+        c.resetBasePositionAndOrientation(self.robot, [0.0, 0.0, 1.5 - drop], orn)
+        self.actuators.reset(np.asarray(q, dtype=np.float64))
+        self._last_vel = np.zeros(3)
+        self._accel = np.zeros(3)
+
+    def _sole_height(self, link: int) -> float:
+        aabb_min, _ = self.client.getAABB(self.robot, link)
+        return float(aabb_min[2])
+
+    def lower(self, speed_m_s: float, release_s: float = 0.3) -> None:
+        """Hang the torso on a crane, lower it at speed_m_s until both feet touch, then let go.
+
+        The crane is a fixed constraint whose target height goes down each physics step. Once both
+        feet are on the ground it stops, and its force limit ramps to zero over release_s, so the
+        legs take the weight gradually (see _crane_step()).
+        """
+        c = self.client
+        pos, orn = c.getBasePositionAndOrientation(self.robot)
+        self._crane = c.createConstraint(
+            self.robot, -1, -1, -1, pb.JOINT_FIXED, [0, 0, 0], [0, 0, 0], pos, [0, 0, 0, 1], orn
+        )
+        self._crane_pos = np.array(pos)
+        self._crane_orn = orn
+        self._crane_speed = speed_m_s
+        self._crane_max_n = 3.0 * self.total_mass_kg * self.cfg.gravity_m_s2
+        self._crane_release_steps = max(1, round(release_s / self.cfg.physics_dt_s))
+        c.changeConstraint(self._crane, pos, orn, maxForce=self._crane_max_n)
+        self._lowering = 0
+
+    @property
+    def lowering(self) -> bool:
+        """Whether the robot still hangs on the crane."""
+        return self._lowering is not None
+
+    def _crane_step(self) -> None:
+        c = self.client
+        assert self._lowering is not None
+        if self._lowering == 0:
+            touching = {pt[3] for pt in c.getContactPoints(bodyA=self.robot, bodyB=self.plane)}
+            if touching >= _FOOT_SET:
+                self._lowering = 1
+            else:
+                self._crane_pos[2] -= self._crane_speed * self.cfg.physics_dt_s
+                c.changeConstraint(
+                    self._crane, self._crane_pos.tolist(), self._crane_orn, maxForce=self._crane_max_n
+                )
+            return
+        frac = 1.0 - self._lowering / self._crane_release_steps
+        if frac <= 0.0:
+            c.removeConstraint(self._crane)
+            self._lowering = None
+            return
+        c.changeConstraint(
+            self._crane, self._crane_pos.tolist(), self._crane_orn, maxForce=frac * self._crane_max_n
+        )
+        self._lowering += 1
+
+    # -- acting -------------------------------------------------------------------------------
+    def set_command(self, a_nom: Vec) -> None:
+        """Nominal positions of the 12 actuators (actuator coordinates, rad), held until changed."""
+        self.actuators.set_command(a_nom)
+
+    def push(self, force_n: Vec, duration_s: float) -> None:
+        """Apply a horizontal force (N, world frame) to the torso COM for duration_s."""
+        self._push_force = np.asarray(force_n, dtype=np.float64)
+        self._push_steps_left = max(1, round(duration_s / self.cfg.physics_dt_s))
+
+    def step(self, n_steps: int = 1) -> None:
+        """Advance the world by n physics steps: actuator kernel, torques, stepSimulation."""
+        c, robot = self.client, self.robot
+        joints = list(range(N_JOINTS))
+        vel_before = np.array(c.getBaseVelocity(robot)[0])
+        for _ in range(n_steps):
+            states = c.getJointStates(robot, joints)
+            q = np.fromiter((s[0] for s in states), dtype=np.float64, count=N_JOINTS)
+            qdot = np.fromiter((s[1] for s in states), dtype=np.float64, count=N_JOINTS)
+            tau = self.actuators.step(q, qdot)
+            self._torques = tau
+            c.setJointMotorControlArray(robot, joints, pb.TORQUE_CONTROL, forces=tau.tolist())
+            if self._push_steps_left > 0:
+                pos = c.getBasePositionAndOrientation(robot)[0]
+                c.applyExternalForce(robot, -1, self._push_force.tolist(), pos, pb.WORLD_FRAME)
+                self._push_steps_left -= 1
+            if self._lowering is not None:
+                self._crane_step()
+            c.stepSimulation()
+        self.time_s += n_steps * self.cfg.physics_dt_s
+        vel_after = np.array(c.getBaseVelocity(robot)[0])
+        self._accel = (vel_after - vel_before) / (n_steps * self.cfg.physics_dt_s)
+        self._last_vel = vel_after
+
+    def step_control(self) -> None:
+        """Advance by one control period (control_dt_s)."""
+        self.step(self.cfg.steps_per_control)
+
+    def vent_actuators(self) -> None:
+        """Turn the actuators off: every chamber to exhaust, joints go limp."""
+        self.actuators.vent()
+
+    # -- measuring ----------------------------------------------------------------------------
+    def joint_state(self) -> tuple[Vec, Vec]:
+        """Joint angles (rad) and velocities (rad/s)."""
+        states = self.client.getJointStates(self.robot, list(range(N_JOINTS)))
+        q = np.fromiter((s[0] for s in states), dtype=np.float64, count=N_JOINTS)
+        qdot = np.fromiter((s[1] for s in states), dtype=np.float64, count=N_JOINTS)
+        return q, qdot
+
+    def actuator_positions(self) -> Vec:
+        """The actuators' present coordinates (rad)."""
+        return joints_to_actuators(self.joint_state()[0])
+
+    def measure(self) -> Measurement:
+        """Everything the controller and the task read at a control tick."""
+        c, robot, cfg = self.client, self.robot, self.cfg
+        q, qdot = self.joint_state()
+        pos, orn = c.getBasePositionAndOrientation(robot)
+        vel, omega = c.getBaseVelocity(robot)
+        torso_pos = np.array(pos)
+        rot = quat_to_matrix(orn)
+        links = c.getLinkStates(robot, _ALL_LINKS)
+        link_com = np.array([ls[0] for ls in links])
+        com = (self._masses[0] * torso_pos + self._masses[1:] @ link_com) / self._masses.sum()
+        feet = link_com[list(FOOT_LINK_INDICES)]
+        contacts = c.getContactPoints(bodyA=robot, bodyB=self.plane)
+        touching = {pt[3] for pt in contacts}
+        foot_contacts = (FOOT_LINK_INDICES[0] in touching, FOOT_LINK_INDICES[1] in touching)
+        imu = imu_reading(rot, self._accel, np.array(omega), cfg.gravity_m_s2)
+        inputs = controller_inputs(rot, np.array(vel))
+        if cfg.imu_accel_noise_m_s2 > 0 or cfg.imu_gyro_noise_rad_s > 0:
+            imu = Imu(
+                imu.accel_m_s2 + self._noise.normal(0, cfg.imu_accel_noise_m_s2, 3),
+                imu.gyro_rad_s + self._noise.normal(0, cfg.imu_gyro_noise_rad_s, 3),
+            )
+        if cfg.joint_angle_noise_rad > 0:
+            q = q + self._noise.normal(0, cfg.joint_angle_noise_rad, N_JOINTS)
+        finite = bool(
+            np.isfinite(q).all() and np.isfinite(qdot).all() and np.isfinite(torso_pos).all()
+        )
+        diverged = (not finite) or bool(np.abs(qdot).max() > cfg.max_joint_speed_rad_s)
+        non_foot_contact = any(link not in _FOOT_SET for link in touching)
+        fallen = (
+            diverged
+            or torso_pos[2] < cfg.fall_torso_height_m
+            or tilt_rad(rot) > cfg.fall_tilt_rad
+            or non_foot_contact
+        )
+        rpy = self.client.getEulerFromQuaternion(orn) if finite else (math.nan,) * 3
+        return Measurement(
+            time_s=self.time_s,
+            q=q,
+            qdot=qdot,
+            torso_pos=torso_pos,
+            torso_rpy=(float(rpy[0]), float(rpy[1]), float(rpy[2])),
+            com=com,
+            feet_centre=feet.mean(axis=0),
+            foot_contacts=foot_contacts,
+            inputs=inputs,
+            imu=imu,
+            fallen=fallen,
+            diverged=diverged,
+        )
+
+    # -- snapshots ----------------------------------------------------------------------------
+    def save_snapshot(self, path: str | Path) -> None:
+        """Write the world's whole state: rigid bodies to a .bullet file, the rest beside it."""
+        if self._lowering is not None:
+            raise RuntimeError("cannot snapshot while the robot hangs on the crane")
+        path = Path(path)
+        self.client.saveBullet(str(path))
+        extra = np.concatenate(
+            [
+                [self.time_s],
+                self._last_vel,
+                self._accel,
+                self._push_force,
+                [float(self._push_steps_left)],
+                self.actuators.get_state(),
+            ]
+        )
+        np.save(path.with_suffix(".npy"), extra)
+
+    def restore_snapshot(self, path: str | Path) -> None:
+        """Rebuild the world from nothing and restore a snapshot, bit-reproducibly.
+
+        restoreState in memory leaks contact history into the result; a fresh world restored from a
+        .bullet file does not (see the project's PyBullet notes).
+        """
+        path = Path(path)
+        self._load()
+        self.client.restoreState(fileName=str(path))
+        extra = np.load(path.with_suffix(".npy"))
+        self.time_s = float(extra[0])
+        self._last_vel = extra[1:4].copy()
+        self._accel = extra[4:7].copy()
+        self._push_force = extra[7:10].copy()
+        self._push_steps_left = int(extra[10])
+        self.actuators.set_state(extra[11:])
+
+    def close(self) -> None:
+        try:
+            self.client.disconnect()
+        except pb.error:
+            pass
+
+    def __enter__(self) -> World:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
