@@ -7,6 +7,7 @@ command is held for control_dt_s (paper 2.2: a new command every 10 ms).
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -319,10 +320,8 @@ class World:
         self.actuators.set_state(extra[11:])
 
     def close(self) -> None:
-        try:
+        with contextlib.suppress(pb.error):
             self.client.disconnect()
-        except pb.error:
-            pass
 
     def __enter__(self) -> World:
         return self
