@@ -1,13 +1,79 @@
-"""Config of the evaluation: trial protocol and score weights."""
+"""Config of the evaluation: the trial protocol before the walk, and the score's terms and weights."""
 
 from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field, model_validator
 
 from common.config.base import Section
 
 
 class TrialConfig(Section):
-    """The trial protocol: lowering, balancing, push, foot spacing."""
+    """The trial protocol of paper 2.4: lower the robot, balance, push, vary the foot spacing, walk.
+
+    Times are seconds since the robot was placed above the ground. The walk starts at
+    push_time_s + recover_s; everything before it is independent of the genome.
+    """
+
+    n_trials: int = Field(default=5, ge=1, le=64, description="trials per individual (paper: five)")
+    drop_height_m: float = Field(default=0.02, ge=0.0, le=0.5, description="soles above ground at start")
+    lower_speed_m_s: float = Field(default=0.2, gt=0.0, le=2.0)
+    release_s: float = Field(default=0.3, ge=0.0, le=2.0, description="crane lets go over this time")
+    push_time_s: float = Field(default=1.5, gt=0.0, le=20.0)
+    push_duration_s: float = Field(default=0.1, gt=0.0, le=1.0)
+    push_impulse_min_n_s: float = Field(default=6.0, ge=0.0)
+    push_impulse_max_n_s: float = Field(default=12.0, ge=0.0)
+    recover_s: float = Field(default=2.0, gt=0.0, le=20.0, description="balancing after the push")
+    foot_spacing_range_m: float = Field(
+        default=0.03, ge=0.0, le=0.1, description="stance widened by U[-r, r] m per trial"
+    )
+    common_random_numbers: bool = Field(
+        default=True,
+        description="individuals of one deme and generation share their trial conditions",
+    )
+    prewalk_cache: bool = Field(
+        default=True, description="simulate the genome-independent phase once per trial condition"
+    )
+
+    # The ladder of deme tests (paper 2.7), derived from the walk by common/deme_tests.py.
+    first_control_s: float = Field(default=0.4, gt=0.0, description="neural control in deme 0")
+    control_step_s: float = Field(default=0.2, gt=0.0, description="added per deme")
+    inhibited_s: float = Field(default=0.6, ge=0.0, description="inhibited tail of a partial test")
+    balance_extensions: int = Field(default=3, ge=0, le=50, description="demes after the full walk")
+    balance_step_s: float = Field(default=0.6, gt=0.0, description="balancing added per extension")
+
+    @model_validator(mode="after")
+    def _ordered(self) -> TrialConfig:
+        if self.push_impulse_max_n_s < self.push_impulse_min_n_s:
+            raise ValueError("push_impulse_max_n_s must be at least push_impulse_min_n_s")
+        return self
+
+    @property
+    def walk_start_s(self) -> float:
+        return self.push_time_s + self.recover_s
+
+
+ErrorForm = Literal["abs", "square"]
 
 
 class ScoreConfig(Section):
-    """Score term weights and error forms."""
+    """The score of paper 2.6: time survived (positive, predominant) minus weighted error sums.
+
+    Each error term is the sum over 10 ms control steps of |e| or e^2 of its error e; the total is
+    time_weight_per_s * time survived - sum(weight * term).
+    """
+
+    time_weight_per_s: float = Field(default=10.0, gt=0.0)
+    pitch_weight: float = Field(default=0.2, ge=0.0)
+    roll_weight: float = Field(default=0.2, ge=0.0)
+    yaw_weight: float = Field(default=0.1, ge=0.0)
+    com_weight: float = Field(default=0.1, ge=0.0, description="per m of COM off its suggested path")
+    joint_weight: float = Field(default=0.005, ge=0.0, description="per rad, summed over joints")
+    support_weight: float = Field(default=0.2, ge=0.0, description="torso COM off the feet centre")
+    pitch_form: ErrorForm = "abs"
+    roll_form: ErrorForm = "abs"
+    yaw_form: ErrorForm = "abs"
+    com_form: ErrorForm = "abs"
+    joint_form: ErrorForm = "abs"
+    support_form: ErrorForm = "abs"
