@@ -65,10 +65,10 @@ class World:
         self.actuators = ActuatorBank(pneu_cfg, world_cfg.physics_dt_s)
         self._noise = np.random.default_rng(seed)
         self._masses = np.zeros(0)
-        self._load()
+        self.rebuild()
 
     # -- construction -------------------------------------------------------------------------
-    def _load(self) -> None:
+    def rebuild(self) -> None:
         """(Re)build the world from nothing; used at construction and before a restore."""
         c, cfg = self.client, self.cfg
         c.resetSimulation()
@@ -309,7 +309,7 @@ class World:
         .bullet file does not (see the project's PyBullet notes).
         """
         path = Path(path)
-        self._load()
+        self.rebuild()
         self.client.restoreState(fileName=str(path))
         extra = np.load(path.with_suffix(".npy"))
         self.time_s = float(extra[0])

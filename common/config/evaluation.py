@@ -28,10 +28,6 @@ class TrialConfig(Section):
     foot_spacing_range_m: float = Field(
         default=0.03, ge=0.0, le=0.1, description="stance widened by U[-r, r] m per trial"
     )
-    common_random_numbers: bool = Field(
-        default=True,
-        description="individuals of one deme and generation share their trial conditions",
-    )
     prewalk_cache: bool = Field(
         default=True, description="simulate the genome-independent phase once per trial condition"
     )

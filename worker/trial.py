@@ -1,0 +1,186 @@
+"""One trial of the walking task (paper 2.4) and the worker's evaluate() of a job.
+
+A trial: the robot is placed just above the ground and lowered on a crane, the pre-evolved balancer
+holds it, a random horizontal impulse hits it while it balances, its stance width is varied; then
+the walk begins under the 22 networks and, for the longest tests, control returns to the balancer.
+
+The phase before the walk does not depend on the genome. It ends with a snapshot written to a
+.bullet file, and the walk always starts from a world rebuilt and restored from that file; the
+cache keeps the file per trial condition, so the cached and uncached paths are the same
+computation (and a test holds them to identical scores).
+"""
+
+from __future__ import annotations
+
+import math
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+
+from common.config import RunConfig
+from common.deme_tests import DemeTest, ladder
+from common.genome import GenomeLayout
+from common.messages import EvalJob, EvalResult, TrialResult
+from common.robot import joints_to_actuators
+from worker.controller import Controller, load_balancer
+from worker.scoring import ScoreAccumulator
+from worker.world import World
+
+Vec = npt.NDArray[np.float64]
+
+#: The snapshot is taken this long (s) before the walk starts, ahead of the first cross-fade.
+PREWALK_MARGIN_S = 0.05
+
+
+@dataclass(frozen=True, slots=True)
+class TrialCondition:
+    """The randomised conditions of one trial, all drawn from its seed."""
+
+    seed: int
+    push_impulse_n_s: float
+    push_direction_rad: float
+    width_offset_m: float
+
+
+def trial_condition(cfg: RunConfig, seed: int) -> TrialCondition:
+    """The conditions of the trial with this seed: push size and direction, stance width offset."""
+    t = cfg.trial
+    rng = np.random.default_rng(np.random.SeedSequence(seed))
+    impulse = float(rng.uniform(t.push_impulse_min_n_s, t.push_impulse_max_n_s))
+    direction = float(rng.uniform(-math.pi, math.pi))
+    width = float(rng.uniform(-t.foot_spacing_range_m, t.foot_spacing_range_m))
+    return TrialCondition(seed, impulse, direction, width)
+
+
+@dataclass(frozen=True, slots=True)
+class Prewalk:
+    """The saved end of a trial's genome-independent phase."""
+
+    snapshot: Path
+    fell: bool
+    walk_start_abs_s: float
+
+
+class TrialRunner:
+    """Runs trials in one world, reused between them; caches the pre-walk phase per condition."""
+
+    def __init__(self, cfg: RunConfig, cache_dir: str | Path | None = None, gui: bool = False) -> None:
+        self.cfg = cfg
+        self.layout = GenomeLayout.from_config(cfg.trajectory, cfg.network)
+        self.tests = ladder(cfg)
+        self.balancer = load_balancer(cfg)
+        self.world = World(cfg.world, cfg.pneumatics, gui=gui)
+        self._tmp = tempfile.TemporaryDirectory(prefix="demewalk-prewalk-")
+        self.cache_dir = Path(cache_dir) if cache_dir else Path(self._tmp.name)
+        self.cache_dir.mkdir(parents=True, exist_ok=True)
+        self._cache: dict[int, Prewalk] = {}
+        self.prewalk_sims = 0
+
+    def close(self) -> None:
+        self.world.close()
+        self._tmp.cleanup()
+
+    def __enter__(self) -> TrialRunner:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- the genome-independent phase ---------------------------------------------------------
+    def prewalk(self, cond: TrialCondition, use_cache: bool = True) -> Prewalk:
+        """Simulate lowering, balancing and the push for a condition, ending in a snapshot file."""
+        if use_cache and cond.seed in self._cache:
+            return self._cache[cond.seed]
+        cfg, world = self.cfg, self.world
+        ctrl = Controller(cfg, self.layout.zeros(), self.layout, self.balancer, cond.width_offset_m)
+        world.rebuild()
+        world.place(ctrl.walk.joints(-1.0), height_m=cfg.trial.drop_height_m)
+        world.set_command(joints_to_actuators(ctrl.walk.joints(-1.0)))
+        world.lower(cfg.trial.lower_speed_m_s, cfg.trial.release_s)
+        walk_start = cfg.trial.walk_start_s
+        dt = cfg.world.control_dt_s
+        n_ticks = round((walk_start - PREWALK_MARGIN_S) / dt)
+        push_tick = round(cfg.trial.push_time_s / dt)
+        fell = False
+        for i in range(n_ticks):
+            if i == push_tick:
+                f = cond.push_impulse_n_s / cfg.trial.push_duration_s
+                d = cond.push_direction_rad
+                world.push(np.array([f * math.cos(d), f * math.sin(d), 0.0]), cfg.trial.push_duration_s)
+            m = world.measure()
+            if m.fallen and not world.lowering:
+                fell = True
+                break
+            world.set_command(ctrl.command(i * dt - walk_start, m.inputs, inhibit=False))
+            world.step_control()
+        self.prewalk_sims += 1
+        if world.lowering:
+            raise RuntimeError("the robot still hangs on the crane when the walk should start")
+        name = f"prewalk-{cond.seed}-{'c' if use_cache else 'u'}.bullet"
+        path = self.cache_dir / name
+        world.save_snapshot(path)
+        pre = Prewalk(path, fell, walk_start)
+        if use_cache:
+            self._cache[cond.seed] = pre
+        return pre
+
+    # -- one trial ----------------------------------------------------------------------------
+    def run_trial(
+        self, genome: npt.NDArray[np.float32], test: DemeTest, seed: int, use_cache: bool = True
+    ) -> TrialResult:
+        """One trial of a genome on a deme test from the condition of this seed."""
+        cfg, world = self.cfg, self.world
+        cond = trial_condition(cfg, seed)
+        pre = self.prewalk(cond, use_cache=use_cache and cfg.trial.prewalk_cache)
+        score = ScoreAccumulator(cfg.score)
+        if pre.fell:
+            terms, total = score.finish(0.0)
+            return TrialResult(seed=seed, time_survived_s=0.0, test_length_s=test.end_s, fell=True,
+                               diverged=False, terms=terms, total=total)
+        world.restore_snapshot(pre.snapshot)
+        ctrl = Controller(cfg, genome, self.layout, self.balancer, cond.width_offset_m)
+        dt = cfg.world.control_dt_s
+        start_abs = world.time_s
+        n_ticks = round((pre.walk_start_abs_s + test.end_s - start_abs) / dt)
+        first_walk_tick = round((pre.walk_start_abs_s - start_abs) / dt)
+        com0: Vec | None = None
+        survived, fell, diverged = test.end_s, False, False
+        for i in range(n_ticks + 1):
+            t = (i - first_walk_tick) * dt
+            m = world.measure()
+            if t >= -1e-9:
+                if com0 is None:
+                    com0 = m.com - ctrl.walk.com(0.0)
+                if m.fallen:
+                    survived, fell, diverged = max(0.0, t), True, m.diverged
+                    break
+                if i == n_ticks:
+                    break
+                com_err = float(np.linalg.norm(m.com - (com0 + ctrl.walk.com(t))))
+                support = float(np.hypot(*(m.torso_pos[:2] - m.feet_centre[:2])))
+                score.add(m.torso_rpy, com_err, m.q - ctrl.walk.joints(t), support)
+            world.set_command(ctrl.command(t, m.inputs, inhibit=t >= test.control_end_s - 1e-9))
+            world.step_control()
+        terms, total = score.finish(round(survived, 9))
+        return TrialResult(seed=seed, time_survived_s=round(survived, 9), test_length_s=test.end_s,
+                           fell=fell, diverged=diverged, terms=terms, total=total)
+
+    # -- a job --------------------------------------------------------------------------------
+    def evaluate(self, job: EvalJob, worker: str = "", use_cache: bool = True) -> EvalResult:
+        """All trials of a job; the score is the mean of the trial totals."""
+        t0 = time.perf_counter()
+        if job.config_digest != self.cfg.digest():
+            raise ValueError(f"job {job.job_id} is for config {job.config_digest[:12]}, "
+                             f"this runner holds {self.cfg.digest()[:12]}")
+        if not 0 <= job.deme < len(self.tests):
+            raise ValueError(f"job {job.job_id}: deme {job.deme} outside the ladder 0..{len(self.tests) - 1}")
+        genome = self.layout.from_bytes(job.genome)
+        test = self.tests[job.deme]
+        trials = tuple(self.run_trial(genome, test, s, use_cache) for s in job.trial_seeds)
+        score = float(np.mean([tr.total for tr in trials]))
+        return EvalResult(run_id=job.run_id, job_id=job.job_id, score=score, trials=trials,
+                          worker=worker, wall_time_s=time.perf_counter() - t0)
