@@ -37,9 +37,9 @@ def _cmd_config(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    from common import bench
+    from worker import benchmarks
 
-    return bench.main(args)
+    return benchmarks.main(args.what, config_from_args(args), args.seconds, args.json)
 
 
 def build_parser() -> argparse.ArgumentParser:
