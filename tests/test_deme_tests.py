@@ -1,3 +1,5 @@
+import itertools
+
 import pytest
 
 from common.config import RunConfig
@@ -27,7 +29,7 @@ def test_paper_ladder_has_19_demes_with_paper_lengths(trial):
 def test_every_deme_is_longer_than_the_last(trial):
     tests = deme_tests(trial, 3.4)
     assert [t.deme for t in tests] == list(range(len(tests)))
-    for a, b in zip(tests, tests[1:], strict=False):
+    for a, b in itertools.pairwise(tests):
         assert b.end_s > a.end_s
         assert b.control_end_s > a.control_end_s
 

@@ -48,7 +48,8 @@ def test_mirror_is_an_involution_and_commutes_with_the_actuator_map():
     rng = np.random.default_rng(1)
     q = rng.normal(size=(20, 12))
     np.testing.assert_array_equal(mirror_joints(mirror_joints(q)), q)
-    np.testing.assert_allclose(mirror_actuators(joints_to_actuators(q)), joints_to_actuators(mirror_joints(q)))
+    expected = joints_to_actuators(mirror_joints(q))
+    np.testing.assert_allclose(mirror_actuators(joints_to_actuators(q)), expected)
 
 
 def test_mirror_swaps_legs_and_negates_lateral_rotations():

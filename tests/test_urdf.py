@@ -35,7 +35,7 @@ def test_mass_height_and_names():
 def test_inertias_are_those_of_the_shapes():
     gen = _generator()
     box = gen.Body("box", (0.2, 0.3, 0.4), 12.0)
-    ixx, iyy, izz = box.inertia()
+    ixx, _iyy, izz = box.inertia()
     assert ixx == pytest.approx(12.0 * (0.09 + 0.16) / 12)
     assert izz == pytest.approx(12.0 * (0.04 + 0.09) / 12)
     cyl = gen.Body("cylinder", (0.05, 0.4), 5.0)
