@@ -19,7 +19,7 @@ def test_digest_changes_with_any_field():
 
 
 def test_unknown_override_key_is_named():
-    with pytest.raises(ConfigError, match="world.nonsense"):
+    with pytest.raises(ConfigError, match=r"world\.nonsense"):
         apply_overrides(RunConfig(), ["world.nonsense=3"])
 
 
