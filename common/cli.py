@@ -42,6 +42,51 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return benchmarks.main(args.what, config_from_args(args), args.seconds, args.json)
 
 
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from common.messages import EvalJob
+    from common.seeding import trial_seeds
+    from worker.trial import TrialRunner
+
+    cfg = config_from_args(args)
+    with TrialRunner(cfg) as runner:
+        if args.genome == "zero":
+            genome = runner.layout.zeros()
+        else:
+            genome = runner.layout.from_bytes(_read_file(args.genome))
+        seeds = tuple(args.seed) if args.seed else trial_seeds(
+            cfg.seed, 0, args.deme, 0, common_random_numbers=True, n=cfg.trial.n_trials
+        )
+        if not 0 <= args.deme < len(runner.tests):
+            raise ConfigError(f"deme {args.deme} outside the ladder 0..{len(runner.tests) - 1}")
+        job = EvalJob(run_id="cli", job_id="cli", generation=0, deme=args.deme,
+                      genome=runner.layout.to_bytes(genome), trial_seeds=seeds,
+                      config_digest=cfg.digest())
+        result = runner.evaluate(job, worker="cli")
+    test = runner.tests[args.deme]
+    print(f"deme {args.deme}: test {test.end_s:.1f} s, networks inhibited after {test.control_end_s:.1f} s "
+          f"({test.after})")
+    names = list(result.trials[0].terms)
+    header = " ".join(f"{n:>8}" for n in names)
+    print(f"{'seed':>20} {'survived':>8} {'fell':>5} {header} {'total':>9}")
+    for tr in result.trials:
+        print(f"{tr.seed:>20} {tr.time_survived_s:>8.2f} {tr.fell!s:>5} "
+              + " ".join(f"{tr.terms[n]:>8.3f}" for n in names) + f" {tr.total:>9.3f}")
+    print(f"score (mean of {len(result.trials)} totals): {result.score:.4f}   "
+          f"wall {result.wall_time_s:.2f} s")
+    if args.json:
+        print(json.dumps(result.model_dump(mode="json")))
+    return 0
+
+
+def _read_file(path: str) -> bytes:
+    from pathlib import Path
+
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"file {path!r} does not exist")
+    return p.read_bytes()
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="demewalk",
@@ -60,6 +105,13 @@ def build_parser() -> argparse.ArgumentParser:
     _config_args(p)
     p.set_defaults(func=_cmd_bench)
 
+    p = sub.add_parser("evaluate", help="evaluate one genome on one deme's test and print the trials")
+    p.add_argument("--genome", required=True, help="raw float32 genome file, or 'zero' for all-zero weights")
+    p.add_argument("--deme", type=int, required=True)
+    p.add_argument("--seed", type=int, action="append", help="trial seed (repeatable); default: derived")
+    p.add_argument("--json", action="store_true", help="end with the result as one JSON line")
+    _config_args(p)
+    p.set_defaults(func=_cmd_evaluate)
     return parser
 
 
