@@ -1,0 +1,396 @@
+"""Suggested trajectories of the walk (paper 2.3): joint angles, centre of mass, torso attitude.
+
+The walk is generated in Cartesian space from sine-based profiles and turned into joint angles by
+leg inverse kinematics, so that the joint suggestion and the COM suggestion describe one motion:
+
+* the pelvis (the midpoint of the hip joints) carries the torso upright at a constant height, the
+  height of the standing pose; its forward speed ramps up as (1 - cos) over the first half step,
+  coasts at step_length / step_s through the full steps and ramps down over the last half step;
+* its lateral position sways with half-cosine transitions: during the step-off it moves sway_m
+  to the left (over the left foot, so the right foot can lift); during every swing it moves from
+  over the stance foot to over the landing foot; the last half step brings it back to the centre;
+* each swing ankle follows a cycloid forward (zero velocity and acceleration at lift-off and
+  landing) and a (1 - cos 2 pi tau) / 2 lift of swing_clearance_m; a stance foot does not move;
+* every foot stays flat and parallel to the ground, hip yaw stays zero.
+
+The steps: a right half step (the right foot lands step_length ahead), then full steps left,
+right, left (each foot lands step_length ahead of the other) and a right half step that closes
+the feet. With l the step length and n middle steps the body advances (n + 1) l: 4 x 0.3 = 1.2 m.
+
+Every profile is C1 (most are C2) and starts and ends at rest, so joint angles and velocities are
+continuous at every phase boundary and at the hand-over from and back to standing.
+
+Times are seconds relative to the start of the walk (the first step-off slice).
+"""
+
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+from typing import TYPE_CHECKING, Final
+
+import numpy as np
+import numpy.typing as npt
+
+from common.robot import JOINT_KINDS, JOINTS, LEG_SIDE, LEGS, N_JOINTS, joints_to_actuators
+
+if TYPE_CHECKING:
+    # Only for annotations: common.config imports this module from a validator, so importing
+    # common.config here at run time would be circular.
+    from common.config.controller import TrajectoryConfig
+
+FloatArray = npt.NDArray[np.float64]
+
+#: The suggested torso attitude (roll, pitch, yaw) in rad throughout: upright, facing forward.
+TORSO_TARGET_RPY: Final = (0.0, 0.0, 0.0)
+#: Control period at which the walk is tabulated (s); other times are evaluated exactly.
+CONTROL_DT_S: Final = 0.01
+#: The knee never straightens further than this (rad): a straight leg is a kinematic singularity.
+MIN_KNEE_RAD: Final = 0.05
+#: Feet closer than this (inner edge to inner edge, m) would touch when the stance is narrowed.
+MIN_FOOT_GAP_M: Final = 0.01
+#: Step of the central difference that gives joint velocities (s); small against any phase.
+_VELOCITY_H_S: Final = 1e-6
+#: Resolution of the joint-limit check at construction (s).
+_CHECK_DT_S: Final = 0.001
+
+
+class TrajectoryError(ValueError):
+    """A walk that cannot be produced: out of reach or outside a joint limit."""
+
+
+@dataclass(frozen=True)
+class Kinematics:
+    """What the inverse kinematics needs from the URDF (lengths in m, limits in rad)."""
+
+    thigh_m: float
+    shank_m: float
+    hip_half_spacing_m: float
+    foot_width_m: float
+    limits_rad: FloatArray  # (12, 2) lower, upper in JOINTS order
+
+
+def _default_urdf() -> Path:
+    from common.config.world import DEFAULT_URDF  # lazily: see the TYPE_CHECKING note above
+
+    return DEFAULT_URDF
+
+
+def _floats(text: str | None, what: str) -> tuple[float, ...]:
+    if text is None:
+        raise TrajectoryError(f"URDF: {what} is missing")
+    return tuple(float(v) for v in text.split())
+
+
+@lru_cache(maxsize=8)
+def _parse_urdf(path: str) -> Kinematics:
+    root = ET.parse(path).getroot()
+    joints = {j.get("name"): j for j in root.iter("joint")}
+    limits = np.empty((N_JOINTS, 2))
+    for i, name in enumerate(JOINTS):
+        j = joints.get(name)
+        if j is None or j.find("limit") is None:
+            raise TrajectoryError(f"URDF {path}: joint {name!r} or its <limit> is missing")
+        lim = j.find("limit")
+        assert lim is not None
+        limits[i] = float(lim.get("lower", "nan")), float(lim.get("upper", "nan"))
+    limits.setflags(write=False)
+
+    def origin(name: str) -> tuple[float, ...]:
+        o = joints[name].find("origin")
+        return _floats(None if o is None else o.get("xyz"), f"origin of {name}")
+
+    # The IK below assumes hip roll and pitch axes meet, as do ankle pitch and roll.
+    for name in ("left_hip_pitch", "left_ankle_roll"):
+        if any(abs(c) > 1e-9 for c in origin(name)):
+            raise TrajectoryError(f"URDF {path}: {name} is offset from its parent joint")
+    foot = root.find("./link[@name='left_foot']/collision/geometry/box")
+    return Kinematics(
+        thigh_m=-origin("left_knee")[2],
+        shank_m=-origin("left_ankle_pitch")[2],
+        hip_half_spacing_m=abs(origin("left_hip_yaw")[1]),
+        foot_width_m=_floats(None if foot is None else foot.get("size"), "left_foot box")[1],
+        limits_rad=limits,
+    )
+
+
+def kinematics(urdf_path: str | Path | None = None) -> Kinematics:
+    """Leg lengths, hip spacing, foot width and joint limits read from the URDF (cached)."""
+    return _parse_urdf(str(Path(urdf_path) if urdf_path else _default_urdf()))
+
+
+def joint_limits_rad(urdf_path: str | Path | None = None) -> FloatArray:
+    """(12, 2) lower and upper joint limits (rad) in JOINTS order, parsed from the URDF."""
+    return kinematics(urdf_path).limits_rad
+
+
+def _stand_leg_length_m(cfg: TrajectoryConfig, kin: Kinematics) -> float:
+    """Hip-to-ankle distance (m) of the standing pose's knee bend."""
+    a, b = kin.thigh_m, kin.shank_m
+    return float(np.sqrt(a * a + b * b + 2 * a * b * np.cos(cfg.stand_knee_rad)))
+
+
+def _leg_ik(
+    dx: FloatArray, dy: FloatArray, dz: FloatArray, kin: Kinematics
+) -> tuple[FloatArray, ...]:
+    """Joint angles (rad) of one leg putting the ankle at (dx, dy, dz) m from the hip, foot flat.
+
+    Roll first tilts the leg plane so it contains the ankle; in that plane a two-link chain
+    (thigh, shank) reaches it; ankle pitch and roll undo the leg's pitch and roll so the sole
+    stays parallel to the (upright) torso's horizontal plane. NaN where out of reach.
+    """
+    roll = np.arctan2(dy, -dz)  # positive roll moves the foot towards +y
+    down = np.hypot(dy, dz)  # ankle's distance below the hip within the leg plane
+    reach = np.hypot(dx, down)
+    a, b = kin.thigh_m, kin.shank_m
+    with np.errstate(invalid="ignore"):
+        knee = np.arccos((reach * reach - a * a - b * b) / (2 * a * b))
+        # Angle between the hip-ankle line and the thigh (law of cosines).
+        beta = np.arccos((a * a + reach * reach - b * b) / (2 * a * reach))
+    line = np.arctan2(-dx, down)  # positive: ankle behind the hip, as positive hip pitch swings it
+    hip_pitch = line - beta  # the thigh leans forward of the line so the knee points forward
+    ankle_pitch = -(hip_pitch + knee)
+    return np.zeros_like(dx), roll, hip_pitch, knee, ankle_pitch, -roll
+
+
+def _smooth_step(tau: FloatArray) -> FloatArray:
+    """(1 - cos pi tau) / 2 on [0, 1], 0 before, 1 after: C1 with zero slope at both ends."""
+    tau = np.clip(tau, 0.0, 1.0)
+    return 0.5 * (1.0 - np.cos(np.pi * tau))
+
+
+def _cycloid(tau: FloatArray) -> FloatArray:
+    """tau - sin(2 pi tau) / 2 pi on [0, 1]: zero velocity and acceleration at both ends."""
+    tau = np.clip(tau, 0.0, 1.0)
+    return tau - np.sin(2.0 * np.pi * tau) / (2.0 * np.pi)
+
+
+def _bump(tau: FloatArray) -> FloatArray:
+    """(1 - cos 2 pi tau) / 2 on [0, 1], zero outside: the swing foot's lift profile."""
+    inside = (tau > 0.0) & (tau < 1.0)
+    return np.where(inside, 0.5 * (1.0 - np.cos(2.0 * np.pi * np.clip(tau, 0.0, 1.0))), 0.0)
+
+
+@dataclass(frozen=True)
+class _Swing:
+    leg: str
+    t0_s: float
+    advance_m: float
+
+
+class SuggestedWalk:
+    """The suggested joint angles and COM of one walk, with an optional stance width offset.
+
+    width_offset_m widens the stance symmetrically: each foot moves width_offset_m / 2 outwards
+    (negative narrows), reached by hip roll with ankle roll keeping the feet flat.
+    """
+
+    def __init__(
+        self,
+        traj_cfg: TrajectoryConfig,
+        width_offset_m: float = 0.0,
+        *,
+        urdf_path: str | Path | None = None,
+    ) -> None:
+        self.cfg = traj_cfg
+        self.width_offset_m = float(width_offset_m)
+        self.kin = kinematics(urdf_path)
+        kin = self.kin
+        gap = 2 * kin.hip_half_spacing_m + self.width_offset_m - kin.foot_width_m
+        if gap < MIN_FOOT_GAP_M:
+            raise TrajectoryError(
+                f"width_offset_m={self.width_offset_m} leaves {gap * 100:.1f} cm between the feet "
+                f"(at least {MIN_FOOT_GAP_M * 100:.0f} cm needed)"
+            )
+        self.duration_s: float = traj_cfg.duration_s
+        self._t_step_off = traj_cfg.step_off_slices * traj_cfg.slice_s
+        self._t_step = traj_cfg.step_slices * traj_cfg.slice_s
+        self._speed_m_s = traj_cfg.step_length_m / self._t_step
+        n = traj_cfg.n_steps
+        # Both half steps are of the right leg and the middle alternates from the left.
+        legs = ["right" if i % 2 == 0 else "left" for i in range(n)]
+        l_m = traj_cfg.step_length_m
+        self._swings = tuple(
+            _Swing(leg, self._t_step_off + i * self._t_step, l_m if i in (0, n - 1) else 2 * l_m)
+            for i, leg in enumerate(legs)
+        )
+        # Lateral sway: (start time, duration, change) of each half-cosine transition.
+        s = traj_cfg.sway_m
+        targets = [-s if leg == "right" else s for leg in legs[:-1]] + [0.0]
+        sway = [(0.0, self._t_step_off, s)]
+        previous = s
+        for swing, target in zip(self._swings, targets, strict=True):
+            sway.append((swing.t0_s, self._t_step, target - previous))
+            previous = target
+        self._sway = tuple(sway)
+
+        stand = _stand_leg_length_m(traj_cfg, kin)
+        # The pelvis is lowered so that the wider stance keeps the standing knee bend exactly.
+        self._pelvis_height_m = float(np.sqrt(stand * stand - (self.width_offset_m / 2) ** 2))
+        self._foot_y_m = {
+            leg: LEG_SIDE[leg] * (kin.hip_half_spacing_m + self.width_offset_m / 2) for leg in LEGS
+        }
+        self._check()
+
+        n_table = round(self.duration_s / CONTROL_DT_S)
+        t_table = np.arange(n_table + 1) * CONTROL_DT_S
+        self._table_q = self.joints_at(t_table)
+        self._table_qd = self.joint_velocities_at(t_table)
+        self._table_a = joints_to_actuators(self._table_q)
+        self._table_com = self.com_at(t_table)
+        for arr in (self._table_q, self._table_qd, self._table_a, self._table_com):
+            arr.setflags(write=False)
+        self.standing_q: FloatArray = self._table_q[0].copy()
+        self._n_table = n_table
+
+    # --- Cartesian plan -------------------------------------------------------------------
+
+    def _pelvis_x(self, t: FloatArray) -> FloatArray:
+        t_acc, T, v = self._t_step_off, self._t_step, self._speed_m_s
+        n_mid = self.cfg.n_middle_steps
+        tau_acc = np.clip((t - t_acc) / T, 0.0, 1.0)
+        coast = np.clip(t - (t_acc + T), 0.0, n_mid * T)
+        tau_dec = np.clip((t - (t_acc + (n_mid + 1) * T)) / T, 0.0, 1.0)
+        # Integrals of the velocity ramps v (1 - cos pi tau) / 2 and v (1 + cos pi tau) / 2.
+        up = T * (tau_acc / 2 - np.sin(np.pi * tau_acc) / (2 * np.pi))
+        down = T * (tau_dec / 2 + np.sin(np.pi * tau_dec) / (2 * np.pi))
+        return v * (up + coast + down)
+
+    def _pelvis_y(self, t: FloatArray) -> FloatArray:
+        y = np.zeros_like(t)
+        for t0, dur, dy in self._sway:
+            y += dy * _smooth_step((t - t0) / dur)
+        return y
+
+    def _ankle(self, leg: str, t: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Forward position and lift (m) of a leg's ankle axis relative to where it stood."""
+        x = np.zeros_like(t)
+        z = np.zeros_like(t)
+        for sw in self._swings:
+            if sw.leg == leg:
+                tau = (t - sw.t0_s) / self._t_step
+                x += sw.advance_m * _cycloid(tau)
+                z += self.cfg.swing_clearance_m * _bump(tau)
+        return x, z
+
+    # --- public evaluation -----------------------------------------------------------------
+
+    def joints_at(self, ts: npt.ArrayLike) -> FloatArray:
+        """(n, 12) suggested joint angles (rad) at times ts (s); standing outside the walk."""
+        t = np.atleast_1d(np.asarray(ts, dtype=np.float64))
+        px, py = self._pelvis_x(t), self._pelvis_y(t)
+        q = np.empty((t.size, N_JOINTS))
+        for leg in LEGS:
+            ax, az = self._ankle(leg, t)
+            hip_y = py + LEG_SIDE[leg] * self.kin.hip_half_spacing_m
+            angles = _leg_ik(ax - px, self._foot_y_m[leg] - hip_y, az - self._pelvis_height_m,
+                             self.kin)
+            first = JOINTS.index(f"{leg}_{JOINT_KINDS[0]}")
+            for k, value in enumerate(angles):
+                q[:, first + k] = value
+        return q
+
+    def joint_velocities_at(self, ts: npt.ArrayLike) -> FloatArray:
+        """(n, 12) suggested joint velocities (rad/s) at times ts (s), by central difference."""
+        t = np.atleast_1d(np.asarray(ts, dtype=np.float64))
+        h = _VELOCITY_H_S
+        return (self.joints_at(t + h) - self.joints_at(t - h)) / (2 * h)
+
+    def com_at(self, ts: npt.ArrayLike) -> FloatArray:
+        """(n, 3) suggested COM displacement (m) from its standing position at the walk's start.
+
+        x forward, y left, z up (always 0: the pelvis keeps its height). It is the displacement
+        of the pelvis that the joint suggestion produces, lateral sway included; the legs'
+        own motion moves the true COM a little differently, which the networks must absorb.
+        """
+        t = np.atleast_1d(np.asarray(ts, dtype=np.float64))
+        return np.stack([self._pelvis_x(t), self._pelvis_y(t), np.zeros_like(t)], axis=1)
+
+    def _table_row(self, t_s: float) -> int | None:
+        """Index into the control-time table if t_s is on it (or clamps outside the walk)."""
+        k = t_s / CONTROL_DT_S
+        kr = round(k)
+        if abs(k - kr) > 1e-6:
+            return None
+        return min(max(kr, 0), self._n_table)
+
+    def joints(self, t_s: float) -> FloatArray:
+        """(12,) suggested joint angles (rad) at t_s (s); the standing pose before and after."""
+        k = self._table_row(t_s)
+        return self._table_q[k].copy() if k is not None else self.joints_at(t_s)[0]
+
+    def joint_velocities(self, t_s: float) -> FloatArray:
+        """(12,) suggested joint velocities (rad/s) at t_s (s); zero before and after."""
+        if t_s < 0.0 or t_s > self.duration_s:
+            return np.zeros(N_JOINTS)
+        k = self._table_row(t_s)
+        return self._table_qd[k].copy() if k is not None else self.joint_velocities_at(t_s)[0]
+
+    def actuators(self, t_s: float) -> FloatArray:
+        """(12,) suggested actuator coordinates (rad) at t_s (s): what networks deviate from."""
+        k = self._table_row(t_s)
+        if k is not None:
+            return self._table_a[k].copy()
+        return joints_to_actuators(self.joints_at(t_s)[0])
+
+    def com(self, t_s: float) -> FloatArray:
+        """(3,) suggested COM displacement (m) at t_s (s); see com_at."""
+        k = self._table_row(t_s)
+        return self._table_com[k].copy() if k is not None else self.com_at(t_s)[0]
+
+    # --- validation ------------------------------------------------------------------------
+
+    def _check(self) -> None:
+        t = np.arange(0.0, self.duration_s + _CHECK_DT_S / 2, _CHECK_DT_S)
+        q = self.joints_at(t)
+        if not np.all(np.isfinite(q)):
+            i = int(np.argwhere(~np.isfinite(q))[0, 0])
+            raise TrajectoryError(
+                f"the leg cannot reach the suggested foot position at t={t[i]:.3f} s: "
+                f"step_length_m={self.cfg.step_length_m} is too long for "
+                f"stand_knee_rad={self.cfg.stand_knee_rad}"
+            )
+        knees = [JOINTS.index(f"{leg}_knee") for leg in LEGS]
+        k_min = float(q[:, knees].min())
+        if k_min < MIN_KNEE_RAD:
+            raise TrajectoryError(
+                f"the suggested knee straightens to {k_min:.3f} rad (< {MIN_KNEE_RAD} rad): "
+                f"step_length_m={self.cfg.step_length_m} is too long for "
+                f"stand_knee_rad={self.cfg.stand_knee_rad}"
+            )
+        lo, hi = self.kin.limits_rad[:, 0], self.kin.limits_rad[:, 1]
+        bad = (q < lo) | (q > hi)
+        if bad.any():
+            i, j = (int(v) for v in np.argwhere(bad)[0])
+            raise TrajectoryError(
+                f"the suggested {JOINTS[j]} reaches {q[i, j]:.3f} rad at t={t[i]:.3f} s, outside "
+                f"its URDF limit [{lo[j]}, {hi[j]}] rad; change step_length_m, "
+                f"swing_clearance_m, sway_m or stand_knee_rad"
+            )
+
+
+def check_walk(
+    traj_cfg: TrajectoryConfig,
+    width_offset_m: float = 0.0,
+    urdf_path: str | Path | None = None,
+) -> None:
+    """Raise TrajectoryError if the walk is out of reach or leaves a joint limit."""
+    SuggestedWalk(traj_cfg, width_offset_m, urdf_path=urdf_path)
+
+
+def standing_pose(traj_cfg: TrajectoryConfig, width_offset_m: float = 0.0) -> FloatArray:
+    """(12,) joint angles (rad) of the standing pose: knees bent, torso upright, feet flat."""
+    kin = kinematics()
+    stand = _stand_leg_length_m(traj_cfg, kin)
+    half = width_offset_m / 2
+    q = np.empty(N_JOINTS)
+    one = np.ones(1)
+    for leg in LEGS:
+        dy = LEG_SIDE[leg] * half * one
+        angles = _leg_ik(0.0 * one, dy, -np.sqrt(stand * stand - half * half) * one, kin)
+        first = JOINTS.index(f"{leg}_{JOINT_KINDS[0]}")
+        for k, value in enumerate(angles):
+            q[first + k] = value[0]
+    return q
