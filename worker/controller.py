@@ -13,9 +13,9 @@ import numpy as np
 import numpy.typing as npt
 
 from common.config import RunConfig
-from common.genome import GenomeLayout
-from common.networks import TOPOLOGIES, deviation, load_network
-from common.robot import N_ACTUATORS, joints_to_actuators
+from common.genome import GenomeLayout, blended_deviation
+from common.networks import TOPO_BALANCE, Topology, deviation, load_network, make_topologies
+from common.robot import joints_to_actuators
 from common.schedule import BALANCE, Schedule
 from common.trajectories import SuggestedWalk
 
@@ -30,12 +30,18 @@ def load_balancer(cfg: RunConfig, path: str | Path | None = None, required: bool
 
     With required=True a missing file is an error instead.
     """
+    topo = make_topologies(cfg.network)[TOPO_BALANCE]
     p = Path(path) if path else BALANCER_FILE
     if not p.is_file():
         if required:
             raise FileNotFoundError(f"balance network {str(p)!r} does not exist")
-        return np.zeros(TOPOLOGIES["balance"].n_weights)
-    return np.asarray(load_network(p, "balance"), dtype=np.float64)
+        return np.zeros(topo.n_weights)
+    return np.asarray(load_network(p, topo), dtype=np.float64)
+
+
+def balance_deviation(topology: Topology, weights: Vec, inputs: Vec) -> Vec:
+    """The balance network's deviation (rad, actuator coordinates) for the controller inputs."""
+    return deviation(topology, weights, inputs)
 
 
 class Controller:
@@ -49,26 +55,22 @@ class Controller:
         balancer: Vec,
         width_offset_m: float = 0.0,
     ) -> None:
-        layout.check(genome)
+        self.genome = layout.check(genome)
+        self.layout = layout
         self.walk = SuggestedWalk(cfg.trajectory, width_offset_m=width_offset_m)
         self.schedule = Schedule(cfg.trajectory)
-        self.net_cfg = cfg.network
         self.balancer = balancer
-        self.chromosomes = [
-            np.asarray(layout.chromosome(genome, i), dtype=np.float64) for i in range(len(layout.sizes))
-        ]
 
     def deviations(self, t_s: float, inputs: Vec, inhibit: bool) -> Vec:
-        """The blended network outputs (rad, actuator coordinates); evolved ones zero if inhibited."""
-        dev = np.zeros(N_ACTUATORS)
-        for chrom, topology, weight in self.schedule.blend(t_s):
-            if chrom == BALANCE:
-                dev += weight * deviation(TOPOLOGIES["balance"], self.balancer, inputs, self.net_cfg)
-            elif not inhibit:
-                dev += weight * deviation(
-                    TOPOLOGIES[topology], self.chromosomes[chrom], inputs, self.net_cfg
-                )
-        return dev
+        """The blended network outputs (rad, actuator coordinates); evolved ones left out if inhibited.
+
+        Inhibiting drops the evolved networks' shares rather than renormalising, so during an
+        inhibited tail only the suggested trajectories act (and the balancer, where it is scheduled).
+        """
+        parts = self.schedule.blend(t_s)
+        if inhibit:
+            parts = tuple(p for p in parts if p.chromosome == BALANCE)
+        return blended_deviation(self.layout, self.genome, self.balancer, parts, inputs)
 
     def command(self, t_s: float, inputs: Vec, inhibit: bool) -> Vec:
         """Nominal actuator positions (rad) at walk time t_s."""
