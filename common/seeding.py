@@ -1,0 +1,75 @@
+"""Every random stream of a run, derived from its root seed by numpy SeedSequence spawn keys.
+
+No code in the project draws from a global generator. A stream is named by a spawn key whose first
+element says what it is for, so streams never overlap, and whose other elements say where it is
+used (generation, deme, individual). The same (root seed, key) always gives the same numbers, on
+any machine and in any order of use; this is what makes a run's history independent of how many
+workers there are, in what order results arrive, and whether the master was restarted.
+"""
+
+from __future__ import annotations
+
+from typing import Final
+
+import numpy as np
+
+from common.messages import N_TRIALS
+
+# First spawn-key element of each stream. Never renumber: stored runs depend on them.
+_FOUNDERS: Final = 1
+_LIFECYCLE: Final = 2
+_TRIALS_BY_DEME: Final = 3
+_TRIALS_BY_INDIVIDUAL: Final = 4
+
+_UINT63_SHIFT: Final = np.uint64(1)
+
+
+def _check(name: str, value: int) -> int:
+    if value < 0:
+        raise ValueError(f"{name} must be >= 0, got {value}")
+    return int(value)
+
+
+def founders_rng(root_seed: int) -> np.random.Generator:
+    """Generator for the founding population (generation 0)."""
+    seq = np.random.SeedSequence(_check("root_seed", root_seed), spawn_key=(_FOUNDERS,))
+    return np.random.default_rng(seq)
+
+
+def lifecycle_rng(root_seed: int, generation: int) -> np.random.Generator:
+    """Generator for the life cycle that turns generation g into generation g+1."""
+    key = (_LIFECYCLE, _check("generation", generation))
+    return np.random.default_rng(np.random.SeedSequence(_check("root_seed", root_seed), spawn_key=key))
+
+
+def _uint63(seq: np.random.SeedSequence, n: int) -> tuple[int, ...]:
+    # generate_state is the documented, stable way to read raw bits out of a SeedSequence; a
+    # right shift keeps 63 bits, so each seed fits a signed 64-bit integer (SQLite, msgpack).
+    words = seq.generate_state(n, dtype=np.uint64) >> _UINT63_SHIFT
+    return tuple(int(w) for w in words)
+
+
+def trial_seeds(
+    root_seed: int,
+    generation: int,
+    deme: int,
+    individual_id: int,
+    *,
+    common_random_numbers: bool,
+    n: int = N_TRIALS,
+) -> tuple[int, ...]:
+    """The n trial seeds (uint63) of one job.
+
+    With common random numbers they depend on (root, generation, deme) only, so every individual
+    of a deme in a generation is tried under the same conditions; otherwise on (root, generation,
+    individual id).
+    """
+    if n < 1:
+        raise ValueError(f"n must be >= 1, got {n}")
+    root = _check("root_seed", root_seed)
+    g = _check("generation", generation)
+    if common_random_numbers:
+        key = (_TRIALS_BY_DEME, g, _check("deme", deme))
+    else:
+        key = (_TRIALS_BY_INDIVIDUAL, g, _check("individual_id", individual_id))
+    return _uint63(np.random.SeedSequence(root, spawn_key=key), n)
