@@ -1,0 +1,312 @@
+"""The master's run loop, transport-agnostic: evaluate a generation, then advance it.
+
+`Engine` turns the current generation's unevaluated individuals into EvalJobs, hands them to an
+`evaluate_batch` callable (local processes, Zenoh, a fake in tests) and commits each result as
+it arrives, in whatever order. Once every individual has a score it runs the pure life cycle and
+commits the next generation in one transaction.
+
+Resume is exact because nothing the engine computes depends on arrival order or on process
+memory: each step reloads the generation from the store, scores are used in id order, and the
+life cycle's Generator depends only on (root seed, generation). A restarted engine dispatches
+only the jobs whose results were not committed.
+"""
+
+from __future__ import annotations
+
+import statistics
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common.config import RunConfig
+from common.messages import N_TRIALS, EvalJob, EvalResult
+from common.seeding import founders_rng, lifecycle_rng, trial_seeds
+from master import demes
+from master.demes import Ladder
+from master.lifecycle import Advance, DemeStats, Individual, Invasion, Population, advance, found
+from master.store import IndividualRecord, Store
+
+EvaluateBatch = Callable[[list[EvalJob]], Iterator[EvalResult]]
+
+
+class EngineError(RuntimeError):
+    """The run cannot go on as asked (config mismatch, missing results, unresolvable thresholds)."""
+
+
+def resolve_thresholds(cfg: RunConfig) -> tuple[float, ...]:
+    """Each deme's threshold: the explicit list, or the rule over the run's deme test lengths."""
+    evo = cfg.evolution
+    if evo.single_deme:
+        return (demes.NO_THRESHOLD,) * evo.n_demes  # the control experiment has no thresholds
+    if evo.thresholds is not None:
+        return demes.thresholds(evo, (), 1.0)
+    try:
+        from common.deme_tests import ladder
+    except ImportError as err:  # the ladder's modules are not installed in this process
+        raise EngineError(f"cannot derive thresholds: {err}; give evolution.thresholds explicitly") from None
+    lengths = [t.length_s for t in ladder(cfg)]
+    try:
+        return demes.thresholds(evo, lengths, cfg.score.time_weight_per_s)
+    except ValueError as err:
+        raise EngineError(str(err)) from None
+
+
+def _n_trials(cfg: RunConfig) -> int:
+    return int(getattr(cfg.trial, "n_trials", N_TRIALS))
+
+
+def start_run(
+    store: Store, cfg: RunConfig, layout: Any, name: str, *, thresholds: Sequence[float] | None = None
+) -> int:
+    """Create a run in the store with its founding population (generation 0); returns its id."""
+    ladder = Ladder.from_config(cfg.evolution, resolve_thresholds(cfg) if thresholds is None else thresholds)
+    founders = found(ladder, layout, cfg.evolution, founders_rng(cfg.seed))
+    return store.create_run(name, cfg, founders)
+
+
+@dataclass(frozen=True, slots=True)
+class GenerationReport:
+    """What one step did; times in seconds of wall clock."""
+
+    generation: int  # the generation that was scored and advanced
+    n_individuals: int
+    n_dispatched: int  # jobs sent this step (fewer than n_individuals after a resume)
+    n_ignored: int  # results for unknown or already-committed jobs
+    stats: tuple[DemeStats, ...]
+    n_migrations: int
+    invasions: tuple[Invasion, ...]
+    evaluate_s: float
+    load_s: float  # reading the scored generation back from the store
+    lifecycle_s: float  # the pure life cycle
+    commit_s: float  # writing the next generation
+
+
+@dataclass(frozen=True, slots=True)
+class RunProgress:
+    """Where run() left the run."""
+
+    generation: int  # the current generation (life cycles completed so far)
+    steps: int  # life cycles completed by this call
+    stopped: bool  # True if the stop event ended it early
+
+
+class Engine:
+    """Runs one stored run forward. Set `engine.stop` (a threading.Event) to stop between results."""
+
+    def __init__(
+        self,
+        store: Store,
+        run_id: int,
+        cfg: RunConfig,
+        layout: Any,
+        evaluate_batch: EvaluateBatch,
+        *,
+        thresholds: Sequence[float] | None = None,
+        allow_config_change: bool = False,
+        on_generation: Callable[[GenerationReport], None] | None = None,
+    ) -> None:
+        self.store = store
+        self.run_id = run_id
+        self.cfg = cfg
+        self.layout = layout
+        self.evaluate_batch = evaluate_batch
+        self.on_generation = on_generation
+        self.stop = threading.Event()
+        run = store.run(run_id)
+        if run.config_digest != cfg.digest():
+            if not allow_config_change:
+                raise EngineError(
+                    f"run {run.name!r} was stored with config {run.config_digest[:12]}, not "
+                    f"{cfg.digest()[:12]}; pass allow_config_change=True to change it (recorded)"
+                )
+            store.change_config(run_id, cfg, note="engine started with a changed config")
+        self.name = run.name
+        self.root_seed = run.root_seed
+        self.digest = cfg.digest()
+        self.ladder = Ladder.from_config(
+            cfg.evolution, resolve_thresholds(cfg) if thresholds is None else thresholds
+        )
+
+    def request_stop(self) -> None:
+        """Ask the engine to stop after the result being committed (safe from a signal handler)."""
+        self.stop.set()
+
+    @property
+    def generation(self) -> int:
+        """The current generation: the one being (or about to be) evaluated."""
+        return self.store.run(self.run_id).generation
+
+    def job_id(self, generation: int, individual_id: int) -> str:
+        """The deterministic id of an individual's job."""
+        return f"{self.name}:{generation}:{individual_id}"
+
+    def _job(self, generation: int, rec: IndividualRecord) -> EvalJob:
+        if rec.genome is None:
+            raise EngineError(f"individual {rec.id} of the current generation has no stored genome")
+        seeds = trial_seeds(
+            self.root_seed, generation, rec.deme, rec.id,
+            common_random_numbers=self.cfg.evolution.common_random_numbers, n=_n_trials(self.cfg),
+        )
+        return EvalJob(
+            run_id=self.name, job_id=self.job_id(generation, rec.id), generation=generation,
+            deme=rec.deme, genome=rec.genome, trial_seeds=seeds, config_digest=self.digest,
+        )
+
+    def pending_jobs(self) -> list[EvalJob]:
+        """Jobs of the current generation that have no committed result, in id order."""
+        g = self.generation
+        done = {(e.individual_id, e.deme) for e in self.store.evaluations(self.run_id, g)}
+        return [self._job(g, r) for r in self.store.population(self.run_id, g) if (r.id, r.deme) not in done]
+
+    def _evaluate(self, generation: int) -> tuple[bool, int, int]:
+        """Dispatch and commit the missing results; (complete, dispatched, ignored)."""
+        jobs = self.pending_jobs()
+        if not jobs:
+            return True, 0, 0
+        by_id = {j.job_id: j for j in jobs}
+        ids = {j.job_id: int(j.job_id.rsplit(":", 1)[1]) for j in jobs}
+        ignored = 0
+        results = self.evaluate_batch(jobs)
+        try:
+            for res in results:
+                job = by_id.get(res.job_id)
+                if job is None or res.run_id != self.name:
+                    ignored += 1  # a duplicate, or a result for someone else's job
+                    continue
+                if self.store.add_evaluation(self.run_id, ids[res.job_id], job.deme, generation, res):
+                    del by_id[res.job_id]
+                else:
+                    ignored += 1
+                if not by_id or self.stop.is_set():
+                    break
+        finally:
+            close = getattr(results, "close", None)
+            if callable(close):
+                close()  # lets a generator-based transport cancel its leases
+        if by_id and not self.stop.is_set():
+            raise EngineError(
+                f"evaluate_batch ended with {len(by_id)} of {len(jobs)} results of generation "
+                f"{generation} missing; the committed ones are kept, a restart dispatches the rest"
+            )
+        return not by_id, len(jobs), ignored
+
+    def _load(self, generation: int, next_id: int) -> tuple[Population, dict[int, float | None]]:
+        records = self.store.population(self.run_id, generation)
+        people = []
+        for r in records:
+            if r.genome is None:
+                raise EngineError(f"individual {r.id} of generation {generation} has no stored genome")
+            genome = self.layout.from_bytes(r.genome)
+            genome.flags.writeable = False
+            people.append(Individual(r.id, genome, r.deme, r.position, r.birth_generation, r.parents))
+        by_key = {(e.individual_id, e.deme): e.score for e in self.store.evaluations(self.run_id, generation)}
+        scores = {r.id: by_key[(r.id, r.deme)] for r in records if (r.id, r.deme) in by_key}
+        invaded = frozenset({self.ladder.home} | {i.deme for i in self.store.invasions(self.run_id)})
+        return Population(generation, tuple(people), next_id, invaded), scores
+
+    def step(self) -> GenerationReport | None:
+        """Evaluate the current generation and commit its life cycle; None if stopped first."""
+        if self.stop.is_set():
+            return None
+        run = self.store.run(self.run_id)
+        g = run.generation
+        t0 = time.perf_counter()
+        complete, dispatched, ignored = self._evaluate(g)
+        if not complete:
+            return None
+        t1 = time.perf_counter()
+        pop, scores = self._load(g, run.next_individual_id)
+        t2 = time.perf_counter()
+        adv: Advance = advance(pop, scores, self.ladder, self.layout, self.cfg.evolution,
+                               lifecycle_rng(self.root_seed, g))
+        t3 = time.perf_counter()
+        self.store.commit_generation(self.run_id, adv, retention=self.cfg.evolution.genome_retention)
+        t4 = time.perf_counter()
+        report = GenerationReport(
+            generation=g, n_individuals=len(pop.individuals), n_dispatched=dispatched, n_ignored=ignored,
+            stats=adv.stats, n_migrations=len(adv.migrations), invasions=adv.invasions,
+            evaluate_s=t1 - t0, load_s=t2 - t1, lifecycle_s=t3 - t2, commit_s=t4 - t3,
+        )
+        if self.on_generation is not None:
+            self.on_generation(report)
+        return report
+
+    def run(self, generations: int) -> RunProgress:
+        """Advance until the run has completed `generations` life cycles in total, or stop is set.
+
+        The target is absolute, so a restarted engine given the same number finishes the same run.
+        """
+        steps = 0
+        while self.generation < generations:
+            if self.step() is None:
+                return RunProgress(self.generation, steps, True)
+            steps += 1
+        return RunProgress(self.generation, steps, False)
+
+
+# ------------------------------------------------------------------------------------------------
+# Benchmark: the life cycle and its commit, without evaluation
+
+
+def _norm_scores(jobs: list[EvalJob]) -> Iterator[EvalResult]:
+    # A cheap stand-in evaluation: the score is the genome's L1 norm.
+    for job in jobs:
+        g = np.frombuffer(job.genome, dtype="<f4")
+        yield EvalResult(run_id=job.run_id, job_id=job.job_id, score=float(np.abs(g).sum()), trials=())
+
+
+def measure_lifecycle_ms(
+    layout: Any,
+    *,
+    n_individuals: int = 150,
+    deme_size: int = 30,
+    generations: int = 9,
+    directory: str | Path | None = None,
+) -> dict[str, float]:
+    """Median ms per generation of load + life cycle + commit for n_individuals, evaluation excluded."""
+    if n_individuals % deme_size:
+        raise ValueError("n_individuals must be a multiple of deme_size")
+    n_active = n_individuals // deme_size
+    n_demes = max(19, n_active + 1)
+    cfg = RunConfig.model_validate({
+        "evolution": {
+            "n_demes": n_demes, "deme_size": deme_size, "max_alive": n_individuals,
+            "thresholds": [None] * n_demes,
+        }
+    })
+    rng = np.random.default_rng(0)
+    people = []
+    for i in range(n_individuals):
+        genome = rng.normal(0.0, 0.3, size=layout.n_weights).astype(np.float32)
+        genome.flags.writeable = False
+        pos = float(i // deme_size + rng.random())
+        people.append(Individual(i, genome, int(pos), pos, 0, None))
+    founders = Population(0, tuple(people), n_individuals, frozenset({0}))
+    reports: list[GenerationReport] = []
+    with tempfile.TemporaryDirectory(dir=directory) as tmp, Store(Path(tmp) / "bench.sqlite") as store:
+        run_id = store.create_run("bench", cfg, founders)
+        engine = Engine(store, run_id, cfg, layout, _norm_scores, on_generation=reports.append)
+        engine.run(generations)
+
+    def median_ms(xs: list[float]) -> float:
+        return 1000.0 * statistics.median(xs)
+
+    load = [r.load_s for r in reports]
+    life = [r.lifecycle_s for r in reports]
+    commit = [r.commit_s for r in reports]
+    total = [a + b + c for a, b, c in zip(load, life, commit, strict=True)]
+    return {
+        "lifecycle_ms": median_ms(total),
+        "load_ms": median_ms(load),
+        "advance_ms": median_ms(life),
+        "commit_ms": median_ms(commit),
+        "n_individuals": float(statistics.median(r.n_individuals for r in reports)),
+        "n_weights": float(layout.n_weights),
+        "generations": float(len(reports)),
+    }

@@ -1,0 +1,716 @@
+"""The master's SQLite store: everything a run is, behind one class that returns frozen records.
+
+SQLAlchemy 2.0 typed models over one SQLite file in WAL mode. Every row is keyed by run id, so
+several runs can share a file. Reads return plain frozen dataclasses, never ORM rows; each write
+is one transaction (`with Session.begin()`), and a generation's life cycle is written in one.
+
+Tables: demewalk_meta (schema version), runs, config_changes, generations, individuals,
+evaluations, deme_stats, migrations, invasions. A failed evaluation's score is stored as NULL (and
+read as None); SQLite cannot hold NaN. Genomes are raw little-endian float32, the wire format.
+
+Durability: synchronous=NORMAL in WAL mode survives a killed process (the case that matters);
+after a power cut the file is still consistent but may have lost the last few evaluations, which
+a resumed run recomputes identically.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import sqlite3
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Final
+
+import numpy as np
+import numpy.typing as npt
+from sqlalchemy import (
+    JSON,
+    Float,
+    ForeignKey,
+    Index,
+    Integer,
+    LargeBinary,
+    String,
+    Text,
+    create_engine,
+    event,
+    func,
+    inspect,
+    select,
+    update,
+)
+from sqlalchemy import exc as sa_exc
+from sqlalchemy.dialects.sqlite import insert as sqlite_insert
+from sqlalchemy.engine import Engine as SAEngine
+from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
+
+from common.config import RunConfig
+from common.messages import EvalResult
+from master.lifecycle import Advance, Population
+
+SCHEMA_VERSION: Final = 1
+_SQLITE_MAGIC: Final = b"SQLite format 3\x00"
+RETENTIONS: Final = ("population_and_best", "all")
+
+
+class StoreError(RuntimeError):
+    """The store cannot do what was asked: wrong file, newer schema, unknown run, stale write."""
+
+
+# --------------------------------------------------------------------------------------------
+# Models
+
+
+class Base(DeclarativeBase):
+    pass
+
+
+class MetaRow(Base):
+    __tablename__ = "demewalk_meta"
+    key: Mapped[str] = mapped_column(String(64), primary_key=True)
+    value: Mapped[str] = mapped_column(Text)
+
+
+class RunRow(Base):
+    __tablename__ = "runs"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    name: Mapped[str] = mapped_column(String(200), unique=True)
+    config_json: Mapped[str] = mapped_column(Text)
+    config_digest: Mapped[str] = mapped_column(String(64))
+    root_seed: Mapped[int] = mapped_column(Integer)
+    created_at: Mapped[float] = mapped_column(Float)  # unix time, s
+    schema_version: Mapped[int] = mapped_column(Integer)
+    generation: Mapped[int] = mapped_column(Integer)  # the generation being evaluated
+    next_individual_id: Mapped[int] = mapped_column(Integer)
+
+
+class ConfigChangeRow(Base):
+    __tablename__ = "config_changes"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"), index=True)
+    generation: Mapped[int] = mapped_column(Integer)
+    changed_at: Mapped[float] = mapped_column(Float)
+    old_digest: Mapped[str] = mapped_column(String(64))
+    new_digest: Mapped[str] = mapped_column(String(64))
+    config_json: Mapped[str] = mapped_column(Text)
+    note: Mapped[str] = mapped_column(Text, default="")
+
+
+class GenerationRow(Base):
+    __tablename__ = "generations"
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"), primary_key=True)
+    generation: Mapped[int] = mapped_column(Integer, primary_key=True)
+    n_individuals: Mapped[int] = mapped_column(Integer)
+    created_at: Mapped[float] = mapped_column(Float)
+    completed_at: Mapped[float | None] = mapped_column(Float, nullable=True)
+
+
+class IndividualRow(Base):
+    __tablename__ = "individuals"
+    __table_args__ = (Index("ix_individuals_run_generation", "run_id", "birth_generation"),)
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"), primary_key=True)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=False)
+    birth_generation: Mapped[int] = mapped_column(Integer)
+    deme: Mapped[int] = mapped_column(Integer)
+    position: Mapped[float] = mapped_column(Float)
+    parent_a: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    parent_b: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    genome: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)  # NULL once pruned
+
+
+class EvaluationRow(Base):
+    __tablename__ = "evaluations"
+    __table_args__ = (Index("ix_evaluations_run_generation", "run_id", "generation"),)
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"), primary_key=True)
+    individual_id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=False)
+    deme: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=False)
+    generation: Mapped[int] = mapped_column(Integer)
+    job_id: Mapped[str] = mapped_column(String(200))
+    score: Mapped[float | None] = mapped_column(Float, nullable=True)  # NULL: failed (non-finite)
+    trials: Mapped[list[dict[str, Any]]] = mapped_column(JSON)
+    worker: Mapped[str] = mapped_column(String(200), default="")
+    wall_time_s: Mapped[float] = mapped_column(Float, default=0.0)
+    created_at: Mapped[float] = mapped_column(Float)
+
+
+class DemeStatRow(Base):
+    __tablename__ = "deme_stats"
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"), primary_key=True)
+    generation: Mapped[int] = mapped_column(Integer, primary_key=True)
+    deme: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=False)
+    occupancy: Mapped[int] = mapped_column(Integer)
+    n_eligible: Mapped[int] = mapped_column(Integer)
+    n_offspring: Mapped[int] = mapped_column(Integer)
+    mean: Mapped[float | None] = mapped_column(Float, nullable=True)
+    max: Mapped[float | None] = mapped_column(Float, nullable=True)
+    min: Mapped[float | None] = mapped_column(Float, nullable=True)
+    threshold: Mapped[float | None] = mapped_column(Float, nullable=True)  # NULL: none
+    best_individual: Mapped[int | None] = mapped_column(Integer, nullable=True)
+
+
+class MigrationRow(Base):
+    __tablename__ = "migrations"
+    __table_args__ = (Index("ix_migrations_run_generation", "run_id", "generation"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"))
+    generation: Mapped[int] = mapped_column(Integer)  # the life cycle in which it moved
+    individual_id: Mapped[int] = mapped_column(Integer)
+    from_deme: Mapped[int] = mapped_column(Integer)
+    to_deme: Mapped[int] = mapped_column(Integer)
+    from_position: Mapped[float] = mapped_column(Float)
+    to_position: Mapped[float] = mapped_column(Float)
+
+
+class InvasionRow(Base):
+    __tablename__ = "invasions"
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"), primary_key=True)
+    deme: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=False)
+    generation: Mapped[int] = mapped_column(Integer)
+    evaluations_so_far: Mapped[int] = mapped_column(Integer)
+    individual_id: Mapped[int] = mapped_column(Integer)
+    score: Mapped[float] = mapped_column(Float)
+
+
+# --------------------------------------------------------------------------------------------
+# Records: what reads return
+
+
+@dataclass(frozen=True, slots=True)
+class RunRecord:
+    id: int
+    name: str
+    config_json: str
+    config_digest: str
+    root_seed: int
+    created_at: float
+    schema_version: int
+    generation: int  # the generation whose population is current (being evaluated)
+    next_individual_id: int
+
+    def config(self) -> RunConfig:
+        """The stored config, validated."""
+        return RunConfig.model_validate_json(self.config_json)
+
+
+@dataclass(frozen=True, slots=True)
+class ConfigChangeRecord:
+    run_id: int
+    generation: int
+    changed_at: float
+    old_digest: str
+    new_digest: str
+    config_json: str
+    note: str
+
+
+@dataclass(frozen=True, slots=True)
+class GenerationRecord:
+    run_id: int
+    generation: int
+    n_individuals: int
+    created_at: float
+    completed_at: float | None
+
+
+@dataclass(frozen=True, slots=True)
+class IndividualRecord:
+    run_id: int
+    id: int
+    birth_generation: int
+    deme: int
+    position: float
+    parents: tuple[int, int] | None
+    genome: bytes | None  # little-endian float32; None once pruned by retention
+
+
+@dataclass(frozen=True, slots=True)
+class TrialRecord:
+    seed: int
+    time_survived_s: float
+    test_length_s: float
+    fell: bool
+    diverged: bool
+    terms: dict[str, float]
+    total: float
+
+
+@dataclass(frozen=True, slots=True)
+class EvaluationRecord:
+    run_id: int
+    individual_id: int
+    deme: int
+    generation: int
+    job_id: str
+    score: float | None  # None: failed evaluation
+    trials: tuple[TrialRecord, ...]
+    worker: str
+    wall_time_s: float
+    created_at: float
+
+
+@dataclass(frozen=True, slots=True)
+class DemeStatRecord:
+    run_id: int
+    generation: int
+    deme: int
+    occupancy: int
+    n_eligible: int
+    n_offspring: int
+    mean: float | None
+    max: float | None
+    min: float | None
+    threshold: float | None  # None: no threshold
+    best_individual: int | None
+
+
+@dataclass(frozen=True, slots=True)
+class MigrationRecord:
+    run_id: int
+    generation: int
+    individual_id: int
+    from_deme: int
+    to_deme: int
+    from_position: float
+    to_position: float
+
+
+@dataclass(frozen=True, slots=True)
+class InvasionRecord:
+    run_id: int
+    deme: int
+    generation: int
+    evaluations_so_far: int
+    individual_id: int
+    score: float
+
+
+def _run_rec(r: RunRow) -> RunRecord:
+    return RunRecord(
+        r.id, r.name, r.config_json, r.config_digest, r.root_seed, r.created_at, r.schema_version,
+        r.generation, r.next_individual_id,
+    )
+
+
+def _ind_rec(r: IndividualRow) -> IndividualRecord:
+    parents = None if r.parent_a is None or r.parent_b is None else (r.parent_a, r.parent_b)
+    return IndividualRecord(r.run_id, r.id, r.birth_generation, r.deme, r.position, parents, r.genome)
+
+
+def _eval_rec(r: EvaluationRow) -> EvaluationRecord:
+    trials = tuple(
+        TrialRecord(
+            seed=int(t["seed"]),
+            time_survived_s=float(t["time_survived_s"]),
+            test_length_s=float(t["test_length_s"]),
+            fell=bool(t["fell"]),
+            diverged=bool(t["diverged"]),
+            terms={str(k): float(v) for k, v in t["terms"].items()},
+            total=float(t["total"]),
+        )
+        for t in r.trials
+    )
+    return EvaluationRecord(
+        r.run_id, r.individual_id, r.deme, r.generation, r.job_id, r.score, trials, r.worker,
+        r.wall_time_s, r.created_at,
+    )
+
+
+def _stat_rec(r: DemeStatRow) -> DemeStatRecord:
+    return DemeStatRecord(
+        r.run_id, r.generation, r.deme, r.occupancy, r.n_eligible, r.n_offspring, r.mean, r.max, r.min,
+        r.threshold, r.best_individual,
+    )
+
+
+def genome_bytes(genome: npt.ArrayLike) -> bytes:
+    """A genome as stored and sent: raw little-endian float32."""
+    return np.ascontiguousarray(genome, dtype="<f4").tobytes()
+
+
+def _finite_or_none(x: float | None) -> float | None:
+    return float(x) if x is not None and math.isfinite(x) else None
+
+
+# --------------------------------------------------------------------------------------------
+# The store
+
+
+class Store:
+    """One SQLite file holding any number of runs. Use as a context manager, or call close()."""
+
+    def __init__(self, path: str | Path, *, create: bool = True) -> None:
+        self.path = Path(path)
+        if self.path.exists():
+            self._check_header()
+        elif not create:
+            raise StoreError(f"store {str(self.path)!r} does not exist")
+        self._engine: SAEngine = create_engine(f"sqlite:///{self.path}")
+        event.listen(self._engine, "connect", _on_connect)
+        self._session = sessionmaker(self._engine, expire_on_commit=False)
+        try:
+            with self._guard():
+                self._open_schema()
+        except BaseException:
+            self._engine.dispose()
+            raise
+
+    def _check_header(self) -> None:
+        try:
+            with self.path.open("rb") as fh:
+                head = fh.read(len(_SQLITE_MAGIC))
+        except OSError as err:
+            raise StoreError(f"cannot read store {str(self.path)!r}: {err}") from None
+        if head and head != _SQLITE_MAGIC:
+            raise StoreError(f"{str(self.path)!r} is not a SQLite database (a demewalk store is one)")
+
+    def _open_schema(self) -> None:
+        tables = set(inspect(self._engine).get_table_names())
+        if MetaRow.__tablename__ not in tables:
+            if tables:
+                raise StoreError(
+                    f"{str(self.path)!r} is a SQLite database but not a demewalk store "
+                    f"(it has tables {', '.join(sorted(tables))} and no {MetaRow.__tablename__})"
+                )
+            Base.metadata.create_all(self._engine)
+            with self._session.begin() as s:
+                s.add(MetaRow(key="schema_version", value=str(SCHEMA_VERSION)))
+            return
+        with self._session() as s:
+            row = s.get(MetaRow, "schema_version")
+        version = int(row.value) if row is not None and row.value.isdigit() else None
+        if version is None:
+            raise StoreError(f"{str(self.path)!r} has no readable schema version")
+        if version > SCHEMA_VERSION:
+            raise StoreError(
+                f"{str(self.path)!r} has store schema version {version}, newer than this demewalk's "
+                f"{SCHEMA_VERSION}; open it with a newer demewalk"
+            )
+        Base.metadata.create_all(self._engine)  # tables added within this version, if any
+
+    @contextlib.contextmanager
+    def _guard(self) -> Iterator[None]:
+        # Turn the driver's errors (corrupt file, locked database, disk full) into one clear error.
+        try:
+            yield
+        except (sa_exc.DBAPIError, sqlite3.Error) as err:
+            orig = getattr(err, "orig", err)
+            raise StoreError(f"store {str(self.path)!r}: {type(orig).__name__}: {orig}") from None
+
+    @contextlib.contextmanager
+    def _tx(self) -> Iterator[Session]:
+        with self._guard(), self._session.begin() as s:
+            yield s
+
+    def close(self) -> None:
+        """Release the file."""
+        self._engine.dispose()
+
+    def __enter__(self) -> Store:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # --- runs ---------------------------------------------------------------------------------
+
+    def create_run(self, name: str, cfg: RunConfig, founders: Population) -> int:
+        """A new run with its config, root seed and founding population; returns its id."""
+        now = time.time()
+        with self._tx() as s:
+            if s.scalar(select(RunRow.id).where(RunRow.name == name)) is not None:
+                raise StoreError(f"a run named {name!r} already exists in {str(self.path)!r}")
+            row = RunRow(
+                name=name,
+                config_json=cfg.canonical_json(),
+                config_digest=cfg.digest(),
+                root_seed=cfg.seed,
+                created_at=now,
+                schema_version=SCHEMA_VERSION,
+                generation=founders.generation,
+                next_individual_id=founders.next_id,
+            )
+            s.add(row)
+            s.flush()
+            self._insert_population(s, row.id, founders, now)
+            return row.id
+
+    def run(self, run_id: int) -> RunRecord:
+        """The run with this id."""
+        with self._tx() as s:
+            return _run_rec(self._run_row(s, run_id))
+
+    def run_by_name(self, name: str) -> RunRecord:
+        """The run with this name."""
+        with self._tx() as s:
+            row = s.scalar(select(RunRow).where(RunRow.name == name))
+            if row is None:
+                raise StoreError(f"no run named {name!r} in {str(self.path)!r}")
+            return _run_rec(row)
+
+    def runs(self) -> tuple[RunRecord, ...]:
+        """Every run in the file, by id."""
+        with self._tx() as s:
+            return tuple(_run_rec(r) for r in s.scalars(select(RunRow).order_by(RunRow.id)))
+
+    def change_config(self, run_id: int, cfg: RunConfig, note: str = "") -> ConfigChangeRecord:
+        """Replace a run's config from its current generation on, and record the change."""
+        now = time.time()
+        with self._tx() as s:
+            run = self._run_row(s, run_id)
+            rec = ConfigChangeRecord(
+                run_id, run.generation, now, run.config_digest, cfg.digest(), cfg.canonical_json(), note
+            )
+            s.add(ConfigChangeRow(
+                run_id=run_id, generation=rec.generation, changed_at=now, old_digest=rec.old_digest,
+                new_digest=rec.new_digest, config_json=rec.config_json, note=note,
+            ))
+            run.config_json, run.config_digest = rec.config_json, rec.new_digest
+            return rec
+
+    def config_changes(self, run_id: int) -> tuple[ConfigChangeRecord, ...]:
+        """A run's config changes, oldest first."""
+        with self._tx() as s:
+            rows = s.scalars(
+                select(ConfigChangeRow).where(ConfigChangeRow.run_id == run_id).order_by(ConfigChangeRow.id)
+            )
+            return tuple(
+                ConfigChangeRecord(
+                    r.run_id, r.generation, r.changed_at, r.old_digest, r.new_digest, r.config_json, r.note
+                )
+                for r in rows
+            )
+
+    @staticmethod
+    def _run_row(s: Session, run_id: int) -> RunRow:
+        row = s.get(RunRow, run_id)
+        if row is None:
+            raise StoreError(f"no run with id {run_id}")
+        return row
+
+    # --- population and evaluations -----------------------------------------------------------
+
+    def population(self, run_id: int, generation: int | None = None) -> tuple[IndividualRecord, ...]:
+        """The individuals of a generation (default: the current one), by id."""
+        with self._tx() as s:
+            g = self._run_row(s, run_id).generation if generation is None else generation
+            rows = s.scalars(
+                select(IndividualRow)
+                .where(IndividualRow.run_id == run_id, IndividualRow.birth_generation == g)
+                .order_by(IndividualRow.id)
+            )
+            return tuple(_ind_rec(r) for r in rows)
+
+    def individual(self, run_id: int, individual_id: int) -> IndividualRecord:
+        """One individual by id."""
+        with self._tx() as s:
+            row = s.get(IndividualRow, (run_id, individual_id))
+            if row is None:
+                raise StoreError(f"run {run_id} has no individual {individual_id}")
+            return _ind_rec(row)
+
+    def add_evaluation(
+        self, run_id: int, individual_id: int, deme: int, generation: int, result: EvalResult
+    ) -> bool:
+        """Commit one result; False (and nothing written) if that evaluation is already stored."""
+        stmt = (
+            sqlite_insert(EvaluationRow)
+            .values(
+                run_id=run_id,
+                individual_id=individual_id,
+                deme=deme,
+                generation=generation,
+                job_id=result.job_id,
+                score=_finite_or_none(result.score),
+                trials=[t.model_dump(exclude={"protocol"}) for t in result.trials],
+                worker=result.worker,
+                wall_time_s=float(result.wall_time_s),
+                created_at=time.time(),
+            )
+            .on_conflict_do_nothing()
+        )
+        with self._tx() as s:
+            return bool(s.execute(stmt).rowcount)  # type: ignore[attr-defined]
+
+    def evaluations(self, run_id: int, generation: int | None = None) -> tuple[EvaluationRecord, ...]:
+        """Evaluations of a generation (default: every generation), by individual id."""
+        with self._tx() as s:
+            q = select(EvaluationRow).where(EvaluationRow.run_id == run_id)
+            if generation is not None:
+                q = q.where(EvaluationRow.generation == generation)
+            rows = s.scalars(q.order_by(EvaluationRow.individual_id, EvaluationRow.deme))
+            return tuple(_eval_rec(r) for r in rows)
+
+    def count_evaluations(self, run_id: int) -> int:
+        """Evaluations committed so far in a run."""
+        with self._tx() as s:
+            return self._count_evaluations(s, run_id)
+
+    @staticmethod
+    def _count_evaluations(s: Session, run_id: int) -> int:
+        q = select(func.count()).select_from(EvaluationRow).where(EvaluationRow.run_id == run_id)
+        return int(s.scalar(q) or 0)
+
+    def best(self, run_id: int, deme: int) -> tuple[IndividualRecord, EvaluationRecord] | None:
+        """The best-scoring individual of a deme whose genome is still stored, from its latest generation."""
+        with self._tx() as s:
+            latest = s.scalar(
+                select(func.max(EvaluationRow.generation))
+                .join(IndividualRow, (IndividualRow.run_id == EvaluationRow.run_id)
+                      & (IndividualRow.id == EvaluationRow.individual_id))
+                .where(EvaluationRow.run_id == run_id, EvaluationRow.deme == deme,
+                       EvaluationRow.score.is_not(None), IndividualRow.genome.is_not(None))
+            )
+            if latest is None:
+                return None
+            pair = s.execute(
+                select(IndividualRow, EvaluationRow)
+                .join(EvaluationRow, (IndividualRow.run_id == EvaluationRow.run_id)
+                      & (IndividualRow.id == EvaluationRow.individual_id))
+                .where(EvaluationRow.run_id == run_id, EvaluationRow.deme == deme,
+                       EvaluationRow.generation == latest, EvaluationRow.score.is_not(None),
+                       IndividualRow.genome.is_not(None))
+                .order_by(EvaluationRow.score.desc(), IndividualRow.id)
+                .limit(1)
+            ).one()
+            return _ind_rec(pair[0]), _eval_rec(pair[1])
+
+    # --- a generation's life cycle ----------------------------------------------------------------
+
+    def commit_generation(self, run_id: int, adv: Advance, *, retention: str = "population_and_best") -> None:
+        """Write one life cycle in one transaction: statistics, events, the next population.
+
+        With retention "population_and_best" the genomes of the generation just scored are
+        dropped, except its best per deme.
+        """
+        if retention not in RETENTIONS:
+            raise ValueError(f"retention must be one of {RETENTIONS}, got {retention!r}")
+        now = time.time()
+        g = adv.generation
+        with self._tx() as s:
+            run = self._run_row(s, run_id)
+            if run.generation != g:
+                raise StoreError(
+                    f"run {run_id} is at generation {run.generation}; refusing to commit the life cycle "
+                    f"of generation {g} (stale or repeated)"
+                )
+            n_evals = self._count_evaluations(s, run_id)
+            if adv.stats:
+                s.execute(sqlite_insert(DemeStatRow), [
+                    {
+                        "run_id": run_id, "generation": g, "deme": st.deme, "occupancy": st.occupancy,
+                        "n_eligible": st.n_eligible, "n_offspring": st.n_offspring, "mean": st.mean,
+                        "max": st.max, "min": st.min, "threshold": _finite_or_none(st.threshold),
+                        "best_individual": st.best_id,
+                    }
+                    for st in adv.stats
+                ])
+            if adv.migrations:
+                s.execute(sqlite_insert(MigrationRow), [
+                    {
+                        "run_id": run_id, "generation": g, "individual_id": m.individual_id,
+                        "from_deme": m.from_deme, "to_deme": m.to_deme,
+                        "from_position": m.from_position, "to_position": m.to_position,
+                    }
+                    for m in adv.migrations
+                ])
+            for inv in adv.invasions:
+                s.execute(
+                    sqlite_insert(InvasionRow).values(
+                        run_id=run_id, deme=inv.deme, generation=g, evaluations_so_far=n_evals,
+                        individual_id=inv.individual_id, score=inv.score,
+                    ).on_conflict_do_nothing()  # only the first invasion of a deme is kept
+                )
+            s.execute(
+                update(GenerationRow)
+                .where(GenerationRow.run_id == run_id, GenerationRow.generation == g)
+                .values(completed_at=now)
+            )
+            if retention == "population_and_best":
+                keep = [st.best_id for st in adv.stats if st.best_id is not None]
+                s.execute(
+                    update(IndividualRow)
+                    .where(IndividualRow.run_id == run_id, IndividualRow.birth_generation == g,
+                           IndividualRow.id.not_in(keep))
+                    .values(genome=None)
+                )
+            self._insert_population(s, run_id, adv.population, now)
+            run.generation = adv.population.generation
+            run.next_individual_id = adv.population.next_id
+
+    @staticmethod
+    def _insert_population(s: Session, run_id: int, pop: Population, now: float) -> None:
+        s.add(GenerationRow(
+            run_id=run_id, generation=pop.generation, n_individuals=len(pop.individuals), created_at=now
+        ))
+        if not pop.individuals:
+            return
+        s.execute(sqlite_insert(IndividualRow), [
+            {
+                "run_id": run_id, "id": i.id, "birth_generation": i.birth_generation, "deme": i.deme,
+                "position": i.position,
+                "parent_a": i.parents[0] if i.parents else None,
+                "parent_b": i.parents[1] if i.parents else None,
+                "genome": genome_bytes(i.genome),
+            }
+            for i in pop.individuals
+        ])
+
+    # --- statistics and events ------------------------------------------------------------------
+
+    def generations(self, run_id: int) -> tuple[GenerationRecord, ...]:
+        """Every generation of a run, oldest first."""
+        with self._tx() as s:
+            rows = s.scalars(
+                select(GenerationRow).where(GenerationRow.run_id == run_id).order_by(GenerationRow.generation)
+            )
+            return tuple(
+                GenerationRecord(r.run_id, r.generation, r.n_individuals, r.created_at, r.completed_at)
+                for r in rows
+            )
+
+    def deme_stats(self, run_id: int, generation: int | None = None) -> tuple[DemeStatRecord, ...]:
+        """Per-deme statistics of one generation (default: all), by generation then deme."""
+        with self._tx() as s:
+            q = select(DemeStatRow).where(DemeStatRow.run_id == run_id)
+            if generation is not None:
+                q = q.where(DemeStatRow.generation == generation)
+            rows = s.scalars(q.order_by(DemeStatRow.generation, DemeStatRow.deme))
+            return tuple(_stat_rec(r) for r in rows)
+
+    def migrations(self, run_id: int, generation: int | None = None) -> tuple[MigrationRecord, ...]:
+        """Migration events, in the order they happened."""
+        with self._tx() as s:
+            q = select(MigrationRow).where(MigrationRow.run_id == run_id)
+            if generation is not None:
+                q = q.where(MigrationRow.generation == generation)
+            rows = s.scalars(q.order_by(MigrationRow.id))
+            return tuple(
+                MigrationRecord(r.run_id, r.generation, r.individual_id, r.from_deme, r.to_deme,
+                                r.from_position, r.to_position)
+                for r in rows
+            )
+
+    def invasions(self, run_id: int) -> tuple[InvasionRecord, ...]:
+        """The first invasion of each deme, by deme."""
+        with self._tx() as s:
+            q = select(InvasionRow).where(InvasionRow.run_id == run_id).order_by(InvasionRow.deme)
+            rows = s.scalars(q)
+            return tuple(
+                InvasionRecord(r.run_id, r.deme, r.generation, r.evaluations_so_far, r.individual_id, r.score)
+                for r in rows
+            )
+
+
+def _on_connect(dbapi_conn: Any, _record: Any) -> None:
+    cur = dbapi_conn.cursor()
+    try:
+        cur.execute("PRAGMA busy_timeout = 30000")  # ms: readers (status, plots) may hold the file
+        cur.execute("PRAGMA journal_mode = WAL")
+        cur.execute("PRAGMA synchronous = NORMAL")
+        cur.execute("PRAGMA foreign_keys = ON")
+    finally:
+        cur.close()
+
