@@ -1,0 +1,385 @@
+"""Pneumatic cylinder model: a pure numba kernel, independent of PyBullet and of joint geometry.
+
+Each actuator is a double-acting cylinder (chamber 1 cap side, chamber 2 rod side) whose chambers
+are fed from the supply and vented to the exhaust through one proportional 3/3 valve each. The gas
+state per chamber is its mass m (kg) and internal energy U = m c_v T (J); P = (gamma - 1) U / V
+follows from the ideal gas law. The nominal-position valve controller (impedance through a pressure
+servo, pneumatics.md section 4) runs at every sub-step. Integration is linearised backward Euler
+(Rosenbrock-Euler) on (m, U) per chamber with an analytic 2x2 Jacobian; the valve lag is updated
+exactly.
+
+The kernel works in an actuator coordinate `a` (rad for a joint, or m for a linear rig) with the
+cylinder length L(a): the caller supplies, for one step, the piston position x (m, 0 = fully
+retracted) and dx/dt at the step start, a and da/dt, and r = dL/da. The controller's spring is
+K (a_nom - a) - B da/dt in generalised force (N·m for a joint); the returned value is the mean
+rod force over the step (N), so the generalised force is r * F.
+
+Arrays: `state` (n, N_STATE), `cyl` (n, N_CYL) rows built by `cylinder_row`, `gas` (N_GAS,) built
+by `gas_params`. Everything is float64; the kernel never raises on non-finite input.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import numpy.typing as npt
+from numba import njit
+
+from common.config.pneumatics import PneumaticConfig, critical_pressure_ratio
+
+# State columns, per actuator.
+S_MASS1, S_MASS2 = 0, 1  # gas mass (kg)
+S_ENERGY1, S_ENERGY2 = 2, 3  # internal energy (J)
+S_SPOOL1, S_SPOOL2 = 4, 5  # valve spool positions (-1 exhaust .. +1 supply)
+S_NOMINAL = 6  # commanded nominal position, actuator coordinate
+S_MODE = 7  # one of the MODE_* values
+S_OPEN1, S_OPEN2 = 8, 9  # valve commands in MODE_OPEN_LOOP
+S_POSITION = 10  # piston position x at the end of the last step (m), for pressure readout
+N_STATE = 11
+
+MODE_ACTIVE = 0.0  # the nominal-position controller drives the valves
+MODE_VENT = 1.0  # both valves fully to exhaust
+MODE_SEALED = 2.0  # both ports closed, no leakage (for tests and the air spring)
+MODE_OPEN_LOOP = 3.0  # valves follow S_OPEN1 / S_OPEN2
+
+# Cylinder parameter columns, per actuator.
+C_AREA1, C_AREA2 = 0, 1  # piston areas (m^2)
+C_STROKE = 2  # (m)
+C_DEAD1, C_DEAD2 = 3, 4  # dead volumes (m^3)
+C_BORE = 5  # (m), for the wall area
+C_STIFFNESS = 6  # commanded spring, generalised force per unit of a
+C_DAMPING = 7  # commanded damping, generalised force per unit of da/dt
+C_CDA = 8  # discharge coefficient x full valve area (m^2)
+C_COULOMB = 9  # (N)
+C_VISCOUS = 10  # (N·s/m)
+C_ARM_MIN = 11  # smallest moment arm the controller divides by (m per unit of a)
+N_CYL = 12
+
+# Gas and controller parameters.
+G_R, G_GAMMA, G_CV, G_CP = 0, 1, 2, 3
+G_PS, G_TS, G_SQRT_TS = 4, 5, 6  # supply
+G_PATM, G_TATM, G_SQRT_TATM = 7, 8, 9  # exhaust and walls
+G_HEAT = 10  # wall heat transfer coefficient (W/m^2 K)
+G_LEAK = 11  # valve leakage fraction
+G_R_CRIT, G_R_LAM = 12, 13
+G_C1, G_C2 = 14, 15  # choked / unchoked flow constants (SI)
+G_PHI_LAM = 16  # flow function at G_R_LAM
+G_INV_GAMMA = 17
+G_BETA, G_KPV = 18, 19  # controller: mean pressure fraction, pressure servo gain
+G_TAU_V = 20  # valve time constant (s)
+G_V_FRICTION = 21  # tanh velocity scale of Coulomb friction (m/s)
+G_M_FLOOR = 22  # gas mass floor per m^3 of chamber (kg/m^3)
+N_GAS = 23
+
+
+def gas_params(cfg: PneumaticConfig) -> npt.NDArray[np.float64]:
+    """Pack the air, valve and controller constants of a config into the kernel's gas vector."""
+    g = np.zeros(N_GAS)
+    gamma, r_gas = cfg.heat_capacity_ratio, cfg.gas_constant_j_per_kg_k
+    cv = r_gas / (gamma - 1.0)
+    g[G_R], g[G_GAMMA], g[G_CV], g[G_CP] = r_gas, gamma, cv, cv + r_gas
+    g[G_PS], g[G_TS] = cfg.supply_pressure_pa, cfg.supply_temperature_k
+    g[G_SQRT_TS] = math.sqrt(cfg.supply_temperature_k)
+    g[G_PATM], g[G_TATM] = cfg.atmospheric_pressure_pa, cfg.ambient_temperature_k
+    g[G_SQRT_TATM] = math.sqrt(cfg.ambient_temperature_k)
+    g[G_HEAT] = cfg.heat_transfer_w_per_m2_k
+    g[G_LEAK] = cfg.valve_leakage_fraction
+    # The constants follow from gamma and R so that the flow is continuous at the critical ratio.
+    g[G_R_CRIT] = critical_pressure_ratio(gamma)
+    g[G_R_LAM] = cfg.laminar_pressure_ratio
+    g[G_C1] = math.sqrt(gamma / r_gas * (2.0 / (gamma + 1.0)) ** ((gamma + 1.0) / (gamma - 1.0)))
+    g[G_C2] = math.sqrt(2.0 * gamma / (r_gas * (gamma - 1.0)))
+    g[G_INV_GAMMA] = 1.0 / gamma
+    g[G_PHI_LAM] = _unchoked_phi(cfg.laminar_pressure_ratio, gamma, g[G_C2])
+    g[G_BETA], g[G_KPV] = cfg.mean_pressure_fraction, cfg.pressure_servo_gain
+    g[G_TAU_V] = cfg.valve_time_constant_s
+    g[G_V_FRICTION] = cfg.friction_velocity_m_per_s
+    # About 1e-9 of the density of air at 1 bar: keeps T = U/(m c_v) finite in a drained chamber.
+    g[G_M_FLOOR] = 1e-9
+    return g
+
+
+def _unchoked_phi(r: float, gamma: float, c2: float) -> float:
+    return c2 * math.sqrt(r ** (2.0 / gamma) - r ** ((gamma + 1.0) / gamma))
+
+
+def cylinder_row(
+    bore_m: float,
+    rod_m: float,
+    stroke_m: float,
+    dead_volume_m3: float,
+    valve_cd_area_m2: float,
+    stiffness: float,
+    damping: float,
+    coulomb_friction_n: float,
+    viscous_friction_n_s_per_m: float,
+    min_arm: float,
+) -> npt.NDArray[np.float64]:
+    """One actuator's parameter row. Stiffness and damping are in generalised force per unit of
+    the actuator coordinate (N·m/rad, N·m·s/rad; N/m, N·s/m for a linear rig with r = 1)."""
+    row = np.zeros(N_CYL)
+    row[C_AREA1] = math.pi * bore_m**2 / 4.0
+    row[C_AREA2] = math.pi * (bore_m**2 - rod_m**2) / 4.0
+    row[C_STROKE] = stroke_m
+    row[C_DEAD1] = row[C_DEAD2] = dead_volume_m3
+    row[C_BORE] = bore_m
+    row[C_STIFFNESS], row[C_DAMPING] = stiffness, damping
+    row[C_CDA] = valve_cd_area_m2
+    row[C_COULOMB], row[C_VISCOUS] = coulomb_friction_n, viscous_friction_n_s_per_m
+    row[C_ARM_MIN] = min_arm
+    return row
+
+
+@njit(cache=True, error_model="numpy")
+def _flow_function(r: float, g: npt.NDArray[np.float64]) -> tuple[float, float]:
+    """Orifice flow function phi(r) and dphi/dr at pressure ratio r = P_down/P_up in [0, 1]:
+    mdot = Cd A P_up / sqrt(T_up) * phi(r)."""
+    if r <= g[G_R_CRIT]:
+        return g[G_C1], 0.0
+    if r < g[G_R_LAM]:
+        t = r ** g[G_INV_GAMMA]
+        s = t * t - r * t
+        root = math.sqrt(s)
+        inv_g = g[G_INV_GAMMA]
+        ds = 2.0 * t * t * inv_g / r - t * (1.0 + inv_g)
+        return g[G_C2] * root, g[G_C2] * ds / (2.0 * root)
+    # Laminar branch: linear to zero at r = 1, so that the flow has a finite slope at dP = 0.
+    slope = -g[G_PHI_LAM] / (1.0 - g[G_R_LAM])
+    phi = slope * (r - 1.0)
+    if phi < 0.0:
+        phi = 0.0
+    return phi, slope
+
+
+@njit(cache=True, error_model="numpy")
+def _chamber_step(
+    m: float, u: float, vol: float, vol_rate: float, wall: float,
+    cda_sup: float, cda_exh: float, h: float, g: npt.NDArray[np.float64],
+) -> tuple[float, float]:
+    """One linearised backward-Euler step of a chamber's (m kg, U J) over h s at volume vol m^3
+    changing at vol_rate m^3/s, with wall area wall m^2 and effective port areas in m^2."""
+    gm1 = g[G_GAMMA] - 1.0
+    cv, cp = g[G_CV], g[G_CP]
+    p = gm1 * u / vol
+    temp = u / (m * cv)
+    hw = g[G_HEAT] * wall
+    # f = (dm/dt, dU/dt) and its Jacobian J with respect to (m, U).
+    fm = 0.0
+    fu = -p * vol_rate + hw * (g[G_TATM] - temp)
+    jmm = 0.0
+    jmu = 0.0
+    jum = hw * temp / m
+    juu = -gm1 * vol_rate / vol - hw / (m * cv)
+    for port in range(2):
+        if port == 0:
+            cda, p_src, t_src, sqrt_t_src = cda_sup, g[G_PS], g[G_TS], g[G_SQRT_TS]
+        else:
+            cda, p_src, t_src, sqrt_t_src = cda_exh, g[G_PATM], g[G_TATM], g[G_SQRT_TATM]
+        if cda <= 0.0:
+            continue
+        if p < p_src:
+            # Inflow at the source's temperature; depends on U only, through P.
+            ratio = p / p_src
+            phi, dphi = _flow_function(ratio, g)
+            k = cda * p_src / sqrt_t_src
+            q = k * phi
+            dq_du = k * dphi * gm1 / (vol * p_src)
+            h_in = cp * t_src
+            fm += q
+            fu += h_in * q
+            jmu += dq_du
+            juu += h_in * dq_du
+        else:
+            # Outflow at the chamber's temperature: q = Cd A P/sqrt(T) phi(P_src/P).
+            ratio = p_src / p
+            phi, dphi = _flow_function(ratio, g)
+            big_g = p / math.sqrt(temp)
+            q = cda * big_g * phi
+            dq_dm = 0.5 * q / m
+            dq_du = 0.5 * q / u - cda * big_g * dphi * ratio / u
+            e = g[G_GAMMA] * u / m  # c_p T
+            fm -= q
+            fu -= e * q
+            jmm -= dq_dm
+            jmu -= dq_du
+            jum += e * q / m - e * dq_dm
+            juu -= e * q / u + e * dq_du
+    # Solve (I - h J) d = h f.
+    a11 = 1.0 - h * jmm
+    a12 = -h * jmu
+    a21 = -h * jum
+    a22 = 1.0 - h * juu
+    det = a11 * a22 - a12 * a21
+    b1 = h * fm
+    b2 = h * fu
+    m_new = m + (a22 * b1 - a12 * b2) / det
+    u_new = u + (a11 * b2 - a21 * b1) / det
+    # Floors keep T finite in a drained chamber; written as `<` so that NaN propagates.
+    m_floor = g[G_M_FLOOR] * vol
+    if m_new < m_floor:
+        m_new = m_floor
+    u_floor = m_floor * cv * 1.0
+    if u_new < u_floor:
+        u_new = u_floor
+    return m_new, u_new
+
+
+@njit(cache=True, error_model="numpy")
+def pressure_targets(
+    force: float, area1: float, area2: float, g: npt.NDArray[np.float64]
+) -> tuple[float, float]:
+    """Gauge pressures (Pa) the controller asks of chambers 1 and 2 for a rod force (N)."""
+    dps = g[G_PS] - g[G_PATM]
+    pbar = g[G_BETA] * dps * 0.5 * (area1 + area2)
+    p1 = (pbar + 0.5 * force) / area1
+    p2 = (pbar - 0.5 * force) / area2
+    p1 = min(max(p1, 0.0), dps)
+    p2 = min(max(p2, 0.0), dps)
+    return p1, p2
+
+
+@njit(cache=True, error_model="numpy")
+def hold_state(
+    state: npt.NDArray[np.float64], cyl: npt.NDArray[np.float64], g: npt.NDArray[np.float64],
+    i: int, x: float, a: float, arm: float, a_nom: float,
+) -> None:
+    """Set actuator i, at piston position x m and coordinate a, to the pressures the controller
+    holds for nominal position a_nom with zero load, at ambient temperature, valves at rest."""
+    c = cyl[i]
+    xc = min(max(x, 0.0), c[C_STROKE])
+    arm_c = max(arm, c[C_ARM_MIN])
+    p1, p2 = pressure_targets(c[C_STIFFNESS] * (a_nom - a) / arm_c, c[C_AREA1], c[C_AREA2], g)
+    v1 = c[C_DEAD1] + c[C_AREA1] * xc
+    v2 = c[C_DEAD2] + c[C_AREA2] * (c[C_STROKE] - xc)
+    gm1 = g[G_GAMMA] - 1.0
+    rt = g[G_R] * g[G_TATM]
+    state[i, S_MASS1] = (g[G_PATM] + p1) * v1 / rt
+    state[i, S_MASS2] = (g[G_PATM] + p2) * v2 / rt
+    state[i, S_ENERGY1] = (g[G_PATM] + p1) * v1 / gm1
+    state[i, S_ENERGY2] = (g[G_PATM] + p2) * v2 / gm1
+    state[i, S_SPOOL1] = 0.0
+    state[i, S_SPOOL2] = 0.0
+    state[i, S_NOMINAL] = a_nom
+    state[i, S_MODE] = MODE_ACTIVE
+    state[i, S_OPEN1] = 0.0
+    state[i, S_OPEN2] = 0.0
+    state[i, S_POSITION] = x
+
+
+@njit(cache=True, error_model="numpy")
+def advance(
+    state: npt.NDArray[np.float64],
+    cyl: npt.NDArray[np.float64],
+    g: npt.NDArray[np.float64],
+    x0: npt.NDArray[np.float64],
+    a0: npt.NDArray[np.float64],
+    a_rate: npt.NDArray[np.float64],
+    arm: npt.NDArray[np.float64],
+    dt: float,
+    n_sub: int,
+    force_out: npt.NDArray[np.float64],
+) -> None:
+    """Advance every actuator's gas and valves by dt s in n_sub sub-steps.
+
+    Per actuator i: piston position x0[i] (m) and coordinate a0[i] at the step start, coordinate
+    rate a_rate[i], moment arm arm[i] = dL/da (so dx/dt = arm * a_rate, held over the step).
+    Writes the mean rod force over the step (N) into force_out[i].
+    """
+    h = dt / n_sub
+    gm1 = g[G_GAMMA] - 1.0
+    patm = g[G_PATM]
+    dps = g[G_PS] - g[G_PATM]
+    alpha = 1.0 - math.exp(-h / g[G_TAU_V])
+    # Mean of the exponential valve response over a sub-step, as a fraction of its initial error.
+    lag_mean = g[G_TAU_V] * alpha / h
+    leak = g[G_LEAK]
+    kpv = g[G_KPV]
+    for i in range(state.shape[0]):
+        c = cyl[i]
+        area1, area2, stroke = c[C_AREA1], c[C_AREA2], c[C_STROKE]
+        dead1, dead2, bore = c[C_DEAD1], c[C_DEAD2], c[C_BORE]
+        cda = c[C_CDA]
+        xdot = arm[i] * a_rate[i]
+        arm_c = max(arm[i], c[C_ARM_MIN])
+        mode = state[i, S_MODE]
+        m1, m2 = state[i, S_MASS1], state[i, S_MASS2]
+        u1, u2 = state[i, S_ENERGY1], state[i, S_ENERGY2]
+        s1, s2 = state[i, S_SPOOL1], state[i, S_SPOOL2]
+        a_nom = state[i, S_NOMINAL]
+        friction = c[C_COULOMB] * math.tanh(xdot / g[G_V_FRICTION]) + c[C_VISCOUS] * xdot
+        offset = patm * (area1 - area2) + friction
+        # Pressures and force at the step start.
+        x = min(max(x0[i], 0.0), stroke)
+        p1 = gm1 * u1 / (dead1 + area1 * x)
+        p2 = gm1 * u2 / (dead2 + area2 * (stroke - x))
+        force = p1 * area1 - p2 * area2 - offset
+        force_sum = 0.5 * force
+        for k in range(n_sub):
+            # Valve commands from the state at the sub-step start.
+            if mode == MODE_ACTIVE:
+                a = a0[i] + a_rate[i] * (k * h)
+                f_star = (c[C_STIFFNESS] * (a_nom - a) - c[C_DAMPING] * a_rate[i]) / arm_c
+                t1, t2 = pressure_targets(f_star, area1, area2, g)
+                cmd1 = min(max(kpv * (t1 - (p1 - patm)) / dps, -1.0), 1.0)
+                cmd2 = min(max(kpv * (t2 - (p2 - patm)) / dps, -1.0), 1.0)
+            elif mode == MODE_VENT:
+                cmd1 = -1.0
+                cmd2 = -1.0
+            elif mode == MODE_OPEN_LOOP:
+                cmd1 = state[i, S_OPEN1]
+                cmd2 = state[i, S_OPEN2]
+            else:
+                cmd1 = 0.0
+                cmd2 = 0.0
+            mean1 = cmd1 + (s1 - cmd1) * lag_mean
+            mean2 = cmd2 + (s2 - cmd2) * lag_mean
+            s1 += alpha * (cmd1 - s1)
+            s2 += alpha * (cmd2 - s2)
+            if mode == MODE_SEALED:
+                sup1 = exh1 = sup2 = exh2 = 0.0
+            else:
+                sup1 = cda * (max(mean1, 0.0) + leak)
+                exh1 = cda * (max(-mean1, 0.0) + leak)
+                sup2 = cda * (max(mean2, 0.0) + leak)
+                exh2 = cda * (max(-mean2, 0.0) + leak)
+            # Volumes at the sub-step midpoint; at an end stop the piston does not move.
+            xm = x0[i] + xdot * ((k + 0.5) * h)
+            rate = xdot
+            if xm <= 0.0:
+                xm = 0.0
+                rate = 0.0
+            elif xm >= stroke:
+                xm = stroke
+                rate = 0.0
+            v1 = dead1 + area1 * xm
+            v2 = dead2 + area2 * (stroke - xm)
+            wall1 = 2.0 * area1 + math.pi * bore * v1 / area1
+            wall2 = 2.0 * area1 + math.pi * bore * v2 / area2
+            m1, u1 = _chamber_step(m1, u1, v1, area1 * rate, wall1, sup1, exh1, h, g)
+            m2, u2 = _chamber_step(m2, u2, v2, -area2 * rate, wall2, sup2, exh2, h, g)
+            # Pressures and force at the sub-step end.
+            x = min(max(x0[i] + xdot * ((k + 1) * h), 0.0), stroke)
+            p1 = gm1 * u1 / (dead1 + area1 * x)
+            p2 = gm1 * u2 / (dead2 + area2 * (stroke - x))
+            force = p1 * area1 - p2 * area2 - offset
+            force_sum += force if k < n_sub - 1 else 0.5 * force
+        state[i, S_MASS1], state[i, S_MASS2] = m1, m2
+        state[i, S_ENERGY1], state[i, S_ENERGY2] = u1, u2
+        state[i, S_SPOOL1], state[i, S_SPOOL2] = s1, s2
+        state[i, S_POSITION] = x0[i] + xdot * dt
+        force_out[i] = force_sum / n_sub
+
+
+@njit(cache=True, error_model="numpy")
+def chamber_pressures(
+    state: npt.NDArray[np.float64], cyl: npt.NDArray[np.float64], g: npt.NDArray[np.float64],
+    out: npt.NDArray[np.float64],
+) -> None:
+    """Absolute chamber pressures (Pa) at the stored piston positions, into out (n, 2)."""
+    gm1 = g[G_GAMMA] - 1.0
+    for i in range(state.shape[0]):
+        c = cyl[i]
+        x = min(max(state[i, S_POSITION], 0.0), c[C_STROKE])
+        out[i, 0] = gm1 * state[i, S_ENERGY1] / (c[C_DEAD1] + c[C_AREA1] * x)
+        out[i, 1] = gm1 * state[i, S_ENERGY2] / (c[C_DEAD2] + c[C_AREA2] * (c[C_STROKE] - x))
