@@ -51,8 +51,6 @@ CONTROL_DT_S: Final = 0.01
 MIN_KNEE_RAD: Final = 0.05
 #: Feet closer than this (inner edge to inner edge, m) would touch when the stance is narrowed.
 MIN_FOOT_GAP_M: Final = 0.01
-#: Step of the central difference that gives joint velocities (s); small against any phase.
-_VELOCITY_H_S: Final = 1e-6
 #: Resolution of the joint-limit check at construction (s).
 _CHECK_DT_S: Final = 0.001
 
@@ -133,44 +131,66 @@ def _stand_leg_length_m(cfg: TrajectoryConfig, kin: Kinematics) -> float:
 
 
 def _leg_ik(
-    dx: FloatArray, dy: FloatArray, dz: FloatArray, kin: Kinematics
-) -> tuple[FloatArray, ...]:
-    """Joint angles (rad) of one leg putting the ankle at (dx, dy, dz) m from the hip, foot flat.
+    d: tuple[FloatArray, FloatArray, FloatArray],
+    rate: tuple[FloatArray, FloatArray, FloatArray],
+    kin: Kinematics,
+) -> tuple[list[FloatArray], list[FloatArray]]:
+    """Joint angles (rad) and rates (rad/s) of one leg, ankle at d (m) from the hip moving at rate.
 
     Roll first tilts the leg plane so it contains the ankle; in that plane a two-link chain
     (thigh, shank) reaches it; ankle pitch and roll undo the leg's pitch and roll so the sole
-    stays parallel to the (upright) torso's horizontal plane. NaN where out of reach.
+    stays parallel to the (upright) torso's horizontal plane. The rates are the exact time
+    derivatives of these formulas. NaN where out of reach. Returns JOINT_KINDS order.
     """
+    dx, dy, dz = d
+    vx, vy, vz = rate
+    a, b = kin.thigh_m, kin.shank_m
     roll = np.arctan2(dy, -dz)  # positive roll moves the foot towards +y
     down = np.hypot(dy, dz)  # ankle's distance below the hip within the leg plane
     reach = np.hypot(dx, down)
-    a, b = kin.thigh_m, kin.shank_m
-    with np.errstate(invalid="ignore"):
-        knee = np.arccos((reach * reach - a * a - b * b) / (2 * a * b))
+    roll_rate = (dy * vz - dz * vy) / (down * down)
+    down_rate = (dy * vy + dz * vz) / down
+    reach_rate = (dx * vx + down * down_rate) / reach
+    with np.errstate(invalid="ignore", divide="ignore"):
+        c_knee = (reach * reach - a * a - b * b) / (2 * a * b)
+        knee = np.arccos(c_knee)
+        knee_rate = -(reach * reach_rate / (a * b)) / np.sqrt(1.0 - c_knee * c_knee)
         # Angle between the hip-ankle line and the thigh (law of cosines).
-        beta = np.arccos((a * a + reach * reach - b * b) / (2 * a * reach))
+        c_beta = (a * a + reach * reach - b * b) / (2 * a * reach)
+        beta = np.arccos(c_beta)
+        c_beta_rate = reach_rate * (1.0 - (a * a - b * b) / (reach * reach)) / (2 * a)
+        beta_rate = -c_beta_rate / np.sqrt(1.0 - c_beta * c_beta)
     line = np.arctan2(-dx, down)  # positive: ankle behind the hip, as positive hip pitch swings it
+    line_rate = (dx * down_rate - down * vx) / (reach * reach)
     hip_pitch = line - beta  # the thigh leans forward of the line so the knee points forward
-    ankle_pitch = -(hip_pitch + knee)
-    return np.zeros_like(dx), roll, hip_pitch, knee, ankle_pitch, -roll
+    hip_rate = line_rate - beta_rate
+    zero = np.zeros_like(dx)
+    angles = [zero, roll, hip_pitch, knee, -(hip_pitch + knee), -roll]
+    rates = [zero, roll_rate, hip_rate, knee_rate, -(hip_rate + knee_rate), -roll_rate]
+    return angles, rates
 
 
-def _smooth_step(tau: FloatArray) -> FloatArray:
-    """(1 - cos pi tau) / 2 on [0, 1], 0 before, 1 after: C1 with zero slope at both ends."""
-    tau = np.clip(tau, 0.0, 1.0)
-    return 0.5 * (1.0 - np.cos(np.pi * tau))
-
-
-def _cycloid(tau: FloatArray) -> FloatArray:
-    """tau - sin(2 pi tau) / 2 pi on [0, 1]: zero velocity and acceleration at both ends."""
-    tau = np.clip(tau, 0.0, 1.0)
-    return tau - np.sin(2.0 * np.pi * tau) / (2.0 * np.pi)
-
-
-def _bump(tau: FloatArray) -> FloatArray:
-    """(1 - cos 2 pi tau) / 2 on [0, 1], zero outside: the swing foot's lift profile."""
+def _smooth_step(tau: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """(1 - cos pi tau) / 2 on [0, 1], 0 before, 1 after, and its slope d/dtau: C1, flat ends."""
     inside = (tau > 0.0) & (tau < 1.0)
-    return np.where(inside, 0.5 * (1.0 - np.cos(2.0 * np.pi * np.clip(tau, 0.0, 1.0))), 0.0)
+    tau = np.clip(tau, 0.0, 1.0)
+    return 0.5 * (1.0 - np.cos(np.pi * tau)), np.where(inside, 0.5 * np.pi * np.sin(np.pi * tau), 0.0)
+
+
+def _cycloid(tau: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """tau - sin(2 pi tau) / 2 pi on [0, 1] and its slope: zero velocity and acceleration at ends."""
+    inside = (tau > 0.0) & (tau < 1.0)
+    tau = np.clip(tau, 0.0, 1.0)
+    value = tau - np.sin(2.0 * np.pi * tau) / (2.0 * np.pi)
+    return value, np.where(inside, 1.0 - np.cos(2.0 * np.pi * tau), 0.0)
+
+
+def _bump(tau: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """(1 - cos 2 pi tau) / 2 on [0, 1], zero outside, and its slope: the swing foot's lift."""
+    inside = (tau > 0.0) & (tau < 1.0)
+    tau = np.clip(tau, 0.0, 1.0)
+    value = np.where(inside, 0.5 * (1.0 - np.cos(2.0 * np.pi * tau)), 0.0)
+    return value, np.where(inside, np.pi * np.sin(2.0 * np.pi * tau), 0.0)
 
 
 @dataclass(frozen=True)
@@ -236,8 +256,7 @@ class SuggestedWalk:
 
         n_table = round(self.duration_s / CONTROL_DT_S)
         t_table = np.arange(n_table + 1) * CONTROL_DT_S
-        self._table_q = self.joints_at(t_table)
-        self._table_qd = self.joint_velocities_at(t_table)
+        self._table_q, self._table_qd = self._evaluate(t_table)
         self._table_a = joints_to_actuators(self._table_q)
         self._table_com = self.com_at(t_table)
         for arr in (self._table_q, self._table_qd, self._table_a, self._table_com):
@@ -247,56 +266,76 @@ class SuggestedWalk:
 
     # --- Cartesian plan -------------------------------------------------------------------
 
-    def _pelvis_x(self, t: FloatArray) -> FloatArray:
+    def _pelvis_x(self, t: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Forward position (m) and speed (m/s) of the pelvis."""
         t_acc, T, v = self._t_step_off, self._t_step, self._speed_m_s
         n_mid = self.cfg.n_middle_steps
+        t_dec = t_acc + (n_mid + 1) * T
         tau_acc = np.clip((t - t_acc) / T, 0.0, 1.0)
         coast = np.clip(t - (t_acc + T), 0.0, n_mid * T)
-        tau_dec = np.clip((t - (t_acc + (n_mid + 1) * T)) / T, 0.0, 1.0)
-        # Integrals of the velocity ramps v (1 - cos pi tau) / 2 and v (1 + cos pi tau) / 2.
+        tau_dec = np.clip((t - t_dec) / T, 0.0, 1.0)
+        # Speed ramps v (1 - cos pi tau) / 2 up and v (1 + cos pi tau) / 2 down, and their integrals.
         up = T * (tau_acc / 2 - np.sin(np.pi * tau_acc) / (2 * np.pi))
         down = T * (tau_dec / 2 + np.sin(np.pi * tau_dec) / (2 * np.pi))
-        return v * (up + coast + down)
+        speed = np.where(
+            t < t_acc + T,
+            0.5 * (1.0 - np.cos(np.pi * tau_acc)),
+            np.where(t < t_dec, 1.0, 0.5 * (1.0 + np.cos(np.pi * tau_dec))),
+        )
+        speed = np.where((t <= t_acc) | (t >= t_dec + T), 0.0, speed)
+        return v * (up + coast + down), v * speed
 
-    def _pelvis_y(self, t: FloatArray) -> FloatArray:
+    def _pelvis_y(self, t: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Lateral position (m) and velocity (m/s) of the pelvis: the sway."""
         y = np.zeros_like(t)
+        vy = np.zeros_like(t)
         for t0, dur, dy in self._sway:
-            y += dy * _smooth_step((t - t0) / dur)
-        return y
+            value, slope = _smooth_step((t - t0) / dur)
+            y += dy * value
+            vy += dy * slope / dur
+        return y, vy
 
-    def _ankle(self, leg: str, t: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """Forward position and lift (m) of a leg's ankle axis relative to where it stood."""
-        x = np.zeros_like(t)
-        z = np.zeros_like(t)
+    def _ankle(self, leg: str, t: FloatArray) -> tuple[FloatArray, ...]:
+        """Forward position, lift (m) and their rates (m/s) of a leg's ankle from where it stood."""
+        x, z, vx, vz = (np.zeros_like(t) for _ in range(4))
         for sw in self._swings:
             if sw.leg == leg:
                 tau = (t - sw.t0_s) / self._t_step
-                x += sw.advance_m * _cycloid(tau)
-                z += self.cfg.swing_clearance_m * _bump(tau)
-        return x, z
+                cx, cv = _cycloid(tau)
+                bz, bv = _bump(tau)
+                x += sw.advance_m * cx
+                vx += sw.advance_m * cv / self._t_step
+                z += self.cfg.swing_clearance_m * bz
+                vz += self.cfg.swing_clearance_m * bv / self._t_step
+        return x, z, vx, vz
+
+    def _evaluate(self, ts: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
+        """(n, 12) joint angles (rad) and velocities (rad/s) at times ts (s)."""
+        t = np.atleast_1d(np.asarray(ts, dtype=np.float64))
+        px, pvx = self._pelvis_x(t)
+        py, pvy = self._pelvis_y(t)
+        q = np.empty((t.size, N_JOINTS))
+        qd = np.empty((t.size, N_JOINTS))
+        for leg in LEGS:
+            ax, az, avx, avz = self._ankle(leg, t)
+            hip_y = py + LEG_SIDE[leg] * self.kin.hip_half_spacing_m
+            d = (ax - px, self._foot_y_m[leg] - hip_y, az - self._pelvis_height_m)
+            angles, rates = _leg_ik(d, (avx - pvx, -pvy, avz), self.kin)
+            first = JOINTS.index(f"{leg}_{JOINT_KINDS[0]}")
+            for k, (value, rate) in enumerate(zip(angles, rates, strict=True)):
+                q[:, first + k] = value
+                qd[:, first + k] = rate
+        return q, qd
 
     # --- public evaluation -----------------------------------------------------------------
 
     def joints_at(self, ts: npt.ArrayLike) -> FloatArray:
         """(n, 12) suggested joint angles (rad) at times ts (s); standing outside the walk."""
-        t = np.atleast_1d(np.asarray(ts, dtype=np.float64))
-        px, py = self._pelvis_x(t), self._pelvis_y(t)
-        q = np.empty((t.size, N_JOINTS))
-        for leg in LEGS:
-            ax, az = self._ankle(leg, t)
-            hip_y = py + LEG_SIDE[leg] * self.kin.hip_half_spacing_m
-            angles = _leg_ik(ax - px, self._foot_y_m[leg] - hip_y, az - self._pelvis_height_m,
-                             self.kin)
-            first = JOINTS.index(f"{leg}_{JOINT_KINDS[0]}")
-            for k, value in enumerate(angles):
-                q[:, first + k] = value
-        return q
+        return self._evaluate(ts)[0]
 
     def joint_velocities_at(self, ts: npt.ArrayLike) -> FloatArray:
-        """(n, 12) suggested joint velocities (rad/s) at times ts (s), by central difference."""
-        t = np.atleast_1d(np.asarray(ts, dtype=np.float64))
-        h = _VELOCITY_H_S
-        return (self.joints_at(t + h) - self.joints_at(t - h)) / (2 * h)
+        """(n, 12) suggested joint velocities (rad/s) at times ts (s); zero outside the walk."""
+        return self._evaluate(ts)[1]
 
     def com_at(self, ts: npt.ArrayLike) -> FloatArray:
         """(n, 3) suggested COM displacement (m) from its standing position at the walk's start.
@@ -306,7 +345,7 @@ class SuggestedWalk:
         own motion moves the true COM a little differently, which the networks must absorb.
         """
         t = np.atleast_1d(np.asarray(ts, dtype=np.float64))
-        return np.stack([self._pelvis_x(t), self._pelvis_y(t), np.zeros_like(t)], axis=1)
+        return np.stack([self._pelvis_x(t)[0], self._pelvis_y(t)[0], np.zeros_like(t)], axis=1)
 
     def _table_row(self, t_s: float) -> int | None:
         """Index into the control-time table if t_s is on it (or clamps outside the walk)."""
@@ -323,8 +362,6 @@ class SuggestedWalk:
 
     def joint_velocities(self, t_s: float) -> FloatArray:
         """(12,) suggested joint velocities (rad/s) at t_s (s); zero before and after."""
-        if t_s < 0.0 or t_s > self.duration_s:
-            return np.zeros(N_JOINTS)
         k = self._table_row(t_s)
         return self._table_qd[k].copy() if k is not None else self.joint_velocities_at(t_s)[0]
 
@@ -365,7 +402,7 @@ class SuggestedWalk:
         if bad.any():
             i, j = (int(v) for v in np.argwhere(bad)[0])
             raise TrajectoryError(
-                f"the suggested {JOINTS[j]} reaches {q[i, j]:.3f} rad at t={t[i]:.3f} s, outside "
+                f"the suggested {JOINTS[j]} reaches {q[i, j]:.4f} rad at t={t[i]:.3f} s, outside "
                 f"its URDF limit [{lo[j]}, {hi[j]}] rad; change step_length_m, "
                 f"swing_clearance_m, sway_m or stand_knee_rad"
             )
@@ -388,8 +425,8 @@ def standing_pose(traj_cfg: TrajectoryConfig, width_offset_m: float = 0.0) -> Fl
     q = np.empty(N_JOINTS)
     one = np.ones(1)
     for leg in LEGS:
-        dy = LEG_SIDE[leg] * half * one
-        angles = _leg_ik(0.0 * one, dy, -np.sqrt(stand * stand - half * half) * one, kin)
+        d = (0.0 * one, LEG_SIDE[leg] * half * one, -np.sqrt(stand * stand - half * half) * one)
+        angles, _ = _leg_ik(d, (0.0 * one, 0.0 * one, 0.0 * one), kin)
         first = JOINTS.index(f"{leg}_{JOINT_KINDS[0]}")
         for k, value in enumerate(angles):
             q[first + k] = value[0]
