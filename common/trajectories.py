@@ -20,7 +20,11 @@ the feet. With l the step length and n middle steps the body advances (n + 1) l:
 Every profile is C1 (most are C2) and starts and ends at rest, so joint angles and velocities are
 continuous at every phase boundary and at the hand-over from and back to standing.
 
-Times are seconds relative to the start of the walk (the first step-off slice).
+Times are seconds relative to the start of the walk (the first step-off slice). Every 10 ms
+control time of the walk is tabulated at construction (a lookup, about 1 us); other times are
+evaluated exactly (about 0.5 ms). A walk that leaves a URDF joint limit, straightens a knee or
+cannot reach a foot position is refused at construction (TrajectoryConfig checks the walk with
+no width offset; SuggestedWalk checks its own width offset).
 """
 
 from __future__ import annotations
@@ -321,10 +325,9 @@ class SuggestedWalk:
             hip_y = py + LEG_SIDE[leg] * self.kin.hip_half_spacing_m
             d = (ax - px, self._foot_y_m[leg] - hip_y, az - self._pelvis_height_m)
             angles, rates = _leg_ik(d, (avx - pvx, -pvy, avz), self.kin)
-            first = JOINTS.index(f"{leg}_{JOINT_KINDS[0]}")
-            for k, (value, rate) in enumerate(zip(angles, rates, strict=True)):
-                q[:, first + k] = value
-                qd[:, first + k] = rate
+            for kind, value, rate in zip(JOINT_KINDS, angles, rates, strict=True):
+                q[:, JOINTS.index(f"{leg}_{kind}")] = value
+                qd[:, JOINTS.index(f"{leg}_{kind}")] = rate
         return q, qd
 
     # --- public evaluation -----------------------------------------------------------------
@@ -351,6 +354,7 @@ class SuggestedWalk:
         """Index into the control-time table if t_s is on it (or clamps outside the walk)."""
         k = t_s / CONTROL_DT_S
         kr = round(k)
+        # Within 10 ns of a control time counts as on it: t = i * dt - start carries float noise.
         if abs(k - kr) > 1e-6:
             return None
         return min(max(kr, 0), self._n_table)
@@ -427,7 +431,6 @@ def standing_pose(traj_cfg: TrajectoryConfig, width_offset_m: float = 0.0) -> Fl
     for leg in LEGS:
         d = (0.0 * one, LEG_SIDE[leg] * half * one, -np.sqrt(stand * stand - half * half) * one)
         angles, _ = _leg_ik(d, (0.0 * one, 0.0 * one, 0.0 * one), kin)
-        first = JOINTS.index(f"{leg}_{JOINT_KINDS[0]}")
-        for k, value in enumerate(angles):
-            q[first + k] = value[0]
+        for kind, value in zip(JOINT_KINDS, angles, strict=True):
+            q[JOINTS.index(f"{leg}_{kind}")] = value[0]
     return q
