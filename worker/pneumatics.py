@@ -56,6 +56,14 @@ C_VISCOUS = 10  # (N·s/m)
 C_ARM_MIN = 11  # smallest moment arm the controller divides by (m per unit of a)
 N_CYL = 12
 
+# Joint geometry columns, per actuator (see worker/actuators.py).
+GEO_LEVER = 0  # 1.0 for a planar lever, 0.0 for a linear (ankle) cylinder
+GEO_CRANK = 1  # lever: crank length l_a (m); linear: moment arm r (m/rad)
+GEO_MOUNT = 2  # lever: fixed-mount distance l_b (m)
+GEO_PHASE = 3  # lever: phi0 (rad)
+GEO_ZERO = 4  # cylinder length at piston position x = 0 (m)
+N_GEO = 5
+
 # Gas and controller parameters.
 G_R, G_GAMMA, G_CV, G_CP = 0, 1, 2, 3
 G_PS, G_TS, G_SQRT_TS = 4, 5, 6  # supply
@@ -70,7 +78,17 @@ G_BETA, G_KPV = 18, 19  # controller: mean pressure fraction, pressure servo gai
 G_TAU_V = 20  # valve time constant (s)
 G_V_FRICTION = 21  # tanh velocity scale of Coulomb friction (m/s)
 G_M_FLOOR = 22  # gas mass floor per m^3 of chamber (kg/m^3)
-N_GAS = 23
+# Derived constants, so that the hot loop multiplies instead of dividing.
+G_INV_CV, G_INV_GM1 = 23, 24
+G_INV_PS, G_INV_PATM = 25, 26
+G_K_SUPPLY, G_K_ATM = 27, 28  # P_src / sqrt(T_src)
+G_H_SUPPLY, G_H_ATM = 29, 30  # c_p T_src
+# The unchoked flow function tabulated against w = sqrt(1 - r), in which it is smooth (it behaves
+# like sqrt(1 - r) near r = 1): a pow() per flow would be a third of the kernel's cost.
+G_W_LAM, G_INV_DW = 31, 32  # w at the laminar ratio, 1 / table spacing
+N_TABLE = 256  # intervals
+G_PHI_TABLE = 33  # N_TABLE + 1 values of phi, then N_TABLE + 1 values of dphi/dw
+N_GAS = G_PHI_TABLE + 2 * (N_TABLE + 1)
 
 
 def gas_params(cfg: PneumaticConfig) -> npt.NDArray[np.float64]:
@@ -97,6 +115,19 @@ def gas_params(cfg: PneumaticConfig) -> npt.NDArray[np.float64]:
     g[G_V_FRICTION] = cfg.friction_velocity_m_per_s
     # About 1e-9 of the density of air at 1 bar: keeps T = U/(m c_v) finite in a drained chamber.
     g[G_M_FLOOR] = 1e-9
+    g[G_INV_CV], g[G_INV_GM1] = 1.0 / cv, 1.0 / (gamma - 1.0)
+    g[G_INV_PS], g[G_INV_PATM] = 1.0 / g[G_PS], 1.0 / g[G_PATM]
+    g[G_K_SUPPLY] = g[G_PS] / g[G_SQRT_TS]
+    g[G_K_ATM] = g[G_PATM] / g[G_SQRT_TATM]
+    g[G_H_SUPPLY], g[G_H_ATM] = g[G_CP] * g[G_TS], g[G_CP] * g[G_TATM]
+    w_lam, w_crit = math.sqrt(1.0 - g[G_R_LAM]), math.sqrt(1.0 - g[G_R_CRIT])
+    g[G_W_LAM], g[G_INV_DW] = w_lam, N_TABLE / (w_crit - w_lam)
+    for j in range(N_TABLE + 1):
+        w = w_lam + (w_crit - w_lam) * j / N_TABLE
+        # The end nodes take the unchoked formula's limits, not the neighbouring branches'.
+        phi, dphi_dr = _unchoked_flow_function(1.0 - w * w, g)
+        g[G_PHI_TABLE + j] = phi
+        g[G_PHI_TABLE + N_TABLE + 1 + j] = -2.0 * w * dphi_dr
     return g
 
 
@@ -132,18 +163,53 @@ def cylinder_row(
 
 
 @njit(cache=True, error_model="numpy")
-def _flow_function(r: float, g: npt.NDArray[np.float64]) -> tuple[float, float]:
+def flow_function_exact(r: float, g: npt.NDArray[np.float64]) -> tuple[float, float]:
     """Orifice flow function phi(r) and dphi/dr at pressure ratio r = P_down/P_up in [0, 1]:
-    mdot = Cd A P_up / sqrt(T_up) * phi(r)."""
+    mdot = Cd A P_up / sqrt(T_up) * phi(r). The reference for the kernel's table."""
     if r <= g[G_R_CRIT]:
         return g[G_C1], 0.0
     if r < g[G_R_LAM]:
-        t = r ** g[G_INV_GAMMA]
-        s = t * t - r * t
-        root = math.sqrt(s)
-        inv_g = g[G_INV_GAMMA]
-        ds = 2.0 * t * t * inv_g / r - t * (1.0 + inv_g)
-        return g[G_C2] * root, g[G_C2] * ds / (2.0 * root)
+        return _unchoked_flow_function(r, g)
+    return _laminar_flow_function(r, g)
+
+
+@njit(cache=True, error_model="numpy")
+def _unchoked_flow_function(r: float, g: npt.NDArray[np.float64]) -> tuple[float, float]:
+    # phi = C2 sqrt(r^(2/gamma) - r^((gamma+1)/gamma)) = C2 sqrt(t^2 - r t) with t = r^(1/gamma).
+    t = r ** g[G_INV_GAMMA]
+    s = t * t - r * t
+    root = math.sqrt(s)
+    inv_g = g[G_INV_GAMMA]
+    ds = 2.0 * t * t * inv_g / r - t * (1.0 + inv_g)
+    return g[G_C2] * root, g[G_C2] * ds / (2.0 * root)
+
+
+@njit(cache=True, error_model="numpy")
+def flow_function(r: float, g: npt.NDArray[np.float64]) -> tuple[float, float]:
+    """phi(r) and dphi/dr as flow_function_exact, the unchoked branch interpolated from the
+    table of gas_params (relative error below 1e-5)."""
+    if r <= g[G_R_CRIT]:
+        return g[G_C1], 0.0
+    if r < g[G_R_LAM]:
+        # r is finite here (NaN fails both tests above), so the index is safe once clamped.
+        w = math.sqrt(1.0 - r)
+        f = (w - g[G_W_LAM]) * g[G_INV_DW]
+        j = int(f)
+        if j < 0:
+            j = 0
+        elif j > N_TABLE - 1:
+            j = N_TABLE - 1
+        frac = f - j
+        k = G_PHI_TABLE + j
+        phi = g[k] + frac * (g[k + 1] - g[k])
+        k += N_TABLE + 1
+        dphi_dw = g[k] + frac * (g[k + 1] - g[k])
+        return phi, -0.5 * dphi_dw / w
+    return _laminar_flow_function(r, g)
+
+
+@njit(cache=True, error_model="numpy")
+def _laminar_flow_function(r: float, g: npt.NDArray[np.float64]) -> tuple[float, float]:
     # Laminar branch: linear to zero at r = 1, so that the flow has a finite slope at dP = 0.
     slope = -g[G_PHI_LAM] / (1.0 - g[G_R_LAM])
     phi = slope * (r - 1.0)
@@ -159,67 +225,68 @@ def _chamber_step(
 ) -> tuple[float, float]:
     """One linearised backward-Euler step of a chamber's (m kg, U J) over h s at volume vol m^3
     changing at vol_rate m^3/s, with wall area wall m^2 and effective port areas in m^2."""
+    # Written with reciprocals: divisions dominate the cost of this function.
     gm1 = g[G_GAMMA] - 1.0
-    cv, cp = g[G_CV], g[G_CP]
-    p = gm1 * u / vol
-    temp = u / (m * cv)
+    inv_v = 1.0 / vol
+    inv_m = 1.0 / m
+    inv_u = 1.0 / u
+    p = gm1 * u * inv_v
+    temp = u * inv_m * g[G_INV_CV]
     hw = g[G_HEAT] * wall
     # f = (dm/dt, dU/dt) and its Jacobian J with respect to (m, U).
     fm = 0.0
     fu = -p * vol_rate + hw * (g[G_TATM] - temp)
     jmm = 0.0
     jmu = 0.0
-    jum = hw * temp / m
-    juu = -gm1 * vol_rate / vol - hw / (m * cv)
+    jum = hw * temp * inv_m
+    juu = -gm1 * vol_rate * inv_v - hw * inv_m * g[G_INV_CV]
     for port in range(2):
         if port == 0:
-            cda, p_src, t_src, sqrt_t_src = cda_sup, g[G_PS], g[G_TS], g[G_SQRT_TS]
+            cda, p_src, inv_p_src, k_src, h_src = (
+                cda_sup, g[G_PS], g[G_INV_PS], g[G_K_SUPPLY], g[G_H_SUPPLY])
         else:
-            cda, p_src, t_src, sqrt_t_src = cda_exh, g[G_PATM], g[G_TATM], g[G_SQRT_TATM]
+            cda, p_src, inv_p_src, k_src, h_src = (
+                cda_exh, g[G_PATM], g[G_INV_PATM], g[G_K_ATM], g[G_H_ATM])
         if cda <= 0.0:
             continue
         if p < p_src:
             # Inflow at the source's temperature; depends on U only, through P.
-            ratio = p / p_src
-            phi, dphi = _flow_function(ratio, g)
-            k = cda * p_src / sqrt_t_src
+            phi, dphi = flow_function(p * inv_p_src, g)
+            k = cda * k_src
             q = k * phi
-            dq_du = k * dphi * gm1 / (vol * p_src)
-            h_in = cp * t_src
+            dq_du = k * dphi * gm1 * inv_v * inv_p_src
             fm += q
-            fu += h_in * q
+            fu += h_src * q
             jmu += dq_du
-            juu += h_in * dq_du
+            juu += h_src * dq_du
         else:
             # Outflow at the chamber's temperature: q = Cd A P/sqrt(T) phi(P_src/P).
-            ratio = p_src / p
-            phi, dphi = _flow_function(ratio, g)
-            big_g = p / math.sqrt(temp)
+            ratio = p_src * vol * inv_u * g[G_INV_GM1]
+            phi, dphi = flow_function(ratio, g)
+            big_g = p * math.sqrt(m * g[G_CV] * inv_u)
             q = cda * big_g * phi
-            dq_dm = 0.5 * q / m
-            dq_du = 0.5 * q / u - cda * big_g * dphi * ratio / u
-            e = g[G_GAMMA] * u / m  # c_p T
+            dq_dm = 0.5 * q * inv_m
+            dq_du = (0.5 * q - cda * big_g * dphi * ratio) * inv_u
+            e = g[G_GAMMA] * u * inv_m  # c_p T
             fm -= q
             fu -= e * q
             jmm -= dq_dm
             jmu -= dq_du
-            jum += e * q / m - e * dq_dm
-            juu -= e * q / u + e * dq_du
+            jum += e * (q * inv_m - dq_dm)
+            juu -= e * (q * inv_u + dq_du)
     # Solve (I - h J) d = h f.
     a11 = 1.0 - h * jmm
     a12 = -h * jmu
     a21 = -h * jum
     a22 = 1.0 - h * juu
-    det = a11 * a22 - a12 * a21
-    b1 = h * fm
-    b2 = h * fu
-    m_new = m + (a22 * b1 - a12 * b2) / det
-    u_new = u + (a11 * b2 - a21 * b1) / det
+    inv_det = h / (a11 * a22 - a12 * a21)
+    m_new = m + (a22 * fm - a12 * fu) * inv_det
+    u_new = u + (a11 * fu - a21 * fm) * inv_det
     # Floors keep T finite in a drained chamber; written as `<` so that NaN propagates.
     m_floor = g[G_M_FLOOR] * vol
     if m_new < m_floor:
         m_new = m_floor
-    u_floor = m_floor * cv * 1.0
+    u_floor = m_floor * g[G_CV]
     if u_new < u_floor:
         u_new = u_floor
     return m_new, u_new
@@ -290,18 +357,20 @@ def advance(
     gm1 = g[G_GAMMA] - 1.0
     patm = g[G_PATM]
     dps = g[G_PS] - g[G_PATM]
+    gain = g[G_KPV] / dps
+    pbar = g[G_BETA] * dps
     alpha = 1.0 - math.exp(-h / g[G_TAU_V])
     # Mean of the exponential valve response over a sub-step, as a fraction of its initial error.
     lag_mean = g[G_TAU_V] * alpha / h
     leak = g[G_LEAK]
-    kpv = g[G_KPV]
     for i in range(state.shape[0]):
         c = cyl[i]
         area1, area2, stroke = c[C_AREA1], c[C_AREA2], c[C_STROKE]
         dead1, dead2, bore = c[C_DEAD1], c[C_DEAD2], c[C_BORE]
         cda = c[C_CDA]
+        inv_a1, inv_a2 = 1.0 / area1, 1.0 / area2
         xdot = arm[i] * a_rate[i]
-        arm_c = max(arm[i], c[C_ARM_MIN])
+        inv_arm = 1.0 / max(arm[i], c[C_ARM_MIN])
         mode = state[i, S_MODE]
         m1, m2 = state[i, S_MASS1], state[i, S_MASS2]
         u1, u2 = state[i, S_ENERGY1], state[i, S_ENERGY2]
@@ -309,6 +378,7 @@ def advance(
         a_nom = state[i, S_NOMINAL]
         friction = c[C_COULOMB] * math.tanh(xdot / g[G_V_FRICTION]) + c[C_VISCOUS] * xdot
         offset = patm * (area1 - area2) + friction
+        mean_force = pbar * 0.5 * (area1 + area2)
         # Pressures and force at the step start.
         x = min(max(x0[i], 0.0), stroke)
         p1 = gm1 * u1 / (dead1 + area1 * x)
@@ -319,10 +389,12 @@ def advance(
             # Valve commands from the state at the sub-step start.
             if mode == MODE_ACTIVE:
                 a = a0[i] + a_rate[i] * (k * h)
-                f_star = (c[C_STIFFNESS] * (a_nom - a) - c[C_DAMPING] * a_rate[i]) / arm_c
-                t1, t2 = pressure_targets(f_star, area1, area2, g)
-                cmd1 = min(max(kpv * (t1 - (p1 - patm)) / dps, -1.0), 1.0)
-                cmd2 = min(max(kpv * (t2 - (p2 - patm)) / dps, -1.0), 1.0)
+                f_star = (c[C_STIFFNESS] * (a_nom - a) - c[C_DAMPING] * a_rate[i]) * inv_arm
+                # The pressure targets of pressure_targets(), inlined with reciprocals.
+                t1 = min(max((mean_force + 0.5 * f_star) * inv_a1, 0.0), dps)
+                t2 = min(max((mean_force - 0.5 * f_star) * inv_a2, 0.0), dps)
+                cmd1 = min(max(gain * (t1 - (p1 - patm)), -1.0), 1.0)
+                cmd2 = min(max(gain * (t2 - (p2 - patm)), -1.0), 1.0)
             elif mode == MODE_VENT:
                 cmd1 = -1.0
                 cmd2 = -1.0
@@ -354,8 +426,8 @@ def advance(
                 rate = 0.0
             v1 = dead1 + area1 * xm
             v2 = dead2 + area2 * (stroke - xm)
-            wall1 = 2.0 * area1 + math.pi * bore * v1 / area1
-            wall2 = 2.0 * area1 + math.pi * bore * v2 / area2
+            wall1 = 2.0 * area1 + math.pi * bore * v1 * inv_a1
+            wall2 = 2.0 * area1 + math.pi * bore * v2 * inv_a2
             m1, u1 = _chamber_step(m1, u1, v1, area1 * rate, wall1, sup1, exh1, h, g)
             m2, u2 = _chamber_step(m2, u2, v2, -area2 * rate, wall2, sup2, exh2, h, g)
             # Pressures and force at the sub-step end.
@@ -383,3 +455,92 @@ def chamber_pressures(
         x = min(max(state[i, S_POSITION], 0.0), c[C_STROKE])
         out[i, 0] = gm1 * state[i, S_ENERGY1] / (c[C_DEAD1] + c[C_AREA1] * x)
         out[i, 1] = gm1 * state[i, S_ENERGY2] / (c[C_DEAD2] + c[C_AREA2] * (c[C_STROKE] - x))
+
+
+# Bank kernels: the joint geometry around the cylinder model. They live in this file, not in
+# worker/actuators.py, because numba's cache only notices edits to a cached function's own file:
+# a caller cached elsewhere would keep running a stale copy of advance().
+
+
+@njit(cache=True, error_model="numpy")
+def length_arm(geo: npt.NDArray[np.float64], a: float) -> tuple[float, float]:
+    """Cylinder length L (m) and moment arm dL/da (m/rad) at actuator coordinate a (rad)."""
+    if geo[GEO_LEVER] > 0.5:
+        la, lb = geo[GEO_CRANK], geo[GEO_MOUNT]
+        ang = geo[GEO_PHASE] + a
+        length = math.sqrt(la * la + lb * lb - 2.0 * la * lb * math.cos(ang))
+        return length, la * lb * math.sin(ang) / length
+    return geo[GEO_CRANK] * a, geo[GEO_CRANK]
+
+
+@njit(cache=True, error_model="numpy")
+def positions_arms(
+    geo: npt.NDArray[np.float64], idx: npt.NDArray[np.int64], coef: npt.NDArray[np.float64],
+    q: npt.NDArray[np.float64],
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """Piston positions x (m) and moment arms dL/da (m/rad) of every actuator at joint angles q."""
+    n = geo.shape[0]
+    x = np.empty(n)
+    arm = np.empty(n)
+    for i in range(n):
+        a = coef[i, 0] * q[idx[i, 0]] + coef[i, 1] * q[idx[i, 1]]
+        length, arm[i] = length_arm(geo[i], a)
+        x[i] = length - geo[i, GEO_ZERO]
+    return x, arm
+
+
+@njit(cache=True, error_model="numpy")
+def bank_reset(
+    state: npt.NDArray[np.float64], cyl: npt.NDArray[np.float64], geo: npt.NDArray[np.float64],
+    g: npt.NDArray[np.float64], idx: npt.NDArray[np.int64], coef: npt.NDArray[np.float64],
+    q: npt.NDArray[np.float64], a_nom: npt.NDArray[np.float64],
+) -> None:
+    """hold_state() for every actuator at joint angles q (rad), nominal positions a_nom."""
+    for i in range(state.shape[0]):
+        a = coef[i, 0] * q[idx[i, 0]] + coef[i, 1] * q[idx[i, 1]]
+        length, arm = length_arm(geo[i], a)
+        hold_state(state, cyl, g, i, length - geo[i, GEO_ZERO], a, arm, a_nom[i])
+
+
+@njit(cache=True, error_model="numpy")
+def bank_step(
+    state: npt.NDArray[np.float64], cyl: npt.NDArray[np.float64], geo: npt.NDArray[np.float64],
+    g: npt.NDArray[np.float64], idx: npt.NDArray[np.int64], coef: npt.NDArray[np.float64],
+    work: npt.NDArray[np.float64], q: npt.NDArray[np.float64], qdot: npt.NDArray[np.float64],
+    dt: float, n_sub: int,
+) -> npt.NDArray[np.float64]:
+    """One physics step of dt s for all actuators; returns the mean joint torques (N·m)."""
+    x0, a0, rate, arm, force = work[0], work[1], work[2], work[3], work[4]
+    n = state.shape[0]
+    for i in range(n):
+        j0, j1 = idx[i, 0], idx[i, 1]
+        c0, c1 = coef[i, 0], coef[i, 1]
+        a = c0 * q[j0] + c1 * q[j1]
+        ad = c0 * qdot[j0] + c1 * qdot[j1]
+        # Linearise L about the mid-step angle: second-order in dt, one trig call per step.
+        length, r = length_arm(geo[i], a + 0.5 * dt * ad)
+        x0[i] = length - geo[i, GEO_ZERO] - 0.5 * dt * r * ad
+        a0[i], rate[i], arm[i] = a, ad, r
+    advance(state, cyl, g, x0, a0, rate, arm, dt, n_sub, force)
+    tau = np.zeros(q.shape[0])
+    for i in range(n):
+        gen = arm[i] * force[i]
+        tau[idx[i, 0]] += coef[i, 0] * gen
+        tau[idx[i, 1]] += coef[i, 1] * gen
+    return tau
+
+
+
+@njit(cache=True, error_model="numpy")
+def run_steps(
+    state: npt.NDArray[np.float64], cyl: npt.NDArray[np.float64], geo: npt.NDArray[np.float64],
+    g: npt.NDArray[np.float64], idx: npt.NDArray[np.int64], coef: npt.NDArray[np.float64],
+    work: npt.NDArray[np.float64], qs: npt.NDArray[np.float64], qdots: npt.NDArray[np.float64],
+    start: int, count: int, dt: float, n_sub: int,
+) -> float:
+    """bank_step() along rows start .. start+count of a joint trajectory (for benchmarks)."""
+    acc = 0.0
+    for k in range(start, start + count):
+        tau = bank_step(state, cyl, geo, g, idx, coef, work, qs[k], qdots[k], dt, n_sub)
+        acc += tau[0]
+    return acc
