@@ -13,6 +13,8 @@ only the jobs whose results were not committed.
 
 from __future__ import annotations
 
+import contextlib
+import signal
 import statistics
 import tempfile
 import threading
@@ -248,6 +250,25 @@ class Engine:
                 return RunProgress(self.generation, steps, True)
             steps += 1
         return RunProgress(self.generation, steps, False)
+
+
+@contextlib.contextmanager
+def stop_on_sigint(engine: Engine) -> Iterator[None]:
+    """While active, a first Ctrl-C asks the engine to stop between results; a second one interrupts."""
+    if threading.current_thread() is not threading.main_thread():
+        yield  # signal handlers can only be installed from the main thread
+        return
+    previous = signal.getsignal(signal.SIGINT)
+
+    def handler(signum: int, frame: object) -> None:
+        engine.request_stop()
+        signal.signal(signal.SIGINT, previous)  # a second Ctrl-C is not ignored
+
+    signal.signal(signal.SIGINT, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 # ------------------------------------------------------------------------------------------------

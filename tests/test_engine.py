@@ -23,7 +23,7 @@ import pytest
 from common.config import RunConfig
 from common.genome import GenomeLayout
 from common.messages import EvalJob, EvalResult, TrialResult
-from master.engine import Engine, EngineError, measure_lifecycle_ms, start_run
+from master.engine import Engine, EngineError, measure_lifecycle_ms, start_run, stop_on_sigint
 from master.store import Store
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -153,6 +153,25 @@ def test_resume_after_a_stop_is_identical(tmp_path: Path, reference: dict, stop_
             GENERATIONS, GENERATIONS - progress.generation, False
         )
     assert dump(path) == reference
+
+
+def test_ctrl_c_stops_between_results(tmp_path: Path) -> None:
+    path = tmp_path / "int.sqlite"
+    rid = fresh_run(path)
+
+    def interrupted(jobs: list[EvalJob]) -> Iterator[EvalResult]:
+        for k, job in enumerate(jobs):
+            if k == 4:
+                os.kill(os.getpid(), signal.SIGINT)
+            yield fake_result(job)
+
+    before = signal.getsignal(signal.SIGINT)
+    with Store(path) as store:
+        engine = Engine(store, rid, CFG, LAYOUT, interrupted)
+        with stop_on_sigint(engine):
+            progress = engine.run(GENERATIONS)
+        assert progress.stopped and store.count_evaluations(rid) == 5
+    assert signal.getsignal(signal.SIGINT) is before
 
 
 def test_a_restart_dispatches_only_the_missing_jobs(tmp_path: Path) -> None:
