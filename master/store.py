@@ -65,16 +65,20 @@ class StoreError(RuntimeError):
 
 
 class Base(DeclarativeBase):
-    pass
+    """The store's tables."""
 
 
 class MetaRow(Base):
+    """File-level facts: the schema version."""
+
     __tablename__ = "demewalk_meta"
     key: Mapped[str] = mapped_column(String(64), primary_key=True)
     value: Mapped[str] = mapped_column(Text)
 
 
 class RunRow(Base):
+    """One run: its config, root seed and counters."""
+
     __tablename__ = "runs"
     id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
     name: Mapped[str] = mapped_column(String(200), unique=True)
@@ -88,6 +92,8 @@ class RunRow(Base):
 
 
 class ConfigChangeRow(Base):
+    """A run's config replaced from some generation on."""
+
     __tablename__ = "config_changes"
     id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
     run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"), index=True)
@@ -100,6 +106,8 @@ class ConfigChangeRow(Base):
 
 
 class GenerationRow(Base):
+    """One generation: created with its population, completed with its life cycle."""
+
     __tablename__ = "generations"
     run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"), primary_key=True)
     generation: Mapped[int] = mapped_column(Integer, primary_key=True)
@@ -109,6 +117,8 @@ class GenerationRow(Base):
 
 
 class IndividualRow(Base):
+    """One individual; its genome may be pruned by retention."""
+
     __tablename__ = "individuals"
     __table_args__ = (Index("ix_individuals_run_generation", "run_id", "birth_generation"),)
     run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"), primary_key=True)
@@ -122,6 +132,8 @@ class IndividualRow(Base):
 
 
 class EvaluationRow(Base):
+    """One individual's evaluation on one deme's test."""
+
     __tablename__ = "evaluations"
     __table_args__ = (Index("ix_evaluations_run_generation", "run_id", "generation"),)
     run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"), primary_key=True)
@@ -137,6 +149,8 @@ class EvaluationRow(Base):
 
 
 class DemeStatRow(Base):
+    """One occupied deme in one generation."""
+
     __tablename__ = "deme_stats"
     run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"), primary_key=True)
     generation: Mapped[int] = mapped_column(Integer, primary_key=True)
@@ -152,6 +166,8 @@ class DemeStatRow(Base):
 
 
 class MigrationRow(Base):
+    """A newborn whose step crossed a deme boundary."""
+
     __tablename__ = "migrations"
     __table_args__ = (Index("ix_migrations_run_generation", "run_id", "generation"),)
     id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
@@ -165,6 +181,8 @@ class MigrationRow(Base):
 
 
 class InvasionRow(Base):
+    """The first time a deme reproduced."""
+
     __tablename__ = "invasions"
     run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"), primary_key=True)
     deme: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=False)
@@ -180,6 +198,8 @@ class InvasionRow(Base):
 
 @dataclass(frozen=True, slots=True)
 class RunRecord:
+    """A run as stored."""
+
     id: int
     name: str
     config_json: str
@@ -197,6 +217,8 @@ class RunRecord:
 
 @dataclass(frozen=True, slots=True)
 class ConfigChangeRecord:
+    """A config change as stored."""
+
     run_id: int
     generation: int
     changed_at: float
@@ -208,6 +230,8 @@ class ConfigChangeRecord:
 
 @dataclass(frozen=True, slots=True)
 class GenerationRecord:
+    """A generation's times (unix s) and size."""
+
     run_id: int
     generation: int
     n_individuals: int
@@ -217,6 +241,8 @@ class GenerationRecord:
 
 @dataclass(frozen=True, slots=True)
 class IndividualRecord:
+    """An individual as stored."""
+
     run_id: int
     id: int
     birth_generation: int
@@ -228,6 +254,8 @@ class IndividualRecord:
 
 @dataclass(frozen=True, slots=True)
 class TrialRecord:
+    """One trial of an evaluation (s, score units)."""
+
     seed: int
     time_survived_s: float
     test_length_s: float
@@ -239,6 +267,8 @@ class TrialRecord:
 
 @dataclass(frozen=True, slots=True)
 class EvaluationRecord:
+    """An evaluation as stored."""
+
     run_id: int
     individual_id: int
     deme: int
@@ -253,6 +283,8 @@ class EvaluationRecord:
 
 @dataclass(frozen=True, slots=True)
 class DemeStatRecord:
+    """Per-deme statistics of one generation (score units)."""
+
     run_id: int
     generation: int
     deme: int
@@ -268,6 +300,8 @@ class DemeStatRecord:
 
 @dataclass(frozen=True, slots=True)
 class MigrationRecord:
+    """A migration event (positions in deme units)."""
+
     run_id: int
     generation: int
     individual_id: int
@@ -279,6 +313,8 @@ class MigrationRecord:
 
 @dataclass(frozen=True, slots=True)
 class InvasionRecord:
+    """A deme's first invasion, with the evaluations spent up to it."""
+
     run_id: int
     deme: int
     generation: int
