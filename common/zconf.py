@@ -1,0 +1,130 @@
+"""Building zenoh.Config for demewalk's processes, and opening sessions with retry.
+
+Rules: multicast scouting is off unless asked for (a default peer would join any zenoh peer on the
+LAN); listen endpoints are always set explicitly (the default listens on tcp/[::]:0). Layering
+follows the zenoh examples: an optional config file, then mode/connect/listen, then our rules.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import socket
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, Literal
+
+import zenoh
+
+log = logging.getLogger(__name__)
+
+Mode = Literal["peer", "client", "router"]
+MODES: tuple[Mode, ...] = ("peer", "client", "router")
+
+#: The port zenohd listens on by default.
+DEFAULT_PORT = 7447
+DEFAULT_ROUTER_LISTEN = (f"tcp/0.0.0.0:{DEFAULT_PORT}",)
+DEFAULT_MASTER_LISTEN = (f"tcp/0.0.0.0:{DEFAULT_PORT}",)
+DEFAULT_CONNECT = (f"tcp/127.0.0.1:{DEFAULT_PORT}",)
+
+
+def _set(conf: zenoh.Config, key: str, value: Any) -> None:
+    # insert_json5 takes JSON5 text, not a Python value (zenoh.md (e)).
+    conf.insert_json5(key, json.dumps(value))
+
+
+def make_config(
+    mode: Mode = "peer",
+    *,
+    connect: Sequence[str] = (),
+    listen: Sequence[str] = (),
+    multicast: bool = False,
+    gossip: bool | None = None,
+    lease_s: float | None = None,
+    config_file: str | Path | None = None,
+) -> zenoh.Config:
+    """A config of this mode and these endpoints; lease_s is the announced link lease (s)."""
+    if mode not in MODES:
+        raise ValueError(f"zenoh mode {mode!r} is not one of {MODES}")
+    conf = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
+    _set(conf, "mode", mode)
+    if connect or not config_file:
+        _set(conf, "connect/endpoints", list(connect))
+    if listen or not config_file:
+        _set(conf, "listen/endpoints", list(listen))
+    _set(conf, "scouting/multicast/enabled", bool(multicast))
+    if gossip is not None:
+        _set(conf, "scouting/gossip/enabled", bool(gossip))
+    if lease_s is not None:
+        if lease_s <= 0:
+            raise ValueError(f"lease_s={lease_s} must be positive")
+        _set(conf, "transport/link/tx/lease", max(1, round(lease_s * 1000)))
+    return conf
+
+
+def embedded_config() -> zenoh.Config:
+    """A peer that opens nothing on the network: for a master and its workers inside one process."""
+    return make_config("peer", listen=(), connect=(), gossip=False)
+
+
+def loopback_endpoint(port: int) -> str:
+    return f"tcp/127.0.0.1:{port}"
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def loopback_master_config(port: int) -> zenoh.Config:
+    """A master for a local run: a peer listening on 127.0.0.1 only."""
+    return make_config("peer", listen=[loopback_endpoint(port)])
+
+
+def loopback_worker_config(port: int, lease_s: float | None = None) -> zenoh.Config:
+    """A local worker: a client of the loopback master."""
+    return make_config("client", connect=[loopback_endpoint(port)], lease_s=lease_s)
+
+
+def master_config(
+    listen: Sequence[str] = (), connect: Sequence[str] = (), config_file: str | Path | None = None
+) -> zenoh.Config:
+    """The master's config: a client of routers when only --connect is given, else a listening peer."""
+    if connect and not listen:
+        return make_config("client", connect=connect, config_file=config_file)
+    return make_config(
+        "peer", listen=listen or DEFAULT_MASTER_LISTEN, connect=connect, config_file=config_file
+    )
+
+
+def open_session(
+    conf: zenoh.Config,
+    *,
+    retry_s: float | None = 0.0,
+    stop: threading.Event | None = None,
+    first_delay_s: float = 0.2,
+    max_delay_s: float = 5.0,
+) -> zenoh.Session:
+    """zenoh.open, retried with backoff for up to retry_s (None: until stop is set: InterruptedError).
+
+    A client's open fails at once when its router is down (zenoh.md (d)), so clients retry here.
+    """
+    deadline = None if retry_s is None else time.monotonic() + retry_s
+    delay = first_delay_s
+    while True:
+        try:
+            return zenoh.open(conf)
+        except zenoh.ZError as err:
+            if (deadline is not None and time.monotonic() + delay > deadline) or (stop and stop.is_set()):
+                raise
+            log.warning("zenoh open failed (%s); retrying in %.1f s", str(err).split(" at ")[0], delay)
+        if stop is not None:
+            if stop.wait(delay):
+                raise InterruptedError("stopped while waiting to open the zenoh session")
+        else:
+            time.sleep(delay)  # backoff between connection attempts, not synchronisation
+        delay = min(delay * 2, max_delay_s)
