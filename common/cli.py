@@ -78,6 +78,43 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_balance(args: argparse.Namespace) -> int:
+    import os
+    from pathlib import Path
+
+    from worker import balancer
+    from worker.controller import BALANCER_FILE, load_balancer
+
+    cfg = config_from_args(args)
+    procs = args.processes or os.cpu_count() or 1
+    if args.action == "evolve":
+        def progress(gen: int, best: float, survival: float) -> None:
+            print(f"generation {gen:3d}  best fitness {best:7.4f}  best survival {survival:5.0%}", flush=True)
+
+        weights, history = balancer.evolve_balancer(
+            cfg, generations=args.generations, population=args.population, trials=args.trials,
+            duration_s=args.duration, seed=args.seed, processes=procs, progress=progress,
+        )
+        report = balancer.check_balancer(cfg, weights, trials=args.check_trials, duration_s=args.duration,
+                                         seed=args.seed, processes=procs)
+        meta = {"command": "demewalk balance evolve", "seed": args.seed, "generations": args.generations,
+                "population": args.population, "trials": args.trials, "duration_s": args.duration,
+                "config_digest": cfg.digest(), "check": report, "history": history}
+        out = args.out or str(BALANCER_FILE)
+        balancer.write_balancer(cfg, weights, meta, Path(out))
+        print(f"wrote {out}: survival {report['survival']:.0%}, "
+              f"fixed pose {report['survival_fixed_pose']:.0%}")
+        return 0
+    weights = load_balancer(cfg, args.file, required=True)
+    report = balancer.check_balancer(cfg, weights, trials=args.trials, duration_s=args.duration,
+                                     seed=args.seed, processes=procs)
+    for k, v in report.items():
+        print(f"{k:>24}: {v}")
+    if args.json:
+        print(json.dumps(report, sort_keys=True))
+    return 0
+
+
 def _read_file(path: str) -> bytes:
     from pathlib import Path
 
@@ -104,6 +141,29 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seconds", type=float, default=5.0, help="simulated seconds to time")
     _config_args(p)
     p.set_defaults(func=_cmd_bench)
+
+    p = sub.add_parser("balance", help="evolve or check the pre-evolved balance network")
+    bsub = p.add_subparsers(dest="action", required=True, metavar="ACTION")
+    e = bsub.add_parser("evolve", help="evolve the balance network and write it to the shipped file")
+    e.add_argument("--generations", type=int, default=25)
+    e.add_argument("--population", type=int, default=24)
+    e.add_argument("--trials", type=int, default=6, help="pushed standing trials per individual")
+    e.add_argument("--check-trials", type=int, default=40)
+    e.add_argument("--duration", type=float, default=10.0, help="seconds of standing per trial")
+    e.add_argument("--seed", type=int, default=1)
+    e.add_argument("--processes", type=int, default=0, help="0: one per core")
+    e.add_argument("--out", help="network file to write (default: the shipped one)")
+    _config_args(e)
+    e.set_defaults(func=_cmd_balance)
+    c = bsub.add_parser("check", help="survival rate of the balancer and of the fixed pose under pushes")
+    c.add_argument("--trials", type=int, default=20)
+    c.add_argument("--duration", type=float, default=10.0, help="seconds of standing per trial")
+    c.add_argument("--seed", type=int, default=12345)
+    c.add_argument("--processes", type=int, default=0, help="0: one per core")
+    c.add_argument("--file", help="network file (default: the shipped one)")
+    c.add_argument("--json", action="store_true", help="end with one JSON line")
+    _config_args(c)
+    c.set_defaults(func=_cmd_balance)
 
     p = sub.add_parser("evaluate", help="evaluate one genome on one deme's test and print the trials")
     p.add_argument("--genome", required=True, help="raw float32 genome file, or 'zero' for all-zero weights")

@@ -65,3 +65,10 @@ def test_missing_and_malformed_files(tmp_path):
     bad.write_text("{not json")
     with pytest.raises(ConfigError, match="not valid JSON"):
         load_config(bad)
+
+
+def test_deme_count_must_match_the_ladder():
+    with pytest.raises(ConfigError, match="n_demes"):
+        apply_overrides(RunConfig(), ["evolution.n_demes=12"])
+    longer = apply_overrides(RunConfig(), ["trajectory.n_middle_steps=5", "evolution.n_demes=25"])
+    assert longer.evolution.n_demes == 25

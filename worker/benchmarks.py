@@ -25,15 +25,15 @@ def bench_sim(cfg: RunConfig, seconds: float = 5.0) -> dict[str, Any]:
         world.place(q0, height_m=0.0)
         world.set_command(joints_to_actuators(q0))
         world.step(round(0.5 * cfg.world.physics_hz))  # settle before timing
-        inner = world.client.stepSimulation
+        inner = world._step_sim
         spent = [0.0]
 
-        def timed_step() -> None:
+        def timed_step(**kwargs: int) -> None:
             t = time.perf_counter()
-            inner()
+            inner(**kwargs)
             spent[0] += time.perf_counter() - t
 
-        world.client.stepSimulation = timed_step  # type: ignore[method-assign]
+        world._step_sim = timed_step
         n_ticks = max(1, round(seconds / cfg.world.control_dt_s))
         t0 = time.perf_counter()
         for _ in range(n_ticks):

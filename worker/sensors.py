@@ -21,27 +21,26 @@ Vec = npt.NDArray[np.float64]
 
 def quat_to_matrix(q: tuple[float, float, float, float] | Vec) -> Vec:
     """Rotation matrix (3x3) of a unit quaternion (x, y, z, w), body to world."""
-    x, y, z, w = (float(c) for c in q)
+    x, y, z, w = q
     return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
+        (
+            (1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)),
+            (2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)),
+            (2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)),
+        )
     )
 
 
 def euler_zyx(rot: Vec) -> tuple[float, float, float]:
     """(roll, pitch, yaw) in rad of a body-to-world rotation R = Rz(yaw) Ry(pitch) Rx(roll)."""
-    pitch = math.asin(max(-1.0, min(1.0, -rot[2, 0])))
-    roll = math.atan2(rot[2, 1], rot[2, 2])
-    yaw = math.atan2(rot[1, 0], rot[0, 0])
-    return roll, pitch, yaw
+    r0, r1, r2 = rot.tolist()
+    pitch = math.asin(max(-1.0, min(1.0, -r2[0])))
+    return math.atan2(r2[1], r2[2]), pitch, math.atan2(r1[0], r0[0])
 
 
 def tilt_rad(rot: Vec) -> float:
     """Angle (rad) between the torso's up axis and the world's up axis."""
-    return math.acos(max(-1.0, min(1.0, rot[2, 2])))
+    return math.acos(max(-1.0, min(1.0, float(rot[2, 2]))))
 
 
 @dataclass(frozen=True, slots=True)
@@ -56,11 +55,12 @@ def imu_reading(
     rot: Vec, accel_world_m_s2: Vec, omega_world_rad_s: Vec, gravity_m_s2: float
 ) -> Imu:
     """The IMU's reading: what an accelerometer and gyro fixed to the torso would report."""
-    specific = accel_world_m_s2 - np.array([0.0, 0.0, -gravity_m_s2])
-    return Imu(accel_m_s2=rot.T @ specific, gyro_rad_s=rot.T @ omega_world_rad_s)
+    specific = np.array(accel_world_m_s2, dtype=np.float64)
+    specific[2] += gravity_m_s2
+    return Imu(accel_m_s2=specific @ rot, gyro_rad_s=np.asarray(omega_world_rad_s) @ rot)
 
 
-def controller_inputs(rot: Vec, vel_world_m_s: Vec) -> Vec:
+def controller_inputs(rot: Vec, vel_world_m_s: Vec | tuple[float, float, float]) -> Vec:
     """The networks' inputs in CONTROLLER_INPUTS order from the torso's attitude and velocity.
 
     Lean is pitch and roll of the torso; velocity is rotated into the heading (yaw) frame so that
@@ -70,6 +70,7 @@ def controller_inputs(rot: Vec, vel_world_m_s: Vec) -> Vec:
     c, s = math.cos(yaw), math.sin(yaw)
     v_fwd = c * vel_world_m_s[0] + s * vel_world_m_s[1]
     v_lat = -s * vel_world_m_s[0] + c * vel_world_m_s[1]
-    out = np.array([pitch, roll, v_fwd, v_lat, yaw])
-    assert out.shape == (len(CONTROLLER_INPUTS),)
-    return out
+    return np.array((pitch, roll, v_fwd, v_lat, yaw))
+
+
+assert len(CONTROLLER_INPUTS) == 5, "controller_inputs() builds exactly these five values"

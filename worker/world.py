@@ -21,11 +21,13 @@ from pybullet_utils.bullet_client import BulletClient
 from common.config import PneumaticConfig, WorldConfig
 from common.robot import FOOT_LINK_INDICES, LINKS, N_JOINTS, joints_to_actuators
 from worker.actuators import ActuatorBank
-from worker.sensors import Imu, controller_inputs, imu_reading, quat_to_matrix, tilt_rad
+from worker.sensors import Imu, controller_inputs, euler_zyx, imu_reading, quat_to_matrix, tilt_rad
 
 Vec = npt.NDArray[np.float64]
 _FOOT_SET = frozenset(FOOT_LINK_INDICES)
+_FOOT_A, _FOOT_B = FOOT_LINK_INDICES
 _ALL_LINKS = list(range(len(LINKS)))
+_JOINTS = list(range(N_JOINTS))
 
 
 @dataclass(frozen=True, slots=True)
@@ -62,6 +64,11 @@ class World:
             raise FileNotFoundError(f"robot URDF {str(urdf)!r} does not exist")
         self.cfg = world_cfg
         self.client = BulletClient(connection_mode=pb.GUI if gui else pb.DIRECT)
+        self._cid: int = self.client._client
+        #: The stepSimulation function called by step(); a benchmark may wrap it to time it alone.
+        self._step_sim = pb.stepSimulation
+        self._noisy = (world_cfg.imu_accel_noise_m_s2 > 0 or world_cfg.imu_gyro_noise_rad_s > 0
+                       or world_cfg.joint_angle_noise_rad > 0)
         self.actuators = ActuatorBank(pneu_cfg, world_cfg.physics_dt_s)
         self._noise = np.random.default_rng(seed)
         self._masses = np.zeros(0)
@@ -98,6 +105,7 @@ class World:
         if self._masses.size == 0:
             masses = [c.getDynamicsInfo(self.robot, i)[0] for i in range(-1, N_JOINTS)]
             self._masses = np.array(masses)
+            self._inv_mass = 1.0 / float(self._masses.sum())
         self.time_s = 0.0
         self._last_vel = np.zeros(3)
         self._accel = np.zeros(3)
@@ -190,27 +198,32 @@ class World:
 
     def step(self, n_steps: int = 1) -> None:
         """Advance the world by n physics steps: actuator kernel, torques, stepSimulation."""
-        c, robot = self.client, self.robot
-        joints = list(range(N_JOINTS))
-        vel_before = np.array(c.getBaseVelocity(robot)[0])
+        # The raw pybullet functions with an explicit client id: BulletClient's per-call wrapper
+        # costs about a microsecond, a noticeable share of a 25-50 us physics step.
+        cid, robot, joints = self._cid, self.robot, _JOINTS
+        get_states, set_torques, step_sim = pb.getJointStates, pb.setJointMotorControlArray, self._step_sim
+        actuators = self.actuators
+        vel_before = pb.getBaseVelocity(robot, physicsClientId=cid)[0]
         for _ in range(n_steps):
-            states = c.getJointStates(robot, joints)
-            q = np.fromiter((s[0] for s in states), dtype=np.float64, count=N_JOINTS)
-            qdot = np.fromiter((s[1] for s in states), dtype=np.float64, count=N_JOINTS)
-            tau = self.actuators.step(q, qdot)
-            self._torques = tau
-            c.setJointMotorControlArray(robot, joints, pb.TORQUE_CONTROL, forces=tau.tolist())
+            states = get_states(robot, joints, physicsClientId=cid)
+            q = np.array([s[0] for s in states])
+            qdot = np.array([s[1] for s in states])
+            tau = actuators.step(q, qdot)
+            set_torques(robot, joints, pb.TORQUE_CONTROL, forces=tau.tolist(), physicsClientId=cid)
             if self._push_steps_left > 0:
-                pos = c.getBasePositionAndOrientation(robot)[0]
-                c.applyExternalForce(robot, -1, self._push_force.tolist(), pos, pb.WORLD_FRAME)
+                pos = pb.getBasePositionAndOrientation(robot, physicsClientId=cid)[0]
+                pb.applyExternalForce(robot, -1, self._push_force.tolist(), pos, pb.WORLD_FRAME,
+                                      physicsClientId=cid)
                 self._push_steps_left -= 1
             if self._lowering is not None:
                 self._crane_step()
-            c.stepSimulation()
+            step_sim(physicsClientId=cid)
+        self._torques = tau
         self.time_s += n_steps * self.cfg.physics_dt_s
-        vel_after = np.array(c.getBaseVelocity(robot)[0])
-        self._accel = (vel_after - vel_before) / (n_steps * self.cfg.physics_dt_s)
-        self._last_vel = vel_after
+        vel_after = pb.getBaseVelocity(robot, physicsClientId=cid)[0]
+        inv = 1.0 / (n_steps * self.cfg.physics_dt_s)
+        self._accel = np.array([(a - b) * inv for a, b in zip(vel_after, vel_before, strict=True)])
+        self._last_vel = np.array(vel_after)
 
     def step_control(self) -> None:
         """Advance by one control period (control_dt_s)."""
@@ -234,49 +247,45 @@ class World:
 
     def measure(self) -> Measurement:
         """Everything the controller and the task read at a control tick."""
-        c, robot, cfg = self.client, self.robot, self.cfg
-        q, qdot = self.joint_state()
-        pos, orn = c.getBasePositionAndOrientation(robot)
-        vel, omega = c.getBaseVelocity(robot)
-        torso_pos = np.array(pos)
-        rot = quat_to_matrix(orn)
-        links = c.getLinkStates(robot, _ALL_LINKS)
+        cid, robot, cfg = self._cid, self.robot, self.cfg
+        states = pb.getJointStates(robot, _JOINTS, physicsClientId=cid)
+        q = np.array([s[0] for s in states])
+        qdot = np.array([s[1] for s in states])
+        pos, orn = pb.getBasePositionAndOrientation(robot, physicsClientId=cid)
+        vel, omega = pb.getBaseVelocity(robot, physicsClientId=cid)
+        links = pb.getLinkStates(robot, _ALL_LINKS, physicsClientId=cid)
         link_com = np.array([ls[0] for ls in links])
-        com = (self._masses[0] * torso_pos + self._masses[1:] @ link_com) / self._masses.sum()
-        feet = link_com[list(FOOT_LINK_INDICES)]
-        contacts = c.getContactPoints(bodyA=robot, bodyB=self.plane)
-        touching = {pt[3] for pt in contacts}
-        foot_contacts = (FOOT_LINK_INDICES[0] in touching, FOOT_LINK_INDICES[1] in touching)
+        torso_pos = np.array(pos)
+        com = (self._masses[0] * torso_pos + self._masses[1:] @ link_com) * self._inv_mass
+        feet_centre = 0.5 * (link_com[_FOOT_A] + link_com[_FOOT_B])
+        touching = {pt[3] for pt in pb.getContactPoints(bodyA=robot, bodyB=self.plane, physicsClientId=cid)}
+        rot = quat_to_matrix(orn)
         imu = imu_reading(rot, self._accel, np.array(omega), cfg.gravity_m_s2)
-        inputs = controller_inputs(rot, np.array(vel))
-        if cfg.imu_accel_noise_m_s2 > 0 or cfg.imu_gyro_noise_rad_s > 0:
+        inputs = controller_inputs(rot, vel)
+        if self._noisy:
             imu = Imu(
                 imu.accel_m_s2 + self._noise.normal(0, cfg.imu_accel_noise_m_s2, 3),
                 imu.gyro_rad_s + self._noise.normal(0, cfg.imu_gyro_noise_rad_s, 3),
             )
-        if cfg.joint_angle_noise_rad > 0:
             q = q + self._noise.normal(0, cfg.joint_angle_noise_rad, N_JOINTS)
-        finite = bool(
-            np.isfinite(q).all() and np.isfinite(qdot).all() and np.isfinite(torso_pos).all()
-        )
-        diverged = (not finite) or bool(np.abs(qdot).max() > cfg.max_joint_speed_rad_s)
-        non_foot_contact = any(link not in _FOOT_SET for link in touching)
+        finite = math.isfinite(float(qdot.sum() + q.sum() + torso_pos.sum()))
+        diverged = (not finite) or float(np.abs(qdot).max()) > cfg.max_joint_speed_rad_s
         fallen = (
             diverged
-            or torso_pos[2] < cfg.fall_torso_height_m
+            or pos[2] < cfg.fall_torso_height_m
             or tilt_rad(rot) > cfg.fall_tilt_rad
-            or non_foot_contact
+            or not touching <= _FOOT_SET
         )
-        rpy = self.client.getEulerFromQuaternion(orn) if finite else (math.nan,) * 3
+        rpy = euler_zyx(rot) if finite else (math.nan, math.nan, math.nan)
         return Measurement(
             time_s=self.time_s,
             q=q,
             qdot=qdot,
             torso_pos=torso_pos,
-            torso_rpy=(float(rpy[0]), float(rpy[1]), float(rpy[2])),
+            torso_rpy=rpy,
             com=com,
-            feet_centre=feet.mean(axis=0),
-            foot_contacts=foot_contacts,
+            feet_centre=feet_centre,
+            foot_contacts=(_FOOT_A in touching, _FOOT_B in touching),
             inputs=inputs,
             imu=imu,
             fallen=fallen,

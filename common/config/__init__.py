@@ -11,7 +11,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from pydantic import Field, ValidationError
+from pydantic import Field, ValidationError, model_validator
 
 from common.config.base import Section
 from common.config.controller import NetworkConfig, TrajectoryConfig
@@ -50,6 +50,19 @@ class RunConfig(Section):
     trial: TrialConfig = TrialConfig()
     score: ScoreConfig = ScoreConfig()
     evolution: EvolutionConfig = EvolutionConfig()
+
+    @model_validator(mode="after")
+    def _ladder_fits(self) -> RunConfig:
+        # The ladder of deme tests is derived from the walk; the evolution must have as many demes.
+        from common.deme_tests import deme_tests
+
+        n = len(deme_tests(self.trial, self.trajectory.duration_s))
+        if self.evolution.n_demes != n:
+            raise ValueError(
+                f"evolution.n_demes={self.evolution.n_demes} but the walk and trial config give a ladder "
+                f"of {n} deme tests; set evolution.n_demes={n}"
+            )
+        return self
 
     def canonical_json(self) -> str:
         """The config as sorted, compact JSON: the form that is stored and digested."""

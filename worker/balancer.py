@@ -1,0 +1,187 @@
+"""The pre-evolved balance network (paper 2.5): its standing trial, its evolution, its check.
+
+A balance trial uses the trial protocol's conditions (push size and direction, stance width) but
+never starts the walk: the robot is lowered, the balancer alone holds the standing pose, the push
+hits it at push_time_s, and the trial lasts duration_s. The balancer is evolved with the project's
+own GA operators (segregation and the paper's point mutation) on a single chromosome.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from common.config import RunConfig
+from common.ga_ops import mutate_weight
+from common.networks import TOPO_BALANCE, make_topologies, save_network
+from common.robot import joints_to_actuators
+from worker.controller import BALANCER_FILE, balance_deviation
+from worker.trial import trial_condition
+from worker.world import World
+
+Vec = npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True, slots=True)
+class BalanceTrial:
+    """Outcome of one standing trial: time upright (s) and the mean torso tilt error (rad)."""
+
+    seed: int
+    survived_s: float
+    fell: bool
+    mean_abs_pitch_rad: float
+
+
+def balance_trial(
+    world: World, cfg: RunConfig, weights: Vec | None, seed: int, duration_s: float
+) -> BalanceTrial:
+    """Stand for duration_s (s) under the balancer (or the fixed pose when weights is None)."""
+    cond = trial_condition(cfg, seed)
+    from common.trajectories import standing_pose
+
+    topo = make_topologies(cfg.network)[TOPO_BALANCE]
+    q0 = standing_pose(cfg.trajectory, width_offset_m=cond.width_offset_m)
+    a0 = joints_to_actuators(q0)
+    world.rebuild()
+    world.place(q0, height_m=cfg.trial.drop_height_m)
+    world.set_command(a0)
+    world.lower(cfg.trial.lower_speed_m_s, cfg.trial.release_s)
+    dt = cfg.world.control_dt_s
+    push_tick = round(cfg.trial.push_time_s / dt)
+    n_ticks = round(duration_s / dt)
+    pitch_sum, counted = 0.0, 0
+    for i in range(n_ticks):
+        if i == push_tick:
+            f = cond.push_impulse_n_s / cfg.trial.push_duration_s
+            d = cond.push_direction_rad
+            world.push(np.array([f * math.cos(d), f * math.sin(d), 0.0]), cfg.trial.push_duration_s)
+        m = world.measure()
+        if not world.lowering:
+            if m.fallen:
+                return BalanceTrial(seed, i * dt, True, pitch_sum / max(1, counted))
+            pitch_sum += abs(m.torso_rpy[1])
+            counted += 1
+        cmd = a0 if weights is None else a0 + balance_deviation(topo, weights, m.inputs)
+        world.set_command(cmd)
+        world.step_control()
+    return BalanceTrial(seed, duration_s, False, pitch_sum / max(1, counted))
+
+
+def check_seeds(root: int, n: int) -> tuple[int, ...]:
+    """Seeds of the check's trials, independent of those used while evolving."""
+    seq = np.random.SeedSequence(root, spawn_key=(7,))
+    return tuple(int(s) for s in seq.generate_state(n, dtype=np.uint64) >> np.uint64(1))
+
+
+def _fitness(trials: list[BalanceTrial], duration_s: float) -> float:
+    # Time upright dominates; a small tilt penalty breaks ties among survivors.
+    return float(np.mean([t.survived_s / duration_s - 0.5 * t.mean_abs_pitch_rad for t in trials]))
+
+
+_WORLD: World | None = None
+
+
+def _eval_worker(args: tuple[str, Vec | None, tuple[int, ...], float]) -> list[BalanceTrial]:
+    global _WORLD
+    cfg_json, weights, seeds, duration = args
+    cfg = RunConfig.model_validate_json(cfg_json)
+    if _WORLD is None:
+        _WORLD = World(cfg.world, cfg.pneumatics)
+    return [balance_trial(_WORLD, cfg, weights, s, duration) for s in seeds]
+
+
+def _map(jobs: list[Any], processes: int) -> list[list[BalanceTrial]]:
+    if processes <= 1:
+        return [_eval_worker(j) for j in jobs]
+    with ProcessPoolExecutor(processes) as pool:
+        return list(pool.map(_eval_worker, jobs))
+
+
+def evolve_balancer(
+    cfg: RunConfig,
+    *,
+    generations: int,
+    population: int,
+    trials: int,
+    duration_s: float,
+    seed: int,
+    processes: int = 1,
+    progress: Callable[[int, float, float], None] | None = None,
+) -> tuple[Vec, list[dict[str, float]]]:
+    """Evolve the balance network; returns its weights and the per-generation history.
+
+    Each generation all individuals meet the same pushes (fresh every generation); the best
+    half reproduce by segregation of their single chromosome (i.e. a parent's copy) and mutation,
+    and the best individual is kept unchanged (elitism keeps the shipped file's quality monotone).
+    """
+    topo = make_topologies(cfg.network)[TOPO_BALANCE]
+    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(1,)))
+    pop = [np.zeros(topo.n_weights) for _ in range(population)]
+    for g in pop[1:]:
+        _mutate_in_place(g, rng, cfg, passes=3)
+    history: list[dict[str, float]] = []
+    best, best_fit = pop[0].copy(), -math.inf
+    cfg_json = cfg.model_dump_json()
+    for gen in range(generations):
+        seeds = tuple(int(s) for s in rng.integers(0, 2**62, size=trials))
+        results = _map([(cfg_json, w, seeds, duration_s) for w in pop], processes)
+        fits = np.array([_fitness(r, duration_s) for r in results])
+        order = np.argsort(-fits, kind="stable")
+        if fits[order[0]] > best_fit or gen == 0:
+            best, best_fit = pop[order[0]].copy(), float(fits[order[0]])
+        survival = float(np.mean([not t.fell for t in results[order[0]]]))
+        history.append({"generation": gen, "best": float(fits[order[0]]), "mean": float(fits.mean()),
+                        "best_survival": survival})
+        if progress:
+            progress(gen, float(fits[order[0]]), survival)
+        parents = [pop[i] for i in order[: max(2, population // 2)]]
+        nxt = [pop[order[0]].copy()]
+        while len(nxt) < population:
+            child = parents[int(rng.integers(len(parents)))].copy()
+            _mutate_in_place(child, rng, cfg, passes=1 + int(rng.integers(3)))
+            nxt.append(child)
+        pop = nxt
+    return best, history
+
+
+def _mutate_in_place(w: Vec, rng: np.random.Generator, cfg: RunConfig, passes: int) -> None:
+    ev = cfg.evolution
+    for _ in range(passes):
+        i = int(rng.integers(w.size))
+        w[i] = mutate_weight(float(w[i]), rng, flip_rate=ev.flip_rate, r_low=ev.r_low, r_high=ev.r_high,
+                             zero_halfwidth=ev.zero_halfwidth)
+
+
+def check_balancer(
+    cfg: RunConfig, weights: Vec, *, trials: int, duration_s: float, seed: int, processes: int = 1
+) -> dict[str, Any]:
+    """Survival rate over seeded pushes, with the balancer and with the fixed standing pose."""
+    seeds = check_seeds(seed, trials)
+    cfg_json = cfg.model_dump_json()
+    chunks = [seeds[i::max(1, processes)] for i in range(max(1, processes))]
+    with_net = [t for r in _map([(cfg_json, weights, c, duration_s) for c in chunks], processes) for t in r]
+    fixed = [t for r in _map([(cfg_json, None, c, duration_s) for c in chunks], processes) for t in r]
+    return {
+        "trials": trials,
+        "duration_s": duration_s,
+        "push_impulse_n_s": [cfg.trial.push_impulse_min_n_s, cfg.trial.push_impulse_max_n_s],
+        "survival": sum(not t.fell for t in with_net) / trials,
+        "survival_fixed_pose": sum(not t.fell for t in fixed) / trials,
+        "mean_survived_s": float(np.mean([t.survived_s for t in with_net])),
+        "mean_survived_fixed_s": float(np.mean([t.survived_s for t in fixed])),
+    }
+
+
+def write_balancer(cfg: RunConfig, weights: Vec, meta: dict[str, Any], path: Path = BALANCER_FILE) -> None:
+    """Write the balance network file and, beside it, how it was made."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_network(path, make_topologies(cfg.network)[TOPO_BALANCE], weights)
+    path.with_suffix(".meta.json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
