@@ -125,7 +125,7 @@ class ActuatorBank:
             self._cyl[i] = pn.cylinder_row(
                 c.bore_m, c.rod_m, c.stroke_m, cfg.dead_volume_m3, c.valve_cd_area_m2,
                 share * c.stiffness_nm_per_rad, share * c.damping_nms_per_rad,
-                cfg.coulomb_friction_n, cfg.viscous_friction_n_s_per_m,
+                c.coulomb_friction_n, c.viscous_friction_n_s_per_m,
                 (MIN_ARM_FRACTION if lever else 1.0) * c.moment_arm_m,
             )
             self._geo[i] = _geometry_row(c)
@@ -176,6 +176,11 @@ class ActuatorBank:
         s = self._state
         m = s[:, [pn.S_MASS1, pn.S_MASS2]]
         return s[:, [pn.S_ENERGY1, pn.S_ENERGY2]] / (m * self._gas[pn.G_CV])
+
+    def rod_forces_n(self) -> npt.NDArray[np.float64]:
+        """(12,) mean rod forces (N) of the last step; the torques were JOINT_TO_ACTUATOR.T @
+        (moment arm at mid-step * force)."""
+        return self._work[4].copy()
 
     def piston_positions_m(self, q: npt.ArrayLike) -> npt.NDArray[np.float64]:
         """(12,) piston positions x (m from full retraction) at joint angles q (rad)."""

@@ -96,6 +96,8 @@ class CylinderConfig(Section):
     stiffness_nm_per_rad: float = Field(ge=0.0, description="commanded joint-space spring K_theta")
     damping_nms_per_rad: float = Field(ge=0.0, description="commanded joint-space damping B_theta")
     valve_cd_area_m2: float = Field(gt=0.0, le=1e-3, description="discharge coeff. x full valve area")
+    coulomb_friction_n: float = Field(ge=0.0, description="seal friction F_c tanh(v / v_s)")
+    viscous_friction_n_s_per_m: float = Field(ge=0.0, description="b: instantaneous damping of the rod")
 
     @model_validator(mode="after")
     def _rod_fits(self) -> CylinderConfig:
@@ -202,14 +204,12 @@ class PneumaticConfig(Section):
     heat_transfer_w_per_m2_k: float = Field(default=30.0, ge=0.0, le=1000.0)
     dead_volume_m3: float = Field(default=2.0e-6, gt=0.0, le=1e-3, description="each chamber")
     # Valves (one proportional 3/3 valve per chamber).
-    valve_time_constant_s: float = Field(default=0.004, gt=0.0, le=0.1)
+    valve_time_constant_s: float = Field(default=0.002, gt=0.0, le=0.1)
     valve_leakage_fraction: float = Field(default=0.005, ge=0.0, lt=0.5)
     laminar_pressure_ratio: float = Field(default=0.995, lt=1.0,
                                           description="above it flow falls linearly to 0 at r=1")
-    # Friction: F_c tanh(v / v_s) + b v on the rod.
-    coulomb_friction_n: float = Field(default=8.0, ge=0.0)
-    viscous_friction_n_s_per_m: float = Field(default=20.0, ge=0.0)
-    friction_velocity_m_per_s: float = Field(default=0.03, gt=0.0,
+    # Friction F_c tanh(v / v_s) + b v on the rod (F_c and b per kind).
+    friction_velocity_m_per_s: float = Field(default=0.05, gt=0.0,
                                              description="v_s; keep F_c/v_s*r^2*dt/I < 1")
     # Valve controller: impedance through a pressure servo.
     mean_pressure_fraction: float = Field(default=0.5, gt=0.0, lt=1.0,
@@ -222,23 +222,28 @@ class PneumaticConfig(Section):
     hip_yaw: LeverCylinderConfig = LeverCylinderConfig(
         bore_m=0.032, rod_m=0.012, stroke_m=0.080, moment_arm_m=0.060, mount_ratio=4.0,
         neutral_rad=0.0, range_rad=(-0.6, 0.6),
-        stiffness_nm_per_rad=100.0, damping_nms_per_rad=2.0, valve_cd_area_m2=7.0e-6)
+        stiffness_nm_per_rad=100.0, damping_nms_per_rad=6.0, valve_cd_area_m2=7.0e-6,
+        coulomb_friction_n=10.0, viscous_friction_n_s_per_m=60.0)
     hip_roll: LeverCylinderConfig = LeverCylinderConfig(
         bore_m=0.063, rod_m=0.016, stroke_m=0.070, moment_arm_m=0.060, mount_ratio=4.0,
         neutral_rad=0.0, range_rad=(-0.5, 0.5),
-        stiffness_nm_per_rad=500.0, damping_nms_per_rad=20.0, valve_cd_area_m2=15.0e-6)
+        stiffness_nm_per_rad=500.0, damping_nms_per_rad=30.0, valve_cd_area_m2=15.0e-6,
+        coulomb_friction_n=20.0, viscous_friction_n_s_per_m=200.0)
     hip_pitch: LeverCylinderConfig = LeverCylinderConfig(
         bore_m=0.063, rod_m=0.016, stroke_m=0.125, moment_arm_m=0.060, mount_ratio=4.0,
         neutral_rad=-0.6, range_rad=(-1.8, 0.6),
-        stiffness_nm_per_rad=400.0, damping_nms_per_rad=20.0, valve_cd_area_m2=20.0e-6)
+        stiffness_nm_per_rad=400.0, damping_nms_per_rad=25.0, valve_cd_area_m2=20.0e-6,
+        coulomb_friction_n=20.0, viscous_friction_n_s_per_m=200.0)
     knee: LeverCylinderConfig = LeverCylinderConfig(
         bore_m=0.063, rod_m=0.016, stroke_m=0.145, moment_arm_m=0.075, mount_ratio=4.0,
         neutral_rad=0.8, range_rad=(0.0, 2.3),
-        stiffness_nm_per_rad=400.0, damping_nms_per_rad=15.0, valve_cd_area_m2=20.0e-6)
+        stiffness_nm_per_rad=400.0, damping_nms_per_rad=22.0, valve_cd_area_m2=20.0e-6,
+        coulomb_friction_n=20.0, viscous_friction_n_s_per_m=200.0)
     ankle: AnkleCylinderConfig = AnkleCylinderConfig(
         bore_m=0.050, rod_m=0.012, stroke_m=0.140, moment_arm_m=0.050,
         pitch_range_rad=(-0.9, 0.7), roll_range_rad=(-0.5, 0.5),
-        stiffness_nm_per_rad=400.0, damping_nms_per_rad=4.0, valve_cd_area_m2=15.0e-6)
+        stiffness_nm_per_rad=400.0, damping_nms_per_rad=4.0, valve_cd_area_m2=15.0e-6,
+        coulomb_friction_n=10.0, viscous_friction_n_s_per_m=200.0)
 
     @model_validator(mode="after")
     def _physical(self) -> PneumaticConfig:
