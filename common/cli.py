@@ -12,6 +12,7 @@ import sys
 from collections.abc import Callable, Sequence
 
 from common.config import ConfigError, RunConfig, load_config
+from master.store import StoreError
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -49,10 +50,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
     cfg = config_from_args(args)
     with TrialRunner(cfg) as runner:
-        if args.genome == "zero":
-            genome = runner.layout.zeros()
-        else:
-            genome = runner.layout.from_bytes(_read_file(args.genome))
+        genome = runner.layout.zeros() if args.genome == "zero" else runner.layout.from_bytes(_read_file(args.genome))
         seeds = tuple(args.seed) if args.seed else trial_seeds(
             cfg.seed, 0, args.deme, 0, common_random_numbers=True, n=cfg.trial.n_trials
         )
@@ -115,6 +113,24 @@ def _cmd_balance(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from master.run_cmd import DEMO_GENERATIONS, run_local
+
+    cfg = config_from_args(args) if (args.config or args.overrides) else None
+    generations = args.generations if args.generations is not None else (DEMO_GENERATIONS if args.demo else 50)
+    db = Path(args.db or ("runs/demo.db" if args.demo else "runs/demewalk.db"))
+    outcome = run_local(db, cfg, name=args.run, generations=generations, processes=args.processes,
+                        single_process=args.single_process, allow_change=args.allow_config_change)
+    print(f"database: {outcome.db.resolve()} (run {outcome.run_name!r}, generation {outcome.generation})")
+    print(f"  look at it:  demewalk plot {outcome.db} --out deme-scores.png   "
+          f"(or: sqlite3 {outcome.db} 'select * from deme_stats')")
+    print(f"  continue:    demewalk run --db {outcome.db} --run {outcome.run_name} --generations "
+          f"{outcome.generation + generations}")
+    return 130 if outcome.stopped else 0
+
+
 def _read_file(path: str) -> bytes:
     from pathlib import Path
 
@@ -141,6 +157,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seconds", type=float, default=5.0, help="simulated seconds to time")
     _config_args(p)
     p.set_defaults(func=_cmd_bench)
+
+    p = sub.add_parser("run", help="start or resume a run and evolve it on this machine")
+    p.add_argument("--db", metavar="PATH", help="SQLite file (default runs/demewalk.db; runs/demo.db with --demo)")
+    p.add_argument("--run", default="main", metavar="NAME", help="run name inside the file (default main)")
+    p.add_argument("--generations", type=int, help="run until this many generations are done in total")
+    p.add_argument("--processes", type=int, default=0, help="local worker processes (0: one per core)")
+    p.add_argument("--single-process", action="store_true", help="evaluate in this process")
+    p.add_argument("--demo", action="store_true", help="a short demonstration run (make run)")
+    p.add_argument("--allow-config-change", action="store_true",
+                   help="resume an existing run with a different config (recorded)")
+    _config_args(p)
+    p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser("balance", help="evolve or check the pre-evolved balance network")
     bsub = p.add_subparsers(dest="action", required=True, metavar="ACTION")
@@ -181,6 +209,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.func(args))
     except ConfigError as err:
+        print(f"demewalk: {err}", file=sys.stderr)
+        return 2
+    except StoreError as err:
         print(f"demewalk: {err}", file=sys.stderr)
         return 2
     except FileNotFoundError as err:

@@ -58,15 +58,19 @@ class ScoreConfig(Section):
 
     Each error term is the sum over 10 ms control steps of |e| or e^2 of its error e; the total is
     time_weight_per_s * time survived - sum(weight * term).
+
+    The defaults keep time predominant (paper 2.6): surviving one more 10 ms step earns 0.1, while
+    large errors (0.2 rad of pitch and roll, 0.5 rad of yaw, 0.2 m of COM and support error, 0.1 rad
+    on every joint) together cost about 0.05 per step, so staying up always pays.
     """
 
     time_weight_per_s: float = Field(default=10.0, gt=0.0)
-    pitch_weight: float = Field(default=0.2, ge=0.0)
-    roll_weight: float = Field(default=0.2, ge=0.0)
-    yaw_weight: float = Field(default=0.1, ge=0.0)
-    com_weight: float = Field(default=0.1, ge=0.0, description="per m of COM off its suggested path")
+    pitch_weight: float = Field(default=0.05, ge=0.0)
+    roll_weight: float = Field(default=0.05, ge=0.0)
+    yaw_weight: float = Field(default=0.02, ge=0.0)
+    com_weight: float = Field(default=0.05, ge=0.0, description="per m of COM off its suggested path")
     joint_weight: float = Field(default=0.005, ge=0.0, description="per rad, summed over joints")
-    support_weight: float = Field(default=0.2, ge=0.0, description="torso COM off the feet centre")
+    support_weight: float = Field(default=0.05, ge=0.0, description="torso COM off the feet centre")
     pitch_form: ErrorForm = "abs"
     roll_form: ErrorForm = "abs"
     yaw_form: ErrorForm = "abs"
