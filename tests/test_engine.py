@@ -25,11 +25,13 @@ from common.genome import GenomeLayout
 from common.messages import EvalJob, EvalResult, TrialResult
 from master.engine import Engine, EngineError, measure_lifecycle_ms, start_run, stop_on_sigint
 from master.store import Store
+from tests.helpers import small_ladder
 
 ROOT = Path(__file__).resolve().parents[1]
 LAYOUT = GenomeLayout({}, ("walk_right",) * 22, (6,) * 22, tuple(range(0, 132, 6)), 132)
 EVO = {"n_demes": 6, "deme_size": 8, "max_alive": 24, "thresholds": [None, 0.3, 0.6, 0.9, 1.2, 1.5]}
-CFG = RunConfig.model_validate({"evolution": EVO})
+TRIAL = small_ladder(6)
+CFG = RunConfig.model_validate({"evolution": EVO, "trial": TRIAL})
 GENERATIONS = 6
 _TIMING = {"created_at", "completed_at", "changed_at", "wall_time_s"}
 
@@ -201,7 +203,7 @@ def test_a_restart_dispatches_only_the_missing_jobs(tmp_path: Path) -> None:
 
 def test_jobs_carry_deterministic_ids_seeds_and_the_digest(tmp_path: Path) -> None:
     for crn in (True, False):
-        cfg = RunConfig.model_validate({"evolution": {**EVO, "common_random_numbers": crn}})
+        cfg = RunConfig.model_validate({"evolution": {**EVO, "common_random_numbers": crn}, "trial": TRIAL})
         path = tmp_path / f"j{crn}.sqlite"
         rid = fresh_run(path, cfg)
         with Store(path) as store:
@@ -223,7 +225,7 @@ def test_the_ladder_advances_under_a_score_that_rewards_the_norm(tmp_path: Path,
 
 
 def test_thresholds_prevent_invasion_when_scores_are_below_them(tmp_path: Path) -> None:
-    cfg = RunConfig.model_validate({"evolution": {**EVO, "thresholds": [None] + [1e6] * 5}})
+    cfg = RunConfig.model_validate({"evolution": {**EVO, "thresholds": [None] + [1e6] * 5}, "trial": TRIAL})
     path = tmp_path / "t.sqlite"
     rid = fresh_run(path, cfg)
     run_to(path, GENERATIONS, cfg=cfg)
@@ -239,7 +241,7 @@ def test_thresholds_prevent_invasion_when_scores_are_below_them(tmp_path: Path) 
 
 
 def test_single_deme_mode_runs_the_last_test_with_everyone(tmp_path: Path) -> None:
-    cfg = RunConfig.model_validate({"evolution": {**EVO, "single_deme": True}})
+    cfg = RunConfig.model_validate({"evolution": {**EVO, "single_deme": True}, "trial": TRIAL})
     path = tmp_path / "one.sqlite"
     rid = fresh_run(path, cfg)
     seen_demes: set[int] = set()
@@ -259,7 +261,7 @@ def test_single_deme_mode_runs_the_last_test_with_everyone(tmp_path: Path) -> No
 def test_a_changed_config_is_refused_unless_allowed_and_then_recorded(tmp_path: Path) -> None:
     path = tmp_path / "cc.sqlite"
     rid = fresh_run(path)
-    other = RunConfig.model_validate({"evolution": {**EVO, "max_alive": 32}})
+    other = RunConfig.model_validate({"evolution": {**EVO, "max_alive": 32}, "trial": TRIAL})
     with Store(path) as store:
         with pytest.raises(EngineError, match="allow_config_change"):
             Engine(store, rid, other, LAYOUT, in_order)

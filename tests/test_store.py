@@ -17,8 +17,9 @@ from common.seeding import founders_rng, lifecycle_rng
 from master.demes import NO_THRESHOLD, Ladder
 from master.lifecycle import Advance, Population, advance, found
 from master.store import SCHEMA_VERSION, IndividualRecord, RunRecord, Store, StoreError, genome_bytes
+from tests.helpers import small_ladder
 
-CFG = RunConfig.model_validate({"evolution": {"n_demes": 4, "deme_size": 6, "max_alive": 12}})
+CFG = RunConfig.model_validate({"evolution": {"n_demes": 4, "deme_size": 6, "max_alive": 12}, "trial": small_ladder(4)})
 SIZES = (5,) * 22
 LAYOUT = GenomeLayout({}, ("walk_right",) * 22, SIZES, tuple(range(0, 110, 5)), 110)
 LADDER = Ladder.from_config(CFG.evolution, (NO_THRESHOLD,) * 4)
@@ -193,7 +194,7 @@ def test_two_runs_share_one_file(tmp_path: Path) -> None:
 
 
 def test_config_changes_are_recorded(tmp_path: Path) -> None:
-    new = RunConfig.model_validate({"evolution": {"n_demes": 4, "deme_size": 6, "max_alive": 18}})
+    new = RunConfig.model_validate({"evolution": {"n_demes": 4, "deme_size": 6, "max_alive": 18}, "trial": small_ladder(4)})
     with Store(tmp_path / "s.sqlite") as store:
         rid = store.create_run("r", CFG, founders())
         store.change_config(rid, new, note="bigger")

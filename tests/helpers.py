@@ -1,0 +1,16 @@
+"""Shared test helpers."""
+
+from __future__ import annotations
+
+from typing import Any
+
+
+def small_ladder(n_demes: int, walk_s: float = 3.4, first_s: float = 0.4) -> dict[str, Any]:
+    """Trial-config fields whose deme ladder for the default walk has exactly n_demes tests.
+
+    The partial demes step by (walk - first) / (n - 1) and there are no balance extensions, so
+    tests of the master can use a short ladder that the RunConfig check accepts.
+    """
+    if n_demes < 2:
+        raise ValueError("a derived ladder has at least two demes")
+    return {"control_step_s": (walk_s - first_s) / (n_demes - 1), "balance_extensions": 0}
