@@ -251,10 +251,16 @@ def _chamber_step(
             continue
         if p < p_src:
             # Inflow at the source's temperature; depends on U only, through P.
-            phi, dphi = flow_function(p * inv_p_src, g)
+            ratio = p * inv_p_src
+            phi, dphi = flow_function(ratio, g)
             k = cda * k_src
             q = k * phi
-            dq_du = k * dphi * gm1 * inv_v * inv_p_src
+            # Below the laminar ratio, the chord to the zero of the flow at P = P_src rather than
+            # the tangent: the flow goes like sqrt(P_src - P), and its tangent would carry a long
+            # step past P_src (an overshoot and a ringing that the chord never gives).
+            chord = ratio < g[G_R_LAM]
+            dq_dp = -q / (p_src - p) if chord else k * dphi * inv_p_src
+            dq_du = dq_dp * gm1 * inv_v
             fm += q
             fu += h_src * q
             jmu += dq_du
@@ -265,8 +271,12 @@ def _chamber_step(
             phi, dphi = flow_function(ratio, g)
             big_g = p * math.sqrt(m * g[G_CV] * inv_u)
             q = cda * big_g * phi
+            # q(P, T) = Cd A P / sqrt(T) phi(P_src / P): the P-dependence at fixed T again by the
+            # chord to P = P_src (see the inflow), the T-dependence -q / (2 T) exactly.
+            chord = ratio < g[G_R_LAM]
+            dq_dp = q / (p - p_src) if chord else cda * big_g * (phi - dphi * ratio) / p
             dq_dm = 0.5 * q * inv_m
-            dq_du = (0.5 * q - cda * big_g * dphi * ratio) * inv_u
+            dq_du = dq_dp * gm1 * inv_v - 0.5 * q * inv_u
             e = g[G_GAMMA] * u * inv_m  # c_p T
             fm -= q
             fu -= e * q
