@@ -10,7 +10,7 @@ Layout, all under PREFIX = "demewalk":
     demewalk/runs/<run>              master queryable: RunInfo, for discovery (get demewalk/runs/*)
     demewalk/workers/<worker-id>     liveliness token of one evaluating process
 
-A run id or worker id is one key chunk (letters, digits, '_', '-', '.'), and the chunks that name
+A run id or worker id is one key chunk (letters, digits and _ . : @ + = , -), and the chunks that name
 the discovery and worker trees ("runs", "workers") are not valid run ids.
 """
 
@@ -26,7 +26,7 @@ RUNS = "runs"
 WORKERS = "workers"
 RESERVED = frozenset({RUNS, WORKERS})
 
-_CHUNK = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.\-]{0,199}")
+_CHUNK = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.:@+=,\-]{0,199}")
 
 
 class KeyExprError(ValueError):
@@ -37,8 +37,8 @@ def check_id(value: str, what: str = "id") -> str:
     """Return value if it can be a single key chunk, else raise KeyExprError naming it."""
     if not _CHUNK.fullmatch(value):
         raise KeyExprError(
-            f"{what} {value!r} is not a valid key chunk: use 1-200 letters, digits, '_', '-', '.' "
-            "(not starting with '-' or '.')"
+            f"{what} {value!r} is not a valid key chunk: use 1-200 letters, digits and _ . : @ + = , - "
+            "(starting with a letter, digit or _)"
         )
     return value
 
