@@ -15,7 +15,7 @@ N_TRIALS = 5
 class Message(BaseModel):
     """Base of every message: frozen, unknown fields refused, carries the protocol version."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", ser_json_bytes="base64", val_json_bytes="base64")
     protocol: int = PROTOCOL_VERSION
 
 

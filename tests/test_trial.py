@@ -1,0 +1,132 @@
+"""The trial protocol and evaluate(): caching, determinism across processes, every deme, divergence."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common.config import RunConfig
+from common.deme_tests import ladder
+from common.messages import EvalJob
+from worker.trial import TrialRunner, trial_condition
+
+ROOT = Path(__file__).resolve().parents[1]
+CFG = RunConfig()
+SEEDS = (11, 22, 33, 44, 55)
+
+
+@pytest.fixture(scope="module")
+def runner():
+    r = TrialRunner(CFG)
+    yield r
+    r.close()
+
+
+def _genome(runner, seed=3, scale=0.3):
+    rng = np.random.default_rng(seed)
+    return rng.normal(0.0, scale, runner.layout.n_weights).astype(np.float32)
+
+
+def _job(runner, genome, deme, seeds=SEEDS):
+    return EvalJob(run_id="t", job_id="t:0:1", generation=0, deme=deme, genome=runner.layout.to_bytes(genome),
+                   trial_seeds=seeds, config_digest=CFG.digest())
+
+
+def test_conditions_come_from_the_seed_alone():
+    a, b = trial_condition(CFG, 5), trial_condition(CFG, 5)
+    assert a == b and trial_condition(CFG, 6) != a
+    t = CFG.trial
+    for s in range(50):
+        c = trial_condition(CFG, s)
+        assert t.push_impulse_min_n_s <= c.push_impulse_n_s <= t.push_impulse_max_n_s
+        assert abs(c.width_offset_m) <= t.foot_spacing_range_m
+
+
+def test_cached_and_uncached_prewalk_give_identical_scores(runner):
+    g = _genome(runner)
+    test = runner.tests[2]
+    uncached = [runner.run_trial(g, test, s, use_cache=False) for s in SEEDS[:3]]
+    sims = runner.prewalk_sims
+    cached_first = [runner.run_trial(g, test, s, use_cache=True) for s in SEEDS[:3]]
+    cached_again = [runner.run_trial(g, test, s, use_cache=True) for s in SEEDS[:3]]
+    assert runner.prewalk_sims == sims + 3, "the second cached pass simulated nothing before the walk"
+    assert uncached == cached_first == cached_again
+
+
+def test_every_deme_runs_the_same_task_with_its_own_length(runner):
+    tests = ladder(CFG)
+    assert len(tests) == 19
+    zero = runner.layout.zeros()
+    for test in tests:
+        tr = runner.run_trial(zero, test, SEEDS[0])
+        assert tr.test_length_s == test.end_s
+        assert 0.0 <= tr.time_survived_s <= test.end_s + 1e-9
+        # Time survived is measured to the 10 ms control step.
+        assert abs(tr.time_survived_s * 100 - round(tr.time_survived_s * 100)) < 1e-6
+        assert tr.fell or tr.time_survived_s == pytest.approx(test.end_s)
+        w = {"time": CFG.score.time_weight_per_s, "pitch": -CFG.score.pitch_weight,
+             "roll": -CFG.score.roll_weight, "yaw": -CFG.score.yaw_weight, "com": -CFG.score.com_weight,
+             "joints": -CFG.score.joint_weight, "support": -CFG.score.support_weight}
+        assert tr.total == pytest.approx(sum(w[k] * v for k, v in tr.terms.items()))
+
+
+def test_score_is_the_mean_of_the_trials(runner):
+    res = runner.evaluate(_job(runner, _genome(runner), 1))
+    assert len(res.trials) == 5
+    assert res.score == pytest.approx(np.mean([t.total for t in res.trials]))
+
+
+def test_bad_jobs_are_refused_with_a_clear_error(runner):
+    g = _genome(runner)
+    with pytest.raises(ValueError, match="deme 19 outside"):
+        runner.evaluate(_job(runner, g, 19))
+    bad = _job(runner, g, 0).model_copy(update={"config_digest": "0" * 64})
+    with pytest.raises(ValueError, match="config"):
+        runner.evaluate(bad)
+    short = _job(runner, g, 0).model_copy(update={"genome": b"\x00" * 12})
+    with pytest.raises(ValueError, match="genome"):
+        runner.evaluate(short)
+
+
+def test_divergence_is_a_fall_at_that_moment(runner, monkeypatch):
+    g = runner.layout.zeros()
+    test = runner.tests[5]
+    real_step = runner.world.actuators.step
+    calls = {"n": 0}
+
+    def exploding(q, qdot):
+        calls["n"] += 1
+        tau = real_step(q, qdot)
+        return tau * np.nan if calls["n"] > 300 else tau
+
+    monkeypatch.setattr(runner.world.actuators, "step", exploding)
+    tr = runner.run_trial(g, test, SEEDS[1])
+    assert tr.fell and tr.diverged
+    assert tr.time_survived_s < test.end_s
+    assert np.isfinite(tr.total)
+
+
+_CHILD = """
+import json, sys
+from common.config import RunConfig
+from common.messages import EvalJob
+from worker.trial import TrialRunner
+job = EvalJob.model_validate_json(sys.stdin.read())
+with TrialRunner(RunConfig()) as r:
+    print(r.evaluate(job).model_copy(update={"wall_time_s": 0.0}).model_dump_json())
+"""
+
+
+def test_same_job_in_two_fresh_processes_is_bit_identical(runner):
+    job = _job(runner, _genome(runner, seed=9), 3, seeds=SEEDS[:2])
+    outs = []
+    for _ in range(2):
+        p = subprocess.run([sys.executable, "-c", _CHILD], input=job.model_dump_json(), capture_output=True,
+                           text=True, cwd=ROOT, timeout=300, check=True)
+        outs.append(json.loads(p.stdout.strip().splitlines()[-1]))
+    assert outs[0] == outs[1]
+    here = runner.evaluate(job).model_copy(update={"wall_time_s": 0.0}).model_dump(mode="json")
+    assert here == outs[0]
