@@ -152,7 +152,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_config)
 
     p = sub.add_parser("bench", help="benchmarks that print their figures")
-    p.add_argument("what", choices=["sim"], help="which benchmark")
+    p.add_argument("what", choices=["sim", "eval"], help="which benchmark")
     p.add_argument("--json", action="store_true", help="end with one JSON line")
     p.add_argument("--seconds", type=float, default=5.0, help="simulated seconds to time")
     _config_args(p)

@@ -61,6 +61,56 @@ def bench_sim(cfg: RunConfig, seconds: float = 5.0) -> dict[str, Any]:
     }
 
 
+def bench_eval(cfg: RunConfig, demes: tuple[int, ...] = (0, 8, 18), repeats: int = 3) -> dict[str, Any]:
+    """Evaluations per second of a zero genome per deme, with the pre-walk cache warm.
+
+    eval_over_test_sim is an evaluation's wall time over that of simulating its test alone (the
+    walk loops of its five trials); prewalk costs are per evaluation, cold cache against warm.
+    """
+    from common.messages import EvalJob
+    from common.seeding import trial_seeds
+    from worker.trial import TrialRunner
+
+    out: dict[str, Any] = {"evals_per_s": {}, "eval_over_test_sim": {}, "prewalk_cost_s": {}}
+    step_time = [0.0]
+    total_eval = 0.0
+    with TrialRunner(cfg) as runner:
+        inner = runner.world._step_sim
+
+        def timed_step(**kwargs: int) -> None:
+            t = time.perf_counter()
+            inner(**kwargs)
+            step_time[0] += time.perf_counter() - t
+
+        runner.world._step_sim = timed_step
+        zero = runner.layout.to_bytes(runner.layout.zeros())
+        for deme in demes:
+            seeds = trial_seeds(cfg.seed, 0, deme, 0, common_random_numbers=True, n=cfg.trial.n_trials)
+            job = EvalJob(run_id="bench", job_id=f"bench:{deme}", generation=0, deme=deme, genome=zero,
+                          trial_seeds=seeds, config_digest=cfg.digest())
+            t = time.perf_counter()
+            runner.evaluate(job)  # cold: simulates the five pre-walk phases
+            cold = time.perf_counter() - t
+            runner.timing = dict.fromkeys(runner.timing, 0.0)
+            step_time[0] = 0.0
+            t = time.perf_counter()
+            for _ in range(repeats):
+                runner.evaluate(job)
+            warm = (time.perf_counter() - t) / repeats
+            total_eval += warm * repeats
+            walk = runner.timing["walk_s"] / repeats
+            out["evals_per_s"][str(deme)] = round(1.0 / warm, 3)
+            out["eval_over_test_sim"][str(deme)] = round(warm / walk, 3)
+            out["prewalk_cost_s"][str(deme)] = {"uncached": round(cold - warm, 4),
+                                                "cached": round(runner.timing["restore_s"] / repeats, 4)}
+            out.setdefault("step_share_by_deme", {})[str(deme)] = round(step_time[0] / (warm * repeats), 3)
+    shares = out["step_share_by_deme"].values()
+    out["step_share"] = round(sum(shares) / len(shares), 3)
+    out["eval_over_test_sim_worst"] = max(out["eval_over_test_sim"].values())
+    out["eval_over_test_sim"] = out["eval_over_test_sim_worst"]
+    return out
+
+
 def print_report(result: dict[str, Any], as_json: bool) -> None:
     """Print a benchmark's figures, one per line; with as_json the last line is the JSON object."""
     for k, v in result.items():
@@ -73,5 +123,8 @@ def main(what: str, cfg: RunConfig, seconds: float, as_json: bool) -> int:
     """Run one named benchmark and print its figures."""
     if what == "sim":
         print_report(bench_sim(cfg, seconds), as_json)
+        return 0
+    if what == "eval":
+        print_report(bench_eval(cfg), as_json)
         return 0
     raise ValueError(f"unknown benchmark {what!r}")

@@ -79,6 +79,9 @@ class TrialRunner:
         self.cache_dir.mkdir(parents=True, exist_ok=True)
         self._cache: dict[int, Prewalk] = {}
         self.prewalk_sims = 0
+        #: Wall time (s) spent per phase, for benchmarks: the pre-walk simulation, the restore from
+        #: its snapshot, and the walk itself (the deme's test).
+        self.timing = {"prewalk_s": 0.0, "restore_s": 0.0, "walk_s": 0.0}
 
     def close(self) -> None:
         self.world.close()
@@ -95,6 +98,7 @@ class TrialRunner:
         """Simulate lowering, balancing and the push for a condition, ending in a snapshot file."""
         if use_cache and cond.seed in self._cache:
             return self._cache[cond.seed]
+        t_start = time.perf_counter()
         cfg, world = self.cfg, self.world
         ctrl = Controller(cfg, self.layout.zeros(), self.layout, self.balancer, cond.width_offset_m)
         world.rebuild()
@@ -126,6 +130,7 @@ class TrialRunner:
         pre = Prewalk(path, fell, walk_start)
         if use_cache:
             self._cache[cond.seed] = pre
+        self.timing["prewalk_s"] += time.perf_counter() - t_start
         return pre
 
     # -- one trial ----------------------------------------------------------------------------
@@ -141,8 +146,10 @@ class TrialRunner:
             terms, total = score.finish(0.0)
             return TrialResult(seed=seed, time_survived_s=0.0, test_length_s=test.end_s, fell=True,
                                diverged=False, terms=terms, total=total)
+        t0 = time.perf_counter()
         world.restore_snapshot(pre.snapshot)
         ctrl = Controller(cfg, genome, self.layout, self.balancer, cond.width_offset_m)
+        t1 = time.perf_counter()
         dt = cfg.world.control_dt_s
         start_abs = world.time_s
         n_ticks = round((pre.walk_start_abs_s + test.end_s - start_abs) / dt)
@@ -166,6 +173,9 @@ class TrialRunner:
             world.set_command(ctrl.command(t, m.inputs, inhibit=t >= test.control_end_s - 1e-9))
             world.step_control()
         terms, total = score.finish(round(survived, 9))
+        t2 = time.perf_counter()
+        self.timing["restore_s"] += t1 - t0
+        self.timing["walk_s"] += t2 - t1
         return TrialResult(seed=seed, time_survived_s=round(survived, 9), test_length_s=test.end_s,
                            fell=fell, diverged=diverged, terms=terms, total=total)
 

@@ -22,8 +22,8 @@ class TrialConfig(Section):
     release_s: float = Field(default=0.3, ge=0.0, le=2.0, description="crane lets go over this time")
     push_time_s: float = Field(default=1.5, gt=0.0, le=20.0)
     push_duration_s: float = Field(default=0.1, gt=0.0, le=1.0)
-    push_impulse_min_n_s: float = Field(default=6.0, ge=0.0)
-    push_impulse_max_n_s: float = Field(default=12.0, ge=0.0)
+    push_impulse_min_n_s: float = Field(default=9.0, ge=0.0)
+    push_impulse_max_n_s: float = Field(default=14.0, ge=0.0)
     recover_s: float = Field(default=2.0, gt=0.0, le=20.0, description="balancing after the push")
     foot_spacing_range_m: float = Field(
         default=0.03, ge=0.0, le=0.1, description="stance widened by U[-r, r] m per trial"
