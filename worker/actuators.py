@@ -8,9 +8,12 @@ Geometry (per actuator, in its actuator coordinate a of common/robot.py):
   r = l_a is largest.
 - ankle inner and outer cylinders: linear in their coordinate, L = L0 + r a (a = pitch -/+ side *
   roll), so the roll arm equals the pitch arm.
-The piston position is x = L(a) - L_zero, with the joint range centred in the stroke. A positive
-rod force F extends the cylinder and pushes a up; the generalised force is r F, and the joint
-torques are tau = JOINT_TO_ACTUATOR.T @ (r F).
+The config describes the left leg. The right leg's cylinders are its mirror images: where the
+mirror negates an actuator coordinate (hip yaw and hip roll, ACTUATOR_MIRROR_SIGN), the right
+cylinder works on c = -a, so L_right(a) = L_left(-a) and its moment arm dL/da is negative. The
+piston position is x = L - L_zero, with the joint range centred in the stroke. A positive rod force
+F extends the cylinder; the generalised force is (dL/da) F, and the joint torques are
+tau = JOINT_TO_ACTUATOR.T @ ((dL/da) F).
 
 Each physics step the bank reads q and qdot, advances the gas over the step with L extrapolated
 linearly from the mid-step angle, and returns the mean joint torques to apply during the step.
@@ -32,11 +35,13 @@ from common.config.pneumatics import (
     PneumaticConfig,
 )
 from common.robot import (
+    ACTUATOR_MIRROR_SIGN,
     ACTUATORS,
     JOINT_KINDS,
     JOINT_TO_ACTUATOR,
     JOINTS,
     KNEE_INDICES,
+    LEG_SIDE,
     N_ACTUATORS,
     N_JOINTS,
 )
@@ -112,6 +117,13 @@ class ActuatorBank:
         self.n_substeps = max(1, math.ceil(physics_dt_s / cfg.max_substep_s - 1e-9))
         self._gas = pn.gas_params(cfg)
         self._idx, self._coef = _joint_map()
+        #: +1, or -1 for a cylinder mounted as the mirror image of the left leg's.
+        self._orientation = np.array([
+            ACTUATOR_MIRROR_SIGN[i] if LEG_SIDE[name.split("_", 1)[0]] < 0 else 1.0
+            for i, name in enumerate(ACTUATORS)
+        ])
+        # The kernels work in each cylinder's own coordinate c = orientation * a.
+        self._coef *= self._orientation[:, None]
         self._cyl = np.zeros((N_ACTUATORS, pn.N_CYL))
         self._geo = np.zeros((N_ACTUATORS, pn.N_GEO))
         for i in range(N_ACTUATORS):
@@ -138,11 +150,12 @@ class ActuatorBank:
         nominal positions a_nom (actuator coordinates, rad; default: those of q), valves at rest."""
         qv = _as_vector(q, "q")
         av = qv @ JOINT_TO_ACTUATOR.T if a_nom is None else _as_vector(a_nom, "a_nom")
+        av = av * self._orientation
         pn.bank_reset(self._state, self._cyl, self._geo, self._gas, self._idx, self._coef, qv, av)
 
     def set_command(self, a_nom: npt.ArrayLike) -> None:
         """Nominal positions (12,) in actuator coordinates (rad), held until changed."""
-        self._state[:, pn.S_NOMINAL] = _as_vector(a_nom, "a_nom")
+        self._state[:, pn.S_NOMINAL] = _as_vector(a_nom, "a_nom") * self._orientation
 
     def step(self, q: npt.NDArray[np.float64], qdot: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
         """Advance one physics step from joint angles q (rad) and rates qdot (rad/s), both (12,)
@@ -178,8 +191,8 @@ class ActuatorBank:
         return s[:, [pn.S_ENERGY1, pn.S_ENERGY2]] / (m * self._gas[pn.G_CV])
 
     def rod_forces_n(self) -> npt.NDArray[np.float64]:
-        """(12,) mean rod forces (N) of the last step; the torques were JOINT_TO_ACTUATOR.T @
-        (moment arm at mid-step * force)."""
+        """(12,) mean rod forces (N, + extending) of the last step; its torques were
+        JOINT_TO_ACTUATOR.T @ (moment_arms_m(mid-step angles) * forces)."""
         return self._work[4].copy()
 
     def piston_positions_m(self, q: npt.ArrayLike) -> npt.NDArray[np.float64]:
@@ -187,8 +200,9 @@ class ActuatorBank:
         return pn.positions_arms(self._geo, self._idx, self._coef, _as_vector(q, "q"))[0]
 
     def moment_arms_m(self, q: npt.ArrayLike) -> npt.NDArray[np.float64]:
-        """(12,) moment arms dL/da (m/rad) at joint angles q (rad)."""
-        return pn.positions_arms(self._geo, self._idx, self._coef, _as_vector(q, "q"))[1]
+        """(12,) moment arms dL/da (m/rad) in actuator coordinates at joint angles q (rad)."""
+        arm = pn.positions_arms(self._geo, self._idx, self._coef, _as_vector(q, "q"))[1]
+        return arm * self._orientation
 
 
 def joint_stall_torques_nm(cfg: PneumaticConfig, rod_side: bool = True) -> dict[str, float]:
@@ -202,7 +216,7 @@ def joint_stall_torques_nm(cfg: PneumaticConfig, rod_side: bool = True) -> dict[
             c = cfg.cylinder(actuator_group(int(i)))
             area = c.rod_area_m2 if rod_side else c.cap_area_m2
             total += abs(JOINT_TO_ACTUATOR[i, j]) * dps * area * c.moment_arm_m
-        out[name.split("_", 1)[1]] = total
+        out[name.split("_", 1)[1]] = float(total)
     return out
 
 
