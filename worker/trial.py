@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,9 +29,11 @@ from common.messages import EvalJob, EvalResult, TrialResult
 from common.robot import joints_to_actuators
 from worker.controller import Controller, load_balancer
 from worker.scoring import ScoreAccumulator
-from worker.world import World
+from worker.world import Measurement, World
 
 Vec = npt.NDArray[np.float64]
+
+TickHook = Callable[[float, Measurement, Controller], None]
 
 #: The snapshot is taken this long (s) before the walk starts, ahead of the first cross-fade.
 PREWALK_MARGIN_S = 0.05
@@ -135,9 +138,18 @@ class TrialRunner:
 
     # -- one trial ----------------------------------------------------------------------------
     def run_trial(
-        self, genome: npt.NDArray[np.float32], test: DemeTest, seed: int, use_cache: bool = True
+        self,
+        genome: npt.NDArray[np.float32],
+        test: DemeTest,
+        seed: int,
+        use_cache: bool = True,
+        on_tick: TickHook | None = None,
     ) -> TrialResult:
-        """One trial of a genome on a deme test from the condition of this seed."""
+        """One trial of a genome on a deme test from the condition of this seed.
+
+        on_tick, if given, is called at every control tick from the walk's start with
+        (walk time s, the measurement, the controller); renderers use it, scoring does not.
+        """
         cfg, world = self.cfg, self.world
         cond = trial_condition(cfg, seed)
         pre = self.prewalk(cond, use_cache=use_cache and cfg.trial.prewalk_cache)
@@ -160,6 +172,8 @@ class TrialRunner:
             t = (i - first_walk_tick) * dt
             m = world.measure()
             if t >= -1e-9:
+                if on_tick is not None:
+                    on_tick(t, m, ctrl)
                 if com0 is None:
                     com0 = m.com - ctrl.walk.com(0.0)
                 if m.fallen:
