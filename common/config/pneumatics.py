@@ -42,12 +42,23 @@ the neutral angle a lever's moment arm, and so its stall torque, is smaller.
 Stiffness and stability
 -----------------------
 The commanded spring is joint-space: K_theta (N·m/rad) and B_theta (N·m·s/rad) per kind; the valve
-controller uses K_x = K_theta / r^2 and B_x = B_theta / r^2 at the current moment arm r. The
-ankle's values are those of the ankle pitch joint and, equally, of the ankle roll joint (roll arm =
-pitch arm); each ankle cylinder carries half. The PyBullet coupling is explicit, so
-omega * dt << 1 is needed with omega^2 = (K_theta + k_air * r^2) / I. The smallest effective
-joint inertias of the URDF (swing leg, other joints free) are about 0.005 kg m^2 for ankle roll,
-0.009 ankle pitch, 0.027 hip yaw, 0.07 knee, 0.4 hip pitch, 1.1 hip roll.
+controller uses K_x = K_theta / r^2 and B_x = B_theta / r^2 at the current moment arm r, so the
+joint stiffness is K_theta at every angle. The ankle's values are those of the ankle pitch joint
+and, equally, of the ankle roll joint (roll arm = pitch arm); each ankle cylinder carries half.
+
+The PyBullet coupling is explicit. The smallest effective joint inertias of the URDF (legs hanging,
+other joints free: 1 / diag(M^-1)) are 0.005 kg m^2 for ankle roll, 0.010 ankle pitch, 0.045 hip
+yaw, 0.12 knee, 0.6 hip pitch, 1.3 hip roll. With the defaults, omega = sqrt((K_theta + k_air r^2)
+/ I) gives omega * dt at 2 ms of 0.67 (ankle roll), 0.46 (ankle pitch), <= 0.15 elsewhere, and the
+rod friction's slope c = (b + F_c / v_s) r^2 gives c * dt / I <= 0.8; halve both at 1 kHz.
+The valve loop lags, so controller damping can destabilise a light link: on the swing foot at 2 ms
+keep the ankle's B_theta at about 5 N·m·s/rad (0.1 rad steps limit-cycle from about 8), and the
+others within about 1.3x their defaults (1.5x limit-cycles the knee and hip yaw). The fast swing
+modes are damped by the rod's viscous friction b instead, which is why b is large here.
+The defaults are well damped on the swing inertias and under-damped on stance-like ones (a foot
+on the ground rings at a few Hz): damping for stance must come from elsewhere (the balance
+network, or an implicit damper in PyBullet). tests/test_actuators.py checks that the defaults
+settle on the URDF's swing inertias at 500 Hz and 1 kHz.
 """
 
 from __future__ import annotations
@@ -119,7 +130,8 @@ class CylinderConfig(Section):
 class LeverCylinderConfig(CylinderConfig):
     """A cylinder on a planar lever: crank of length moment_arm_m on the joint's child link, the
     cylinder's fixed end mount_ratio times as far from the axis, the cylinder perpendicular to the
-    crank at neutral_rad (so that the moment arm there is moment_arm_m, its maximum)."""
+    crank at neutral_rad (so that the moment arm there is moment_arm_m, its maximum). Angles are
+    the left leg's; the right leg's cylinder is its mirror image (see worker/actuators.py)."""
 
     mount_ratio: float = Field(gt=1.0, le=50.0, description="fixed-mount distance / crank length")
     neutral_rad: float = Field(ge=-math.pi, le=math.pi)
