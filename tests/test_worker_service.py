@@ -1,0 +1,168 @@
+"""The worker service as processes: clean exit on signals, routers, restarts, several runs, in-process mode."""
+
+from __future__ import annotations
+
+import json
+import os
+import select
+import signal
+import subprocess
+import sys
+from collections.abc import Iterator
+
+import pytest
+import zenoh
+from fake_eval import (
+    CFG,
+    ROOT,
+    Collector,
+    Events,
+    WorkerProcs,
+    check_results,
+    kind,
+    make,
+    make_jobs,
+    pid_tag,
+)
+
+from common.zconf import embedded_config, free_port, loopback_endpoint, loopback_master_config, make_config
+from master.dispatch import Dispatcher
+from worker.service import InProcessWorker
+
+RUN = "svc-run"
+EXIT_OK = (0, -signal.SIGTERM, 128 + signal.SIGTERM)
+
+
+@pytest.fixture
+def procs() -> Iterator[WorkerProcs]:
+    with WorkerProcs() as wp:
+        yield wp
+
+
+@pytest.fixture
+def master() -> Iterator[tuple[zenoh.Session, str, int]]:
+    port = free_port()
+    with zenoh.open(loopback_master_config(port)) as s:
+        yield s, loopback_endpoint(port), port
+
+
+def _exit_code(p: subprocess.Popen[bytes], timeout_s: float = 15.0) -> int:
+    return p.wait(timeout=timeout_s)  # raises TimeoutExpired if the process hangs at exit
+
+
+def test_sigterm_stops_a_multi_process_worker_cleanly(master, procs) -> None:
+    s, ep, _ = master
+    ev = Events()
+    with Dispatcher(s, RUN, CFG, lease_s=600, observer=ev):
+        w = procs.start(ep, 0.0, 2)
+        joined = ev.wait(kind("worker-joined"), count=2)
+        assert len({e.worker for e in joined}) == 2  # one token per evaluating process
+        w.send_signal(signal.SIGTERM)
+        assert _exit_code(w) in EXIT_OK
+        ev.wait(kind("worker-left"), count=2)
+
+
+def test_ctrl_c_mid_job_exits_and_the_job_is_issued_again(master, procs) -> None:
+    s, ep, _ = master
+    ev = Events()
+    with Dispatcher(s, RUN, CFG, lease_s=600, observer=ev) as d:
+        w = procs.start(ep, 600.0)
+        jobs = make_jobs(RUN, 1)
+        col = Collector(d, jobs)
+        ev.wait(kind("leased", pid_tag(w)))
+        w.send_signal(signal.SIGINT)
+        assert _exit_code(w) in EXIT_OK
+        ev.wait(kind("reissued", job_id=jobs[0].job_id, detail="worker-lost"))
+        procs.start(ep, 0.0)
+        check_results(jobs, col.join())
+
+
+class Router:
+    """A `python -m master.router` process on one endpoint."""
+
+    def __init__(self, endpoint: str) -> None:
+        self.endpoint = endpoint
+        self.proc: subprocess.Popen[str] | None = None
+
+    def start(self) -> None:
+        self.proc = subprocess.Popen([sys.executable, "-m", "master.router", "--listen", self.endpoint],
+                                     cwd=ROOT, stdout=subprocess.PIPE, text=True)
+        assert self.proc.stdout is not None
+        ready, _, _ = select.select([self.proc.stdout], [], [], 30)
+        assert ready, "router did not start"
+        assert json.loads(self.proc.stdout.readline())["router"] == "ready"
+
+    def kill(self) -> None:
+        assert self.proc is not None
+        self.proc.kill()
+        self.proc.wait(timeout=10)
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.terminate()
+            assert _exit_code(self.proc) in EXIT_OK  # type: ignore[arg-type]
+
+
+def test_router_down_at_start_and_restarted_mid_run_loses_nothing(procs) -> None:
+    ep = loopback_endpoint(free_port())
+    router = Router(ep)
+    w = procs.start(ep, 0.05)  # before the router: it retries its open
+    router.start()
+    try:
+        ev = Events()
+        with zenoh.open(make_config("client", connect=[ep])) as s, \
+                Dispatcher(s, RUN, CFG, lease_s=600, observer=ev) as d:
+            ev.wait(kind("worker-joined", pid_tag(w)))
+            jobs = make_jobs(RUN, 60)
+            col = Collector(d, jobs)
+            ev.wait(kind("accepted"), count=5)
+            router.kill()
+            router.start()
+            results = col.join(120)
+            check_results(jobs, results)
+            assert len(ev.matching(kind("worker-joined", pid_tag(w)))) >= 2  # it came back after the restart
+    finally:
+        router.stop()
+
+
+def test_master_restart_results_retried_until_acked(procs) -> None:
+    port = free_port()
+    ep = loopback_endpoint(port)
+    jobs = make_jobs(RUN, 1)
+    ev1 = Events()
+    with zenoh.open(loopback_master_config(port)) as s, Dispatcher(s, RUN, CFG, lease_s=600, observer=ev1) as d:
+        w = procs.start(ep, 1.0)
+        Collector(d, jobs)
+        ev1.wait(kind("leased", pid_tag(w)))
+    # the master is gone while the worker evaluates; a new one serves the same run and jobs
+    ev2 = Events()
+    with zenoh.open(loopback_master_config(port)) as s, Dispatcher(s, RUN, CFG, lease_s=600, observer=ev2) as d:
+        results = Collector(d, jobs).join(60)
+        check_results(jobs, results)
+        assert pid_tag(w) in results[0].worker  # the result computed before the restart
+        assert ev2.matching(kind("leased")) == []  # it was delivered, not computed again
+
+
+def test_one_worker_serves_two_runs(master, procs) -> None:
+    s, ep, _ = master
+    ev_a, ev_b = Events(), Events()
+    with Dispatcher(s, "run-a", CFG, lease_s=600, observer=ev_a) as da, \
+            Dispatcher(s, "run-b", CFG, lease_s=600, observer=ev_b) as db:
+        procs.start(ep, 0.0)
+        jobs_a, jobs_b = make_jobs("run-a", 10), make_jobs("run-b", 10)
+        col_a, col_b = Collector(da, jobs_a), Collector(db, jobs_b)
+        check_results(jobs_a, col_a.join())
+        check_results(jobs_b, col_b.join())
+        # the same config serves both runs: fetched once, by its digest
+        assert len(ev_a.matching(kind("config-served")) + ev_b.matching(kind("config-served"))) == 1
+
+
+def test_in_process_worker_over_an_embedded_session() -> None:
+    os.environ.pop("DEMEWALK_FAKE_DELAY_S", None)
+    ev = Events()
+    with zenoh.open(embedded_config()) as s, Dispatcher(s, RUN, CFG, lease_s=600, observer=ev) as d, \
+            InProcessWorker(s, make):
+        for gen in range(2):
+            jobs = make_jobs(RUN, 20, generation=gen)
+            check_results(jobs, Collector(d, jobs).join())
+        assert len(ev.matching(kind("config-served"))) == 1
