@@ -15,7 +15,6 @@ import numpy.typing as npt
 from common.config import RunConfig
 from common.genome import GenomeLayout, blended_deviation
 from common.networks import TOPO_BALANCE, Topology, deviation, load_network, make_topologies
-from common.robot import joints_to_actuators
 from common.schedule import BALANCE, Schedule
 from common.trajectories import SuggestedWalk
 
@@ -74,4 +73,4 @@ class Controller:
 
     def command(self, t_s: float, inputs: Vec, inhibit: bool) -> Vec:
         """Nominal actuator positions (rad) at walk time t_s."""
-        return joints_to_actuators(self.walk.joints(t_s)) + self.deviations(t_s, inputs, inhibit)
+        return self.walk.actuators(t_s) + self.deviations(t_s, inputs, inhibit)
