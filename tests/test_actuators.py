@@ -295,7 +295,10 @@ def test_non_finite_joint_state_does_not_raise_and_reset_recovers() -> None:
     bank = ActuatorBank(CFG, DT)
     bank.reset(q0)
     bad = q0.copy()
-    bad[3] = math.nan
+    knee = joint_index("left_knee")
+    bad[knee] = math.nan
+    tau = bank.step(bad, np.zeros(N_JOINTS))
+    assert np.isnan(tau[knee]) and np.all(np.isfinite(np.delete(tau, knee)))  # stays local
     bank.step(bad, np.full(N_JOINTS, math.inf))
     bank.reset(q0)
     assert np.all(np.isfinite(hold(bank, q0, 0.02)))

@@ -88,6 +88,9 @@ def _joint_map() -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]:
         (cols,) = np.nonzero(JOINT_TO_ACTUATOR[i])
         if not 1 <= len(cols) <= 2:
             raise ValueError(f"actuator {ACTUATORS[i]!r} depends on {len(cols)} joints; 1 or 2 allowed")
+        # A one-joint row repeats its joint with coefficient 0, so that a NaN elsewhere in q
+        # stays in its own actuator.
+        idx[i] = cols[0]
         for k, j in enumerate(cols):
             idx[i, k], coef[i, k] = j, JOINT_TO_ACTUATOR[i, j]
     return idx, coef

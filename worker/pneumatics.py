@@ -109,11 +109,11 @@ def gas_params(cfg: PneumaticConfig) -> npt.NDArray[np.float64]:
     g[G_C1] = math.sqrt(gamma / r_gas * (2.0 / (gamma + 1.0)) ** ((gamma + 1.0) / (gamma - 1.0)))
     g[G_C2] = math.sqrt(2.0 * gamma / (r_gas * (gamma - 1.0)))
     g[G_INV_GAMMA] = 1.0 / gamma
-    g[G_PHI_LAM] = _unchoked_phi(cfg.laminar_pressure_ratio, gamma, g[G_C2])
+    g[G_PHI_LAM] = _unchoked_flow_function(cfg.laminar_pressure_ratio, g)[0]
     g[G_BETA], g[G_KPV] = cfg.mean_pressure_fraction, cfg.pressure_servo_gain
     g[G_TAU_V] = cfg.valve_time_constant_s
     g[G_V_FRICTION] = cfg.friction_velocity_m_per_s
-    # About 1e-9 of the density of air at 1 bar: keeps T = U/(m c_v) finite in a drained chamber.
+    # A billionth of the density of air: keeps T = U / (m c_v) finite in a drained chamber.
     g[G_M_FLOOR] = 1e-9
     g[G_INV_CV], g[G_INV_GM1] = 1.0 / cv, 1.0 / (gamma - 1.0)
     g[G_INV_PS], g[G_INV_PATM] = 1.0 / g[G_PS], 1.0 / g[G_PATM]
@@ -129,10 +129,6 @@ def gas_params(cfg: PneumaticConfig) -> npt.NDArray[np.float64]:
         g[G_PHI_TABLE + j] = phi
         g[G_PHI_TABLE + N_TABLE + 1 + j] = -2.0 * w * dphi_dr
     return g
-
-
-def _unchoked_phi(r: float, gamma: float, c2: float) -> float:
-    return c2 * math.sqrt(r ** (2.0 / gamma) - r ** ((gamma + 1.0) / gamma))
 
 
 def cylinder_row(
