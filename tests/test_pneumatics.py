@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from common.config import PneumaticConfig
 from worker import pneumatics as pn
@@ -254,3 +256,27 @@ def test_non_finite_inputs_do_not_raise() -> None:
     pn.advance(rig.state, rig.cyl, rig.gas, np.zeros(1), np.zeros(1), np.zeros(1), np.ones(1),
                0.001, 4, force)
     assert np.isnan(force[0])
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    x=st.floats(-0.05, 0.15),
+    v=st.floats(-3.0, 3.0),
+    x_nom=st.floats(-0.05, 0.15),
+    mode=st.sampled_from([pn.MODE_ACTIVE, pn.MODE_VENT, pn.MODE_SEALED, pn.MODE_OPEN_LOOP]),
+    valve=st.floats(-1.0, 1.0),
+)
+def test_any_finite_motion_keeps_the_gas_finite_and_positive(
+    x: float, v: float, x_nom: float, mode: float, valve: float
+) -> None:
+    """Within or beyond the end stops, at any speed and in any valve mode."""
+    rig = Rig(x=min(max(x, 0.0), STROKE_M))
+    rig.x = x
+    rig.command(x_nom)
+    rig.state[0, pn.S_MODE] = mode
+    rig.state[0, pn.S_OPEN1], rig.state[0, pn.S_OPEN2] = valve, -valve
+    forces = [rig.step(xdot=v) for _ in range(30)]
+    gas = rig.state[0, [pn.S_MASS1, pn.S_MASS2, pn.S_ENERGY1, pn.S_ENERGY2]]
+    assert np.all(np.isfinite(forces))
+    assert np.all(gas > 0.0)
+    assert np.all(np.abs(rig.state[0, [pn.S_SPOOL1, pn.S_SPOOL2]]) <= 1.0)
