@@ -85,8 +85,9 @@ class JobFailedError(RuntimeError):
 class DispatchEvent:
     """What the dispatcher did, for observers (tests, logs): kind and its subject.
 
-    kinds: leased, reissued (detail: worker-lost, lease-expired, failed), accepted, duplicate,
-    dropped (detail: the reason), worker-joined, worker-left, config-served, submitted, cancelled.
+    kinds: leased, reissued (detail: worker-lost, lease-expired, failed, reply-failed), accepted,
+    duplicate, dropped (detail: the reason), held (results before the first batch), worker-joined,
+    worker-left, config-served, submitted, cancelled.
     """
 
     kind: str
@@ -170,6 +171,7 @@ class Dispatcher:
         max_wait_s: float = 10.0,
         max_failures: int = 3,
         rate_window_s: float = 30.0,
+        early_hold_s: float = 30.0,
     ) -> None:
         if lease_s <= 0:
             raise ValueError(f"lease_s={lease_s} must be positive")
@@ -182,6 +184,7 @@ class Dispatcher:
         self.max_wait_s = max_wait_s
         self.max_failures = max_failures
         self.rate_window_s = rate_window_s
+        self.early_hold_s = early_hold_s
         self._status_fn = status_fn
         self._best_fn = best_fn
         self._observer = observer
@@ -203,6 +206,10 @@ class Dispatcher:
         self._accepted = 0
         self._stats = DispatchStats()
         self._closed = threading.Event()
+        # Results that arrive before the first batch (a restarted master whose engine is still
+        # loading) are held, so the retries of workers that finished before the restart count.
+        self._ever_submitted = False
+        self._early: collections.deque[tuple[float, zenoh.Query, ResultBatch]] = collections.deque()
 
         self._config_reply = wire.encode(ConfigReply.of(self.run_id, cfg))
         self._info_reply = wire.encode(
@@ -332,6 +339,7 @@ class Dispatcher:
                 [0.5]
                 + ([self._leases[0][0] - now] if self._leases else [])
                 + ([min(p.deadline for p in self._parked) - now] if self._parked else [])
+                + ([self._early[0][0] - now] if self._early else [])
             )
             events: list[tuple[Any, ...]] = []
             try:
@@ -375,6 +383,9 @@ class Dispatcher:
         for p in self._parked:
             self._reply_batch(p.query, p.worker, [])
         self._parked.clear()
+        for _, q, _ in self._early:
+            _drop(q)  # unanswered: the worker sends again to whichever master comes next
+        self._early.clear()
         while True:  # queries still waiting in the inbox: end their gets now
             try:
                 ev = self._inbox.get_nowait()
@@ -399,6 +410,10 @@ class Dispatcher:
         self._queue.extend(batch.entries)
         self._n_queued = len(batch.entries)
         self._emit("submitted", detail=str(len(batch.entries)))
+        self._ever_submitted = True
+        while self._early:
+            _, q, rb = self._early.popleft()
+            self._answer_results(q, rb)
 
     def _requeue(self, e: _Entry, reason: str) -> None:
         if e.state == _LEASED:
@@ -428,6 +443,9 @@ class Dispatcher:
         return taken
 
     def _expire(self, now: float) -> None:
+        while self._early and self._early[0][0] <= now:
+            _, q, rb = self._early.popleft()
+            self._answer_results(q, rb)
         batch = self._batch
         while self._leases and self._leases[0][0] <= now:
             _, seq, job_id = heapq.heappop(self._leases)
@@ -490,6 +508,13 @@ class Dispatcher:
             self._emit("dropped", detail=f"results: {err}")
             _reply_err(query, f"bad result batch: {err}")
             return
+        if not self._ever_submitted and self.early_hold_s > 0:
+            self._early.append((time.monotonic() + self.early_hold_s, query, rb))
+            self._emit("held", worker=rb.worker_id, detail=str(len(rb.results) + len(rb.failures)))
+            return
+        self._answer_results(query, rb)
+
+    def _answer_results(self, query: zenoh.Query, rb: ResultBatch) -> None:
         acks: dict[str, AckStatus] = {}
         for res in rb.results:
             acks[res.job_id] = self._accept(res, rb.worker_id)

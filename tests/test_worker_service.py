@@ -134,9 +134,11 @@ def test_master_restart_results_retried_until_acked(procs) -> None:
         w = procs.start(ep, 1.0)
         Collector(d, jobs)
         ev1.wait(kind("leased", pid_tag(w)))
-    # the master is gone while the worker evaluates; a new one serves the same run and jobs
+    # the master is gone while the worker evaluates; a new one serves the same run and jobs, and
+    # holds the result that arrives before its engine submits the batch
     ev2 = Events()
     with zenoh.open(loopback_master_config(port)) as s, Dispatcher(s, RUN, CFG, lease_s=600, observer=ev2) as d:
+        ev2.wait(kind("held", pid_tag(w)))
         results = Collector(d, jobs).join(60)
         check_results(jobs, results)
         assert pid_tag(w) in results[0].worker  # the result computed before the restart
