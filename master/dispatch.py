@@ -155,7 +155,11 @@ def _reply_err(query: zenoh.Query, text: str) -> None:
 
 
 class Dispatcher:
-    """Owns one run's job queue and serves it over a Zenoh session (the caller owns the session)."""
+    """Owns one run's job queue and serves it over a Zenoh session (the caller owns the session).
+
+    One batch at a time: evaluate_batch replaces an unfinished batch. `observer` is called on the
+    dispatcher's threads (and zenoh's, for config-served): it must be quick and thread-safe.
+    """
 
     def __init__(
         self,
@@ -231,21 +235,21 @@ class Dispatcher:
 
     # -- declarations (callbacks only enqueue or send a precomputed reply) ----------------------
     def _declare(self) -> None:
-        s, run = self.session, self.run_id
-        inbox = self._inbox
-        self._declared += [
-            s.declare_queryable(keys.jobs(run), lambda q: inbox.put(("jobs", q))),
-            s.declare_queryable(keys.results(run), lambda q: inbox.put(("results", q))),
-            s.declare_queryable(keys.config(run, self.digest), self._on_config),
-            s.declare_queryable(keys.run_info(run), self._on_info),
-            s.declare_queryable(keys.status(run), lambda q: self._service.put(("status", q))),
-            s.declare_queryable(keys.best_all(run), lambda q: self._service.put(("best", q))),
-            s.liveliness().declare_subscriber(
-                keys.workers_all(),
-                lambda smp: inbox.put(("live", str(smp.key_expr), smp.kind == zenoh.SampleKind.PUT)),
-                history=True,
-            ),
-        ]
+        s, run, inbox, service = self.session, self.run_id, self._inbox, self._service
+        # One at a time, so that close() undeclares whatever was declared before a failure: a
+        # callback left declared keeps the process from exiting (zenoh.md (g)).
+        add = self._declared.append
+        add(s.declare_queryable(keys.jobs(run), lambda q: inbox.put(("jobs", q))))
+        add(s.declare_queryable(keys.results(run), lambda q: inbox.put(("results", q))))
+        add(s.declare_queryable(keys.config(run, self.digest), self._on_config))
+        add(s.declare_queryable(keys.run_info(run), self._on_info))
+        add(s.declare_queryable(keys.status(run), lambda q: service.put(("status", q))))
+        add(s.declare_queryable(keys.best_all(run), lambda q: service.put(("best", q))))
+        add(s.liveliness().declare_subscriber(
+            keys.workers_all(),
+            lambda smp: inbox.put(("live", str(smp.key_expr), smp.kind == zenoh.SampleKind.PUT)),
+            history=True,
+        ))
 
     def _on_config(self, q: zenoh.Query) -> None:
         with q:
@@ -349,8 +353,11 @@ class Dispatcher:
                     events.append(self._inbox.get_nowait())
             except queue.Empty:
                 pass
-            for ev in events:
+            for i, ev in enumerate(events):
                 if ev[0] == "stop":
+                    for later in events[i + 1:]:
+                        if later[0] in ("jobs", "results"):
+                            _drop(later[1])
                     self._shutdown()
                     return
                 try:

@@ -38,7 +38,15 @@ from common.protocol import (
     ResultBatch,
 )
 from common.zconf import free_port, loopback_endpoint, loopback_master_config, loopback_worker_config
-from master.dispatch import Dispatcher, JobFailedError, QueryError, fetch_best, fetch_status, list_runs
+from master.dispatch import (
+    Dispatcher,
+    JobFailedError,
+    QueryError,
+    StatusBoard,
+    fetch_best,
+    fetch_status,
+    list_runs,
+)
 
 RUN = "t-run"
 
@@ -148,7 +156,7 @@ def test_stopped_worker_jobs_are_reissued_when_the_lease_expires_and_its_late_re
     s, ep, _ = master
     ev = Events()
     with Dispatcher(s, RUN, CFG, lease_s=2.0, observer=ev) as d:
-        hung = procs.start(ep, 0.5)
+        hung = procs.start(ep, 3.0)
         ev.wait(kind("worker-joined", pid_tag(hung)))
         jobs = make_jobs(RUN, 1)
         col = Collector(d, jobs)
@@ -174,9 +182,9 @@ def test_worker_joining_mid_batch_gets_work_at_once(master, procs) -> None:
     with Dispatcher(s, RUN, CFG, lease_s=600, observer=ev) as d:
         jobs = make_jobs(RUN, 40)
         col = Collector(d, jobs)  # submitted before any worker exists
-        first = procs.start(ep, 0.25)
+        first = procs.start(ep, 0.5)  # 20 s for all alone: the late one must find work
         ev.wait(kind("accepted", pid_tag(first)))
-        late = procs.start(ep, 0.25)
+        late = procs.start(ep, 0.0)
         ev.wait(kind("leased", pid_tag(late)), timeout_s=60)
         results = col.join(120)
         check_results(jobs, results)
@@ -246,3 +254,17 @@ def test_status_best_and_discovery_answer_any_client(master) -> None:
         with pytest.raises(QueryError, match="no best genome for deme 0"):
             fetch_best(c, RUN, 0)
         assert [i.run_id for i in list_runs(c)] == [RUN]
+
+
+def test_status_board_reads_a_generation_report() -> None:
+    from types import SimpleNamespace
+
+    stats = (SimpleNamespace(deme=0, occupancy=20, threshold=float("-inf"), max=3.0, mean=1.0),
+             SimpleNamespace(deme=2, occupancy=4, threshold=2.5, max=float("nan"), mean=None),
+             SimpleNamespace(deme=3, occupancy=0, threshold=3.0, max=None, mean=None))
+    board = StatusBoard()
+    board.update(SimpleNamespace(generation=4, stats=stats))
+    st = board.status()
+    assert st.generation == 5 and st.highest_deme == 2
+    assert st.demes[0] == DemeStatus(deme=0, occupancy=20, threshold=None, best=3.0, mean=1.0)
+    assert st.demes[1] == DemeStatus(deme=2, occupancy=4, threshold=2.5, best=None, mean=None)

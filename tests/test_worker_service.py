@@ -62,6 +62,17 @@ def test_sigterm_stops_a_multi_process_worker_cleanly(master, procs) -> None:
         ev.wait(kind("worker-left"), count=2)
 
 
+def test_evaluating_processes_die_with_a_killed_supervisor(master, procs) -> None:
+    s, ep, _ = master
+    ev = Events()
+    with Dispatcher(s, RUN, CFG, lease_s=600, observer=ev):
+        w = procs.start(ep, 0.0, 2)
+        joined = {e.worker for e in ev.wait(kind("worker-joined"), count=2)}
+        w.kill()
+        left = {e.worker for e in ev.wait(kind("worker-left"), count=2)}
+        assert left == joined
+
+
 def test_ctrl_c_mid_job_exits_and_the_job_is_issued_again(master, procs) -> None:
     s, ep, _ = master
     ev = Events()
@@ -120,7 +131,7 @@ def test_router_down_at_start_and_restarted_mid_run_loses_nothing(procs) -> None
             router.start()
             results = col.join(120)
             check_results(jobs, results)
-            assert len(ev.matching(kind("worker-joined", pid_tag(w)))) >= 2  # it came back after the restart
+            ev.wait(kind("worker-joined", pid_tag(w)), count=2)  # it came back after the restart
     finally:
         router.stop()
 

@@ -1,16 +1,20 @@
 """The worker service: evaluating processes that pull jobs from masters over Zenoh.
 
-One Zenoh session per evaluating process. Each process is an independent worker with its own
-liveliness token (demewalk/workers/<id>), so a killed or hung process costs only its own job and
-the master sees exactly which; a pull asks for that process's one free slot (plus `prefetch`), so
-work spreads over processes without a local queue to drain or a pool to keep consistent. With
-`processes > 1` a supervisor (no session of its own) starts the processes, restarts any that die,
-and stops them on SIGTERM/Ctrl-C.
+One Zenoh session per evaluating process, not one session in front of a local pool. Each process
+is then an independent worker with its own liveliness token (demewalk/workers/<id>): a killed
+process costs only its own job, re-issued the moment its token goes, and a hung one only its own
+lease. Behind a shared session a dead child would leave the token standing (only leases would
+catch it) and a dead parent would take every child's job at once; the pool's local queue would
+also hold jobs no other worker can take. A pull asks for that process's one free slot (plus
+`prefetch`), so work spreads over processes and machines by itself. With `processes > 1` a
+supervisor (no session of its own) starts the processes, restarts any that die, and stops them
+on SIGTERM/Ctrl-C; they also get SIGTERM from the kernel if the supervisor is killed.
 
 Per process: discover runs (get demewalk/runs/*, or the runs given), long-poll a run's jobs
 queryable, fetch each config once by its digest (kept in a small cache with the evaluator built
 from it), evaluate, deliver results keyed by job id and retry until the master acks them. The
-worker keeps nothing the master cannot lose: a job it dies with is issued again.
+worker keeps nothing the master cannot lose: a job it dies with is issued again. SIGTERM/SIGINT
+unwind the main thread to the session's `with` block, which closes it, so no process hangs.
 """
 
 from __future__ import annotations
@@ -186,7 +190,7 @@ class WorkerOptions:
     prefetch: int = 0  # jobs asked for beyond the one free slot
     wait_s: float = 5.0  # long poll at the master when no job is waiting
     lease_s: float | None = None  # zenoh link lease this process announces; None: zenoh's 10 s
-    result_retry_s: float = 600.0  # how long undelivered results are retried
+    result_retry_s: float = 300.0  # how long undelivered results are retried
     flush_s: float = 0.05  # results are delivered once this much time has passed since the last delivery
     config_file: str | None = None
     max_configs: int = 2  # evaluators kept (one per config digest)
