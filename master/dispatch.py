@@ -758,7 +758,7 @@ def format_status(rep: StatusReport) -> str:
     """A status report as a few lines of text."""
 
     def num(x: float | None) -> str:
-        return "-" if x is None else f"{x:9.3f}"
+        return f"{'-':>9}" if x is None else f"{x:9.3f}"
 
     lines = [
         f"run {rep.run_id}  config {rep.config_digest[:12]}  generation {rep.generation}  "
