@@ -122,13 +122,52 @@ def _cmd_run(args: argparse.Namespace) -> int:
     generations = args.generations if args.generations is not None else (DEMO_GENERATIONS if args.demo else 50)
     db = Path(args.db or ("runs/demo.db" if args.demo else "runs/demewalk.db"))
     outcome = run_local(db, cfg, name=args.run, generations=generations, processes=args.processes,
-                        single_process=args.single_process, allow_change=args.allow_config_change)
+                        single_process=args.single_process, lease_s=args.lease,
+                        allow_change=args.allow_config_change)
     print(f"database: {outcome.db.resolve()} (run {outcome.run_name!r}, generation {outcome.generation})")
     print(f"  look at it:  demewalk plot {outcome.db} --out deme-scores.png   "
           f"(or: sqlite3 {outcome.db} 'select * from deme_stats')")
     print(f"  continue:    demewalk run --db {outcome.db} --run {outcome.run_name} --generations "
           f"{outcome.generation + generations}")
     return 130 if outcome.stopped else 0
+
+
+def _cmd_master(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from master.run_cmd import run_master
+
+    cfg = config_from_args(args) if (args.config or args.overrides) else None
+    outcome = run_master(Path(args.db), cfg, name=args.run, generations=args.generations, listen=args.listen,
+                         connect=args.connect, lease_s=args.lease, allow_change=args.allow_config_change)
+    print(f"run {outcome.run_name!r} at generation {outcome.generation} in {outcome.db}")
+    return 130 if outcome.stopped else 0
+
+
+def _cmd_worker(args: argparse.Namespace) -> int:
+    import os
+
+    from worker.service import run_worker
+
+    return run_worker(args.connect, args.processes or os.cpu_count() or 1)
+
+
+def _cmd_router(args: argparse.Namespace) -> int:
+    from master.router import run_router
+
+    return int(run_router(args.listen) or 0)
+
+
+def _cmd_status(args: argparse.Namespace) -> int:
+    from master.dispatch import status_main
+
+    return status_main(args.connect, args.run, args.json, args.watch or 0.0)
+
+
+def _cmd_best(args: argparse.Namespace) -> int:
+    from master.dispatch import best_main
+
+    return best_main(args.connect, args.deme, args.out, args.run)
 
 
 def _read_file(path: str) -> bytes:
@@ -141,6 +180,8 @@ def _read_file(path: str) -> bytes:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from master.run_cmd import DEFAULT_LEASE_S
+
     parser = argparse.ArgumentParser(
         prog="demewalk",
         description="Evolve neural walking controllers for a pneumatic biped over a ladder of demes.",
@@ -167,8 +208,53 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--demo", action="store_true", help="a short demonstration run (make run)")
     p.add_argument("--allow-config-change", action="store_true",
                    help="resume an existing run with a different config (recorded)")
+    p.add_argument("--lease", type=float, default=DEFAULT_LEASE_S, metavar="S",
+                   help=f"seconds before a silent worker's job is re-issued (default {DEFAULT_LEASE_S:g})")
     _config_args(p)
     p.set_defaults(func=_cmd_run)
+
+    p = sub.add_parser("master", help="run (or resume) the evolution, dispatching jobs over Zenoh")
+    p.add_argument("--db", required=True, metavar="PATH", help="SQLite file of the run")
+    p.add_argument("--run", default="main", metavar="NAME", help="run name inside the file (default main)")
+    p.add_argument("--generations", type=int, default=5000, help="run until this many generations in total")
+    p.add_argument("--listen", action="append", default=[], metavar="EP",
+                   help="Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
+    p.add_argument("--connect", action="append", default=[], metavar="EP",
+                   help="Zenoh router to connect to, e.g. tcp/router:7447 (repeatable)")
+    p.add_argument("--lease", type=float, default=DEFAULT_LEASE_S, metavar="S",
+                   help=f"seconds before a silent worker's job is re-issued (default {DEFAULT_LEASE_S:g})")
+    p.add_argument("--allow-config-change", action="store_true",
+                   help="resume an existing run with a different config (recorded)")
+    _config_args(p)
+    p.set_defaults(func=_cmd_master)
+
+    p = sub.add_parser("worker", help="evaluate jobs for any run on the network")
+    p.add_argument("--connect", action="append", default=[], metavar="EP",
+                   help="Zenoh endpoint of a router or master, e.g. tcp/router:7447 (repeatable)")
+    p.add_argument("--processes", type=int, default=0, help="evaluating processes (0: one per core)")
+    p.set_defaults(func=_cmd_worker)
+
+    p = sub.add_parser("router", help="a Zenoh router, for sites without zenohd")
+    p.add_argument("--listen", action="append", default=[], metavar="EP",
+                   help="endpoint to listen on (default tcp/0.0.0.0:7447; repeatable)")
+    p.set_defaults(func=_cmd_router)
+
+    p = sub.add_parser("status", help="ask a running master for its run's status")
+    p.add_argument("--connect", action="append", default=[], metavar="EP",
+                   help="Zenoh endpoint of a router or master (default tcp/127.0.0.1:7447)")
+    p.add_argument("--run", metavar="ID", help="run name (default: the only run on the network)")
+    p.add_argument("--json", action="store_true", help="print the status as JSON")
+    p.add_argument("--watch", type=float, nargs="?", const=2.0, default=None, metavar="S",
+                   help="repeat every S seconds (default 2) until Ctrl-C")
+    p.set_defaults(func=_cmd_status)
+
+    p = sub.add_parser("best", help="fetch a deme's best genome from a running master")
+    p.add_argument("--connect", action="append", default=[], metavar="EP",
+                   help="Zenoh endpoint of a router or master (default tcp/127.0.0.1:7447)")
+    p.add_argument("--run", metavar="ID", help="run name (default: the only run on the network)")
+    p.add_argument("--deme", type=int, required=True)
+    p.add_argument("--out", required=True, metavar="FILE", help=".npy, or raw float32 for any other name")
+    p.set_defaults(func=_cmd_best)
 
     p = sub.add_parser("balance", help="evolve or check the pre-evolved balance network")
     bsub = p.add_subparsers(dest="action", required=True, metavar="ACTION")

@@ -8,21 +8,40 @@ its occupancy, mean and best score and threshold, and the highest deme reached s
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
 
+import zenoh
+
 from common.config import ConfigError, RunConfig
 from common.genome import GenomeLayout
+from common.keys import check_run_id
+from common.protocol import BestGenome
+from common.zconf import (
+    embedded_config,
+    free_port,
+    loopback_endpoint,
+    loopback_master_config,
+    master_config,
+    open_session,
+)
+from master.dispatch import Dispatcher, StatusBoard
 from master.engine import Engine, GenerationReport, start_run, stop_on_sigint
-from master.local import LocalEvaluator
 from master.store import Store, StoreError
+from worker.service import InProcessWorker, local_workers, trial_runner_factory
 
 #: The demonstration `make run` performs: small enough to finish in about two minutes here.
 DEMO_GENERATIONS = 12
+#: A job not answered within this time (s) goes to another worker: a hung worker's lease. It is a
+#: process option, not part of the run's config, because it cannot change any result.
+DEFAULT_LEASE_S = 120.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -90,6 +109,54 @@ def open_or_start(store: Store, cfg: RunConfig | None, name: str, allow_change: 
     return rec.id, cfg
 
 
+def _best_fn(db: Path, run_id: int, name: str) -> Callable[[int], BestGenome | None]:
+    """The best-genome queryable's source: reads the store in the calling (dispatcher) thread."""
+
+    def best(deme: int) -> BestGenome | None:
+        with Store(db, create=False) as store:
+            found = store.best(run_id, deme)
+        if found is None:
+            return None
+        ind, ev = found
+        assert ind.genome is not None and ev.score is not None
+        return BestGenome(run_id=name, deme=deme, generation=ev.generation, score=ev.score, genome=ind.genome,
+                          individual=str(ind.id))
+
+    return best
+
+
+def _drive(
+    store: Store,
+    run_id: int,
+    name: str,
+    cfg: RunConfig,
+    session: zenoh.Session,
+    generations: int,
+    lease_s: float,
+    allow_change: bool,
+    out: TextIO,
+    workers: contextlib.AbstractContextManager[object],
+) -> RunOutcome:
+    """Run the engine with its jobs dispatched over `session` while `workers` serve them."""
+    layout = GenomeLayout.from_config(cfg.trajectory, cfg.network)
+    board = StatusBoard(store.run(run_id).generation)
+    printer = ProgressPrinter(out)
+
+    def on_generation(rep: GenerationReport) -> None:
+        board.update(rep)
+        printer(rep)
+
+    with Dispatcher(session, name, cfg, lease_s, status_fn=board.status,
+                    best_fn=_best_fn(store.path, run_id, name)) as dispatcher, workers:
+        engine = Engine(store, run_id, cfg, layout, dispatcher.evaluate_batch, allow_config_change=allow_change,
+                        on_generation=on_generation)
+        with stop_on_sigint(engine):
+            progress = engine.run(generations)
+    if progress.stopped:
+        print(f"stopped at generation {progress.generation}; run the same command again to resume", file=out)
+    return RunOutcome(Path(store.path), name, run_id, progress.generation, progress.stopped)
+
+
 def run_local(
     db: Path,
     cfg: RunConfig | None,
@@ -98,24 +165,52 @@ def run_local(
     generations: int,
     processes: int,
     single_process: bool,
+    lease_s: float = DEFAULT_LEASE_S,
     allow_change: bool = False,
     out: TextIO = sys.stdout,
 ) -> RunOutcome:
-    """Start or resume run `name` in db and advance it until `generations` life cycles are done."""
+    """Start or resume run `name` in db and advance it until `generations` life cycles are done.
+
+    Jobs go through the Zenoh protocol either way: to local worker processes over loopback (no port
+    beyond 127.0.0.1), or, with single_process, to a worker thread over an in-process session.
+    """
     db.parent.mkdir(parents=True, exist_ok=True)
+    check_run_id(name)
     with Store(db) as store:
         run_id, run_cfg = open_or_start(store, cfg, name, allow_change)
-        rec = store.run(run_id)
-        layout = GenomeLayout.from_config(run_cfg.trajectory, run_cfg.network)
-        mode = "in this process" if single_process else f"{processes or 'one per core'} worker process(es)"
-        print(f"run {name!r} (id {run_id}) in {db}: generation {rec.generation}, target {generations}, "
-              f"config {run_cfg.digest()[:12]}, evaluating {mode}", file=out, flush=True)
-        with LocalEvaluator(run_cfg, processes, in_process=single_process) as evaluator:
-            engine = Engine(store, run_id, run_cfg, layout, evaluator, allow_config_change=allow_change,
-                            on_generation=ProgressPrinter(out))
-            with stop_on_sigint(engine):
-                progress = engine.run(generations)
-        if progress.stopped:
-            print(f"stopped at generation {progress.generation}; run the same command again to resume",
-                  file=out)
-        return RunOutcome(db, name, run_id, progress.generation, progress.stopped)
+        n = processes or os.cpu_count() or 1
+        mode = "in this process" if single_process else f"{n} local worker process(es) over loopback"
+        print(f"run {name!r} (id {run_id}) in {db}: generation {store.run(run_id).generation}, target "
+              f"{generations}, config {run_cfg.digest()[:12]}, evaluating {mode}", file=out, flush=True)
+        if single_process:
+            with zenoh.open(embedded_config()) as session:
+                return _drive(store, run_id, name, run_cfg, session, generations, lease_s, allow_change, out,
+                              InProcessWorker(session, trial_runner_factory))
+        port = free_port()
+        with zenoh.open(loopback_master_config(port)) as session:
+            return _drive(store, run_id, name, run_cfg, session, generations, lease_s, allow_change, out,
+                          local_workers([loopback_endpoint(port)], n))
+
+
+def run_master(
+    db: Path,
+    cfg: RunConfig | None,
+    *,
+    name: str,
+    generations: int,
+    listen: list[str],
+    connect: list[str],
+    lease_s: float = DEFAULT_LEASE_S,
+    allow_change: bool = False,
+    out: TextIO = sys.stdout,
+) -> RunOutcome:
+    """`demewalk master`: the same run loop, its jobs served to whatever workers reach the session."""
+    db.parent.mkdir(parents=True, exist_ok=True)
+    check_run_id(name)
+    with Store(db) as store:
+        run_id, run_cfg = open_or_start(store, cfg, name, allow_change)
+        print(f"master for run {name!r} (id {run_id}) in {db}: generation {store.run(run_id).generation}, "
+              f"target {generations}, listen {listen or '-'}, connect {connect or '-'}", file=out, flush=True)
+        with open_session(master_config(listen, connect), retry_s=None) as session:
+            return _drive(store, run_id, name, run_cfg, session, generations, lease_s, allow_change, out,
+                          contextlib.nullcontext())
