@@ -40,7 +40,20 @@ def _cmd_config(args: argparse.Namespace) -> int:
 def _cmd_bench(args: argparse.Namespace) -> int:
     from worker import benchmarks
 
-    return benchmarks.main(args.what, config_from_args(args), args.seconds, args.json)
+    cfg = config_from_args(args)
+    if args.what == "cluster":
+        from master.bench_cluster import bench_cluster
+
+        benchmarks.print_report(bench_cluster(cfg, args.workers, n_jobs=args.jobs), args.json)
+        return 0
+    if args.what == "master":
+        from common.genome import GenomeLayout
+        from master.engine import measure_lifecycle_ms
+
+        layout = GenomeLayout.from_config(cfg.trajectory, cfg.network)
+        benchmarks.print_report(measure_lifecycle_ms(layout), args.json)
+        return 0
+    return benchmarks.main(args.what, cfg, args.seconds, args.json)
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
@@ -193,7 +206,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_config)
 
     p = sub.add_parser("bench", help="benchmarks that print their figures")
-    p.add_argument("what", choices=["sim", "eval"], help="which benchmark")
+    p.add_argument("what", choices=["sim", "eval", "master", "cluster"], help="which benchmark")
+    p.add_argument("--workers", type=int, default=2, help="cluster: worker processes")
+    p.add_argument("--jobs", type=int, default=40, help="cluster: evaluations to time")
     p.add_argument("--json", action="store_true", help="end with one JSON line")
     p.add_argument("--seconds", type=float, default=5.0, help="simulated seconds to time")
     _config_args(p)
