@@ -13,7 +13,7 @@ import math
 import os
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
@@ -23,6 +23,7 @@ import zenoh
 from common.config import ConfigError, RunConfig
 from common.genome import GenomeLayout
 from common.keys import check_run_id
+from common.messages import EvalJob, EvalResult
 from common.protocol import BestGenome
 from common.zconf import (
     embedded_config,
@@ -33,7 +34,7 @@ from common.zconf import (
     open_session,
 )
 from master.dispatch import Dispatcher, StatusBoard
-from master.engine import Engine, GenerationReport, start_run, stop_on_sigint
+from master.engine import Engine, EvaluateBatch, GenerationReport, start_run, stop_on_sigint
 from master.store import Store, StoreError
 from worker.service import InProcessWorker, local_workers, trial_runner_factory
 
@@ -125,6 +126,30 @@ def _best_fn(db: Path, run_id: int, name: str) -> Callable[[int], BestGenome | N
     return best
 
 
+def _with_ticker(evaluate_batch: EvaluateBatch, out: TextIO) -> EvaluateBatch:
+    """evaluate_batch that, on a terminal, keeps a line of how far the generation has got."""
+    if not out.isatty():
+        return evaluate_batch
+
+    def ticking(jobs: list[EvalJob]) -> Iterator[EvalResult]:
+        t0, n = time.perf_counter(), 0
+        results = evaluate_batch(jobs)
+        try:
+            for res in results:
+                n += 1
+                rate = n / max(1e-9, time.perf_counter() - t0)
+                print(f"\r  generation {jobs[0].generation}: {n}/{len(jobs)} evaluated, {rate:.1f}/s ",
+                      end="", file=out, flush=True)
+                yield res
+        finally:
+            print("\r\033[K", end="", file=out, flush=True)
+            close = getattr(results, "close", None)
+            if callable(close):
+                close()
+
+    return ticking
+
+
 def _drive(
     store: Store,
     run_id: int,
@@ -148,8 +173,8 @@ def _drive(
 
     with Dispatcher(session, name, cfg, lease_s, status_fn=board.status,
                     best_fn=_best_fn(store.path, run_id, name)) as dispatcher, workers:
-        engine = Engine(store, run_id, cfg, layout, dispatcher.evaluate_batch, allow_config_change=allow_change,
-                        on_generation=on_generation)
+        engine = Engine(store, run_id, cfg, layout, _with_ticker(dispatcher.evaluate_batch, out),
+                        allow_config_change=allow_change, on_generation=on_generation)
         with stop_on_sigint(engine):
             progress = engine.run(generations)
     if progress.stopped:

@@ -146,7 +146,7 @@ def evolve_balancer(
         nxt = [pop[order[0]].copy()]
         while len(nxt) < population:
             child = parents[int(rng.integers(len(parents)))].copy()
-            _mutate_in_place(child, rng, cfg, passes=1 + int(rng.integers(3)))
+            _mutate_in_place(child, rng, cfg, passes=1 + int(rng.integers(5)))
             nxt.append(child)
         pop = nxt
     return best, history
@@ -184,4 +184,5 @@ def write_balancer(cfg: RunConfig, weights: Vec, meta: dict[str, Any], path: Pat
     """Write the balance network file and, beside it, how it was made."""
     path.parent.mkdir(parents=True, exist_ok=True)
     save_network(path, make_topologies(cfg.network)[TOPO_BALANCE], weights)
+    meta = {**meta, "config": cfg.model_dump(mode="json")}
     path.with_suffix(".meta.json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
