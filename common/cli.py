@@ -93,6 +93,8 @@ def _cmd_balance(args: argparse.Namespace) -> int:
     import os
     from pathlib import Path
 
+    import numpy as np
+
     from worker import balancer
     from worker.controller import BALANCER_FILE, load_balancer
 
@@ -102,17 +104,22 @@ def _cmd_balance(args: argparse.Namespace) -> int:
         def progress(gen: int, best: float, survival: float) -> None:
             print(f"generation {gen:3d}  best fitness {best:7.4f}  best survival {survival:5.0%}", flush=True)
 
+        out = Path(args.out or str(BALANCER_FILE))
+        base_meta = {"command": "demewalk balance evolve", "seed": args.seed, "generations": args.generations,
+                     "population": args.population, "trials": args.trials, "duration_s": args.duration,
+                     "config_digest": cfg.digest()}
+
+        def checkpoint(elite: np.ndarray, history: list[dict[str, float]]) -> None:
+            balancer.write_balancer(cfg, elite, {**base_meta, "history": history, "complete": False}, out)
+
         weights, history = balancer.evolve_balancer(
             cfg, generations=args.generations, population=args.population, trials=args.trials,
-            duration_s=args.duration, seed=args.seed, processes=procs, progress=progress,
+            duration_s=args.duration, seed=args.seed, processes=procs, progress=progress, checkpoint=checkpoint,
         )
-        report = balancer.check_balancer(cfg, weights, trials=args.check_trials, duration_s=args.duration,
+        report = balancer.check_balancer(cfg, weights, trials=args.check_trials, duration_s=args.check_duration,
                                          seed=args.seed, processes=procs)
-        meta = {"command": "demewalk balance evolve", "seed": args.seed, "generations": args.generations,
-                "population": args.population, "trials": args.trials, "duration_s": args.duration,
-                "config_digest": cfg.digest(), "check": report, "history": history}
-        out = args.out or str(BALANCER_FILE)
-        balancer.write_balancer(cfg, weights, meta, Path(out))
+        balancer.write_balancer(cfg, weights, {**base_meta, "history": history, "check": report, "complete": True},
+                                out)
         print(f"wrote {out}: survival {report['survival']:.0%}, "
               f"fixed pose {report['survival_fixed_pose']:.0%}")
         return 0
@@ -278,6 +285,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--population", type=int, default=24)
     e.add_argument("--trials", type=int, default=6, help="pushed standing trials per individual")
     e.add_argument("--check-trials", type=int, default=40)
+    e.add_argument("--check-duration", type=float, default=10.0, help="seconds of standing per check trial")
     e.add_argument("--duration", type=float, default=10.0, help="seconds of standing per trial")
     e.add_argument("--seed", type=int, default=1)
     e.add_argument("--processes", type=int, default=0, help="0: one per core")

@@ -98,11 +98,13 @@ def _eval_worker(args: tuple[str, Vec | None, tuple[int, ...], float]) -> list[B
     return [balance_trial(_WORLD, cfg, weights, s, duration) for s in seeds]
 
 
-def _map(jobs: list[Any], processes: int) -> list[list[BalanceTrial]]:
+def _map(jobs: list[Any], processes: int, pool: ProcessPoolExecutor | None = None) -> list[list[BalanceTrial]]:
+    if pool is not None:
+        return list(pool.map(_eval_worker, jobs))
     if processes <= 1:
         return [_eval_worker(j) for j in jobs]
-    with ProcessPoolExecutor(processes) as pool:
-        return list(pool.map(_eval_worker, jobs))
+    with ProcessPoolExecutor(processes) as fresh:
+        return list(fresh.map(_eval_worker, jobs))
 
 
 def evolve_balancer(
@@ -115,12 +117,14 @@ def evolve_balancer(
     seed: int,
     processes: int = 1,
     progress: Callable[[int, float, float], None] | None = None,
+    checkpoint: Callable[[Vec, list[dict[str, float]]], None] | None = None,
 ) -> tuple[Vec, list[dict[str, float]]]:
-    """Evolve the balance network; returns its weights and the per-generation history.
+    """Evolve the balance network; returns the final elite's weights and the per-generation history.
 
-    Each generation all individuals meet the same pushes (fresh every generation); the best
-    half reproduce by segregation of their single chromosome (i.e. a parent's copy) and mutation,
-    and the best individual is kept unchanged (elitism keeps the shipped file's quality monotone).
+    Every generation all individuals meet the same, fresh pushes; the best half breed (a copy of
+    one parent's single chromosome, then the paper's point mutation one to five times) and the
+    generation's best is kept unchanged, so it is re-tried on new pushes every generation.
+    checkpoint(elite, history) is called after each generation, so a stopped evolution keeps its work.
     """
     topo = make_topologies(cfg.network)[TOPO_BALANCE]
     rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(1,)))
@@ -128,28 +132,32 @@ def evolve_balancer(
     for g in pop[1:]:
         _mutate_in_place(g, rng, cfg, passes=3)
     history: list[dict[str, float]] = []
-    best, best_fit = pop[0].copy(), -math.inf
     cfg_json = cfg.model_dump_json()
-    for gen in range(generations):
-        seeds = tuple(int(s) for s in rng.integers(0, 2**62, size=trials))
-        results = _map([(cfg_json, w, seeds, duration_s) for w in pop], processes)
-        fits = np.array([_fitness(r, duration_s) for r in results])
-        order = np.argsort(-fits, kind="stable")
-        if fits[order[0]] > best_fit or gen == 0:
-            best, best_fit = pop[order[0]].copy(), float(fits[order[0]])
-        survival = float(np.mean([not t.fell for t in results[order[0]]]))
-        history.append({"generation": gen, "best": float(fits[order[0]]), "mean": float(fits.mean()),
-                        "best_survival": survival})
-        if progress:
-            progress(gen, float(fits[order[0]]), survival)
-        parents = [pop[i] for i in order[: max(2, population // 2)]]
-        nxt = [pop[order[0]].copy()]
-        while len(nxt) < population:
-            child = parents[int(rng.integers(len(parents)))].copy()
-            _mutate_in_place(child, rng, cfg, passes=1 + int(rng.integers(5)))
-            nxt.append(child)
-        pop = nxt
-    return best, history
+    pool = ProcessPoolExecutor(processes) if processes > 1 else None
+    try:
+        for gen in range(generations):
+            seeds = tuple(int(s) for s in rng.integers(0, 2**62, size=trials))
+            results = _map([(cfg_json, w, seeds, duration_s) for w in pop], processes, pool)
+            fits = np.array([_fitness(r, duration_s) for r in results])
+            order = np.argsort(-fits, kind="stable")
+            survival = float(np.mean([not t.fell for t in results[order[0]]]))
+            history.append({"generation": gen, "best": float(fits[order[0]]), "mean": float(fits.mean()),
+                            "best_survival": survival})
+            if progress:
+                progress(gen, float(fits[order[0]]), survival)
+            parents = [pop[i] for i in order[: max(2, population // 2)]]
+            elite = pop[order[0]].copy()
+            if checkpoint:
+                checkpoint(elite, history)
+            pop = [elite]
+            while len(pop) < population:
+                child = parents[int(rng.integers(len(parents)))].copy()
+                _mutate_in_place(child, rng, cfg, passes=1 + int(rng.integers(5)))
+                pop.append(child)
+    finally:
+        if pool is not None:
+            pool.shutdown()
+    return pop[0], history
 
 
 def _mutate_in_place(w: Vec, rng: np.random.Generator, cfg: RunConfig, passes: int) -> None:
@@ -167,8 +175,10 @@ def check_balancer(
     seeds = check_seeds(seed, trials)
     cfg_json = cfg.model_dump_json()
     chunks = [seeds[i::max(1, processes)] for i in range(max(1, processes))]
-    with_net = [t for r in _map([(cfg_json, weights, c, duration_s) for c in chunks], processes) for t in r]
-    fixed = [t for r in _map([(cfg_json, None, c, duration_s) for c in chunks], processes) for t in r]
+    jobs = [(cfg_json, weights, c, duration_s) for c in chunks] + [(cfg_json, None, c, duration_s) for c in chunks]
+    done = _map(jobs, processes)
+    with_net = [t for r in done[: len(chunks)] for t in r]
+    fixed = [t for r in done[len(chunks):] for t in r]
     return {
         "trials": trials,
         "duration_s": duration_s,
