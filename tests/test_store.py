@@ -194,7 +194,9 @@ def test_two_runs_share_one_file(tmp_path: Path) -> None:
 
 
 def test_config_changes_are_recorded(tmp_path: Path) -> None:
-    new = RunConfig.model_validate({"evolution": {"n_demes": 4, "deme_size": 6, "max_alive": 18}, "trial": small_ladder(4)})
+    new = RunConfig.model_validate(
+        {"evolution": {"n_demes": 4, "deme_size": 6, "max_alive": 18}, "trial": small_ladder(4)}
+    )
     with Store(tmp_path / "s.sqlite") as store:
         rid = store.create_run("r", CFG, founders())
         store.change_config(rid, new, note="bigger")
