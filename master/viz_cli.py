@@ -1,0 +1,286 @@
+"""The commands that show a run: plot, filmstrip, animate, replay, export, report.
+
+`register(subparsers)` adds them to the `demewalk` parser; `python -m master.viz_cli ...` runs them
+alone. Each reads a run's SQLite database (`--run NAME` picks a run, default the file's first).
+Expected failures (no such run, deme or generation; a foreign file; a format that cannot be
+written) print one line on stderr and exit with 2. Heavy modules are imported inside the handlers,
+so that registering the commands costs nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Final, TextIO
+
+if TYPE_CHECKING:
+    from master.store import RunRecord, Store
+    from worker.render import Camera
+
+Handler = Callable[[argparse.Namespace], int]
+IMAGE_SUFFIXES: Final = (".png", ".jpg", ".jpeg", ".webp")
+
+
+class StderrProgress:
+    """Prints "what: frames done/total" on stderr: in place on a terminal, else every tenth."""
+
+    def __init__(self, out: TextIO | None = None) -> None:
+        self.out = out or sys.stderr
+        self._last: dict[str, int] = {}
+
+    def __call__(self, what: str, done: int, total: int) -> None:
+        tty = self.out.isatty()
+        step = max(1, total // 10)
+        if tty:
+            end = "\n" if done == total else ""
+            print(f"\r{what}: frames {done}/{total}", end=end, file=self.out, flush=True)
+        elif done == total or done // step != self._last.get(what, -1):
+            self._last[what] = done // step
+            print(f"{what}: frames {done}/{total}", file=self.out, flush=True)
+
+
+def _guarded(handler: Handler) -> Handler:
+    """Turn the expected errors into one line on stderr and exit code 2."""
+    @functools.wraps(handler)
+    def run(args: argparse.Namespace) -> int:
+        from common.config import ConfigError
+        from master.export import VizError
+        from master.store import StoreError
+        from worker.render import RenderError
+
+        try:
+            return handler(args)
+        except (VizError, RenderError, StoreError, ConfigError) as err:
+            print(f"demewalk {args.command}: {err}", file=sys.stderr)
+            return 2
+    return run
+
+
+def _open(args: argparse.Namespace) -> tuple[Store, RunRecord]:
+    from master.export import open_store, pick_run
+
+    store = open_store(args.db)
+    try:
+        return store, pick_run(store, args.run)
+    except BaseException:
+        store.close()
+        raise
+
+
+def _check_image_path(path: Path) -> None:
+    from master.export import VizError
+
+    if path.suffix.lower() not in IMAGE_SUFFIXES:
+        raise VizError(f"cannot write a filmstrip as {path.name!r}: use one of {', '.join(IMAGE_SUFFIXES)}")
+
+
+def _camera(args: argparse.Namespace) -> Camera:
+    from worker.render import Camera
+
+    return Camera(args.width, args.height)
+
+
+def _default_demes(store: Store, run: RunRecord, n: int) -> list[int]:
+    """The n highest demes that have a stored best, highest first."""
+    from master.export import VizError, demes_with_best
+
+    have = demes_with_best(store, run)
+    if not have:
+        raise VizError(f"run {run.name!r} has no stored best in any deme yet (it is at generation "
+                       f"{run.generation}); run it further with demewalk run")
+    return have[-n:][::-1]
+
+
+# --------------------------------------------------------------------------------------------
+# Handlers
+
+
+@_guarded
+def cmd_plot(args: argparse.Namespace) -> int:
+    from master.plots import check_figure_path, plot_run
+
+    out = Path(args.out)
+    check_figure_path(out)
+    store, run = _open(args)
+    with store:
+        plot_run(store, run, out, args.deme or None)
+    print(f"wrote {out}")
+    return 0
+
+
+@_guarded
+def cmd_filmstrip(args: argparse.Namespace) -> int:
+    from master.export import pick_best
+    from master.report import record_bests
+    from worker.render import FilmRow, filmstrip
+
+    out = Path(args.out)
+    _check_image_path(out)
+    camera = _camera(args)
+    store, run = _open(args)
+    with store:
+        demes = args.deme or _default_demes(store, run, 3)
+        bests = [pick_best(store, run, d, args.generation) for d in demes]
+    t0 = time.perf_counter()
+    rows = [FilmRow(rec, b.label) for rec, b in zip(record_bests(bests), bests, strict=True)]
+    t1 = time.perf_counter()
+    sheet = filmstrip(rows, camera, args.frames, functools.partial(StderrProgress(), "filmstrip"))
+    t2 = time.perf_counter()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    sheet.save(out)
+    n = len(rows) * args.frames
+    print(f"wrote {out} ({sheet.size[0]}x{sheet.size[1]} px, {len(rows)} rows): simulated in {t1 - t0:.2f} s, "
+          f"{n} frames drawn in {t2 - t1:.2f} s ({1000 * (t2 - t1) / n:.1f} ms a frame)")
+    return 0
+
+
+@_guarded
+def cmd_animate(args: argparse.Namespace) -> int:
+    from master.export import pick_best
+    from master.report import record_bests
+    from worker.render import animation_frames, check_animation_path, write_animation
+
+    out = Path(args.out)
+    check_animation_path(out)
+    camera = _camera(args)
+    store, run = _open(args)
+    with store:
+        best = pick_best(store, run, args.deme, args.generation)
+    t0 = time.perf_counter()
+    (record,) = record_bests([best])
+    t1 = time.perf_counter()
+    frames, frame_ms = animation_frames(record, camera, args.frame_ms / 1000.0, best.label,
+                                        functools.partial(StderrProgress(), "animation"))
+    t2 = time.perf_counter()
+    write_animation(frames, out, frame_ms)
+    print(f"wrote {out} ({len(frames)} frames of {frame_ms} ms, {camera.width_px}x{camera.height_px} px): "
+          f"simulated in {t1 - t0:.2f} s, drawn in {t2 - t1:.2f} s "
+          f"({1000 * (t2 - t1) / len(frames):.1f} ms a frame), written in {time.perf_counter() - t2:.2f} s")
+    return 0
+
+
+@_guarded
+def cmd_replay(args: argparse.Namespace) -> int:
+    from master.export import pick_best
+    from master.report import record_bests
+    from worker.render import replay_gui, require_display
+
+    # Checked before opening anything, so the advice is the same whatever the database holds.
+    require_display(f"demewalk animate {args.db} --deme {args.deme} --out walk.gif")
+    store, run = _open(args)
+    with store:
+        best = pick_best(store, run, args.deme, args.generation)
+    (record,) = record_bests([best])
+    replay_gui(record, speed=args.speed)
+    print(f"{best.label}: this trial scored {record.result.total:.4f} "
+          f"(stored: {best.evaluation.trials[0].total:.4f})")
+    return 0
+
+
+@_guarded
+def cmd_export(args: argparse.Namespace) -> int:
+    from master.export import export_controller, pick_best
+
+    store, run = _open(args)
+    with store:
+        best = pick_best(store, run, args.deme, args.generation)
+    out = export_controller(best, args.out)
+    print(f"wrote {out}: {best.label}, individual {best.individual.id} of run {run.name!r}")
+    return 0
+
+
+@_guarded
+def cmd_report(args: argparse.Namespace) -> int:
+    from master.report import build_report
+
+    out = Path(args.out)
+    store, run = _open(args)
+    with store:
+        index, times = build_report(store, run, out, n_rows=args.rows, n_frames=args.frames,
+                                    progress=StderrProgress())
+    print(f"wrote {index} in {times.total_s:.1f} s (figure {times.figure_s:.1f} s, simulation "
+          f"{times.record_s:.1f} s, filmstrip {times.filmstrip_s:.1f} s, animation {times.animation_s:.1f} s)")
+    return 0
+
+
+# --------------------------------------------------------------------------------------------
+# Parser
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("db", metavar="DB", help="the run's SQLite database")
+    p.add_argument("--run", metavar="NAME", help="run name inside the file (default: its first run)")
+
+
+def _deme_generation(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--deme", type=int, required=True, metavar="K", help="the deme whose best individual to use")
+    p.add_argument("--generation", type=int, metavar="G",
+                   help="its best at generation G (default: the latest generation with a stored best)")
+
+
+def _size(p: argparse.ArgumentParser, w: int, h: int) -> None:
+    p.add_argument("--width", type=int, default=w, help=f"frame width, px (default {w})")
+    p.add_argument("--height", type=int, default=h, help=f"frame height, px (default {h})")
+
+
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """Add plot, filmstrip, animate, replay, export and report to the demewalk subcommands."""
+    p = sub.add_parser("plot", help="Figure 6: mean score per deme by generation, and the highest deme")
+    _common(p)
+    p.add_argument("--out", default="deme-scores.png", metavar="FILE", help="PNG, SVG or PDF (by extension)")
+    p.add_argument("--deme", type=int, action="append", metavar="K", help="only these demes (repeatable)")
+    p.set_defaults(func=cmd_plot)
+
+    p = sub.add_parser("filmstrip", help="Figure 7: frames of the best of some demes walking their tests")
+    _common(p)
+    p.add_argument("--deme", type=int, action="append", metavar="K",
+                   help="a row for this deme's best (repeatable; default: the three highest with a best)")
+    p.add_argument("--generation", type=int, metavar="G",
+                   help="the best at generation G (default: each deme's latest with a stored best)")
+    p.add_argument("--frames", type=int, default=8, help="frames per row (default 8)")
+    _size(p, 240, 180)
+    p.add_argument("--out", default="filmstrip.png", metavar="FILE", help="PNG, JPEG or WebP (by extension)")
+    p.set_defaults(func=cmd_filmstrip)
+
+    p = sub.add_parser("animate", help="an animation of a deme's best walking, at real speed")
+    _common(p)
+    _deme_generation(p)
+    p.add_argument("--frame-ms", type=float, default=40.0, help="time between frames, ms (default 40)")
+    _size(p, 320, 240)
+    p.add_argument("--out", default="walk.gif", metavar="FILE", help="walk.gif, or .mp4 if ffmpeg is installed")
+    p.set_defaults(func=cmd_animate)
+
+    p = sub.add_parser("replay", help="a deme's best walking in PyBullet's GUI (needs a display)")
+    _common(p)
+    _deme_generation(p)
+    p.add_argument("--speed", type=float, default=1.0, help="times real speed (default 1)")
+    p.set_defaults(func=cmd_replay)
+
+    p = sub.add_parser("export", help="write a deme's best controller as a versioned JSON file")
+    _common(p)
+    _deme_generation(p)
+    p.add_argument("--out", required=True, metavar="FILE", help="the controller file to write (JSON)")
+    p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("report", help="an HTML report of the run: index.html and its images in DIR")
+    _common(p)
+    p.add_argument("--out", required=True, metavar="DIR", help="folder to write the report into")
+    p.add_argument("--rows", type=int, default=3, help="filmstrip rows: the highest demes with a best")
+    p.add_argument("--frames", type=int, default=8, help="filmstrip frames per row")
+    p.set_defaults(func=cmd_report)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run one of these commands alone: python -m master.viz_cli plot DB ..."""
+    parser = argparse.ArgumentParser(prog="demewalk", description="Show a demewalk run.")
+    register(parser.add_subparsers(dest="command", required=True, metavar="COMMAND"))
+    args = parser.parse_args(argv)
+    return int(args.func(args))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
