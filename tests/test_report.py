@@ -1,0 +1,140 @@
+"""The HTML report: self-contained, every image real and loaded in a headless browser, tables from the store."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+from html.parser import HTMLParser
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from master.export import demes_with_best, pick_run
+from master.report import ANIMATION_FILE, FIGURE_FILE, FILMSTRIP_FILE, build_report
+from tests import viz_fixtures as vf
+from tests.viz_fixtures import CHROMIUM, assert_clean_failure, pixel_std, run_cli
+from worker.render import Camera, filmstrip_size
+
+tiny_db, tiny_store, empty_db = vf.tiny_db, vf.tiny_store, vf.empty_db
+STRIP, ANIM = Camera(160, 120), Camera(160, 120)
+
+
+class _Refs(HTMLParser):
+    """Every src and href in a page, and the text of its table cells."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.refs: list[str] = []
+        self.imgs: list[dict[str, str | None]] = []
+        self.cells: list[str] = []
+        self._in_cell = False
+
+    def handle_starttag(self, tag: str, attrs: list[tuple[str, str | None]]) -> None:
+        d = dict(attrs)
+        self.refs += [v for k, v in attrs if k in ("src", "href") and v]
+        if tag == "img":
+            self.imgs.append(d)
+        self._in_cell = tag in ("td", "th")
+
+    def handle_endtag(self, tag: str) -> None:
+        self._in_cell = False
+
+    def handle_data(self, data: str) -> None:
+        if self._in_cell:
+            self.cells.append(data)
+
+
+@pytest.fixture(scope="module")
+def report(tiny_store, tmp_path_factory):
+    out = tmp_path_factory.mktemp("report")
+    calls: list[tuple[str, int, int]] = []
+    index, times = build_report(tiny_store, pick_run(tiny_store, None), out, n_rows=2, n_frames=3,
+                                strip_camera=STRIP, anim_camera=ANIM, progress=lambda *a: calls.append(a))
+    return index, times, calls
+
+
+def test_the_page_references_only_its_own_files(report):
+    index, _, _ = report
+    page = _Refs()
+    page.feed(index.read_text())
+    assert sorted(i["src"] for i in page.imgs) == sorted([FIGURE_FILE, FILMSTRIP_FILE, ANIMATION_FILE])
+    for ref in page.refs:
+        assert not re.match(r"^([a-z]+:|/)", ref), f"{ref} is not a relative reference"
+        assert (index.parent / ref).is_file(), f"{ref} is missing"
+
+
+def test_the_images_are_real(report, tiny_store):
+    index, _, calls = report
+    d = index.parent
+    fig = Image.open(d / FIGURE_FILE)
+    assert fig.size == (900, 700) and pixel_std(np.asarray(fig.convert("RGB"))) > 10
+    strip = Image.open(d / FILMSTRIP_FILE)
+    assert strip.size == filmstrip_size(STRIP, 2, 3)
+    assert pixel_std(np.asarray(strip)) > 10
+    gif = Image.open(d / ANIMATION_FILE)
+    assert gif.size == (160, 120) and gif.n_frames > 5
+    stages = {c[0] for c in calls}
+    assert stages == {"filmstrip", "animation"}
+    assert ("filmstrip", 6, 6) in calls
+
+
+def test_the_tables_come_from_the_store(report, tiny_store):
+    index, _, _ = report
+    run = pick_run(tiny_store, None)
+    html = index.read_text()
+    page = _Refs()
+    page.feed(html)
+    assert run.config_digest in page.cells
+    for inv in tiny_store.invasions(run.id):
+        row = [str(inv.deme), str(inv.generation), str(inv.evaluations_so_far), str(inv.individual_id)]
+        assert any(page.cells[i: i + 4] == row for i in range(len(page.cells))), row
+    demes = demes_with_best(tiny_store, run)
+    for d in demes:
+        best = tiny_store.best(run.id, d)
+        assert best is not None
+        assert f"{best[1].score:.2f}" in page.cells
+    assert "support (weight -0.05)" in page.cells
+
+
+def test_a_browser_loads_every_image(report, tmp_path: Path):
+    if not CHROMIUM.exists():
+        pytest.skip(f"{CHROMIUM} is not installed (apt-get install -y chromium) so the page cannot be loaded")
+    index, _, _ = report
+    cmd = [str(CHROMIUM), "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+           "--disable-component-update", "--disable-sync", "--no-first-run", f"--user-data-dir={tmp_path}",
+           "--virtual-time-budget=5000", "--dump-dom", index.resolve().as_uri()]
+    dom = subprocess.run(cmd, capture_output=True, text=True, timeout=60, check=True).stdout
+    m = re.search(r'<pre id="check">([^<]*)</pre>', dom)
+    assert m is not None, dom[-500:]
+    assert m.group(1) == "images: 3 loaded, 0 broken, 3 in all"
+
+
+def test_a_broken_page_would_be_seen(report, tmp_path: Path):
+    """The browser check can fail: a copy of the page without its GIF reports it broken."""
+    if not CHROMIUM.exists():
+        pytest.skip(f"{CHROMIUM} is not installed")
+    index, _, _ = report
+    copy = tmp_path / "page"
+    copy.mkdir()
+    (copy / "index.html").write_text(index.read_text())
+    for name in (FIGURE_FILE, FILMSTRIP_FILE):
+        (copy / name).write_bytes((index.parent / name).read_bytes())
+    cmd = [str(CHROMIUM), "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
+           f"--user-data-dir={tmp_path / 'profile'}", "--virtual-time-budget=5000", "--dump-dom",
+           (copy / "index.html").as_uri()]
+    dom = subprocess.run(cmd, capture_output=True, text=True, timeout=60, check=True).stdout
+    assert "images: 2 loaded, 1 broken, 3 in all" in dom
+
+
+def test_cli_report_of_a_run_without_results(empty_db: Path, tmp_path: Path):
+    assert_clean_failure(run_cli("report", empty_db, "--out", tmp_path / "r"), "no completed generation yet")
+    assert not (tmp_path / "r").exists()
+
+
+def test_cli_report(tiny_db, tmp_path: Path):
+    res = run_cli("report", tiny_db, "--out", tmp_path / "r", "--rows", 1, "--frames", 2)
+    assert res.code == 0, res.err
+    assert (tmp_path / "r" / "index.html").is_file() and "wrote" in res.out
+    assert "animation: frames" in res.err
