@@ -7,7 +7,9 @@ COPY common ./common
 COPY master ./master
 COPY worker ./worker
 COPY urdf ./urdf
-RUN pip install --no-cache-dir .
+# Editable, so the packages run from /opt/demewalk: common/config/world.py finds the robot at
+# <checkout>/urdf/dexter.urdf, which a plain `pip install .` would look for inside site-packages.
+RUN pip install --no-cache-dir -e .
 # numba compiles the actuator kernel on first use; a writable cache keeps later starts fast.
 ENV NUMBA_CACHE_DIR=/tmp/numba-cache
 ENTRYPOINT ["demewalk"]

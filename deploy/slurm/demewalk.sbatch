@@ -14,12 +14,14 @@ HEAD=$(scontrol show hostnames "$SLURM_JOB_NODELIST" | head -n 1)
 PORT=7447
 mkdir -p runs
 
-srun --nodes=1 --ntasks=1 -w "$HEAD" --exact "$DEMEWALK" router --listen "tcp/0.0.0.0:$PORT" &
-sleep 2
-srun --nodes=1 --ntasks=1 -w "$HEAD" --exact "$DEMEWALK" master --db runs/demewalk.db \
+# Router and master are light: one CPU each (--exact), shared with the workers' step (--overlap).
+srun --nodes=1 --ntasks=1 -w "$HEAD" --exact --overlap "$DEMEWALK" router --listen "tcp/0.0.0.0:$PORT" &
+sleep 2  # not needed for correctness: master and workers retry until the router is up
+srun --nodes=1 --ntasks=1 -w "$HEAD" --exact --overlap "$DEMEWALK" master --db runs/demewalk.db \
   --connect "tcp/$HEAD:$PORT" --generations 5000 &
 MASTER=$!
-# One worker per node, one evaluating process per core on it.
-srun --nodes="$SLURM_JOB_NUM_NODES" --ntasks-per-node=1 --exact "$DEMEWALK" worker \
+# One worker per node, one evaluating process per core on it: no --exact, so the step gets every
+# CPU of each node (with --exact it would get one CPU per task and its processes would share it).
+srun --nodes="$SLURM_JOB_NUM_NODES" --ntasks-per-node=1 "$DEMEWALK" worker \
   --connect "tcp/$HEAD:$PORT" &
 wait "$MASTER"

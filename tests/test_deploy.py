@@ -1,0 +1,378 @@
+"""The deploy/ files agree with the code: commands parse with the real CLI parsers, ports and names
+match the router configs, and each deployment has the parts it needs.
+
+JSON5 is read with zenoh.Config (which also validates every key); YAML with PyYAML.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import shlex
+import subprocess
+import tomllib
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import pytest
+import zenoh
+
+from common.cli import build_parser
+from common.config.world import DEFAULT_URDF
+from common.zconf import DEFAULT_PORT
+
+ROOT = Path(__file__).resolve().parents[1]
+DEPLOY = ROOT / "deploy"
+ZENOH_DIR = DEPLOY / "zenoh"
+PYPROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text())
+DEMEWALK_IMAGE = "demewalk:"
+ZENOH_IMAGE = "eclipse/zenoh:"
+
+
+def _yaml_docs(path: Path) -> list[Any]:
+    yaml = pytest.importorskip("yaml")
+    return [d for d in yaml.safe_load_all(path.read_text()) if d is not None]
+
+
+def _json(conf: zenoh.Config, key: str) -> Any:
+    import json
+
+    return json.loads(conf.get_json(key))
+
+
+def _port(endpoint: str) -> int:
+    """The port of a zenoh endpoint such as tcp/router:7447 or tls/[::1]:7447."""
+    m = re.fullmatch(r"(tcp|tls|udp|quic)/(.+):(\d+)", endpoint)
+    assert m, f"not a zenoh endpoint with a port: {endpoint!r}"
+    return int(m.group(3))
+
+
+def _parse(argv: Sequence[str], where: str) -> argparse.Namespace:
+    """argv parsed by the real `demewalk` parser; a test failure naming where it came from if not."""
+    try:
+        return build_parser().parse_args(list(argv))
+    except SystemExit as exc:
+        pytest.fail(f"{where}: `demewalk {shlex.join(argv)}` does not parse (argparse exit {exc.code})")
+
+
+def _endpoints(args: argparse.Namespace) -> list[str]:
+    return [*getattr(args, "connect", []), *getattr(args, "listen", [])]
+
+
+# -- the zenoh configs ----------------------------------------------------------------------------
+def _router_port(name: str) -> int:
+    conf = zenoh.Config.from_file(str(ZENOH_DIR / name))
+    assert _json(conf, "mode") == "router"
+    assert _json(conf, "scouting/multicast/enabled") is False
+    (endpoint,) = _json(conf, "listen/endpoints")
+    return _port(endpoint)
+
+
+def test_router_configs_listen_on_the_default_port() -> None:
+    assert _router_port("router.json5") == DEFAULT_PORT == 7447
+    assert _router_port("router-tls.json5") == DEFAULT_PORT
+    tls = zenoh.Config.from_file(str(ZENOH_DIR / "router-tls.json5"))
+    assert _json(tls, "listen/endpoints")[0].startswith("tls/")
+    assert _json(tls, "access_control/enabled") is True
+    assert _json(tls, "access_control/default_permission") == "deny"
+
+
+def test_client_tls_config_matches_the_router_certificates_and_users(tmp_path: Path) -> None:
+    client = zenoh.Config.from_file(str(ZENOH_DIR / "client-tls.json5"))
+    router = zenoh.Config.from_file(str(ZENOH_DIR / "router-tls.json5"))
+    assert _json(client, "mode") == "client"
+    assert _json(client, "scouting/multicast/enabled") is False
+    assert [_port(e) for e in _json(client, "connect/endpoints")] == [DEFAULT_PORT]
+    assert all(e.startswith("tls/") for e in _json(client, "connect/endpoints"))
+    assert _json(client, "transport/link/tls/enable_mtls") is _json(router, "transport/link/tls/enable_mtls") is True
+
+    # make-certs.sh writes every file the two configs name, and the certificates verify.
+    subprocess.run(["sh", str(ZENOH_DIR / "make-certs.sh"), str(tmp_path)], check=True, timeout=60,
+                   capture_output=True)
+    named = [_json(router, f"transport/link/tls/{k}") for k in
+             ("listen_private_key", "listen_certificate", "root_ca_certificate")]
+    named += [_json(client, f"transport/link/tls/{k}") for k in
+              ("connect_private_key", "connect_certificate", "root_ca_certificate")]
+    for path in named:
+        assert (tmp_path / Path(path).name).is_file(), f"make-certs.sh does not make {Path(path).name}"
+    for pem in ("router.pem", "master.pem", "worker.pem", "status.pem"):
+        out = subprocess.run(["openssl", "verify", "-CAfile", str(tmp_path / "ca.pem"), str(tmp_path / pem)],
+                             capture_output=True, text=True, timeout=30)
+        assert out.returncode == 0, out.stdout + out.stderr
+    sans = subprocess.run(["openssl", "x509", "-in", str(tmp_path / "router.pem"), "-noout", "-ext", "subjectAltName"],
+                          capture_output=True, text=True, check=True, timeout=30).stdout
+    assert "DNS:localhost" in sans and "IP Address:127.0.0.1" in sans, sans
+
+    # users.txt.example: the router's dictionary (named users.txt), the client's user, every ACL user.
+    assert Path(_json(router, "transport/auth/usrpwd/dictionary_file")).name + ".example" == "users.txt.example"
+    lines = (ZENOH_DIR / "users.txt.example").read_text().splitlines()
+    users = dict(line.split(":", 1) for line in lines if line)
+    assert all(":" in line for line in lines if line), "zenoh refuses any other line (comments too)"
+    assert users.get(_json(client, "transport/auth/usrpwd/user")) == _json(client, "transport/auth/usrpwd/password")
+    acl_users = {u for s in _json(router, "access_control/subjects") for u in s.get("usernames") or []}
+    assert acl_users == set(users), (acl_users, set(users))
+    rule_ids = {r["id"] for r in _json(router, "access_control/rules")}
+    subject_ids = {s["id"] for s in _json(router, "access_control/subjects")}
+    for pol in _json(router, "access_control/policies"):
+        assert set(pol["rules"]) <= rule_ids and set(pol["subjects"]) <= subject_ids, pol
+
+
+def test_shell_scripts_are_valid() -> None:
+    for script, shell in ((ZENOH_DIR / "make-certs.sh", "sh"), (DEPLOY / "slurm" / "demewalk.sbatch", "bash")):
+        out = subprocess.run([shell, "-n", str(script)], capture_output=True, text=True, timeout=30)
+        assert out.returncode == 0, f"{script.name}: {out.stderr}"
+
+
+# -- compose --------------------------------------------------------------------------------------
+def _zenoh_tag_matches_dependency(image: str) -> None:
+    tag = image.split(":", 1)[1]
+    dep = next(d for d in PYPROJECT["project"]["dependencies"] if d.startswith("eclipse-zenoh"))
+    m = re.search(r">=(\d+)\.(\d+)", dep)
+    assert m and tag.startswith(f"{m.group(1)}.{m.group(2)}."), f"router image {image} vs dependency {dep}"
+
+
+def test_compose() -> None:
+    path = DEPLOY / "compose" / "compose.yaml"
+    (doc,) = _yaml_docs(path)
+    services: dict[str, Any] = doc["services"]
+
+    router = services["router"]
+    assert router["image"].startswith(ZENOH_IMAGE)
+    _zenoh_tag_matches_dependency(router["image"])
+    assert router["command"][0] == "-c"
+    mounts = dict(v.split(":")[1::-1] for v in router["volumes"])  # container path -> host path
+    host = mounts[router["command"][1]]
+    assert zenoh.Config.from_file(str(path.parent / host)), host
+    assert (path.parent / host).resolve() == ZENOH_DIR / "router.json5"
+    assert router["ports"] == [f"{DEFAULT_PORT}:{DEFAULT_PORT}"], "outside workers connect to <host>:7447"
+
+    build = services["master"]["build"]
+    assert (path.parent / build["context"] / build["dockerfile"]).resolve() == DEPLOY / "Dockerfile"
+    for name, svc in services.items():
+        if not svc["image"].startswith(DEMEWALK_IMAGE):
+            continue
+        args = _parse(svc["command"], f"compose service {name}")
+        for ep in _endpoints(args):
+            assert _port(ep) == DEFAULT_PORT and ep.split("/")[1].split(":")[0] == "router", ep
+
+    master = services["master"]
+    args = _parse(master["command"], "compose master")
+    assert args.command == "master"
+    volume, target = master["volumes"][0].split(":")[:2]
+    assert volume in doc["volumes"], "the master's database needs a named volume"
+    assert Path(args.db).parent == Path(target)
+
+    worker = services["worker"]
+    assert _parse(worker["command"], "compose worker").command == "worker"
+    assert "container_name" not in worker and "ports" not in worker, "--scale worker=N needs neither"
+
+
+# -- Kubernetes -----------------------------------------------------------------------------------
+def _containers(obj: dict[str, Any]) -> list[dict[str, Any]]:
+    return list(obj["spec"]["template"]["spec"]["containers"])
+
+
+def test_kubernetes() -> None:
+    docs = _yaml_docs(DEPLOY / "kubernetes" / "demewalk.yaml")
+    by_kind: dict[str, dict[str, dict[str, Any]]] = {}
+    for d in docs:
+        by_kind.setdefault(d["kind"], {})[d["metadata"]["name"]] = d
+    deployments = by_kind["Deployment"]
+
+    router = deployments["demewalk-router"]
+    (zenohd,) = _containers(router)
+    assert zenohd["image"].startswith(ZENOH_IMAGE)
+    _zenoh_tag_matches_dependency(zenohd["image"])
+    assert [p["containerPort"] for p in zenohd["ports"]] == [DEFAULT_PORT]
+    (cm_volume,) = router["spec"]["template"]["spec"]["volumes"]
+    cm = by_kind["ConfigMap"][cm_volume["configMap"]["name"]]
+    (mount,) = zenohd["volumeMounts"]
+    assert zenohd["args"][:1] == ["-c"] and Path(zenohd["args"][1]).parent == Path(mount["mountPath"])
+    conf = zenoh.Config.from_json5(cm["data"][Path(zenohd["args"][1]).name])
+    shipped = zenoh.Config.from_file(str(ZENOH_DIR / "router.json5"))
+    for key in ("mode", "listen/endpoints", "scouting/multicast/enabled"):
+        assert _json(conf, key) == _json(shipped, key), key
+
+    (svc_name, service), = by_kind["Service"].items()
+    assert service["spec"]["selector"].items() <= router["spec"]["template"]["metadata"]["labels"].items()
+    assert [(p["port"], p["targetPort"]) for p in service["spec"]["ports"]] == [(DEFAULT_PORT, DEFAULT_PORT)]
+
+    for name, dep in deployments.items():
+        assert dep["spec"]["selector"]["matchLabels"].items() <= dep["spec"]["template"]["metadata"]["labels"].items()
+        for c in _containers(dep):
+            if c["image"].startswith(DEMEWALK_IMAGE):
+                assert "command" not in c, "the image's ENTRYPOINT is demewalk"
+                args = _parse(c["args"], f"kubernetes {name}")
+                assert [ep.split("/")[1] for ep in _endpoints(args)] == [f"{svc_name}:{DEFAULT_PORT}"]
+
+    master = deployments["demewalk-master"]
+    assert master["spec"]["replicas"] == 1 and master["spec"]["strategy"]["type"] == "Recreate"
+    (mc,) = _containers(master)
+    args = _parse(mc["args"], "kubernetes master")
+    assert args.command == "master"
+    (db_volume,) = master["spec"]["template"]["spec"]["volumes"]
+    assert db_volume["persistentVolumeClaim"]["claimName"] in by_kind["PersistentVolumeClaim"]
+    (db_mount,) = mc["volumeMounts"]
+    assert db_mount["name"] == db_volume["name"] and Path(args.db).parent == Path(db_mount["mountPath"])
+
+    (wc,) = _containers(deployments["demewalk-worker"])
+    assert _parse(wc["args"], "kubernetes worker").command == "worker"
+
+
+# -- Slurm ----------------------------------------------------------------------------------------
+def _shell_lines(text: str) -> Iterator[str]:
+    """The script's logical lines: continuations joined, comments and blank lines dropped."""
+    for line in text.replace("\\\n", " ").splitlines():
+        line = line.split(" #", 1)[0].strip()
+        if line and not line.startswith("#"):
+            yield line
+
+
+def test_slurm_starts_router_and_master_on_the_first_node_and_workers_on_all() -> None:
+    text = (DEPLOY / "slurm" / "demewalk.sbatch").read_text()
+    lines = list(_shell_lines(text))
+    assert 'HEAD=$(scontrol show hostnames "$SLURM_JOB_NODELIST" | head -n 1)' in lines
+    port = int(next(line.split("=", 1)[1] for line in lines if line.startswith("PORT=")))
+    assert port == DEFAULT_PORT
+
+    steps: dict[str, tuple[list[str], argparse.Namespace]] = {}
+    for i, line in enumerate(lines):
+        if not line.startswith("srun "):
+            continue
+        words = shlex.split(line.removesuffix("&"))
+        at = words.index("$DEMEWALK")
+        argv = [w.replace("$PORT", str(port)).replace("$HEAD", "node1") for w in words[at + 1:]]
+        args = _parse(argv, "slurm")
+        steps[args.command] = (words[1:at], args)
+        if args.command == "master":
+            assert lines[i + 1] == "MASTER=$!" and 'wait "$MASTER"' in lines[i + 2:]
+    assert set(steps) == {"router", "master", "worker"}
+
+    for role in ("router", "master"):
+        opts, args = steps[role]
+        assert {"--nodes=1", "--ntasks=1", "--overlap"} <= set(opts), (role, opts)
+        assert opts[opts.index("-w") + 1] == "$HEAD", (role, opts)
+    assert [_port(ep) for ep in steps["router"][1].listen] == [port]
+    opts, args = steps["worker"]
+    assert {'--nodes=$SLURM_JOB_NUM_NODES', "--ntasks-per-node=1"} <= set(opts), opts
+    assert "-w" not in opts and "--exact" not in opts, "workers need every node and all of its CPUs"
+    assert args.processes == 0, "one evaluating process per core"
+    for role in ("master", "worker"):
+        assert steps[role][1].connect == [f"tcp/node1:{port}"], role
+
+
+# -- systemd --------------------------------------------------------------------------------------
+def _unit(path: Path) -> dict[str, dict[str, str]]:
+    sections: dict[str, dict[str, str]] = {}
+    current: dict[str, str] = {}
+    for line in path.read_text().splitlines():
+        line = line.strip()
+        if not line or line.startswith(("#", ";")):
+            continue
+        if line.startswith("["):
+            current = sections.setdefault(line.strip("[]"), {})
+        else:
+            key, value = line.split("=", 1)
+            current[key.strip()] = value.strip()
+    return sections
+
+
+def test_systemd_units() -> None:
+    units = {p.name: _unit(p) for p in sorted((DEPLOY / "systemd").glob("*.service"))}
+    assert {"demewalk-router.service", "demewalk-master.service", "demewalk-worker@.service"} <= set(units)
+    parsed: dict[str, argparse.Namespace] = {}
+    for name, unit in units.items():
+        exe, *argv = shlex.split(unit["Service"]["ExecStart"].replace("%i", "router.example.org"))
+        assert exe.endswith("/.venv/bin/demewalk") and exe.startswith("/"), exe
+        parsed[name] = args = _parse(argv, f"systemd {name}")
+        assert all(_port(ep) == DEFAULT_PORT for ep in _endpoints(args)), name
+        for dep in unit["Unit"].get("After", "").split() + unit["Unit"].get("Wants", "").split():
+            assert dep.endswith(".target") or dep in units, f"{name} names unknown unit {dep}"
+        assert unit["Install"]["WantedBy"] == "multi-user.target"
+    assert parsed["demewalk-router.service"].command == "router"
+    master = units["demewalk-master.service"]
+    assert parsed["demewalk-master.service"].command == "master"
+    assert Path(parsed["demewalk-master.service"].db).parent == Path("/var/lib") / master["Service"]["StateDirectory"]
+    assert "demewalk-router.service" in master["Unit"]["After"]
+    assert parsed["demewalk-worker@.service"].connect == [f"tcp/router.example.org:{DEFAULT_PORT}"]
+
+
+# -- Dockerfile -----------------------------------------------------------------------------------
+def test_dockerfile_copies_what_the_project_needs() -> None:
+    instructions = [line.split(None, 1) for line in (DEPLOY / "Dockerfile").read_text().splitlines()
+                    if line.strip() and not line.lstrip().startswith("#")]
+    by_op: dict[str, list[str]] = {}
+    for op, arg in instructions:
+        by_op.setdefault(op.upper(), []).append(arg)
+
+    (base,) = by_op["FROM"]
+    m = re.fullmatch(r"python:(3\.\d+)(-.*)?", base)
+    assert m, base
+    low, high = re.findall(r"3\.(\d+)", PYPROJECT["project"]["requires-python"])[:2]
+    assert int(low) <= int(m.group(1).split(".")[1]) < int(high), base
+
+    (workdir,) = by_op["WORKDIR"]
+    copied: dict[str, str] = {}
+    for arg in by_op["COPY"]:
+        *srcs, dest = arg.split()
+        for src in srcs:
+            copied[src] = dest
+            assert (ROOT / src).exists(), f"COPY {src}: not in the checkout"
+
+    packages = [p.rstrip("*") for p in PYPROJECT["tool"]["setuptools"]["packages"]["find"]["include"]]
+    for pkg in packages:
+        assert (ROOT / pkg / "__init__.py").is_file()
+        assert copied.get(pkg) == f"./{pkg}", f"Dockerfile does not COPY {pkg} ./{pkg}"
+    assert "pyproject.toml" in copied and PYPROJECT["project"]["readme"] in copied
+
+    # The robot is found relative to the source tree (common/config/world.py): urdf/ must sit next
+    # to the packages, and they must run from WORKDIR, i.e. an editable install.
+    urdf_dir = DEFAULT_URDF.relative_to(ROOT).parts[0]
+    assert copied.get(urdf_dir) == f"./{urdf_dir}", f"Dockerfile does not COPY {urdf_dir} ./{urdf_dir}"
+    assert any(re.search(r"pip install .*(-e|--editable) \.$", run) for run in by_op["RUN"]), by_op["RUN"]
+    assert workdir.startswith("/")
+
+    (entry,) = by_op["ENTRYPOINT"]
+    assert entry == '["demewalk"]' and "demewalk" in PYPROJECT["project"]["scripts"]
+
+
+# -- the README of deploy/zenoh ------------------------------------------------------------------
+def test_readme_commands_parse(monkeypatch: pytest.MonkeyPatch) -> None:
+    import master.router
+    import worker.service
+
+    calls: list[tuple[Any, ...]] = []
+    monkeypatch.setattr(master.router, "run_router", lambda *a, **k: calls.append((a, k)) or 0)
+    monkeypatch.setattr(master.router.logging, "basicConfig", lambda **k: None)
+    seen: set[str] = set()
+    for line in (ZENOH_DIR / "README.md").read_text().splitlines():
+        if not line.startswith("    ") or not line.strip():
+            continue
+        words = shlex.split(line.strip())
+        while words and "=" in words[0] and not words[0].startswith("-"):
+            words = words[1:]  # VAR=value prefixes
+        if not words:
+            continue
+        where = f"README: {line.strip()}"
+        if words[0] == "demewalk":
+            _parse(words[1:], where)
+        elif words[:3] == ["python", "-m", "worker.service"]:
+            try:
+                worker.service.build_parser().parse_args(words[3:])
+            except SystemExit as exc:
+                pytest.fail(f"{where}: does not parse ({exc.code})")
+        elif words[:3] == ["python", "-m", "master.router"]:
+            try:
+                assert master.router.main(words[3:]) == 0, where
+            except SystemExit as exc:
+                pytest.fail(f"{where}: does not parse ({exc.code})")
+        elif words[0] in ("zenohd", "sh"):
+            files = [w for w in words if w.startswith("deploy/")]
+            assert files and all((ROOT / f).is_file() for f in files), where
+        else:
+            continue
+        seen.add(words[0] if words[0] != "python" else words[2])
+    assert seen >= {"demewalk", "worker.service", "master.router", "zenohd", "sh"}, seen
+    (args, kwargs), = calls
+    assert kwargs["config_file"] == "deploy/zenoh/router-tls.json5" and list(args[0]) == ["tls/0.0.0.0:7447"]
