@@ -25,6 +25,11 @@ def _config_args(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _zenoh_config_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--zenoh-config", metavar="FILE",
+                   help="Zenoh config file (json5), e.g. deploy/zenoh/client-tls.json5 for TLS and a password")
+
+
 def config_from_args(args: argparse.Namespace) -> RunConfig:
     """The RunConfig named by --config and --set."""
     return load_config(getattr(args, "config", None), getattr(args, "overrides", None))
@@ -159,7 +164,8 @@ def _cmd_master(args: argparse.Namespace) -> int:
 
     cfg = config_from_args(args) if (args.config or args.overrides) else None
     outcome = run_master(Path(args.db), cfg, name=args.run, generations=args.generations, listen=args.listen,
-                         connect=args.connect, lease_s=args.lease, allow_change=args.allow_config_change)
+                         connect=args.connect, lease_s=args.lease, allow_change=args.allow_config_change,
+                         zenoh_config=args.zenoh_config)
     print(f"run {outcome.run_name!r} at generation {outcome.generation} in {outcome.db}")
     return 130 if outcome.stopped else 0
 
@@ -169,25 +175,25 @@ def _cmd_worker(args: argparse.Namespace) -> int:
 
     from worker.service import run_worker
 
-    return run_worker(args.connect, args.processes or os.cpu_count() or 1)
+    return run_worker(args.connect, args.processes or os.cpu_count() or 1, config_file=args.zenoh_config)
 
 
 def _cmd_router(args: argparse.Namespace) -> int:
     from master.router import run_router
 
-    return int(run_router(args.listen) or 0)
+    return int(run_router(args.listen, config_file=args.zenoh_config) or 0)
 
 
 def _cmd_status(args: argparse.Namespace) -> int:
     from master.dispatch import status_main
 
-    return status_main(args.connect, args.run, args.json, args.watch or 0.0)
+    return status_main(args.connect, args.run, args.json, args.watch or 0.0, config_file=args.zenoh_config)
 
 
 def _cmd_best(args: argparse.Namespace) -> int:
     from master.dispatch import best_main
 
-    return best_main(args.connect, args.deme, args.out, args.run)
+    return best_main(args.connect, args.deme, args.out, args.run, config_file=args.zenoh_config)
 
 
 def _read_file(path: str) -> bytes:
@@ -248,17 +254,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--allow-config-change", action="store_true",
                    help="resume an existing run with a different config (recorded)")
     _config_args(p)
+    _zenoh_config_arg(p)
     p.set_defaults(func=_cmd_master)
 
     p = sub.add_parser("worker", help="evaluate jobs for any run on the network")
     p.add_argument("--connect", action="append", default=[], metavar="EP",
                    help="Zenoh endpoint of a router or master, e.g. tcp/router:7447 (repeatable)")
     p.add_argument("--processes", type=int, default=0, help="evaluating processes (0: one per core)")
+    _zenoh_config_arg(p)
     p.set_defaults(func=_cmd_worker)
 
     p = sub.add_parser("router", help="a Zenoh router, for sites without zenohd")
     p.add_argument("--listen", action="append", default=[], metavar="EP",
                    help="endpoint to listen on (default tcp/0.0.0.0:7447; repeatable)")
+    _zenoh_config_arg(p)
     p.set_defaults(func=_cmd_router)
 
     p = sub.add_parser("status", help="ask a running master for its run's status")
@@ -268,6 +277,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the status as JSON")
     p.add_argument("--watch", type=float, nargs="?", const=2.0, default=None, metavar="S",
                    help="repeat every S seconds (default 2) until Ctrl-C")
+    _zenoh_config_arg(p)
     p.set_defaults(func=_cmd_status)
 
     p = sub.add_parser("best", help="fetch a deme's best genome from a running master")
@@ -276,6 +286,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run", metavar="ID", help="run name (default: the only run on the network)")
     p.add_argument("--deme", type=int, required=True)
     p.add_argument("--out", required=True, metavar="FILE", help=".npy, or raw float32 for any other name")
+    _zenoh_config_arg(p)
     p.set_defaults(func=_cmd_best)
 
     p = sub.add_parser("balance", help="evolve or check the pre-evolved balance network")

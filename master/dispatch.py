@@ -784,12 +784,14 @@ def _resolve_run(session: zenoh.Session, run_id: str | None) -> str:
 
 
 def status_main(
-    connect: Sequence[str], run_id: str | None = None, as_json: bool = False, watch_s: float = 0.0
+    connect: Sequence[str], run_id: str | None = None, as_json: bool = False, watch_s: float = 0.0,
+    config_file: str | Path | None = None,
 ) -> int:
     """`demewalk status`: print one run's status (every watch_s seconds if > 0) until Ctrl-C."""
     from common.zconf import DEFAULT_CONNECT, make_config
 
-    with zenoh.open(make_config("client", connect=list(connect) or list(DEFAULT_CONNECT))) as s:
+    endpoints = list(connect) or ([] if config_file else list(DEFAULT_CONNECT))
+    with zenoh.open(make_config("client", connect=endpoints, config_file=config_file)) as s:
         try:
             run = _resolve_run(s, run_id)
             while True:
@@ -803,11 +805,15 @@ def status_main(
             return 1
 
 
-def best_main(connect: Sequence[str], deme: int, out: str | Path, run_id: str | None = None) -> int:
+def best_main(
+    connect: Sequence[str], deme: int, out: str | Path, run_id: str | None = None,
+    config_file: str | Path | None = None,
+) -> int:
     """`demewalk best`: write a deme's best genome (raw float32 bytes; .npy if out ends so)."""
     from common.zconf import DEFAULT_CONNECT, make_config
 
-    with zenoh.open(make_config("client", connect=list(connect) or list(DEFAULT_CONNECT))) as s:
+    endpoints = list(connect) or ([] if config_file else list(DEFAULT_CONNECT))
+    with zenoh.open(make_config("client", connect=endpoints, config_file=config_file)) as s:
         try:
             best = fetch_best(s, _resolve_run(s, run_id), deme)
         except QueryError as err:

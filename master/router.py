@@ -36,8 +36,9 @@ def run_router(
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, lambda signum, frame: stop.set())
-    conf = make_config("router", listen=list(listen) or list(DEFAULT_ROUTER_LISTEN), connect=connect,
-                       config_file=config_file)
+    # With a config file and no --listen, the file's own endpoints (e.g. tls/...) stand.
+    endpoints = list(listen) if (listen or config_file) else list(DEFAULT_ROUTER_LISTEN)
+    conf = make_config("router", listen=endpoints, connect=connect, config_file=config_file)
     with zenoh.open(conf) as session:
         print(json.dumps({"router": "ready", "zid": str(session.zid()), "listen": list(listen)}), flush=True)
         while not stop.wait(1.0):  # wakes every second so a signal is handled promptly
@@ -53,7 +54,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--zenoh-config", default=None, help="zenoh config file (json5)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s router %(levelname)s %(message)s")
-    return run_router(args.listen or DEFAULT_ROUTER_LISTEN, connect=args.connect, config_file=args.zenoh_config)
+    return run_router(args.listen, connect=args.connect, config_file=args.zenoh_config)
 
 
 if __name__ == "__main__":

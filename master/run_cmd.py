@@ -227,6 +227,7 @@ def run_master(
     connect: list[str],
     lease_s: float = DEFAULT_LEASE_S,
     allow_change: bool = False,
+    zenoh_config: str | None = None,
     out: TextIO = sys.stdout,
 ) -> RunOutcome:
     """`demewalk master`: the same run loop, its jobs served to whatever workers reach the session."""
@@ -236,6 +237,6 @@ def run_master(
         run_id, run_cfg = open_or_start(store, cfg, name, allow_change)
         print(f"master for run {name!r} (id {run_id}) in {db}: generation {store.run(run_id).generation}, "
               f"target {generations}, listen {listen or '-'}, connect {connect or '-'}", file=out, flush=True)
-        with open_session(master_config(listen, connect), retry_s=None) as session:
+        with open_session(master_config(listen, connect, zenoh_config), retry_s=None) as session:
             return _drive(store, run_id, name, run_cfg, session, generations, lease_s, allow_change, out,
                           contextlib.nullcontext())

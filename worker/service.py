@@ -488,7 +488,7 @@ def run_worker(
     """
     if processes < 1:
         raise ValueError(f"processes={processes} must be at least 1")
-    if not connect and options.get("mode", "client") == "client":
+    if not connect and not options.get("config_file") and options.get("mode", "client") == "client":
         connect = DEFAULT_CONNECT  # a client needs somewhere to connect: a router on this host
     opts = WorkerOptions(connect=tuple(connect), factory=evaluate_factory, **options)
     opts = replace(opts, listen=tuple(opts.listen), runs=tuple(opts.runs))
