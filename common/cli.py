@@ -110,7 +110,8 @@ def _cmd_balance(args: argparse.Namespace) -> int:
             print(f"generation {gen:3d}  best fitness {best:7.4f}  best survival {survival:5.0%}", flush=True)
 
         out = Path(args.out or str(BALANCER_FILE))
-        base_meta = {"command": "demewalk balance evolve", "seed": args.seed, "generations": args.generations,
+        base_meta = {"command": "demewalk balance evolve", "start": args.start, "seed": args.seed,
+                     "generations": args.generations,
                      "population": args.population, "trials": args.trials, "duration_s": args.duration,
                      "config_digest": cfg.digest()}
 
@@ -120,6 +121,7 @@ def _cmd_balance(args: argparse.Namespace) -> int:
         weights, history = balancer.evolve_balancer(
             cfg, generations=args.generations, population=args.population, trials=args.trials,
             duration_s=args.duration, seed=args.seed, processes=procs, progress=progress, checkpoint=checkpoint,
+            start=load_balancer(cfg, args.start, required=True) if args.start else None,
         )
         report = balancer.check_balancer(cfg, weights, trials=args.check_trials, duration_s=args.check_duration,
                                          seed=args.seed, processes=procs)
@@ -301,6 +303,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--seed", type=int, default=1)
     e.add_argument("--processes", type=int, default=0, help="0: one per core")
     e.add_argument("--out", help="network file to write (default: the shipped one)")
+    e.add_argument("--start", metavar="FILE", help="start from this balance network instead of zero weights")
     _config_args(e)
     e.set_defaults(func=_cmd_balance)
     c = bsub.add_parser("check", help="survival rate of the balancer and of the fixed pose under pushes")

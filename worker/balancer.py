@@ -118,8 +118,9 @@ def evolve_balancer(
     processes: int = 1,
     progress: Callable[[int, float, float], None] | None = None,
     checkpoint: Callable[[Vec, list[dict[str, float]]], None] | None = None,
+    start: Vec | None = None,
 ) -> tuple[Vec, list[dict[str, float]]]:
-    """Evolve the balance network; returns the final elite's weights and the per-generation history.
+    """Evolve the balance network (from all-zero weights, or from `start`); returns the final elite's weights and the per-generation history.
 
     Every generation all individuals meet the same, fresh pushes; the best half breed (a copy of
     one parent's single chromosome, then the paper's point mutation one to five times) and the
@@ -128,7 +129,8 @@ def evolve_balancer(
     """
     topo = make_topologies(cfg.network)[TOPO_BALANCE]
     rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(1,)))
-    pop = [np.zeros(topo.n_weights) for _ in range(population)]
+    pop = [np.zeros(topo.n_weights) if start is None else np.array(start, dtype=np.float64)
+           for _ in range(population)]
     for g in pop[1:]:
         _mutate_in_place(g, rng, cfg, passes=3)
     history: list[dict[str, float]] = []
