@@ -120,7 +120,7 @@ def evolve_balancer(
     checkpoint: Callable[[Vec, list[dict[str, float]]], None] | None = None,
     start: Vec | None = None,
 ) -> tuple[Vec, list[dict[str, float]]]:
-    """Evolve the balance network (from all-zero weights, or from `start`); returns the final elite's weights and the per-generation history.
+    """Evolve the balance network from all-zero weights (or `start`); returns the final elite and the history.
 
     Every generation all individuals meet the same, fresh pushes; the best half breed (a copy of
     one parent's single chromosome, then the paper's point mutation one to five times) and the
