@@ -1,0 +1,35 @@
+"""The shipped pre-evolved balance network keeps the pushed robot standing; the fixed pose does not."""
+
+import json
+
+import numpy as np
+import pytest
+
+from common.config import RunConfig
+from common.networks import TOPO_STEP_OFF, NetworkFileError, load_network, make_topologies
+from worker.balancer import check_balancer
+from worker.controller import BALANCER_FILE, load_balancer
+
+CFG = RunConfig()
+
+
+def test_shipped_balancer_file_is_a_balance_network_with_its_provenance():
+    assert BALANCER_FILE.is_file(), "run `demewalk balance evolve` to make it"
+    w = load_balancer(CFG, required=True)
+    assert w.shape == (make_topologies(CFG.network)["balance"].n_weights,)
+    assert np.abs(w).max() > 0
+    meta = json.loads(BALANCER_FILE.with_suffix(".meta.json").read_text())
+    assert {"seed", "config", "check", "command"} <= set(meta)
+
+
+def test_a_network_file_of_the_wrong_topology_is_refused():
+    with pytest.raises(NetworkFileError):
+        load_network(BALANCER_FILE, make_topologies(CFG.network)[TOPO_STEP_OFF])
+
+
+def test_balancer_survives_pushes_that_topple_the_fixed_pose():
+    report = check_balancer(CFG, load_balancer(CFG, required=True), trials=20, duration_s=10.0, seed=2024,
+                            processes=2)
+    assert report["trials"] == 20
+    assert report["survival"] >= 0.9
+    assert report["survival_fixed_pose"] <= report["survival"] - 0.3
