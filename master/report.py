@@ -58,6 +58,7 @@ table { border-collapse: collapse; margin: 0.5em 0 1em; font-size: 0.9em; }
 th, td { border: 1px solid #ccc; padding: 0.2em 0.6em; text-align: right; }
 th { background: #f0f0f0; } td.l, th.l { text-align: left; }
 img { max-width: 100%; border: 1px solid #ddd; }
+.warn { color: #a00; }
 pre { background: #f7f7f7; padding: 0.5em; overflow-x: auto; font-size: 0.8em; }
 </style>"""
 
@@ -142,6 +143,17 @@ def record_bests(bests: Sequence[Best]) -> list[WalkRecord]:
     return [records[i] for i in range(len(bests))]
 
 
+def differences(bests: Sequence[Best], records: Sequence[WalkRecord]) -> list[str]:
+    """A line for every walk that did not score what its stored first trial did.
+
+    The store does not keep the balance network or the code version; a different one changes
+    the walk, and this is how it shows.
+    """
+    return [f"deme {b.evaluation.deme}: this walk scored {r.result.total:.4f}, the stored trial "
+            f"{b.evaluation.trials[0].total:.4f} (another balance network or demewalk version?)"
+            for b, r in zip(bests, records, strict=True) if r.result.total != b.evaluation.trials[0].total]
+
+
 def build_report(
     store: Store,
     run: RunRecord,
@@ -164,7 +176,8 @@ def build_report(
     t1 = time.perf_counter()
     bests = [pick_best(store, run, d) for d in have]
     shown = bests[-n_rows:][::-1]  # the highest demes first, as the paper's rows go from the top
-    rows = [FilmRow(rec, b.label) for rec, b in zip(record_bests(shown), shown, strict=True)]
+    records = record_bests(shown)
+    rows = [FilmRow(rec, b.label) for rec, b in zip(records, shown, strict=True)]
     t2 = time.perf_counter()
 
     def stage(what: str) -> Callable[[int, int], None] | None:
@@ -178,7 +191,7 @@ def build_report(
                                         progress=stage("animation"))
     write_animation(frames, out_dir / ANIMATION_FILE, frame_ms)
     t4 = time.perf_counter()
-    page = _page(store, run, bests, shown, strip.size, frames[0].size)
+    page = _page(store, run, bests, shown, strip.size, frames[0].size, differences(shown, records))
     index = out_dir / INDEX_FILE
     index.write_text(page, encoding="utf-8")
     return index, ReportTimes(t1 - t0, t2 - t1, t3 - t2, t4 - t3, time.perf_counter() - t0)
@@ -191,6 +204,7 @@ def _page(
     shown: Sequence[Best],
     strip_size: tuple[int, int],
     anim_size: tuple[int, int],
+    differ: Sequence[str],
 ) -> str:
     stats = store.deme_stats(run.id)
     n_gen = stats[-1].generation + 1
@@ -218,6 +232,7 @@ def _page(
         f"<h2>Best walkers of the highest demes (paper Figure 7): demes {_e(shown_txt)}</h2>",
         "<p>Each row: the best individual of a deme, at the latest generation whose best is stored, "
         "walking its deme's test from the first trial seed of its evaluation.</p>",
+        *(f'<p class="warn">Warning: {_e(d)}</p>' for d in differ),
         f'<img src="{FILMSTRIP_FILE}" width="{strip_size[0]}" alt="Filmstrip of the best walkers">',
         f"<h2>Animation: {_e(shown[0].label)}</h2>",
         f'<img src="{ANIMATION_FILE}" width="{anim_size[0]}" alt="Animation of the best walker">',

@@ -95,6 +95,11 @@ def _default_demes(store: Store, run: RunRecord, n: int) -> list[int]:
     return have[-n:][::-1]
 
 
+def _warn(lines: Sequence[str]) -> None:
+    for line in lines:
+        print(f"demewalk: warning: {line}", file=sys.stderr)
+
+
 # --------------------------------------------------------------------------------------------
 # Handlers
 
@@ -115,7 +120,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
 @_guarded
 def cmd_filmstrip(args: argparse.Namespace) -> int:
     from master.export import pick_best
-    from master.report import record_bests
+    from master.report import differences, record_bests
     from worker.render import FilmRow, filmstrip
 
     out = Path(args.out)
@@ -126,7 +131,9 @@ def cmd_filmstrip(args: argparse.Namespace) -> int:
         demes = args.deme or _default_demes(store, run, 3)
         bests = [pick_best(store, run, d, args.generation) for d in demes]
     t0 = time.perf_counter()
-    rows = [FilmRow(rec, b.label) for rec, b in zip(record_bests(bests), bests, strict=True)]
+    records = record_bests(bests)
+    _warn(differences(bests, records))
+    rows = [FilmRow(rec, b.label) for rec, b in zip(records, bests, strict=True)]
     t1 = time.perf_counter()
     sheet = filmstrip(rows, camera, args.frames, functools.partial(StderrProgress(), "filmstrip"))
     t2 = time.perf_counter()
@@ -141,7 +148,7 @@ def cmd_filmstrip(args: argparse.Namespace) -> int:
 @_guarded
 def cmd_animate(args: argparse.Namespace) -> int:
     from master.export import pick_best
-    from master.report import record_bests
+    from master.report import differences, record_bests
     from worker.render import animation_frames, check_animation_path, write_animation
 
     out = Path(args.out)
@@ -152,6 +159,7 @@ def cmd_animate(args: argparse.Namespace) -> int:
         best = pick_best(store, run, args.deme, args.generation)
     t0 = time.perf_counter()
     (record,) = record_bests([best])
+    _warn(differences([best], [record]))
     t1 = time.perf_counter()
     frames, frame_ms = animation_frames(record, camera, args.frame_ms / 1000.0, best.label,
                                         functools.partial(StderrProgress(), "animation"))
@@ -166,7 +174,7 @@ def cmd_animate(args: argparse.Namespace) -> int:
 @_guarded
 def cmd_replay(args: argparse.Namespace) -> int:
     from master.export import pick_best
-    from master.report import record_bests
+    from master.report import differences, record_bests
     from worker.render import replay_gui, require_display
 
     # Checked before opening anything, so the advice is the same whatever the database holds.
@@ -175,6 +183,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     with store:
         best = pick_best(store, run, args.deme, args.generation)
     (record,) = record_bests([best])
+    _warn(differences([best], [record]))
     replay_gui(record, speed=args.speed)
     print(f"{best.label}: this trial scored {record.result.total:.4f} "
           f"(stored: {best.evaluation.trials[0].total:.4f})")

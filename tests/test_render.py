@@ -208,3 +208,12 @@ def test_cli_animate_and_its_errors(tiny_db, tiny_store, tmp_path: Path, monkeyp
 def test_cli_replay_without_a_display_points_to_animate(tiny_db, monkeypatch):
     monkeypatch.delenv("DISPLAY", raising=False)
     assert_clean_failure(run_cli("replay", tiny_db, "--deme", 0), "no display", "demewalk animate")
+
+
+def test_a_walk_that_differs_from_the_store_is_reported(bests, records):
+    from master.report import differences
+
+    assert differences(bests, records) == []
+    off = replace(records[0], result=records[0].result.model_copy(update={"total": records[0].result.total + 1}))
+    (line,) = differences(bests[:1], [off])
+    assert line.startswith(f"deme {bests[0].evaluation.deme}: this walk scored")

@@ -96,6 +96,7 @@ def test_the_tables_come_from_the_store(report, tiny_store):
         assert best is not None
         assert f"{best[1].score:.2f}" in page.cells
     assert "support (weight -0.05)" in page.cells
+    assert 'class="warn"' not in html, "the walks shown reproduce their stored trials"
 
 
 def test_a_browser_loads_every_image(report, tmp_path: Path):
