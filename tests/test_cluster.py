@@ -42,11 +42,13 @@ def _count(db: Path) -> int:
         return 0
 
 
-def _wait_for(pred, timeout_s: float, what: str) -> None:
+def _wait_for(pred, timeout_s: float, what: str, logs: Path | None = None) -> None:
     deadline = time.monotonic() + timeout_s
     while not pred():
         if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
+            found = sorted(logs.glob("*.log")) if logs else []
+            tails = "".join(f"\n== {p.name}\n{p.read_text()[-1500:]}" for p in found)
+            raise AssertionError(f"timed out waiting for {what}{tails}")
         time.sleep(0.2)  # polling the database file, not synchronising on elapsed time
 
 
@@ -71,7 +73,11 @@ def test_cluster_survives_killed_hung_and_joining_workers(tmp_path):
         w1 = _spawn("worker", "--connect", ep, "--processes", "1", log=tmp_path / "w1.log")
         w2 = _spawn("worker", "--connect", ep, "--processes", "1", log=tmp_path / "w2.log")
         procs += [w1, w2]
-        _wait_for(lambda: _count(db) >= 5, 240, "the first results")
+        def first_results() -> bool:
+            assert master.poll() is None, f"master exited early: {(tmp_path / 'master.log').read_text()[-3000:]}"
+            return _count(db) >= 5
+
+        _wait_for(first_results, 240, "the first results", tmp_path)
         w1.send_signal(signal.SIGKILL)  # its job comes back when its liveliness token goes
         w2.send_signal(signal.SIGSTOP)  # its job comes back when the lease runs out
         w3 = _spawn("worker", "--connect", ep, "--processes", "1", log=tmp_path / "w3.log")
