@@ -12,6 +12,7 @@ import sys
 from collections.abc import Callable, Sequence
 
 from common.config import ConfigError, RunConfig, load_config
+from master import viz_cli
 from master.store import StoreError
 
 Handler = Callable[[argparse.Namespace], int]
@@ -67,8 +68,19 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from worker.trial import TrialRunner
 
     cfg = config_from_args(args)
+    controller = None
+    if args.genome != "zero" and args.genome.endswith(".json"):
+        from master.export import load_controller
+
+        # An exported controller carries its own config: the walk is evaluated as it was evolved.
+        cfg, controller = load_controller(args.genome)
     with TrialRunner(cfg) as runner:
-        genome = runner.layout.zeros() if args.genome == "zero" else runner.layout.from_bytes(_read_file(args.genome))
+        if controller is not None:
+            genome = controller
+        elif args.genome == "zero":
+            genome = runner.layout.zeros()
+        else:
+            genome = runner.layout.from_bytes(_read_file(args.genome))
         seeds = tuple(args.seed) if args.seed else trial_seeds(
             cfg.seed, 0, args.deme, 0, common_random_numbers=True, n=cfg.trial.n_trials
         )
@@ -100,8 +112,9 @@ def _cmd_balance(args: argparse.Namespace) -> int:
 
     import numpy as np
 
+    from common.config.controller import BALANCER_FILE
     from worker import balancer
-    from worker.controller import BALANCER_FILE, load_balancer
+    from worker.controller import load_balancer
 
     cfg = config_from_args(args)
     procs = args.processes or os.cpu_count() or 1
@@ -121,7 +134,7 @@ def _cmd_balance(args: argparse.Namespace) -> int:
         weights, history = balancer.evolve_balancer(
             cfg, generations=args.generations, population=args.population, trials=args.trials,
             duration_s=args.duration, seed=args.seed, processes=procs, progress=progress, checkpoint=checkpoint,
-            start=load_balancer(cfg, args.start, required=True) if args.start else None,
+            start=load_balancer(cfg, args.start) if args.start else None,
         )
         report = balancer.check_balancer(cfg, weights, trials=args.check_trials, duration_s=args.check_duration,
                                          seed=args.seed, processes=procs)
@@ -130,7 +143,7 @@ def _cmd_balance(args: argparse.Namespace) -> int:
         print(f"wrote {out}: survival {report['survival']:.0%}, "
               f"fixed pose {report['survival_fixed_pose']:.0%}")
         return 0
-    weights = load_balancer(cfg, args.file, required=True)
+    weights = load_balancer(cfg, args.file)
     report = balancer.check_balancer(cfg, weights, trials=args.trials, duration_s=args.duration,
                                      seed=args.seed, processes=procs)
     for k, v in report.items():
@@ -311,18 +324,20 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--duration", type=float, default=10.0, help="seconds of standing per trial")
     c.add_argument("--seed", type=int, default=12345)
     c.add_argument("--processes", type=int, default=0, help="0: one per core")
-    c.add_argument("--file", help="network file (default: the shipped one)")
+    c.add_argument("--file", help="network file (default: the config's balancer, i.e. the shipped one)")
     c.add_argument("--json", action="store_true", help="end with one JSON line")
     _config_args(c)
     c.set_defaults(func=_cmd_balance)
 
     p = sub.add_parser("evaluate", help="evaluate one genome on one deme's test and print the trials")
-    p.add_argument("--genome", required=True, help="raw float32 genome file, or 'zero' for all-zero weights")
+    p.add_argument("--genome", required=True,
+                   help="exported controller (.json from `demewalk export`), raw float32 genome, or 'zero'")
     p.add_argument("--deme", type=int, required=True)
     p.add_argument("--seed", type=int, action="append", help="trial seed (repeatable); default: derived")
     p.add_argument("--json", action="store_true", help="end with the result as one JSON line")
     _config_args(p)
     p.set_defaults(func=_cmd_evaluate)
+    viz_cli.register(sub)
     return parser
 
 

@@ -5,21 +5,30 @@ import json
 import numpy as np
 import pytest
 
-from common.config import RunConfig
+from common.config import ConfigError, RunConfig, apply_overrides
+from common.config.controller import BALANCER_FILE
 from common.networks import TOPO_STEP_OFF, NetworkFileError, load_network, make_topologies
 from worker.balancer import check_balancer
-from worker.controller import BALANCER_FILE, load_balancer
+from worker.controller import load_balancer
 
 CFG = RunConfig()
 
 
 def test_shipped_balancer_file_is_a_balance_network_with_its_provenance():
     assert BALANCER_FILE.is_file(), "run `demewalk balance evolve` to make it"
-    w = load_balancer(CFG, required=True)
+    w = load_balancer(CFG)
     assert w.shape == (make_topologies(CFG.network)["balance"].n_weights,)
     assert np.abs(w).max() > 0
+    np.testing.assert_array_equal(w, load_network(BALANCER_FILE, make_topologies(CFG.network)["balance"]))
     meta = json.loads(BALANCER_FILE.with_suffix(".meta.json").read_text())
     assert {"seed", "config", "check", "command"} <= set(meta)
+
+
+def test_the_balancer_is_part_of_the_config_digest():
+    other = apply_overrides(CFG, [f"network.balancer_weights={json.dumps([0.0] * 33)}"])
+    assert other.digest() != CFG.digest()
+    with pytest.raises(ConfigError, match="balancer_weights"):
+        apply_overrides(CFG, ["network.balancer_weights=[0.1, 0.2]"])
 
 
 def test_a_network_file_of_the_wrong_topology_is_refused():
@@ -28,7 +37,7 @@ def test_a_network_file_of_the_wrong_topology_is_refused():
 
 
 def test_balancer_survives_pushes_that_topple_the_fixed_pose():
-    report = check_balancer(CFG, load_balancer(CFG, required=True), trials=20, duration_s=10.0, seed=2024,
+    report = check_balancer(CFG, load_balancer(CFG), trials=20, duration_s=10.0, seed=2024,
                             processes=2)
     assert report["trials"] == 20
     assert report["survival"] >= 0.9

@@ -20,10 +20,11 @@ import numpy as np
 import numpy.typing as npt
 
 from common.config import RunConfig
+from common.config.controller import BALANCER_FILE
 from common.ga_ops import mutate_weight
 from common.networks import TOPO_BALANCE, make_topologies, save_network
 from common.robot import joints_to_actuators
-from worker.controller import BALANCER_FILE, balance_deviation
+from worker.controller import balance_deviation
 from worker.trial import trial_condition
 from worker.world import World
 

@@ -20,21 +20,17 @@ from common.trajectories import SuggestedWalk
 
 Vec = npt.NDArray[np.float64]
 
-#: The pre-evolved balance network shipped with the project (made by `demewalk balance evolve`).
-BALANCER_FILE = Path(__file__).resolve().parents[1] / "common" / "data" / "balancer.json"
+def load_balancer(cfg: RunConfig, path: str | Path | None = None) -> Vec:
+    """Weights of the pre-evolved balance network: the config's, or those of a network file.
 
-
-def load_balancer(cfg: RunConfig, path: str | Path | None = None, required: bool = False) -> Vec:
-    """Weights of the pre-evolved balance network; all zero if none has been made yet.
-
-    With required=True a missing file is an error instead.
+    With a path, the file must exist and hold a balance network of the config's size.
     """
     topo = make_topologies(cfg.network)[TOPO_BALANCE]
-    p = Path(path) if path else BALANCER_FILE
+    if path is None:
+        return np.asarray(cfg.network.balancer_weights, dtype=np.float64)
+    p = Path(path)
     if not p.is_file():
-        if required:
-            raise FileNotFoundError(f"balance network {str(p)!r} does not exist")
-        return np.zeros(topo.n_weights)
+        raise FileNotFoundError(f"balance network {str(p)!r} does not exist")
     return np.asarray(load_network(p, topo), dtype=np.float64)
 
 

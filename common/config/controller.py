@@ -7,6 +7,10 @@ and about 1.2 m of forward travel of the centre of mass.
 
 from __future__ import annotations
 
+import json
+import math
+from pathlib import Path
+
 from pydantic import Field, model_validator
 
 from common.config.base import Section
@@ -114,3 +118,36 @@ class NetworkConfig(Section):
     hidden_step_off: int = Field(default=5, ge=1, le=64)
     hidden_walk: int = Field(default=6, ge=1, le=64, description="shared by walk-left and walk-right")
     output_scale_rad: float = Field(default=0.3, gt=0.0, le=1.0)
+    balancer_weights: tuple[float, ...] = Field(
+        default_factory=lambda: _shipped_balancer_weights(),
+        description=(
+            "weights of the pre-evolved balance network; default: those of common/data/balancer.json "
+            "(all zero if that file is absent). Part of the config, so that the config digest names "
+            "everything an evaluation depends on and workers need no file of their own"
+        ),
+    )
+
+    @model_validator(mode="after")
+    def _balancer_fits(self) -> NetworkConfig:
+        # balance: 2 inputs + bias into hidden_balance tanh units, hidden + bias into 3 outputs.
+        expected = (2 + 1) * self.hidden_balance + (self.hidden_balance + 1) * 3
+        if len(self.balancer_weights) != expected:
+            raise ValueError(
+                f"balancer_weights has {len(self.balancer_weights)} values but a balance network with "
+                f"hidden_balance={self.hidden_balance} has {expected}"
+            )
+        if not all(math.isfinite(w) for w in self.balancer_weights):
+            raise ValueError("balancer_weights must be finite")
+        return self
+
+
+#: The shipped pre-evolved balance network (written by `demewalk balance evolve`).
+BALANCER_FILE = Path(__file__).resolve().parents[1] / "data" / "balancer.json"
+
+
+def _shipped_balancer_weights() -> tuple[float, ...]:
+    """The shipped balancer's weights, or 33 zeros (the default size) if there is none yet."""
+    if not BALANCER_FILE.is_file():
+        return (0.0,) * 33
+    doc = json.loads(BALANCER_FILE.read_text())
+    return tuple(float(w) for w in doc["weights"])
