@@ -119,13 +119,23 @@ class NetworkConfig(Section):
     hidden_walk: int = Field(default=6, ge=1, le=64, description="shared by walk-left and walk-right")
     output_scale_rad: float = Field(default=0.3, gt=0.0, le=1.0)
     balancer_weights: tuple[float, ...] = Field(
-        default_factory=lambda: _shipped_balancer_weights(),
+        default=(),
         description=(
             "weights of the pre-evolved balance network; default: those of common/data/balancer.json "
-            "(all zero if that file is absent). Part of the config, so that the config digest names "
-            "everything an evaluation depends on and workers need no file of their own"
+            "(all zero if that file is absent or of another size). Part of the config, so that the "
+            "config digest names everything an evaluation depends on and workers need no file of their own"
         ),
     )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _default_balancer(cls, data: object) -> object:
+        if isinstance(data, dict) and not data.get("balancer_weights"):
+            hidden = int(data.get("hidden_balance", 5))
+            n = (2 + 1) * hidden + (hidden + 1) * 3
+            shipped = _shipped_balancer_weights()
+            data = {**data, "balancer_weights": shipped if len(shipped) == n else (0.0,) * n}
+        return data
 
     @model_validator(mode="after")
     def _balancer_fits(self) -> NetworkConfig:
