@@ -22,8 +22,12 @@ class TrialConfig(Section):
     release_s: float = Field(default=0.3, ge=0.0, le=2.0, description="crane lets go over this time")
     push_time_s: float = Field(default=1.5, gt=0.0, le=20.0)
     push_duration_s: float = Field(default=0.1, gt=0.0, le=1.0)
-    push_impulse_min_n_s: float = Field(default=9.0, ge=0.0)
-    push_impulse_max_n_s: float = Field(default=14.0, ge=0.0)
+    # 10.5-15 N s (0.23-0.33 m/s of COM velocity): the fixed standing pose falls in about half of
+    # such trials (sagittal pushes), the shipped balancer in about 3 %. Much larger pushes topple the
+    # robot sideways, which a sagittal balancer (paper 2.5: it reads only the sagittal lean and
+    # velocity) cannot prevent.
+    push_impulse_min_n_s: float = Field(default=10.5, ge=0.0)
+    push_impulse_max_n_s: float = Field(default=15.0, ge=0.0)
     recover_s: float = Field(default=2.0, gt=0.0, le=20.0, description="balancing after the push")
     foot_spacing_range_m: float = Field(
         default=0.03, ge=0.0, le=0.1, description="stance widened by U[-r, r] m per trial"
