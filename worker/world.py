@@ -113,6 +113,7 @@ class World:
         self._push_steps_left = 0
         self._lowering: int | None = None
         self._torques = np.zeros(N_JOINTS)
+        self._forget_readings()
 
     @property
     def total_mass_kg(self) -> float:
@@ -130,6 +131,7 @@ class World:
         lowest = min(self._sole_height(link) for link in FOOT_LINK_INDICES)
         drop = lowest - (0.0 if height_m is None else height_m)
         c.resetBasePositionAndOrientation(self.robot, [0.0, 0.0, 1.5 - drop], orn)
+        self._forget_readings()
         self.actuators.reset(np.asarray(q, dtype=np.float64))
         self._last_vel = np.zeros(3)
         self._accel = np.zeros(3)
@@ -199,15 +201,14 @@ class World:
     def step(self, n_steps: int = 1) -> None:
         """Advance the world by n physics steps: actuator kernel, torques, stepSimulation."""
         # The raw pybullet functions with an explicit client id: BulletClient's per-call wrapper
-        # costs about a microsecond, a noticeable share of a 25-50 us physics step.
+        # costs about a microsecond, a noticeable share of a 25-50 us physics step. Joint states are
+        # read once per physics step, right after it, and kept for the next step and for measure().
         cid, robot, joints = self._cid, self.robot, _JOINTS
         get_states, set_torques, step_sim = pb.getJointStates, pb.setJointMotorControlArray, self._step_sim
         actuators = self.actuators
-        vel_before = pb.getBaseVelocity(robot, physicsClientId=cid)[0]
+        q, qdot = self._joints if self._joints is not None else self._read_joints()
+        vel_before = self._base_vel[0] if self._base_vel is not None else self._read_base_vel()[0]
         for _ in range(n_steps):
-            states = get_states(robot, joints, physicsClientId=cid)
-            q = np.array([s[0] for s in states])
-            qdot = np.array([s[1] for s in states])
             tau = actuators.step(q, qdot)
             set_torques(robot, joints, pb.TORQUE_CONTROL, forces=tau.tolist(), physicsClientId=cid)
             if self._push_steps_left > 0:
@@ -218,12 +219,30 @@ class World:
             if self._lowering is not None:
                 self._crane_step()
             step_sim(physicsClientId=cid)
+            states = get_states(robot, joints, physicsClientId=cid)
+            q = np.array([s[0] for s in states])
+            qdot = np.array([s[1] for s in states])
+        self._joints = (q, qdot)
         self._torques = tau
         self.time_s += n_steps * self.cfg.physics_dt_s
-        vel_after = pb.getBaseVelocity(robot, physicsClientId=cid)[0]
+        vel_after = self._read_base_vel()[0]
         inv = 1.0 / (n_steps * self.cfg.physics_dt_s)
         self._accel = np.array([(a - b) * inv for a, b in zip(vel_after, vel_before, strict=True)])
         self._last_vel = np.array(vel_after)
+
+    def _read_joints(self) -> tuple[Vec, Vec]:
+        states = pb.getJointStates(self.robot, _JOINTS, physicsClientId=self._cid)
+        self._joints = (np.array([s[0] for s in states]), np.array([s[1] for s in states]))
+        return self._joints
+
+    def _read_base_vel(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        self._base_vel = pb.getBaseVelocity(self.robot, physicsClientId=self._cid)
+        return self._base_vel
+
+    def _forget_readings(self) -> None:
+        """Drop the kept joint and base readings after the state was changed from outside step()."""
+        self._joints = None
+        self._base_vel = None
 
     def step_control(self) -> None:
         """Advance by one control period (control_dt_s)."""
@@ -236,10 +255,8 @@ class World:
     # -- measuring ----------------------------------------------------------------------------
     def joint_state(self) -> tuple[Vec, Vec]:
         """Joint angles (rad) and velocities (rad/s)."""
-        states = self.client.getJointStates(self.robot, list(range(N_JOINTS)))
-        q = np.fromiter((s[0] for s in states), dtype=np.float64, count=N_JOINTS)
-        qdot = np.fromiter((s[1] for s in states), dtype=np.float64, count=N_JOINTS)
-        return q, qdot
+        q, qdot = self._joints if self._joints is not None else self._read_joints()
+        return q.copy(), qdot.copy()
 
     def actuator_positions(self) -> Vec:
         """The actuators' present coordinates (rad)."""
@@ -248,11 +265,9 @@ class World:
     def measure(self) -> Measurement:
         """Everything the controller and the task read at a control tick."""
         cid, robot, cfg = self._cid, self.robot, self.cfg
-        states = pb.getJointStates(robot, _JOINTS, physicsClientId=cid)
-        q = np.array([s[0] for s in states])
-        qdot = np.array([s[1] for s in states])
+        q, qdot = self._joints if self._joints is not None else self._read_joints()
         pos, orn = pb.getBasePositionAndOrientation(robot, physicsClientId=cid)
-        vel, omega = pb.getBaseVelocity(robot, physicsClientId=cid)
+        vel, omega = self._base_vel if self._base_vel is not None else self._read_base_vel()
         links = pb.getLinkStates(robot, _ALL_LINKS, physicsClientId=cid)
         link_com = np.array([ls[0] for ls in links])
         torso_pos = np.array(pos)
@@ -320,6 +335,7 @@ class World:
         path = Path(path)
         self.rebuild()
         self.client.restoreState(fileName=str(path))
+        self._forget_readings()
         extra = np.load(path.with_suffix(".npy"))
         self.time_s = float(extra[0])
         self._last_vel = extra[1:4].copy()
