@@ -49,11 +49,16 @@ class Controller:
         layout: GenomeLayout,
         balancer: Vec,
         width_offset_m: float = 0.0,
+        *,
+        walk: SuggestedWalk | None = None,
+        schedule: Schedule | None = None,
     ) -> None:
         self.genome = layout.check(genome)
         self.layout = layout
-        self.walk = SuggestedWalk(cfg.trajectory, width_offset_m=width_offset_m)
-        self.schedule = Schedule(cfg.trajectory)
+        # Building a walk costs milliseconds (it tabulates the trajectories), so callers that run
+        # many trials of one condition pass theirs in.
+        self.walk = walk if walk is not None else SuggestedWalk(cfg.trajectory, width_offset_m=width_offset_m)
+        self.schedule = schedule if schedule is not None else Schedule(cfg.trajectory)
         self.balancer = balancer
 
     def deviations(self, t_s: float, inputs: Vec, inhibit: bool) -> Vec:

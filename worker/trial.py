@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 import tempfile
 import time
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,6 +28,8 @@ from common.deme_tests import DemeTest, ladder
 from common.genome import GenomeLayout
 from common.messages import EvalJob, EvalResult, TrialResult
 from common.robot import joints_to_actuators
+from common.schedule import Schedule
+from common.trajectories import SuggestedWalk
 from worker.controller import Controller, load_balancer
 from worker.scoring import ScoreAccumulator
 from worker.world import Measurement, World
@@ -34,6 +37,9 @@ from worker.world import Measurement, World
 Vec = npt.NDArray[np.float64]
 
 TickHook = Callable[[float, Measurement, Controller], None]
+
+#: Pre-walk snapshots kept per runner: enough for every deme alive in a generation (about 4 x 5).
+PREWALK_CACHE_SIZE = 64
 
 #: The snapshot is taken this long (s) before the walk starts, ahead of the first cross-fade.
 PREWALK_MARGIN_S = 0.05
@@ -80,7 +86,11 @@ class TrialRunner:
         self._tmp = tempfile.TemporaryDirectory(prefix="demewalk-prewalk-")
         self.cache_dir = Path(cache_dir) if cache_dir else Path(self._tmp.name)
         self.cache_dir.mkdir(parents=True, exist_ok=True)
-        self._cache: dict[int, Prewalk] = {}
+        # Conditions change every generation (common random numbers per deme and generation), so the
+        # cache keeps the most recent ones only and deletes the files of those it forgets.
+        self._cache: OrderedDict[int, Prewalk] = OrderedDict()
+        self._walks: dict[float, SuggestedWalk] = {}
+        self.schedule = Schedule(cfg.trajectory)
         self.prewalk_sims = 0
         #: Wall time (s) spent per phase, for benchmarks: the pre-walk simulation, the restore from
         #: its snapshot, and the walk itself (the deme's test).
@@ -96,14 +106,25 @@ class TrialRunner:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
+    def _controller(self, genome: npt.NDArray[np.float32], width_offset_m: float) -> Controller:
+        """A controller for this genome, reusing the walk of this stance width."""
+        walk = self._walks.get(width_offset_m)
+        if walk is None:
+            if len(self._walks) > 64:  # conditions change every generation; keep the cache small
+                self._walks.clear()
+            walk = self._walks[width_offset_m] = SuggestedWalk(self.cfg.trajectory, width_offset_m=width_offset_m)
+        return Controller(self.cfg, genome, self.layout, self.balancer, width_offset_m, walk=walk,
+                          schedule=self.schedule)
+
     # -- the genome-independent phase ---------------------------------------------------------
     def prewalk(self, cond: TrialCondition, use_cache: bool = True) -> Prewalk:
         """Simulate lowering, balancing and the push for a condition, ending in a snapshot file."""
         if use_cache and cond.seed in self._cache:
+            self._cache.move_to_end(cond.seed)
             return self._cache[cond.seed]
         t_start = time.perf_counter()
         cfg, world = self.cfg, self.world
-        ctrl = Controller(cfg, self.layout.zeros(), self.layout, self.balancer, cond.width_offset_m)
+        ctrl = self._controller(self.layout.zeros(), cond.width_offset_m)
         world.rebuild()
         world.place(ctrl.walk.joints(-1.0), height_m=cfg.trial.drop_height_m)
         world.set_command(joints_to_actuators(ctrl.walk.joints(-1.0)))
@@ -133,6 +154,10 @@ class TrialRunner:
         pre = Prewalk(path, fell, walk_start)
         if use_cache:
             self._cache[cond.seed] = pre
+            while len(self._cache) > PREWALK_CACHE_SIZE:
+                _, old = self._cache.popitem(last=False)
+                old.snapshot.unlink(missing_ok=True)
+                old.snapshot.with_suffix(".npy").unlink(missing_ok=True)
         self.timing["prewalk_s"] += time.perf_counter() - t_start
         return pre
 
@@ -160,7 +185,7 @@ class TrialRunner:
                                diverged=False, terms=terms, total=total)
         t0 = time.perf_counter()
         world.restore_snapshot(pre.snapshot)
-        ctrl = Controller(cfg, genome, self.layout, self.balancer, cond.width_offset_m)
+        ctrl = self._controller(genome, cond.width_offset_m)
         t1 = time.perf_counter()
         dt = cfg.world.control_dt_s
         start_abs = world.time_s

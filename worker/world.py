@@ -63,6 +63,7 @@ class World:
         if not Path(urdf).is_file():
             raise FileNotFoundError(f"robot URDF {str(urdf)!r} does not exist")
         self.cfg = world_cfg
+        self._gui = gui
         self.client = BulletClient(connection_mode=pb.GUI if gui else pb.DIRECT)
         self._cid: int = self.client._client
         #: The stepSimulation function called by step(); a benchmark may wrap it to time it alone.
@@ -87,10 +88,11 @@ class World:
             deterministicOverlappingPairs=1,
         )
         c.setAdditionalSearchPath(pybullet_data.getDataPath())
-        self.plane = c.loadURDF("plane.urdf")
-        self.robot = c.loadURDF(
-            str(cfg.urdf), [0.0, 0.0, 1.5], flags=pb.URDF_USE_INERTIA_FROM_FILE
-        )
+        # Visual shapes only matter in the GUI (renders use their own scene); skipping them makes a
+        # rebuild, done before every trial's restore, about a third cheaper.
+        visuals = 0 if self._gui else pb.URDF_IGNORE_VISUAL_SHAPES
+        self.plane = c.loadURDF("plane.urdf", flags=visuals)
+        self.robot = c.loadURDF(str(cfg.urdf), [0.0, 0.0, 1.5], flags=pb.URDF_USE_INERTIA_FROM_FILE | visuals)
         c.changeDynamics(self.plane, -1, lateralFriction=cfg.ground_friction)
         for link in FOOT_LINK_INDICES:
             c.changeDynamics(self.robot, link, lateralFriction=cfg.foot_friction)
