@@ -236,7 +236,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="benchmarks that print their figures")
     p.add_argument("what", choices=["sim", "eval", "master", "cluster"], help="which benchmark")
     p.add_argument("--workers", type=int, default=2, help="cluster: worker processes")
-    p.add_argument("--jobs", type=int, default=40, help="cluster: evaluations to time")
+    p.add_argument("--jobs", type=int, default=60, help="cluster: evaluations to time")
     p.add_argument("--json", action="store_true", help="end with one JSON line")
     p.add_argument("--seconds", type=float, default=5.0, help="simulated seconds to time")
     _config_args(p)

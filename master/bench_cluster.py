@@ -41,9 +41,9 @@ def _time_batch(evaluate: Any, jobs: list[EvalJob]) -> tuple[float, dict[str, fl
     return time.perf_counter() - t0, scores
 
 
-def bench_cluster(cfg: RunConfig, workers: int, n_jobs: int = 40, deme: int = 0) -> dict[str, Any]:
+def bench_cluster(cfg: RunConfig, workers: int, n_jobs: int = 60, deme: int = 0) -> dict[str, Any]:
     """Evaluations per second through the protocol and through plain processes, and their ratio."""
-    warm = _jobs(cfg, 2 * workers, deme, "warm")
+    warm = _jobs(cfg, 6 * workers, deme, "warm")  # enough that every worker has built its runner and cache
     jobs = _jobs(cfg, n_jobs, deme, "main")
     with LocalEvaluator(cfg, workers) as plain:
         _time_batch(plain, warm)
