@@ -154,6 +154,7 @@ def _cmd_balance(args: argparse.Namespace) -> int:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
+    import os
     from pathlib import Path
 
     from master.run_cmd import DEMO_GENERATIONS, run_local
@@ -164,10 +165,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
     outcome = run_local(db, cfg, name=args.run, generations=generations, processes=args.processes,
                         single_process=args.single_process, lease_s=args.lease,
                         allow_change=args.allow_config_change)
+    prog = os.path.relpath(sys.argv[0]) if os.sep in sys.argv[0] else "demewalk"
     print(f"database: {outcome.db.resolve()} (run {outcome.run_name!r}, generation {outcome.generation})")
-    print(f"  look at it:  demewalk plot {outcome.db} --out deme-scores.png   "
-          f"(or: sqlite3 {outcome.db} 'select * from deme_stats')")
-    print(f"  continue:    demewalk run --db {outcome.db} --run {outcome.run_name} --generations "
+    print(f"  look at it:  {prog} plot {outcome.db} --out deme-scores.png   (Figure 6)")
+    print(f"               {prog} report {outcome.db} --out report/   (an HTML page with a filmstrip and an animation)")
+    print(f"  continue:    {prog} run --db {outcome.db} --run {outcome.run_name} --generations "
           f"{outcome.generation + generations}")
     return 130 if outcome.stopped else 0
 

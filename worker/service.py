@@ -535,7 +535,9 @@ def local_workers(
         cmd += ["--connect", ep]
     root = Path(__file__).resolve().parents[1]
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")]))
-    proc = subprocess.Popen(cmd, cwd=root, env=env)
+    # The workers report on stderr; their stdout only carries PyBullet's connect chatter, which
+    # would break into the master's progress lines.
+    proc = subprocess.Popen(cmd, cwd=root, env=env, stdout=subprocess.DEVNULL)
     try:
         yield proc
     finally:
