@@ -42,30 +42,26 @@ def test_lowered_robot_with_fixed_pose_stands_for_five_seconds(world):
     assert np.linalg.norm(last.com[:2] - last.feet_centre[:2]) < 0.12
 
 
+def _falls_within(world: World, seconds: float) -> bool:
+    for _ in range(round(seconds / CFG.world.control_dt_s)):
+        world.step_control()
+        if world.measure().fallen:
+            return True
+    return False
+
+
 def test_large_push_knocks_it_over(world):
     ms = _stand(world, 1.0)
     assert not ms[-1].fallen
     world.push(np.array([0.0, 400.0, 0.0]), 0.1)  # 40 N s sideways
-    fell = False
-    for _ in range(300):
-        world.step_control()
-        if world.measure().fallen:
-            fell = True
-            break
-    assert fell
+    assert _falls_within(world, 3.0)
 
 
 def test_vented_actuators_let_it_collapse(world):
     ms = _stand(world, 1.0)
     assert not ms[-1].fallen
     world.vent_actuators()
-    fell = False
-    for _ in range(300):
-        world.step_control()
-        if world.measure().fallen:
-            fell = True
-            break
-    assert fell
+    assert _falls_within(world, 3.0)
 
 
 def test_standing_imu_reads_gravity_and_inputs_are_small(world):

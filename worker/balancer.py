@@ -9,7 +9,6 @@ own GA operators (segregation and the paper's point mutation) on a single chromo
 from __future__ import annotations
 
 import json
-import math
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
@@ -25,7 +24,7 @@ from common.ga_ops import mutate_weight
 from common.networks import TOPO_BALANCE, make_topologies, save_network
 from common.robot import joints_to_actuators
 from worker.controller import balance_deviation
-from worker.trial import trial_condition
+from worker.trial import push, trial_condition
 from worker.world import World
 
 Vec = npt.NDArray[np.float64]
@@ -61,9 +60,7 @@ def balance_trial(
     pitch_sum, counted = 0.0, 0
     for i in range(n_ticks):
         if i == push_tick:
-            f = cond.push_impulse_n_s / cfg.trial.push_duration_s
-            d = cond.push_direction_rad
-            world.push(np.array([f * math.cos(d), f * math.sin(d), 0.0]), cfg.trial.push_duration_s)
+            push(world, cfg, cond)
         m = world.measure()
         if not world.lowering:
             if m.fallen:

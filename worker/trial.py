@@ -65,6 +65,13 @@ def trial_condition(cfg: RunConfig, seed: int) -> TrialCondition:
     return TrialCondition(seed, impulse, direction, width)
 
 
+def push(world: World, cfg: RunConfig, cond: TrialCondition) -> None:
+    """Start the condition's push: its impulse (N s) spread over push_duration_s, horizontally."""
+    f = cond.push_impulse_n_s / cfg.trial.push_duration_s
+    d = cond.push_direction_rad
+    world.push(np.array([f * math.cos(d), f * math.sin(d), 0.0]), cfg.trial.push_duration_s)
+
+
 @dataclass(frozen=True, slots=True)
 class Prewalk:
     """The saved end of a trial's genome-independent phase."""
@@ -136,9 +143,7 @@ class TrialRunner:
         fell = False
         for i in range(n_ticks):
             if i == push_tick:
-                f = cond.push_impulse_n_s / cfg.trial.push_duration_s
-                d = cond.push_direction_rad
-                world.push(np.array([f * math.cos(d), f * math.sin(d), 0.0]), cfg.trial.push_duration_s)
+                push(world, cfg, cond)
             m = world.measure()
             if m.fallen and not world.lowering:
                 fell = True
