@@ -1,6 +1,11 @@
 """`demewalk run` end to end with real physics: same config and seed, same run, however evaluated."""
 
 import io
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import pytest
 
@@ -9,6 +14,7 @@ from master.store import Store
 from tests.cluster_helpers import cheap_config, history
 
 GENERATIONS = 3
+ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
@@ -56,3 +62,39 @@ def test_a_changed_config_is_refused_unless_asked_for(tmp_path):
         run = s.run_by_name("main")
         assert run.generation == 2
         assert len(s.config_changes(run.id)) == 1
+
+
+def _committed(db) -> int:
+    from master.store import StoreError
+
+    try:
+        with Store(db, create=False) as s:
+            return s.count_evaluations(s.run_by_name("main").id)
+    except StoreError:
+        return 0
+
+
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT])
+def test_a_real_run_process_stopped_mid_generation_resumes_identically(tmp_path, reference, sig):
+    cfg_file = tmp_path / "cfg.json"
+    cfg_file.write_text(cheap_config().canonical_json())
+    db = tmp_path / "run.db"
+    cmd = [sys.executable, "-m", "common.cli", "run", "--db", str(db), "--single-process", "--config", str(cfg_file),
+           "--generations", str(GENERATIONS)]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 300
+        while _committed(db) < 40:  # well into generation 1
+            assert proc.poll() is None, proc.stderr.read().decode()[-2000:] if proc.stderr else ""
+            assert time.monotonic() < deadline, "the run made no progress"
+            time.sleep(0.2)  # polling the database file, not synchronising on elapsed time
+        proc.send_signal(sig)
+        rc = proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert rc == (-signal.SIGKILL if sig == signal.SIGKILL else 130)
+    with Store(db, create=False) as s:
+        assert s.run_by_name("main").generation < GENERATIONS, "it was stopped before the end"
+    run_local(db, None, name="main", generations=GENERATIONS, processes=1, single_process=True, out=io.StringIO())
+    assert history(db) == reference
