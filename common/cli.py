@@ -164,7 +164,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     db = Path(args.db or ("runs/demo.db" if args.demo else "runs/demewalk.db"))
     outcome = run_local(db, cfg, name=args.run, generations=generations, processes=args.processes,
                         single_process=args.single_process, lease_s=args.lease,
-                        allow_change=args.allow_config_change)
+                        allow_change=args.allow_config_change, seed_from=[Path(p) for p in args.seed_from])
     prog = os.path.relpath(sys.argv[0]) if os.sep in sys.argv[0] else "demewalk"
     print(f"database: {outcome.db.resolve()} (run {outcome.run_name!r}, generation {outcome.generation})")
     print(f"  look at it:  {prog} plot {outcome.db} --out deme-scores.png   (Figure 6)")
@@ -255,6 +255,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="resume an existing run with a different config (recorded)")
     p.add_argument("--lease", type=float, default=DEFAULT_LEASE_S, metavar="S",
                    help=f"seconds before a silent worker's job is re-issued (default {DEFAULT_LEASE_S:g})")
+    p.add_argument("--seed-from", action="append", default=[], metavar="FILE",
+                   help="start a new run from an exported controller (demewalk export), in its deme (repeatable)")
     _config_args(p)
     p.set_defaults(func=_cmd_run)
 

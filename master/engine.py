@@ -31,7 +31,7 @@ from common.messages import N_TRIALS, EvalJob, EvalResult
 from common.seeding import founders_rng, lifecycle_rng, trial_seeds
 from master import demes
 from master.demes import Ladder
-from master.lifecycle import Advance, DemeStats, Individual, Invasion, Population, advance, found
+from master.lifecycle import Advance, DemeStats, Individual, Invasion, Population, advance, found, found_from
 from master.store import IndividualRecord, Store
 
 EvaluateBatch = Callable[[list[EvalJob]], Iterator[EvalResult]]
@@ -64,11 +64,23 @@ def _n_trials(cfg: RunConfig) -> int:
 
 
 def start_run(
-    store: Store, cfg: RunConfig, layout: Any, name: str, *, thresholds: Sequence[float] | None = None
+    store: Store,
+    cfg: RunConfig,
+    layout: Any,
+    name: str,
+    *,
+    thresholds: Sequence[float] | None = None,
+    seeds: Sequence[tuple[np.ndarray, int]] = (),
 ) -> int:
-    """Create a run in the store with its founding population (generation 0); returns its id."""
+    """Create a run in the store with its founding population (generation 0); returns its id.
+
+    With seeds (genome, deme) the founders grow from those genomes instead of all-zero ones.
+    """
     ladder = Ladder.from_config(cfg.evolution, resolve_thresholds(cfg) if thresholds is None else thresholds)
-    founders = found(ladder, layout, cfg.evolution, founders_rng(cfg.seed))
+    if seeds:
+        founders = found_from(ladder, layout, cfg.evolution, founders_rng(cfg.seed), seeds)
+    else:
+        founders = found(ladder, layout, cfg.evolution, founders_rng(cfg.seed))
     return store.create_run(name, cfg, founders)
 
 

@@ -29,7 +29,7 @@ Choices where the paper is open:
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -133,6 +133,37 @@ def found(ladder: Ladder, layout: Any, cfg: EvolutionConfig, rng: np.random.Gene
         pos = float(positions[i])
         people.append(Individual(i, _frozen(genome), deme_of(pos), pos, 0, None))
     return Population(0, tuple(people), n, frozenset({ladder.home}))
+
+
+def found_from(
+    ladder: Ladder,
+    layout: Any,
+    cfg: EvolutionConfig,
+    rng: np.random.Generator,
+    seeds: Sequence[tuple[Genome, int]],
+) -> Population:
+    """Generation 0 grown from given genomes (each with the deme it comes from): --seed-from.
+
+    Each seed founds deme_size individuals in its deme (clipped to the ladder): the first an exact
+    copy, the others copies mutated once, so that selection has variation to work on at once.
+    """
+    if not seeds:
+        raise ValueError("found_from needs at least one seed genome")
+    n = ladder.deme_size
+    people: list[Individual] = []
+    invaded = {ladder.home}
+    for genome, deme in seeds:
+        layout.check(genome)
+        d = min(max(int(deme), ladder.lo), ladder.hi - 1)
+        invaded.add(d)
+        positions = d + rng.random(n)
+        for k in range(n):
+            g = np.array(genome, dtype=np.float32)
+            if k > 0:
+                g = ga_ops.mutate(g, layout, rng, **cfg.mutation_kwargs)
+            pos = float(positions[k])
+            people.append(Individual(len(people), _frozen(g), deme_of(pos), pos, 0, None))
+    return Population(0, tuple(people), len(people), frozenset(invaded))
 
 
 def scaled_scores(scores: npt.NDArray[np.float64], floor: float) -> npt.NDArray[np.float64]:

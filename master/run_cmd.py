@@ -13,11 +13,13 @@ import math
 import os
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
 
+import numpy as np
+import numpy.typing as npt
 import zenoh
 
 from common.config import ConfigError, RunConfig
@@ -88,16 +90,26 @@ class ProgressPrinter:
               f"{self.highest:2d} | {demes}", file=self.out, flush=True)
 
 
-def open_or_start(store: Store, cfg: RunConfig | None, name: str, allow_change: bool) -> tuple[int, RunConfig]:
-    """The run's id and config: resumed if the file has it, else started from cfg (or defaults)."""
+def open_or_start(
+    store: Store, cfg: RunConfig | None, name: str, allow_change: bool, seed_from: Sequence[Path] = ()
+) -> tuple[int, RunConfig]:
+    """The run's id and config: resumed if the file has it, else started from cfg (or defaults).
+
+    seed_from: controller files (`demewalk export`) whose genomes found a new run, each in its deme.
+    """
     try:
         rec = store.run_by_name(name)
     except StoreError:
         rec = None
     if rec is None:
         cfg = cfg or RunConfig()
-        run_id = start_run(store, cfg, GenomeLayout.from_config(cfg.trajectory, cfg.network), name)
+        layout = GenomeLayout.from_config(cfg.trajectory, cfg.network)
+        seeds = [_seed_genome(p, cfg, layout) for p in seed_from]
+        run_id = start_run(store, cfg, layout, name, seeds=seeds)
         return run_id, cfg
+    if seed_from:
+        raise ConfigError(f"run {name!r} already exists in {str(store.path)!r}; --seed-from only starts a new run "
+                          "(give another --run name or --db)")
     stored = rec.config()
     if cfg is None or cfg.digest() == stored.digest():
         return rec.id, stored
@@ -108,6 +120,17 @@ def open_or_start(store: Store, cfg: RunConfig | None, name: str, allow_change: 
             "pass --allow-config-change to change it (the change is recorded)"
         )
     return rec.id, cfg
+
+
+def _seed_genome(path: Path, cfg: RunConfig, layout: GenomeLayout) -> tuple[npt.NDArray[np.float32], int]:
+    """A controller file's genome and source deme, checked against this run's genome layout."""
+    from master.export import read_controller
+
+    ctrl = read_controller(path)
+    genome = ctrl.genome
+    if genome.shape != (layout.n_weights,):
+        raise ConfigError(f"{str(path)!r} holds {genome.size} weights; this run's genome has {layout.n_weights}")
+    return genome, int(ctrl.provenance.get("deme", 0))
 
 
 def _best_fn(db: Path, run_id: int, name: str) -> Callable[[int], BestGenome | None]:
@@ -192,6 +215,7 @@ def run_local(
     single_process: bool,
     lease_s: float = DEFAULT_LEASE_S,
     allow_change: bool = False,
+    seed_from: Sequence[Path] = (),
     out: TextIO = sys.stdout,
 ) -> RunOutcome:
     """Start or resume run `name` in db and advance it until `generations` life cycles are done.
@@ -202,7 +226,7 @@ def run_local(
     db.parent.mkdir(parents=True, exist_ok=True)
     check_run_id(name)
     with Store(db) as store:
-        run_id, run_cfg = open_or_start(store, cfg, name, allow_change)
+        run_id, run_cfg = open_or_start(store, cfg, name, allow_change, seed_from)
         n = processes or os.cpu_count() or 1
         mode = "in this process" if single_process else f"{n} local worker process(es) over loopback"
         print(f"run {name!r} (id {run_id}) in {db}: generation {store.run(run_id).generation}, target "
