@@ -169,8 +169,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
     print(f"database: {outcome.db.resolve()} (run {outcome.run_name!r}, generation {outcome.generation})")
     print(f"  look at it:  {prog} plot {outcome.db} --out deme-scores.png   (Figure 6)")
     print(f"               {prog} report {outcome.db} --out report/   (an HTML page with a filmstrip and an animation)")
-    print(f"  continue:    {prog} run --db {outcome.db} --run {outcome.run_name} --generations "
-          f"{outcome.generation + generations}")
+    target = generations if outcome.stopped else outcome.generation + generations
+    print(f"  {'resume' if outcome.stopped else 'continue'}:    {prog} run --db {outcome.db} --run {outcome.run_name} "
+          f"--generations {target}")
     return 130 if outcome.stopped else 0
 
 
@@ -201,16 +202,33 @@ def _cmd_router(args: argparse.Namespace) -> int:
     return int(run_router(args.listen, config_file=args.zenoh_config) or 0)
 
 
+def _unreachable(args: argparse.Namespace, err: Exception) -> int:
+    where = ", ".join(args.connect) or "tcp/127.0.0.1:7447"
+    print(f"demewalk {args.command}: cannot reach {where} ({str(err).split(' at ')[0]}); is a master or router "
+          "running there? (`demewalk run` prints its own endpoint)", file=sys.stderr)
+    return 2
+
+
 def _cmd_status(args: argparse.Namespace) -> int:
+    import zenoh
+
     from master.dispatch import status_main
 
-    return status_main(args.connect, args.run, args.json, args.watch or 0.0, config_file=args.zenoh_config)
+    try:
+        return status_main(args.connect, args.run, args.json, args.watch or 0.0, config_file=args.zenoh_config)
+    except zenoh.ZError as err:
+        return _unreachable(args, err)
 
 
 def _cmd_best(args: argparse.Namespace) -> int:
+    import zenoh
+
     from master.dispatch import best_main
 
-    return best_main(args.connect, args.deme, args.out, args.run, config_file=args.zenoh_config)
+    try:
+        return best_main(args.connect, args.deme, args.out, args.run, config_file=args.zenoh_config)
+    except zenoh.ZError as err:
+        return _unreachable(args, err)
 
 
 def _read_file(path: str) -> bytes:

@@ -191,6 +191,8 @@ class Dispatcher:
         self.early_hold_s = early_hold_s
         self._status_fn = status_fn
         self._best_fn = best_fn
+        #: When set (e.g. to the engine's stop event), a waiting result iterator ends early.
+        self.stop: threading.Event | None = None
         self._observer = observer
         self.started_at = time.time()
 
@@ -292,6 +294,8 @@ class Dispatcher:
                 except queue.Empty:
                     if self._closed.is_set():
                         raise RuntimeError("dispatcher closed before the batch finished") from None
+                    if self.stop is not None and self.stop.is_set():
+                        return  # the engine was asked to stop: it keeps what it has, a restart does the rest
                     continue
                 if isinstance(item, JobFailedError):
                     raise item

@@ -198,6 +198,8 @@ def _drive(
                     best_fn=_best_fn(store.path, run_id, name)) as dispatcher, workers:
         engine = Engine(store, run_id, cfg, layout, _with_ticker(dispatcher.evaluate_batch, out),
                         allow_config_change=allow_change, on_generation=on_generation)
+        # A Ctrl-C in a terminal reaches the local workers too; the engine must not wait for them.
+        dispatcher.stop = engine.stop
         with stop_on_sigint(engine):
             progress = engine.run(generations)
     if progress.stopped:
@@ -236,6 +238,7 @@ def run_local(
                 return _drive(store, run_id, name, run_cfg, session, generations, lease_s, allow_change, out,
                               InProcessWorker(session, trial_runner_factory))
         port = free_port()
+        print(f"  live status: demewalk status --connect {loopback_endpoint(port)} [--watch]", file=out, flush=True)
         with zenoh.open(loopback_master_config(port)) as session:
             return _drive(store, run_id, name, run_cfg, session, generations, lease_s, allow_change, out,
                           local_workers([loopback_endpoint(port)], n))
