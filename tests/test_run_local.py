@@ -1,6 +1,7 @@
 """`demewalk run` end to end with real physics: same config and seed, same run, however evaluated."""
 
 import io
+import os
 import signal
 import subprocess
 import sys
@@ -74,21 +75,29 @@ def _committed(db) -> int:
         return 0
 
 
-@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT])
-def test_a_real_run_process_stopped_mid_generation_resumes_identically(tmp_path, reference, sig):
+@pytest.mark.parametrize(
+    ("sig", "mode"),
+    [(signal.SIGKILL, "--single-process"), (signal.SIGINT, "--single-process"), (signal.SIGINT, "terminal")],
+)
+def test_a_real_run_process_stopped_mid_generation_resumes_identically(tmp_path, reference, sig, mode):
+    """SIGKILL, or Ctrl-C; "terminal" sends it to the whole process group, local workers included."""
     cfg_file = tmp_path / "cfg.json"
     cfg_file.write_text(cheap_config().canonical_json())
     db = tmp_path / "run.db"
-    cmd = [sys.executable, "-m", "common.cli", "run", "--db", str(db), "--single-process", "--config", str(cfg_file),
-           "--generations", str(GENERATIONS)]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    cmd = [sys.executable, "-m", "common.cli", "run", "--db", str(db), "--config", str(cfg_file),
+           "--generations", str(GENERATIONS), *(["--single-process"] if mode == "--single-process" else [])]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            start_new_session=True)
     try:
         deadline = time.monotonic() + 300
         while _committed(db) < 40:  # well into generation 1
             assert proc.poll() is None, proc.stderr.read().decode()[-2000:] if proc.stderr else ""
             assert time.monotonic() < deadline, "the run made no progress"
             time.sleep(0.2)  # polling the database file, not synchronising on elapsed time
-        proc.send_signal(sig)
+        if mode == "terminal":
+            os.killpg(proc.pid, sig)
+        else:
+            proc.send_signal(sig)
         rc = proc.wait(timeout=60)
     finally:
         if proc.poll() is None:
