@@ -36,6 +36,7 @@ from sqlalchemy import (
     String,
     Text,
     create_engine,
+    delete,
     event,
     func,
     inspect,
@@ -584,10 +585,19 @@ class Store:
         with self._tx() as s:
             return self._count_evaluations(s, run_id)
 
-    @staticmethod
-    def _count_evaluations(s: Session, run_id: int) -> int:
-        q = select(func.count()).select_from(EvaluationRow).where(EvaluationRow.run_id == run_id)
-        return int(s.scalar(q) or 0)
+    @classmethod
+    def _count_evaluations(cls, s: Session, run_id: int) -> int:
+        # Every individual of a completed generation was evaluated once, so completed generations
+        # count by their size: retention may have dropped most of their evaluation rows.
+        done = s.scalar(
+            select(func.coalesce(func.sum(GenerationRow.n_individuals), 0))
+            .where(GenerationRow.run_id == run_id, GenerationRow.completed_at.is_not(None))
+        )
+        current = s.scalar(
+            select(func.count()).select_from(EvaluationRow)
+            .where(EvaluationRow.run_id == run_id, EvaluationRow.generation == cls._run_row(s, run_id).generation)
+        )
+        return int(done or 0) + int(current or 0)
 
     def best(self, run_id: int, deme: int) -> tuple[IndividualRecord, EvaluationRecord] | None:
         """The best-scoring individual of a deme whose genome is still stored, from its latest generation."""
@@ -671,6 +681,13 @@ class Store:
                     .where(IndividualRow.run_id == run_id, IndividualRow.birth_generation == g,
                            IndividualRow.id.not_in(keep))
                     .values(genome=None)
+                )
+                # The scored generation's evaluations go too, but for each deme's best: statistics,
+                # events and the evaluation count (generation sizes) keep what the plots need.
+                s.execute(
+                    delete(EvaluationRow)
+                    .where(EvaluationRow.run_id == run_id, EvaluationRow.generation == g,
+                           EvaluationRow.individual_id.not_in(keep))
                 )
             self._insert_population(s, run_id, adv.population, now)
             run.generation = adv.population.generation

@@ -7,8 +7,8 @@ from pathlib import Path
 from common.config import RunConfig, apply_overrides
 from master.store import Store
 
-#: One deme of 30, two trials each: a real but short evolution.
-CHEAP = ["evolution.max_alive=30", "trial.n_trials=2", "seed=4242"]
+#: One deme of 30, two trials each: a real but short evolution; everything kept for comparisons.
+CHEAP = ["evolution.max_alive=30", "trial.n_trials=2", "seed=4242", "evolution.genome_retention=all"]
 
 
 def cheap_config() -> RunConfig:

@@ -29,7 +29,9 @@ from tests.helpers import small_ladder
 
 ROOT = Path(__file__).resolve().parents[1]
 LAYOUT = GenomeLayout({}, ("walk_right",) * 22, (6,) * 22, tuple(range(0, 132, 6)), 132)
-EVO = {"n_demes": 6, "deme_size": 8, "max_alive": 24, "thresholds": [None, 0.3, 0.6, 0.9, 1.2, 1.5]}
+# Everything kept, so that the comparisons below see every evaluation.
+EVO = {"n_demes": 6, "deme_size": 8, "max_alive": 24, "thresholds": [None, 0.3, 0.6, 0.9, 1.2, 1.5],
+       "genome_retention": "all"}
 TRIAL = small_ladder(6)
 CFG = RunConfig.model_validate({"evolution": EVO, "trial": TRIAL})
 GENERATIONS = 6

@@ -167,7 +167,13 @@ def test_genome_retention(tmp_path: Path, retention: str) -> None:
             else:
                 assert kept == best
         assert all(r.genome is not None for r in store.population(rid))  # the current population
-        assert len(store.evaluations(rid)) == sum(len(store.population(rid, g)) for g in range(3))
+        evaluated = sum(len(store.population(rid, g)) for g in range(3))
+        assert store.count_evaluations(rid) == evaluated  # counted by generation sizes, whatever is kept
+        if retention == "all":
+            assert len(store.evaluations(rid)) == evaluated
+        else:  # only each generation's best per deme keeps its evaluation
+            kept_evals = {(e.generation, e.individual_id) for e in store.evaluations(rid)}
+            assert kept_evals == {(a.generation, st.best_id) for a in advs for st in a.stats if st.best_id is not None}
         assert len(store.deme_stats(rid)) == sum(len(a.stats) for a in advs)  # always kept
         best_rec = store.best(rid, 0)
         assert best_rec is not None

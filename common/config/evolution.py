@@ -119,8 +119,9 @@ class EvolutionConfig(Section):
     genome_retention: Literal["population_and_best", "all"] = Field(
         default="population_and_best",
         description=(
-            "genomes kept in the store: the current population plus each generation's best per deme, "
-            "or every genome ever evaluated; statistics, scores and events are always kept"
+            "what the store keeps: the current population plus each generation's best per deme (genome "
+            "and evaluation), or every genome and evaluation; statistics, events and the evaluation "
+            "count are always kept"
         ),
     )
 
