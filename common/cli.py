@@ -212,7 +212,7 @@ def _unreachable(args: argparse.Namespace, err: Exception) -> int:
 def _cmd_status(args: argparse.Namespace) -> int:
     import zenoh
 
-    from master.dispatch import status_main
+    from master.status_client import status_main
 
     try:
         return status_main(args.connect, args.run, args.json, args.watch or 0.0, config_file=args.zenoh_config)
@@ -223,7 +223,7 @@ def _cmd_status(args: argparse.Namespace) -> int:
 def _cmd_best(args: argparse.Namespace) -> int:
     import zenoh
 
-    from master.dispatch import best_main
+    from master.status_client import best_main
 
     try:
         return best_main(args.connect, args.deme, args.out, args.run, config_file=args.zenoh_config)

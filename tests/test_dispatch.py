@@ -38,15 +38,8 @@ from common.protocol import (
     ResultBatch,
 )
 from common.zconf import free_port, loopback_endpoint, loopback_master_config, loopback_worker_config
-from master.dispatch import (
-    Dispatcher,
-    JobFailedError,
-    QueryError,
-    StatusBoard,
-    fetch_best,
-    fetch_status,
-    list_runs,
-)
+from master.dispatch import Dispatcher, JobFailedError, StatusBoard
+from master.status_client import QueryError, fetch_best, fetch_status, list_runs
 
 RUN = "t-run"
 

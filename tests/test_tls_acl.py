@@ -29,7 +29,8 @@ from fake_eval import CFG, Collector, Events, WorkerProcs, check_results, kind, 
 from common import keys, wire
 from common.protocol import BestGenome, ConfigReply, JobBatch, JobRequest, ResultAck, ResultBatch
 from common.zconf import free_port, make_config
-from master.dispatch import Dispatcher, fetch_best, fetch_status, list_runs
+from master.dispatch import Dispatcher
+from master.status_client import fetch_best, fetch_status, list_runs
 
 ROOT = Path(__file__).resolve().parents[1]
 ZENOH_DIR = ROOT / "deploy" / "zenoh"
