@@ -35,6 +35,7 @@ class TrialResult(Message):
     """One trial: how long the robot survived, why it stopped, the score terms and their total."""
 
     seed: int
+    condition: int = 0  # which of the seed's conditions was used (>0: earlier ones fell before the walk)
     time_survived_s: float
     test_length_s: float
     fell: bool

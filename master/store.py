@@ -264,6 +264,7 @@ class TrialRecord:
     diverged: bool
     terms: dict[str, float]
     total: float
+    condition: int = 0  # which of the seed's trial conditions was used
 
 
 @dataclass(frozen=True, slots=True)
@@ -346,6 +347,7 @@ def _eval_rec(r: EvaluationRow) -> EvaluationRecord:
             diverged=bool(t["diverged"]),
             terms={str(k): float(v) for k, v in t["terms"].items()},
             total=float(t["total"]),
+            condition=int(t.get("condition", 0)),
         )
         for t in r.trials
     )

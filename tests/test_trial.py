@@ -130,3 +130,49 @@ def test_same_job_in_two_fresh_processes_is_bit_identical(runner):
     assert outs[0] == outs[1]
     here = runner.evaluate(job).model_copy(update={"wall_time_s": 0.0}).model_dump(mode="json")
     assert here == outs[0]
+
+
+def test_sensor_noise_depends_on_the_trial_not_on_what_ran_before():
+    from common.config import apply_overrides
+
+    cfg = apply_overrides(CFG, ["world.imu_gyro_noise_rad_s=0.5", "world.imu_accel_noise_m_s2=2.0",
+                                "world.joint_angle_noise_rad=0.01"])
+    layout_runner = TrialRunner(cfg)
+    other = TrialRunner(cfg)
+    try:
+        g = _genome(layout_runner, seed=4)
+        test = layout_runner.tests[1]
+        first = layout_runner.run_trial(g, test, SEEDS[0])
+        other.run_trial(g, test, SEEDS[1])  # a different trial first, in the other runner
+        again = other.run_trial(g, test, SEEDS[0], use_cache=False)
+        assert first == again
+        clean = TrialRunner(CFG)
+        try:
+            assert clean.run_trial(g, test, SEEDS[0]) != first, "the noise reaches the trial"
+        finally:
+            clean.close()
+    finally:
+        layout_runner.close()
+        other.close()
+
+
+def test_a_condition_that_falls_before_the_walk_is_replaced(monkeypatch):
+    import worker.trial as trial_mod
+
+    runner = TrialRunner(CFG)
+    try:
+        real = runner._simulate_prewalk
+        calls: list[int] = []
+
+        def first_falls(cond):
+            calls.append(cond.attempt)
+            fell = real(cond)
+            return True if cond.attempt == 0 else fell
+
+        monkeypatch.setattr(runner, "_simulate_prewalk", first_falls)
+        tr = runner.run_trial(runner.layout.zeros(), runner.tests[0], SEEDS[2])
+        assert calls[:2] == [0, 1]
+        assert tr.condition == 1 and tr.time_survived_s > 0
+        assert trial_mod.trial_condition(CFG, SEEDS[2], 1) != trial_mod.trial_condition(CFG, SEEDS[2], 0)
+    finally:
+        runner.close()

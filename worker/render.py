@@ -37,7 +37,7 @@ from common.robot import N_JOINTS
 from common.schedule import Schedule
 from worker.controller import Controller
 from worker.scoring import ScoreAccumulator
-from worker.trial import TrialRunner, trial_condition
+from worker.trial import TrialRunner
 from worker.world import Measurement, World
 
 Rgb = npt.NDArray[np.uint8]
@@ -143,7 +143,7 @@ def record_walk(
     world, dt = runner.world, runner.cfg.world.control_dt_s
     if not rec.poses:
         # It fell before the walk, so no tick was recorded: show where the pre-walk phase ended.
-        world.restore_snapshot(runner.prewalk(trial_condition(runner.cfg, seed)).snapshot)
+        world.restore_snapshot(runner.prewalk(seed).snapshot)
         rec.poses.append(_pose_of(world, 0.0, "fell before the walk", result.total))
     if result.fell:
         last = rec.poses[-1]

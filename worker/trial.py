@@ -38,6 +38,11 @@ Vec = npt.NDArray[np.float64]
 
 TickHook = Callable[[float, Measurement, Controller], None]
 
+#: A condition under which the balancer lets the robot fall before the walk tests no genome, and with
+#: common random numbers it would zero one trial of a whole deme. Such a condition is replaced by
+#: the seed's next one (genome-independent, so deterministic); after this many, the trial counts 0.
+PREWALK_ATTEMPTS = 8
+
 #: Pre-walk snapshots kept per runner: enough for every deme alive in a generation (about 4 x 5).
 PREWALK_CACHE_SIZE = 64
 
@@ -53,16 +58,25 @@ class TrialCondition:
     push_impulse_n_s: float
     push_direction_rad: float
     width_offset_m: float
+    attempt: int = 0
 
 
-def trial_condition(cfg: RunConfig, seed: int) -> TrialCondition:
-    """The conditions of the trial with this seed: push size and direction, stance width offset."""
+def trial_condition(cfg: RunConfig, seed: int, attempt: int = 0) -> TrialCondition:
+    """The conditions of the trial with this seed: push size and direction, stance width offset.
+
+    attempt > 0 draws a fresh condition from the same seed (see PREWALK_ATTEMPTS).
+    """
     t = cfg.trial
-    rng = np.random.default_rng(np.random.SeedSequence(seed))
+    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(attempt,)))
     impulse = float(rng.uniform(t.push_impulse_min_n_s, t.push_impulse_max_n_s))
     direction = float(rng.uniform(-math.pi, math.pi))
     width = float(rng.uniform(-t.foot_spacing_range_m, t.foot_spacing_range_m))
-    return TrialCondition(seed, impulse, direction, width)
+    return TrialCondition(seed, impulse, direction, width, attempt)
+
+
+def noise_seed(seed: int, attempt: int, phase: int) -> np.random.SeedSequence:
+    """The sensor-noise stream of one phase (1: before the walk, 2: the walk) of a trial."""
+    return np.random.SeedSequence(seed, spawn_key=(attempt, phase))
 
 
 def push(world: World, cfg: RunConfig, cond: TrialCondition) -> None:
@@ -77,8 +91,9 @@ class Prewalk:
     """The saved end of a trial's genome-independent phase."""
 
     snapshot: Path
-    fell: bool
+    fell: bool  # every attempt fell before the walk
     walk_start_abs_s: float
+    cond: TrialCondition
 
 
 class TrialRunner:
@@ -124,15 +139,38 @@ class TrialRunner:
                           schedule=self.schedule)
 
     # -- the genome-independent phase ---------------------------------------------------------
-    def prewalk(self, cond: TrialCondition, use_cache: bool = True) -> Prewalk:
-        """Simulate lowering, balancing and the push for a condition, ending in a snapshot file."""
-        if use_cache and cond.seed in self._cache:
-            self._cache.move_to_end(cond.seed)
-            return self._cache[cond.seed]
+    def prewalk(self, seed: int, use_cache: bool = True) -> Prewalk:
+        """The genome-independent phase of the trial with this seed, ending in a snapshot file.
+
+        Conditions in which the robot falls before the walk are replaced (PREWALK_ATTEMPTS).
+        """
+        if use_cache and seed in self._cache:
+            self._cache.move_to_end(seed)
+            return self._cache[seed]
         t_start = time.perf_counter()
+        for attempt in range(PREWALK_ATTEMPTS):
+            cond = trial_condition(self.cfg, seed, attempt)
+            fell = self._simulate_prewalk(cond)
+            if not fell:
+                break
+        path = self.cache_dir / f"prewalk-{seed}-{'c' if use_cache else 'u'}.bullet"
+        self.world.save_snapshot(path)
+        pre = Prewalk(path, fell, self.cfg.trial.walk_start_s, cond)
+        if use_cache:
+            self._cache[seed] = pre
+            while len(self._cache) > PREWALK_CACHE_SIZE:
+                _, old = self._cache.popitem(last=False)
+                old.snapshot.unlink(missing_ok=True)
+                old.snapshot.with_suffix(".npy").unlink(missing_ok=True)
+        self.timing["prewalk_s"] += time.perf_counter() - t_start
+        return pre
+
+    def _simulate_prewalk(self, cond: TrialCondition) -> bool:
+        """Lower, balance and push under one condition; True if the robot fell before the walk."""
         cfg, world = self.cfg, self.world
         ctrl = self._controller(self.layout.zeros(), cond.width_offset_m)
         world.rebuild()
+        world.seed_noise(noise_seed(cond.seed, cond.attempt, 1))
         world.place(ctrl.walk.joints(-1.0), height_m=cfg.trial.drop_height_m)
         world.set_command(joints_to_actuators(ctrl.walk.joints(-1.0)))
         world.lower(cfg.trial.lower_speed_m_s, cfg.trial.release_s)
@@ -153,18 +191,7 @@ class TrialRunner:
         self.prewalk_sims += 1
         if world.lowering:
             raise RuntimeError("the robot still hangs on the crane when the walk should start")
-        name = f"prewalk-{cond.seed}-{'c' if use_cache else 'u'}.bullet"
-        path = self.cache_dir / name
-        world.save_snapshot(path)
-        pre = Prewalk(path, fell, walk_start)
-        if use_cache:
-            self._cache[cond.seed] = pre
-            while len(self._cache) > PREWALK_CACHE_SIZE:
-                _, old = self._cache.popitem(last=False)
-                old.snapshot.unlink(missing_ok=True)
-                old.snapshot.with_suffix(".npy").unlink(missing_ok=True)
-        self.timing["prewalk_s"] += time.perf_counter() - t_start
-        return pre
+        return fell
 
     # -- one trial ----------------------------------------------------------------------------
     def run_trial(
@@ -181,15 +208,16 @@ class TrialRunner:
         (walk time s, the measurement, the controller); renderers use it, scoring does not.
         """
         cfg, world = self.cfg, self.world
-        cond = trial_condition(cfg, seed)
-        pre = self.prewalk(cond, use_cache=use_cache and cfg.trial.prewalk_cache)
+        pre = self.prewalk(seed, use_cache=use_cache and cfg.trial.prewalk_cache)
+        cond = pre.cond
         score = ScoreAccumulator(cfg.score)
         if pre.fell:
             terms, total = score.finish(0.0)
-            return TrialResult(seed=seed, time_survived_s=0.0, test_length_s=test.end_s, fell=True,
-                               diverged=False, terms=terms, total=total)
+            return TrialResult(seed=seed, condition=cond.attempt, time_survived_s=0.0, test_length_s=test.end_s,
+                               fell=True, diverged=False, terms=terms, total=total)
         t0 = time.perf_counter()
         world.restore_snapshot(pre.snapshot)
+        world.seed_noise(noise_seed(seed, cond.attempt, 2))
         ctrl = self._controller(genome, cond.width_offset_m)
         t1 = time.perf_counter()
         dt = cfg.world.control_dt_s
@@ -220,7 +248,8 @@ class TrialRunner:
         t2 = time.perf_counter()
         self.timing["restore_s"] += t1 - t0
         self.timing["walk_s"] += t2 - t1
-        return TrialResult(seed=seed, time_survived_s=round(survived, 9), test_length_s=test.end_s,
+        return TrialResult(seed=seed, condition=cond.attempt, time_survived_s=round(survived, 9),
+                           test_length_s=test.end_s,
                            fell=fell, diverged=diverged, terms=terms, total=total)
 
     # -- a job --------------------------------------------------------------------------------

@@ -190,6 +190,10 @@ class World:
         )
         self._lowering += 1
 
+    def seed_noise(self, seq: np.random.SeedSequence) -> None:
+        """Restart the sensor-noise stream: trials seed it, so noise never depends on job order."""
+        self._noise = np.random.default_rng(seq)
+
     # -- acting -------------------------------------------------------------------------------
     def set_command(self, a_nom: Vec) -> None:
         """Nominal positions of the 12 actuators (actuator coordinates, rad), held until changed."""
@@ -280,11 +284,17 @@ class World:
         imu = imu_reading(rot, self._accel, np.array(omega), cfg.gravity_m_s2)
         inputs = controller_inputs(rot, vel)
         if self._noisy:
+            noise = self._noise
             imu = Imu(
-                imu.accel_m_s2 + self._noise.normal(0, cfg.imu_accel_noise_m_s2, 3),
-                imu.gyro_rad_s + self._noise.normal(0, cfg.imu_gyro_noise_rad_s, 3),
+                imu.accel_m_s2 + noise.normal(0, cfg.imu_accel_noise_m_s2, 3),
+                imu.gyro_rad_s + noise.normal(0, cfg.imu_gyro_noise_rad_s, 3),
             )
-            q = q + self._noise.normal(0, cfg.joint_angle_noise_rad, N_JOINTS)
+            q = q + noise.normal(0, cfg.joint_angle_noise_rad, N_JOINTS)
+            # The processed inputs carry one control tick's worth of integrated IMU error: rates
+            # integrate to lean and yaw, accelerations to velocity.
+            dt = cfg.control_dt_s
+            g, a = cfg.imu_gyro_noise_rad_s * dt, cfg.imu_accel_noise_m_s2 * dt
+            inputs = inputs + noise.normal(0.0, 1.0, 5) * np.array((g, g, a, a, g))
         finite = math.isfinite(float(qdot.sum() + q.sum() + torso_pos.sum()))
         diverged = (not finite) or float(np.abs(qdot).max()) > cfg.max_joint_speed_rad_s
         fallen = (
