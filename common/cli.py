@@ -12,7 +12,9 @@ import sys
 from collections.abc import Callable, Sequence
 
 from common.config import ConfigError, RunConfig, load_config
+from common.genome import GenomeError
 from master import viz_cli
+from master.dispatch import JobFailedError
 from master.store import StoreError
 
 Handler = Callable[[argparse.Namespace], int]
@@ -81,11 +83,11 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             genome = runner.layout.zeros()
         else:
             genome = runner.layout.from_bytes(_read_file(args.genome))
+        if not 0 <= args.deme < len(runner.tests):
+            raise ConfigError(f"deme {args.deme} outside the ladder 0..{len(runner.tests) - 1}")
         seeds = tuple(args.seed) if args.seed else trial_seeds(
             cfg.seed, 0, args.deme, 0, common_random_numbers=True, n=cfg.trial.n_trials
         )
-        if not 0 <= args.deme < len(runner.tests):
-            raise ConfigError(f"deme {args.deme} outside the ladder 0..{len(runner.tests) - 1}")
         job = EvalJob(run_id="cli", job_id="cli", generation=0, deme=args.deme,
                       genome=runner.layout.to_bytes(genome), trial_seeds=seeds,
                       config_digest=cfg.digest())
@@ -371,8 +373,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ConfigError as err:
         print(f"demewalk: {err}", file=sys.stderr)
         return 2
-    except StoreError as err:
+    except (StoreError, GenomeError) as err:
         print(f"demewalk: {err}", file=sys.stderr)
+        return 2
+    except JobFailedError as err:
+        print(f"demewalk: {err}; the run stopped, its committed results are kept (fix the cause and run the "
+              "same command to resume)", file=sys.stderr)
         return 2
     except FileNotFoundError as err:
         print(f"demewalk: {err}", file=sys.stderr)

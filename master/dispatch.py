@@ -687,11 +687,13 @@ class StatusBoard:
     """The engine's latest status, for the status queryable (thread-safe).
 
     Pass `board.update` as Engine(on_generation=...) and `board.status` as Dispatcher(status_fn=...);
-    update reads a GenerationReport's generation and stats (deme, occupancy, threshold, max, mean).
+    update reads a GenerationReport's generation, stats (deme, occupancy, threshold, max, mean) and
+    invasions; highest_deme is the highest deme ever invaded (the founding deme counts).
     """
 
-    def __init__(self, generation: int = 0) -> None:
-        self._status = EngineStatus(generation=generation)
+    def __init__(self, generation: int = 0, highest_invaded: int | None = None) -> None:
+        self._status = EngineStatus(generation=generation, highest_deme=highest_invaded)
+        self._highest = highest_invaded
         self._lock = threading.Lock()
 
     def update(self, report: Any) -> None:
@@ -703,9 +705,12 @@ class StatusBoard:
                        mean=finite(s.mean))
             for s in report.stats
         )
-        occupied = [d.deme for d in demes if d.occupancy > 0]
-        status = EngineStatus(generation=report.generation + 1, demes=demes,
-                              highest_deme=max(occupied) if occupied else None)
+        # The highest deme reached is the highest ever invaded (it may have emptied since).
+        invaded = [i.deme for i in getattr(report, "invasions", ())]
+        if self._highest is not None:
+            invaded.append(self._highest)
+        self._highest = max(invaded) if invaded else self._highest
+        status = EngineStatus(generation=report.generation + 1, demes=demes, highest_deme=self._highest)
         with self._lock:
             self._status = status
 

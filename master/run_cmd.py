@@ -65,20 +65,16 @@ def _fmt(x: float | None) -> str:
 
 
 class ProgressPrinter:
-    """Prints a line per generation; keeps the highest deme reached and the evaluation rate."""
+    """Prints a line per generation: evaluation rate, highest deme ever invaded, occupied demes."""
 
-    def __init__(self, out: TextIO = sys.stdout) -> None:
+    def __init__(self, out: TextIO = sys.stdout, highest_invaded: int = 0) -> None:
         self.out = out
-        self.highest = 0
-        self.t_last = time.perf_counter()
+        self.highest = highest_invaded
 
     def __call__(self, rep: GenerationReport) -> None:
-        now = time.perf_counter()
         rate = rep.n_dispatched / rep.evaluate_s if rep.evaluate_s > 0 else 0.0
-        self.t_last = now
         occupied = [s for s in rep.stats if s.occupancy > 0]
-        if occupied:
-            self.highest = max(self.highest, max(s.deme for s in occupied))
+        self.highest = max([self.highest, *(inv.deme for inv in rep.invasions)])
         for inv in rep.invasions:
             print(f"  ** deme {inv.deme} invaded in generation {rep.generation} "
                   f"(founder {inv.individual_id}, score {inv.score:.2f})", file=self.out)
@@ -86,7 +82,7 @@ class ProgressPrinter:
             f"d{s.deme}:{s.occupancy} mean {_fmt(s.mean)} best {_fmt(s.max)} thr {_fmt(s.threshold)}"
             for s in occupied
         )
-        print(f"gen {rep.generation:5d} | {rep.n_dispatched:4d} evals {rate:6.1f}/s | highest deme "
+        print(f"gen {rep.generation:5d} | {rep.n_dispatched:4d} evals {rate:6.1f}/s | highest invaded "
               f"{self.highest:2d} | {demes}", file=self.out, flush=True)
 
 
@@ -108,8 +104,8 @@ def open_or_start(
         run_id = start_run(store, cfg, layout, name, seeds=seeds)
         return run_id, cfg
     if seed_from:
-        raise ConfigError(f"run {name!r} already exists in {str(store.path)!r}; --seed-from only starts a new run "
-                          "(give another --run name or --db)")
+        # The same command resumes the run it started; the seeds only ever found a new run.
+        print(f"run {name!r} exists: resuming it, --seed-from is not used", file=sys.stderr)
     stored = rec.config()
     if cfg is None or cfg.digest() == stored.digest():
         return rec.id, stored
@@ -187,8 +183,11 @@ def _drive(
 ) -> RunOutcome:
     """Run the engine with its jobs dispatched over `session` while `workers` serve them."""
     layout = GenomeLayout.from_config(cfg.trajectory, cfg.network)
-    board = StatusBoard(store.run(run_id).generation)
-    printer = ProgressPrinter(out)
+    run = store.run(run_id)
+    home = run.config().evolution.n_demes - 1 if run.config().evolution.single_deme else 0
+    highest = max([home, *(i.deme for i in store.invasions(run_id))])
+    board = StatusBoard(run.generation, highest)
+    printer = ProgressPrinter(out, highest)
 
     def on_generation(rep: GenerationReport) -> None:
         board.update(rep)

@@ -3,9 +3,7 @@
 import io
 
 import numpy as np
-import pytest
 
-from common.config import ConfigError
 from master.export import export_controller, open_store, pick_best, pick_run, read_controller
 from master.run_cmd import run_local
 from master.store import Store
@@ -33,6 +31,10 @@ def test_a_run_seeded_from_an_export_starts_from_that_genome(tmp_path):
     assert sum(np.array_equal(g, exported) for g in genomes) < len(genomes), "the other founders are mutants"
     assert {f.deme for f in founders} == {0}
 
-    with pytest.raises(ConfigError, match="only starts a new run"):
-        run_local(dst, None, name="main", generations=1, processes=1, single_process=True, seed_from=[path],
-                  out=io.StringIO())
+    # The same command again resumes the run (the seeds are not used twice).
+    run_local(dst, None, name="main", generations=1, processes=1, single_process=True, seed_from=[path],
+              out=io.StringIO())
+    with Store(dst, create=False) as s:
+        run = s.run_by_name("main")
+        assert run.generation == 1
+        assert [f.id for f in s.population(run.id, 0)] == [f.id for f in founders]

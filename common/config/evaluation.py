@@ -47,6 +47,15 @@ class TrialConfig(Section):
     def _ordered(self) -> TrialConfig:
         if self.push_impulse_max_n_s < self.push_impulse_min_n_s:
             raise ValueError("push_impulse_max_n_s must be at least push_impulse_min_n_s")
+        # The crane must have let go before the push, and the push be over before the walk.
+        on_ground_s = self.drop_height_m / self.lower_speed_m_s + self.release_s
+        if on_ground_s >= self.push_time_s:
+            raise ValueError(
+                f"push_time_s={self.push_time_s} comes before the robot stands on its own (lowering "
+                f"drop_height_m / lower_speed_m_s + release_s = {on_ground_s:.2f} s)"
+            )
+        if self.push_duration_s >= self.recover_s:
+            raise ValueError(f"recover_s={self.recover_s} must be longer than push_duration_s={self.push_duration_s}")
         return self
 
     @property
