@@ -255,9 +255,15 @@ def test_status_board_reads_a_generation_report() -> None:
     stats = (SimpleNamespace(deme=0, occupancy=20, threshold=float("-inf"), max=3.0, mean=1.0),
              SimpleNamespace(deme=2, occupancy=4, threshold=2.5, max=float("nan"), mean=None),
              SimpleNamespace(deme=3, occupancy=0, threshold=3.0, max=None, mean=None))
-    board = StatusBoard()
-    board.update(SimpleNamespace(generation=4, stats=stats))
+    board = StatusBoard(highest_invaded=1)
+    board.update(SimpleNamespace(generation=4, stats=stats, invasions=()))
     st = board.status()
-    assert st.generation == 5 and st.highest_deme == 2
+    # The highest deme reached is the highest ever invaded, not the highest occupied by migrants.
+    assert st.generation == 5 and st.highest_deme == 1
+    board.update(SimpleNamespace(generation=5, stats=stats, invasions=(SimpleNamespace(deme=2),)))
+    board.update(SimpleNamespace(generation=6, stats=stats[:1], invasions=()))
+    assert board.status().highest_deme == 2
+    board.update(SimpleNamespace(generation=4, stats=stats, invasions=()))
+    st = board.status()
     assert st.demes[0] == DemeStatus(deme=0, occupancy=20, threshold=None, best=3.0, mean=1.0)
     assert st.demes[1] == DemeStatus(deme=2, occupancy=4, threshold=2.5, best=None, mean=None)
