@@ -118,3 +118,17 @@ def test_thousand_hz_physics_stands_too():
 def test_missing_urdf_is_a_clear_error(tmp_path):
     with pytest.raises(Exception, match="urdf_path"):
         apply_overrides(CFG, [f"world.urdf_path={tmp_path / 'none.urdf'}"])
+
+
+def test_the_robot_description_is_named_by_the_config(tmp_path):
+    import shutil
+
+    robot = tmp_path / "robot.urdf"
+    shutil.copy(CFG.world.urdf, robot)
+    cfg = apply_overrides(CFG, [f"world.urdf_path={robot}"])
+    assert cfg.world.urdf_sha256 == CFG.world.urdf_sha256  # same robot, same hash
+    robot.write_text(robot.read_text().replace('value="21.0000"', 'value="22.0000"'))
+    changed = apply_overrides(RunConfig(), [f"world.urdf_path={robot}"])
+    assert changed.world.urdf_sha256 != CFG.world.urdf_sha256 and changed.digest() != cfg.digest()
+    with pytest.raises(ValueError, match="not the one this config was made with"):
+        World(cfg.world, cfg.pneumatics)  # the file changed after the config was made

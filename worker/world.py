@@ -19,6 +19,7 @@ import pybullet_data
 from pybullet_utils.bullet_client import BulletClient
 
 from common.config import PneumaticConfig, WorldConfig
+from common.config.world import urdf_sha256
 from common.robot import FOOT_LINK_INDICES, LINKS, N_JOINTS, joints_to_actuators
 from worker.actuators import ActuatorBank
 from worker.sensors import Imu, controller_inputs, euler_zyx, imu_reading, quat_to_matrix, tilt_rad
@@ -62,6 +63,11 @@ class World:
         urdf = world_cfg.urdf
         if not Path(urdf).is_file():
             raise FileNotFoundError(f"robot URDF {str(urdf)!r} does not exist")
+        if world_cfg.urdf_sha256 and urdf_sha256(urdf) != world_cfg.urdf_sha256:
+            raise ValueError(
+                f"robot URDF {str(urdf)!r} is not the one this config was made with (SHA-256 "
+                f"{world_cfg.urdf_sha256[:12]}...); regenerate it or use the run's checkout"
+            )
         self.cfg = world_cfg
         self._gui = gui
         self.client = BulletClient(connection_mode=pb.GUI if gui else pb.DIRECT)

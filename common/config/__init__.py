@@ -114,6 +114,9 @@ def apply_overrides(cfg: RunConfig, overrides: list[str]) -> RunConfig:
                 node[part] = _parse_value(raw)
             else:
                 node = node[part]
+    keys = {item.partition("=")[0].strip() for item in overrides}
+    if "world.urdf_path" in keys and "world.urdf_sha256" not in keys:
+        data["world"]["urdf_sha256"] = ""  # another robot file: hash the new one
     return validate_config(data, "after --set overrides")
 
 

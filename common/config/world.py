@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 
 from pydantic import Field, field_validator, model_validator
@@ -11,10 +12,22 @@ from common.config.base import Section
 DEFAULT_URDF = Path(__file__).resolve().parents[2] / "urdf" / "dexter.urdf"
 
 
+def urdf_sha256(path: str | Path) -> str:
+    """SHA-256 hex digest of a robot description file."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
 class WorldConfig(Section):
     """PyBullet world settings. The controller runs every control_dt_s, physics every 1/physics_hz."""
 
     urdf_path: str = Field(default="", description="robot URDF; empty means the shipped dexter.urdf")
+    urdf_sha256: str = Field(
+        default="",
+        description=(
+            "SHA-256 of the robot description, filled in from the file: the config digest then names the "
+            "robot, and a worker whose URDF differs refuses the run's jobs"
+        ),
+    )
     physics_hz: int = Field(default=500, gt=0, le=20000)
     control_dt_s: float = Field(default=0.01, gt=0.0, le=0.1)
     solver_iterations: int = Field(default=10, ge=1, le=500)
@@ -27,6 +40,15 @@ class WorldConfig(Section):
     fall_torso_height_m: float = Field(default=0.75, gt=0.0, description="torso COM below this is a fall")
     fall_tilt_rad: float = Field(default=0.9, gt=0.0, le=3.2, description="torso tilt beyond this is a fall")
     max_joint_speed_rad_s: float = Field(default=60.0, gt=0.0, description="beyond this: diverged")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _hash_urdf(cls, data: object) -> object:
+        if isinstance(data, dict) and not data.get("urdf_sha256"):
+            path = Path(data.get("urdf_path") or DEFAULT_URDF)
+            if path.is_file():
+                data = {**data, "urdf_sha256": urdf_sha256(path)}
+        return data
 
     @field_validator("urdf_path")
     @classmethod
