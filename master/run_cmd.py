@@ -115,6 +115,13 @@ def open_or_start(
             f"config is {cfg.digest()[:12]}. Resume without --config/--set, use another --run name, or "
             "pass --allow-config-change to change it (the change is recorded)"
         )
+    old_layout = GenomeLayout.from_config(stored.trajectory, stored.network)
+    new_layout = GenomeLayout.from_config(cfg.trajectory, cfg.network)
+    if old_layout.sizes != new_layout.sizes or stored.evolution.n_demes != cfg.evolution.n_demes:
+        raise ConfigError(
+            f"the new config changes the genome layout or the number of demes of run {name!r}; its stored "
+            "genomes could not be used. Start a new run (--run NAME), or --seed-from an export of this one"
+        )
     return rec.id, cfg
 
 

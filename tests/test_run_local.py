@@ -107,3 +107,15 @@ def test_a_real_run_process_stopped_mid_generation_resumes_identically(tmp_path,
         assert s.run_by_name("main").generation < GENERATIONS, "it was stopped before the end"
     run_local(db, None, name="main", generations=GENERATIONS, processes=1, single_process=True, out=io.StringIO())
     assert history(db) == reference
+
+
+def test_a_config_change_that_breaks_the_stored_genomes_is_refused(tmp_path):
+    from common.config import ConfigError, apply_overrides
+
+    db = tmp_path / "layout.db"
+    cfg = cheap_config()
+    run_local(db, cfg, name="main", generations=1, processes=1, single_process=True, out=io.StringIO())
+    bigger = apply_overrides(cfg, ["network.hidden_walk=7"])
+    with pytest.raises(ConfigError, match="genome layout"):
+        run_local(db, bigger, name="main", generations=2, processes=1, single_process=True, allow_change=True,
+                  out=io.StringIO())
