@@ -221,7 +221,10 @@ class Engine:
             people.append(Individual(r.id, genome, r.deme, r.position, r.birth_generation, r.parents))
         by_key = {(e.individual_id, e.deme): e.score for e in self.store.evaluations(self.run_id, generation)}
         scores = {r.id: by_key[(r.id, r.deme)] for r in records if (r.id, r.deme) in by_key}
-        invaded = frozenset({self.ladder.home} | {i.deme for i in self.store.invasions(self.run_id)})
+        # Founded demes count as invaded: the home deme, and those a --seed-from run started in.
+        founders = records if generation == 0 else self.store.population(self.run_id, 0)
+        founded = {r.deme for r in founders}
+        invaded = frozenset({self.ladder.home} | founded | {i.deme for i in self.store.invasions(self.run_id)})
         return Population(generation, tuple(people), next_id, invaded), scores
 
     def step(self) -> GenerationReport | None:

@@ -32,9 +32,28 @@ def test_a_run_seeded_from_an_export_starts_from_that_genome(tmp_path):
     assert {f.deme for f in founders} == {0}
 
     # The same command again resumes the run (the seeds are not used twice).
+    # (deme 0 is the home deme: a seed from a higher deme founds that deme, which then is not
+    # reported as invaded later; see test_a_seeded_deme_is_founded_not_invaded.)
     run_local(dst, None, name="main", generations=1, processes=1, single_process=True, seed_from=[path],
               out=io.StringIO())
     with Store(dst, create=False) as s:
         run = s.run_by_name("main")
         assert run.generation == 1
         assert [f.id for f in s.population(run.id, 0)] == [f.id for f in founders]
+
+
+def test_a_seeded_deme_is_founded_not_invaded(tmp_path):
+    from common.genome import GenomeLayout
+    from master.engine import Engine, start_run
+    from master.store import Store as _Store
+    from tests.test_engine import fake_result
+
+    cfg = cheap_config()
+    cfg = cfg.model_copy(update={"evolution": cfg.evolution.model_copy(update={"max_alive": 60})})
+    layout = GenomeLayout.from_config(cfg.trajectory, cfg.network)
+    genome = np.full(layout.n_weights, 0.05, dtype=np.float32)
+    with _Store(tmp_path / "f.db") as s:
+        run_id = start_run(s, cfg, layout, "main", seeds=[(genome, 2)])
+        assert {r.deme for r in s.population(run_id, 0)} == {2}
+        Engine(s, run_id, cfg, layout, lambda jobs: (fake_result(j) for j in jobs)).run(3)
+        assert 2 not in {i.deme for i in s.invasions(run_id)}
