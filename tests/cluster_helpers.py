@@ -11,8 +11,9 @@ from master.store import Store
 CHEAP = ["evolution.max_alive=30", "trial.n_trials=2", "seed=4242", "evolution.genome_retention=all"]
 
 
-def cheap_config() -> RunConfig:
-    return apply_overrides(RunConfig(), CHEAP)
+def cheap_config(retention: str = "all") -> RunConfig:
+    """The cheap config; retention "population_and_best" is the default of a real run."""
+    return apply_overrides(RunConfig(), [*CHEAP, f"evolution.genome_retention={retention}"])
 
 
 def history(db: Path, name: str = "main") -> dict[str, object]:

@@ -75,14 +75,29 @@ def _committed(db) -> int:
         return 0
 
 
+@pytest.fixture(scope="module")
+def reference_pruned(tmp_path_factory):
+    db = tmp_path_factory.mktemp("ref") / "pruned.db"
+    run_local(db, cheap_config("population_and_best"), name="main", generations=GENERATIONS, processes=1,
+              single_process=True, out=io.StringIO())
+    return history(db)
+
+
 @pytest.mark.parametrize(
-    ("sig", "mode"),
-    [(signal.SIGKILL, "--single-process"), (signal.SIGINT, "--single-process"), (signal.SIGINT, "terminal")],
+    ("sig", "mode", "retention"),
+    [(signal.SIGKILL, "--single-process", "all"), (signal.SIGINT, "--single-process", "all"),
+     (signal.SIGINT, "terminal", "all"), (signal.SIGKILL, "--single-process", "population_and_best")],
 )
-def test_a_real_run_process_stopped_mid_generation_resumes_identically(tmp_path, reference, sig, mode):
-    """SIGKILL, or Ctrl-C; "terminal" sends it to the whole process group, local workers included."""
+def test_a_real_run_process_stopped_mid_generation_resumes_identically(
+    tmp_path, request, sig, mode, retention
+):
+    """SIGKILL, or Ctrl-C; "terminal" sends it to the whole process group, local workers included.
+
+    The last case keeps only what a real run keeps by default, which the life cycle must not need.
+    """
+    reference = request.getfixturevalue("reference" if retention == "all" else "reference_pruned")
     cfg_file = tmp_path / "cfg.json"
-    cfg_file.write_text(cheap_config().canonical_json())
+    cfg_file.write_text(cheap_config(retention).canonical_json())
     db = tmp_path / "run.db"
     cmd = [sys.executable, "-m", "common.cli", "run", "--db", str(db), "--config", str(cfg_file),
            "--generations", str(GENERATIONS), *(["--single-process"] if mode == "--single-process" else [])]
