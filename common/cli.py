@@ -28,6 +28,13 @@ def _config_args(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _client_args(p: argparse.ArgumentParser) -> None:
+    """Where a status client finds the master, and which run it asks about."""
+    p.add_argument("--connect", action="append", default=[], metavar="EP",
+                   help="Zenoh endpoint of a router or master (default tcp/127.0.0.1:7447)")
+    p.add_argument("--run", metavar="ID", help="run name (default: the only run on the network)")
+
+
 def _zenoh_config_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--zenoh-config", metavar="FILE",
                    help="Zenoh config file (json5), e.g. deploy/zenoh/client-tls.json5 for TLS and a password")
@@ -310,9 +317,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_router)
 
     p = sub.add_parser("status", help="ask a running master for its run's status")
-    p.add_argument("--connect", action="append", default=[], metavar="EP",
-                   help="Zenoh endpoint of a router or master (default tcp/127.0.0.1:7447)")
-    p.add_argument("--run", metavar="ID", help="run name (default: the only run on the network)")
+    _client_args(p)
     p.add_argument("--json", action="store_true", help="print the status as JSON")
     p.add_argument("--watch", type=float, nargs="?", const=2.0, default=None, metavar="S",
                    help="repeat every S seconds (default 2) until Ctrl-C")
@@ -320,9 +325,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_status)
 
     p = sub.add_parser("best", help="fetch a deme's best genome from a running master")
-    p.add_argument("--connect", action="append", default=[], metavar="EP",
-                   help="Zenoh endpoint of a router or master (default tcp/127.0.0.1:7447)")
-    p.add_argument("--run", metavar="ID", help="run name (default: the only run on the network)")
+    _client_args(p)
     p.add_argument("--deme", type=int, required=True)
     p.add_argument("--out", required=True, metavar="FILE", help=".npy, or raw float32 for any other name")
     _zenoh_config_arg(p)
