@@ -35,6 +35,22 @@ def _client_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run", metavar="ID", help="run name (default: the only run on the network)")
 
 
+def _nonnegative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{value} is negative")
+    return value
+
+
+def _evaluations_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--evaluations", type=_nonnegative_int, metavar="N",
+                   help="also stop at the first generation boundary with N evaluations done in total "
+                        "(an evaluation budget)")
+
+
 def _zenoh_config_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--zenoh-config", metavar="FILE",
                    help="Zenoh config file (json5), e.g. deploy/zenoh/client-tls.json5 for TLS and a password")
@@ -173,14 +189,16 @@ def _cmd_run(args: argparse.Namespace) -> int:
     db = Path(args.db or ("runs/demo.db" if args.demo else "runs/demewalk.db"))
     outcome = run_local(db, cfg, name=args.run, generations=generations, processes=args.processes,
                         single_process=args.single_process, lease_s=args.lease,
-                        allow_change=args.allow_config_change, seed_from=[Path(p) for p in args.seed_from])
+                        allow_change=args.allow_config_change, seed_from=[Path(p) for p in args.seed_from],
+                        evaluations=args.evaluations)
     prog = os.path.relpath(sys.argv[0]) if os.sep in sys.argv[0] else "demewalk"
     print(f"database: {outcome.db.resolve()} (run {outcome.run_name!r}, generation {outcome.generation})")
     print(f"  look at it:  {prog} plot {outcome.db} --out deme-scores.png   (Figure 6)")
     print(f"               {prog} report {outcome.db} --out report/   (an HTML page with a filmstrip and an animation)")
     target = generations if outcome.stopped else outcome.generation + generations
+    budget = f" --evaluations {args.evaluations}" if outcome.stopped and args.evaluations is not None else ""
     print(f"  {'resume' if outcome.stopped else 'continue'}:    {prog} run --db {outcome.db} --run {outcome.run_name} "
-          f"--generations {target}")
+          f"--generations {target}{budget}")
     return 130 if outcome.stopped else 0
 
 
@@ -192,7 +210,7 @@ def _cmd_master(args: argparse.Namespace) -> int:
     cfg = config_from_args(args) if (args.config or args.overrides) else None
     outcome = run_master(Path(args.db), cfg, name=args.run, generations=args.generations, listen=args.listen,
                          connect=args.connect, lease_s=args.lease, allow_change=args.allow_config_change,
-                         zenoh_config=args.zenoh_config)
+                         zenoh_config=args.zenoh_config, evaluations=args.evaluations)
     print(f"run {outcome.run_name!r} at generation {outcome.generation} in {outcome.db}")
     return 130 if outcome.stopped else 0
 
@@ -275,6 +293,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--db", metavar="PATH", help="SQLite file (default runs/demewalk.db; runs/demo.db with --demo)")
     p.add_argument("--run", default="main", metavar="NAME", help="run name inside the file (default main)")
     p.add_argument("--generations", type=int, help="run until this many generations are done in total")
+    _evaluations_arg(p)
     p.add_argument("--processes", type=int, default=0, help="local worker processes (0: one per core)")
     p.add_argument("--single-process", action="store_true", help="evaluate in this process")
     p.add_argument("--demo", action="store_true", help="a short demonstration run (make run)")
@@ -291,6 +310,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--db", required=True, metavar="PATH", help="SQLite file of the run")
     p.add_argument("--run", default="main", metavar="NAME", help="run name inside the file (default main)")
     p.add_argument("--generations", type=int, default=5000, help="run until this many generations in total")
+    _evaluations_arg(p)
     p.add_argument("--listen", action="append", default=[], metavar="EP",
                    help="Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
     p.add_argument("--connect", action="append", default=[], metavar="EP",

@@ -254,13 +254,17 @@ class Engine:
             self.on_generation(report)
         return report
 
-    def run(self, generations: int) -> RunProgress:
+    def run(self, generations: int, evaluations: int | None = None) -> RunProgress:
         """Advance until the run has completed `generations` life cycles in total, or stop is set.
 
-        The target is absolute, so a restarted engine given the same number finishes the same run.
+        With `evaluations`, it also ends at the first generation boundary at which the run has done at
+        least that many evaluations in total (an evaluation budget, for comparing runs at equal cost).
+        Both targets are absolute, so a restarted engine given the same numbers finishes the same run.
         """
         steps = 0
         while self.generation < generations:
+            if evaluations is not None and self.store.count_evaluations(self.run_id) >= evaluations:
+                break
             if self.step() is None:
                 return RunProgress(self.generation, steps, True)
             steps += 1

@@ -187,6 +187,7 @@ def _drive(
     allow_change: bool,
     out: TextIO,
     workers: contextlib.AbstractContextManager[object],
+    evaluations: int | None = None,
 ) -> RunOutcome:
     """Run the engine with its jobs dispatched over `session` while `workers` serve them."""
     layout = GenomeLayout.from_config(cfg.trajectory, cfg.network)
@@ -207,7 +208,7 @@ def _drive(
         # A Ctrl-C in a terminal reaches the local workers too; the engine must not wait for them.
         dispatcher.stop = engine.stop
         with stop_on_sigint(engine):
-            progress = engine.run(generations)
+            progress = engine.run(generations, evaluations)
     if progress.stopped:
         print(f"stopped at generation {progress.generation}; run the same command again to resume", file=out)
     return RunOutcome(Path(store.path), name, run_id, progress.generation, progress.stopped)
@@ -224,9 +225,11 @@ def run_local(
     lease_s: float = DEFAULT_LEASE_S,
     allow_change: bool = False,
     seed_from: Sequence[Path] = (),
+    evaluations: int | None = None,
     out: TextIO = sys.stdout,
 ) -> RunOutcome:
-    """Start or resume run `name` in db and advance it until `generations` life cycles are done.
+    """Start or resume run `name` in db and advance it until `generations` life cycles are done
+    (or, with `evaluations`, that many evaluations in total).
 
     Jobs go through the Zenoh protocol either way: to local worker processes over loopback (no port
     beyond 127.0.0.1), or, with single_process, to a worker thread over an in-process session.
@@ -242,12 +245,12 @@ def run_local(
         if single_process:
             with zenoh.open(embedded_config()) as session:
                 return _drive(store, run_id, name, run_cfg, session, generations, lease_s, allow_change, out,
-                              InProcessWorker(session, trial_runner_factory))
+                              InProcessWorker(session, trial_runner_factory), evaluations)
         port = free_port()
         print(f"  live status: demewalk status --connect {loopback_endpoint(port)} [--watch]", file=out, flush=True)
         with zenoh.open(loopback_master_config(port)) as session:
             return _drive(store, run_id, name, run_cfg, session, generations, lease_s, allow_change, out,
-                          local_workers([loopback_endpoint(port)], n))
+                          local_workers([loopback_endpoint(port)], n), evaluations)
 
 
 def run_master(
@@ -261,6 +264,7 @@ def run_master(
     lease_s: float = DEFAULT_LEASE_S,
     allow_change: bool = False,
     zenoh_config: str | None = None,
+    evaluations: int | None = None,
     out: TextIO = sys.stdout,
 ) -> RunOutcome:
     """`demewalk master`: the same run loop, its jobs served to whatever workers reach the session."""
@@ -272,4 +276,4 @@ def run_master(
               f"target {generations}, listen {listen or '-'}, connect {connect or '-'}", file=out, flush=True)
         with open_session(master_config(listen, connect, zenoh_config), retry_s=None) as session:
             return _drive(store, run_id, name, run_cfg, session, generations, lease_s, allow_change, out,
-                          contextlib.nullcontext())
+                          contextlib.nullcontext(), evaluations)

@@ -324,3 +324,24 @@ def test_a_killed_master_resumes_identically(tmp_path: Path, reference: dict) ->
     done = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env, timeout=120, check=True)
     assert done.stdout.strip().endswith("done")
     assert dump(db) == reference
+
+
+def test_evaluation_budget_ends_the_run_at_the_first_generation_boundary_past_it(tmp_path: Path) -> None:
+    path = tmp_path / "budget.db"
+    rid = fresh_run(path)
+    with Store(path) as store:
+        engine = Engine(store, rid, CFG, LAYOUT, in_order)
+        one = engine.run(1)
+        per_generation = store.count_evaluations(rid)
+        budget = per_generation + 1  # reached only after the second generation
+        progress = engine.run(GENERATIONS, evaluations=budget)
+        assert (progress.generation, progress.stopped) == (2, False)
+        assert store.count_evaluations(rid) >= budget
+        again = engine.run(GENERATIONS, evaluations=budget)  # absolute: a spent budget does nothing more
+        assert (again.generation, again.steps) == (2, 0)
+    assert one.generation == 1
+    # The budget is a stopping point, not a change of history: the same generations as without it.
+    ref = tmp_path / "ref.db"
+    fresh_run(ref)
+    run_to(ref, 2)
+    assert dump(path) == dump(ref)
