@@ -74,16 +74,20 @@ class ScoreConfig(Section):
 
     The defaults keep time predominant (paper 2.6): surviving one more 10 ms step earns 0.1, while
     large errors (0.2 rad of pitch and roll, 0.5 rad of yaw, 0.2 m of COM and support error, 0.1 rad
-    on every joint) together cost about 0.05 per step, so staying up always pays.
+    on every joint) together cost about 0.02 per step. The suggested walk alone (a zero genome) loses
+    5-16 % of its time score to errors on deme tests 0-7, so a deme's threshold (0.8 of the time
+    score, see EvolutionConfig) gates on staying up rather than on style. Weights 2.5-4x larger made
+    errors 15-48 % of the time score, and the thresholds then selected for small errors: the
+    suggested walk survived every trial of demes 0-3 yet failed their thresholds from deme 2 on.
     """
 
     time_weight_per_s: float = Field(default=10.0, gt=0.0)
-    pitch_weight: float = Field(default=0.05, ge=0.0)
-    roll_weight: float = Field(default=0.05, ge=0.0)
-    yaw_weight: float = Field(default=0.02, ge=0.0)
-    com_weight: float = Field(default=0.05, ge=0.0, description="per m of COM off its suggested path")
-    joint_weight: float = Field(default=0.005, ge=0.0, description="per rad, summed over joints")
-    support_weight: float = Field(default=0.05, ge=0.0, description="torso COM off the feet centre")
+    pitch_weight: float = Field(default=0.02, ge=0.0)
+    roll_weight: float = Field(default=0.02, ge=0.0)
+    yaw_weight: float = Field(default=0.005, ge=0.0)
+    com_weight: float = Field(default=0.02, ge=0.0, description="per m of COM off its suggested path")
+    joint_weight: float = Field(default=0.002, ge=0.0, description="per rad, summed over joints")
+    support_weight: float = Field(default=0.01, ge=0.0, description="torso COM off the feet centre")
     pitch_form: ErrorForm = "abs"
     roll_form: ErrorForm = "abs"
     yaw_form: ErrorForm = "abs"
