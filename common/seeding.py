@@ -20,6 +20,7 @@ _FOUNDERS: Final = 1
 _LIFECYCLE: Final = 2
 _TRIALS_BY_DEME: Final = 3
 _TRIALS_BY_INDIVIDUAL: Final = 4
+_HELD_OUT: Final = 5
 
 _UINT63_SHIFT: Final = np.uint64(1)
 
@@ -73,3 +74,14 @@ def trial_seeds(
     else:
         key = (_TRIALS_BY_INDIVIDUAL, g, _check("individual_id", individual_id))
     return _uint63(np.random.SeedSequence(root, spawn_key=key), n)
+
+
+def held_out_seeds(seed: int, n: int = N_TRIALS) -> tuple[int, ...]:
+    """n trial seeds (uint63) that no run draws: for trying stored individuals again afterwards.
+
+    They depend on `seed` alone, not on any run's root seed, so the same conditions can judge
+    the individuals of different runs.
+    """
+    if n < 1:
+        raise ValueError(f"n must be >= 1, got {n}")
+    return _uint63(np.random.SeedSequence(_check("seed", seed), spawn_key=(_HELD_OUT,)), n)

@@ -1,4 +1,4 @@
-"""The commands that show a run: plot, filmstrip, animate, replay, export, report.
+"""The commands that show a run: plot, filmstrip, animate, replay, export, report, progress.
 
 `register(subparsers)` adds them to the `demewalk` parser; `python -m master.viz_cli ...` runs them
 alone. Each reads a run's SQLite database (`--run NAME` picks a run, default the file's first).
@@ -216,6 +216,42 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+@_guarded
+def cmd_progress(args: argparse.Namespace) -> int:
+    from master.export import open_store, pick_run
+    from master.plots import check_figure_path
+    from master.progress import ProgressPoint, progress_figure, run_progress, write_csv
+
+    out = Path(args.out) if args.out else None
+    if out is not None:
+        check_figure_path(out)
+    series: list[tuple[str, list[ProgressPoint]]] = []
+    for db in args.db:
+        with open_store(db) as store:
+            run = pick_run(store, args.run)
+            label = run.name if len(args.db) == 1 else f"{Path(db).stem}:{run.name}"
+            print(f"{label}: the stored best of each deme on the whole task, every {args.every} generation(s), "
+                  f"{args.trials} held-out trials (seed {args.seed})")
+            print(f"{'generation':>10} {'evaluations':>11} {'deme':>4} {'individual':>10} {'survived s':>10} "
+                  f"{'of s':>5} {'score':>8}")
+
+            def show(p: ProgressPoint) -> None:
+                print(f"{p.generation:>10} {p.evaluations:>11} {p.deme:>4} {p.individual_id:>10} "
+                      f"{p.time_survived_s:>10.2f} {p.task_length_s:>5.1f} {p.score:>8.2f}", flush=True)
+
+            points = run_progress(store, run, every=args.every, n_trials=args.trials, seed=args.seed,
+                                  on_point=show)
+        series.append((label, points))
+    if args.csv:
+        print(f"wrote {write_csv(series, Path(args.csv))}")
+    if out is not None:
+        fig = progress_figure(series)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(out)  # type: ignore[attr-defined]
+        print(f"wrote {out}")
+    return 0
+
+
 # --------------------------------------------------------------------------------------------
 # Parser
 
@@ -237,7 +273,7 @@ def _size(p: argparse.ArgumentParser, w: int, h: int) -> None:
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    """Add plot, filmstrip, animate, replay, export and report to the demewalk subcommands."""
+    """Add plot, filmstrip, animate, replay, export, report and progress to the demewalk subcommands."""
     p = sub.add_parser("plot", help="Figure 6: mean score per deme by generation, and the highest deme")
     _common(p)
     p.add_argument("--out", default="deme-scores.png", metavar="FILE", help="PNG, SVG or PDF (by extension)")
@@ -281,6 +317,16 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--rows", type=int, default=3, help="filmstrip rows: the highest demes with a best")
     p.add_argument("--frames", type=int, default=8, help="filmstrip frames per row")
     p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("progress", help="the best individual's time survived in the whole task, over evaluations")
+    p.add_argument("db", nargs="+", metavar="DB", help="run databases (one curve each)")
+    p.add_argument("--run", metavar="NAME", help="run name inside each file (default: its first run)")
+    p.add_argument("--every", type=int, default=10, metavar="N", help="try every N-th generation (default 10)")
+    p.add_argument("--trials", type=int, default=5, metavar="N", help="held-out trials per try (default 5)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the held-out trial conditions (default 0)")
+    p.add_argument("--out", metavar="FILE", help="also plot the curves (PNG, SVG or PDF)")
+    p.add_argument("--csv", metavar="FILE", help="also write the points as CSV")
+    p.set_defaults(func=cmd_progress)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
