@@ -87,25 +87,34 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return benchmarks.main(args.what, cfg, args.seconds, args.json)
 
 
+def _genome_arg(args: argparse.Namespace) -> tuple[RunConfig, object | None, bytes | None]:
+    """The config, and the genome named by --genome: an exported controller (which carries its own
+    config), a raw float32 file (its bytes), or 'zero' (None for both)."""
+    cfg = config_from_args(args)
+    if args.genome == "zero":
+        return cfg, None, None
+    if args.genome.endswith(".json"):
+        from master.export import load_controller
+
+        # An exported controller carries its own config: the walk is evaluated as it was evolved.
+        cfg, controller = load_controller(args.genome)
+        return cfg, controller, None
+    return cfg, None, _read_file(args.genome)
+
+
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from common.messages import EvalJob
     from common.seeding import trial_seeds
     from worker.trial import TrialRunner
 
-    cfg = config_from_args(args)
-    controller = None
-    if args.genome != "zero" and args.genome.endswith(".json"):
-        from master.export import load_controller
-
-        # An exported controller carries its own config: the walk is evaluated as it was evolved.
-        cfg, controller = load_controller(args.genome)
+    cfg, controller, raw = _genome_arg(args)
     with TrialRunner(cfg) as runner:
         if controller is not None:
             genome = controller
-        elif args.genome == "zero":
+        elif raw is None:
             genome = runner.layout.zeros()
         else:
-            genome = runner.layout.from_bytes(_read_file(args.genome))
+            genome = runner.layout.from_bytes(raw)
         if not 0 <= args.deme < len(runner.tests):
             raise ConfigError(f"deme {args.deme} outside the ladder 0..{len(runner.tests) - 1}")
         seeds = tuple(args.seed) if args.seed else trial_seeds(
@@ -128,6 +137,47 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
           f"wall {result.wall_time_s:.2f} s")
     if args.json:
         print(json.dumps(result.model_dump(mode="json")))
+    return 0
+
+
+def _deme_list(text: str) -> list[int]:
+    """'0-7' or '0,3,5' (or a mix) as a list of deme indices."""
+    out: list[int] = []
+    try:
+        for part in text.split(","):
+            lo, _, hi = part.strip().partition("-")
+            out += list(range(int(lo), int(hi) + 1)) if hi else [int(lo)]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a deme list like 0-7 or 0,3,5") from None
+    return out
+
+
+def _cmd_ladder_check(args: argparse.Namespace) -> int:
+    from master.ladder_check import DemeCheck, check_ladder
+
+    cfg, controller, raw = _genome_arg(args)
+    genome = controller
+    if raw is not None:
+        from common.genome import GenomeLayout
+
+        genome = GenomeLayout.from_config(cfg.trajectory, cfg.network).from_bytes(raw)
+    print(f"genome {args.genome}, {args.conditions} held-out conditions (seed {args.seed}), config "
+          f"{cfg.digest()[:12]}; reach = chance that the mean of {cfg.trial.n_trials} trials meets the threshold")
+    print(f"{'deme':>4} {'test s':>6} {'whole':>6} {'mean s':>6} {'errors':>7} {'total':>7} {'thresh':>7} {'reach':>6}")
+
+    def show(r: DemeCheck) -> None:
+        thr = "-" if r.threshold is None else f"{r.threshold:.2f}"
+        print(f"{r.deme:>4} {r.test_length_s:>6.1f} {r.survived_whole:>6.0%} {r.mean_time_s:>6.2f} "
+              f"{r.error_share:>7.1%} {r.mean_total:>7.2f} {thr:>7} {r.p_reach:>6.0%}", flush=True)
+
+    try:
+        rows = check_ladder(cfg, genome, args.demes, args.conditions, args.seed, on_deme=show)  # type: ignore[arg-type]
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
+    if args.json:
+        import dataclasses
+
+        print(json.dumps([dataclasses.asdict(r) for r in rows]))
     return 0
 
 
@@ -384,6 +434,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="end with the result as one JSON line")
     _config_args(p)
     p.set_defaults(func=_cmd_evaluate)
+
+    p = sub.add_parser("ladder-check", help="how a genome's trial scores sit against each deme's threshold")
+    p.add_argument("--genome", default="zero",
+                   help="exported controller (.json), raw float32 genome, or 'zero' (default: the suggested walk)")
+    p.add_argument("--demes", type=_deme_list, metavar="LIST", help="deme tests to check, e.g. 0-7 (default all)")
+    p.add_argument("--conditions", type=int, default=60, metavar="N", help="held-out trial conditions (default 60)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the held-out conditions (default 0)")
+    p.add_argument("--json", action="store_true", help="end with the table as one JSON line")
+    _config_args(p)
+    p.set_defaults(func=_cmd_ladder_check)
     viz_cli.register(sub)
     return parser
 
