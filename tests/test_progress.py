@@ -85,3 +85,17 @@ def test_bad_input_gets_one_clear_line(tiny_db: Path, empty_db: Path, tmp_path: 
     assert_clean_failure(run_cli("progress", tiny_db, "--trials", "0"), "--trials")
     assert_clean_failure(run_cli("progress", tiny_db, "--out", tmp_path / "x.gif"), "x.gif")
     assert_clean_failure(run_cli("progress", tmp_path / "missing.db"), "missing.db")
+
+
+def test_the_results_script_tables_a_real_run(tiny_db: Path, tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    table = tmp_path / "p.csv"
+    assert run_cli("progress", tiny_db, "--every", "2", "--trials", "1", "--csv", table).code == 0
+    script = Path(__file__).resolve().parents[1] / "docs" / "make_results.py"
+    res = subprocess.run([sys.executable, str(script), str(tiny_db), "--progress", str(table)],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert f"| {vf.TINY_GENERATIONS} |" in res.stdout  # completed generations
+    assert "| sum over 10 ms steps |" in res.stdout and f"{vf.TINY_RUN}: best" in res.stdout
