@@ -95,7 +95,7 @@ def test_the_tables_come_from_the_store(report, tiny_store):
         best = tiny_store.best(run.id, d)
         assert best is not None
         assert f"{best[1].score:.2f}" in page.cells
-    assert f"support (weight -{tiny_config().score.support_weight:g})" in page.cells
+    assert f"support (weight -{vf.tiny_config().score.support_weight:g})" in page.cells
     assert 'class="warn"' not in html, "the walks shown reproduce their stored trials"
 
 
