@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 import time
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -146,6 +147,11 @@ class ActuatorBank:
             self._geo[i] = _geometry_row(c)
         self._state = np.zeros((N_ACTUATORS, pn.N_STATE))
         self._work = np.zeros((5, N_ACTUATORS))
+        #: The arrays pn.bank_step() takes before q and qdot, in its order (state, cyl, geo, gas, idx,
+        #: coef, work), for compiled callers of the kernel (worker/native_loop.py). The bank only ever
+        #: changes them in place, never rebinds them, so their memory stays where the caller saw it.
+        self.kernel_arrays: tuple[npt.NDArray[Any], ...] = (
+            self._state, self._cyl, self._geo, self._gas, self._idx, self._coef, self._work)
         self.reset(np.zeros(N_JOINTS))
 
     def reset(self, q: npt.ArrayLike, a_nom: npt.ArrayLike | None = None) -> None:

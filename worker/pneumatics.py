@@ -21,10 +21,11 @@ by `gas_params`. Everything is float64; the kernel never raises on non-finite in
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-from numba import njit
+from numba import carray, cfunc, njit, types
 
 from common.config.pneumatics import PneumaticConfig, critical_pressure_ratio
 
@@ -535,6 +536,32 @@ def bank_step(
         tau[idx[i, 1]] += coef[i, 1] * gen
     return tau
 
+
+
+#: The C signature of bank_step_c: pointers to state, cyl, geo, gas, idx, coef, work, q, qdot and the
+#: torque output, then the number of actuators, of joints, dt (s) and the number of sub-steps.
+BANK_STEP_C_SIG = types.void(
+    *[types.CPointer(types.int64 if k == 4 else types.float64) for k in range(10)],
+    types.int64, types.int64, types.float64, types.int64,
+)
+
+
+@cfunc(BANK_STEP_C_SIG, cache=True, error_model="numpy")
+def bank_step_c(
+    state_p: Any, cyl_p: Any, geo_p: Any, gas_p: Any, idx_p: Any, coef_p: Any, work_p: Any,
+    q_p: Any, qdot_p: Any, tau_p: Any, n: int, n_joints: int, dt: float, n_sub: int,
+) -> None:
+    """bank_step() behind a C function pointer, writing the torques (N·m) to tau_p. Compiled code
+    elsewhere (worker/native_loop.py) calls it by address rather than inlining the kernel, so that
+    numba's cache of that code can never hold a stale copy of this file's kernel."""
+    tau = bank_step(
+        carray(state_p, (n, N_STATE)), carray(cyl_p, (n, N_CYL)), carray(geo_p, (n, N_GEO)),
+        carray(gas_p, (N_GAS,)), carray(idx_p, (n, 2)), carray(coef_p, (n, 2)), carray(work_p, (5, n)),
+        carray(q_p, (n_joints,)), carray(qdot_p, (n_joints,)), dt, n_sub,
+    )
+    out = carray(tau_p, (n_joints,))
+    for j in range(n_joints):
+        out[j] = tau[j]
 
 
 @njit(cache=True, error_model="numpy")
