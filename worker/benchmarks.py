@@ -1,7 +1,9 @@
 """Speed figures of the simulation, printed by `demewalk bench sim`.
 
 The bare figure is the time spent inside stepSimulation while the robot stands under actuator
-control, measured in the same run as the full loop, so both see the same contacts and states.
+control, measured in the same run as the full loop, so both see the same contacts and states. When
+World.step() runs its compiled loop (worker/native_loop.py), that loop times its own stepSimulation
+calls (the C command and its submit, without pybullet's Python wrapper).
 """
 
 from __future__ import annotations
@@ -34,20 +36,28 @@ def bench_sim(cfg: RunConfig, seconds: float = 5.0) -> dict[str, Any]:
             spent[0] += time.perf_counter() - t
 
         world._step_sim = timed_step
+        native = world.native_timer()
+        if native is not None:
+            native.time_steps(True)
         n_ticks = max(1, round(seconds / cfg.world.control_dt_s))
         t0 = time.perf_counter()
         for _ in range(n_ticks):
             world.measure()
             world.step_control()
         wall = time.perf_counter() - t0
+        if native is not None:
+            spent[0] += native.step_time_s
+            native.time_steps(False)
         n_steps = n_ticks * cfg.world.steps_per_control
         standing = not world.measure().fallen
+        native_used = world.native_loop
     finally:
         world.close()
     bare = n_steps / spent[0]
     loop = n_steps / wall
     return {
         "physics_hz": cfg.world.physics_hz,
+        "native_loop": native_used,
         "solver_iterations": cfg.world.solver_iterations,
         "simulated_s": n_steps / cfg.world.physics_hz,
         "still_standing": standing,
@@ -83,6 +93,7 @@ def bench_eval(cfg: RunConfig, demes: tuple[int, ...] = (0, 8, 18), repeats: int
             step_time[0] += time.perf_counter() - t
 
         runner.world._step_sim = timed_step
+        native = runner.world.native_timer()
         zero = runner.layout.to_bytes(runner.layout.zeros())
         for deme in demes:
             seeds = trial_seeds(cfg.seed, 0, deme, 0, common_random_numbers=True, n=cfg.trial.n_trials)
@@ -93,10 +104,15 @@ def bench_eval(cfg: RunConfig, demes: tuple[int, ...] = (0, 8, 18), repeats: int
             cold = time.perf_counter() - t
             runner.timing = dict.fromkeys(runner.timing, 0.0)
             step_time[0] = 0.0
+            if native is not None:
+                native.time_steps(True)
             t = time.perf_counter()
             for _ in range(repeats):
                 runner.evaluate(job)
             warm = (time.perf_counter() - t) / repeats
+            if native is not None:
+                step_time[0] += native.step_time_s
+                native.time_steps(False)
             total_eval += warm * repeats
             walk = runner.timing["walk_s"] / repeats
             out["evals_per_s"][str(deme)] = round(1.0 / warm, 3)

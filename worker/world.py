@@ -22,6 +22,7 @@ from common.config import PneumaticConfig, WorldConfig
 from common.config.world import urdf_sha256
 from common.robot import FOOT_LINK_INDICES, LINKS, N_JOINTS, joints_to_actuators
 from worker.actuators import ActuatorBank
+from worker.native_loop import MAX_CONTACTS, NativeLoop, native_loop_for
 from worker.sensors import Imu, controller_inputs, euler_zyx, imu_reading, quat_to_matrix, tilt_rad
 
 Vec = npt.NDArray[np.float64]
@@ -59,6 +60,7 @@ class World:
         *,
         gui: bool = False,
         seed: int = 0,
+        native_loop: bool = True,
     ) -> None:
         urdf = world_cfg.urdf
         if not Path(urdf).is_file():
@@ -72,13 +74,18 @@ class World:
         self._gui = gui
         self.client = BulletClient(connection_mode=pb.GUI if gui else pb.DIRECT)
         self._cid: int = self.client._client
-        #: The stepSimulation function called by step(); a benchmark may wrap it to time it alone.
+        #: The stepSimulation function called by step() on its Python path; a benchmark may wrap it to
+        #: time it alone (the native loop times its own calls, see native_timer()).
         self._step_sim = pb.stepSimulation
         self._noisy = (world_cfg.imu_accel_noise_m_s2 > 0 or world_cfg.imu_gyro_noise_rad_s > 0
                        or world_cfg.joint_angle_noise_rad > 0)
         self.actuators = ActuatorBank(pneu_cfg, world_cfg.physics_dt_s)
         self._noise = np.random.default_rng(seed)
         self._masses = np.zeros(0)
+        #: Whether step() may run its physics steps in compiled code (worker/native_loop.py) when
+        #: nothing must happen between them; False keeps the Python path. Both give identical results.
+        self.native_enabled = native_loop and not gui
+        self._native: NativeLoop | None = None
         self.rebuild()
 
     # -- construction -------------------------------------------------------------------------
@@ -122,6 +129,21 @@ class World:
         self._lowering: int | None = None
         self._torques = np.zeros(N_JOINTS)
         self._forget_readings()
+        if self.native_enabled:
+            self._native = native_loop_for(self._cid, self.robot, self.plane, str(cfg.urdf), self.actuators)
+
+    def native_timer(self) -> NativeLoop | None:
+        """The compiled loop, for benchmarks that time its stepSimulation calls (None if unused).
+
+        It lasts until the next rebuild(); the Python path's calls are timed by wrapping _step_sim.
+        """
+        return self._native if self.native_enabled else None
+
+    @property
+    def native_loop(self) -> bool:
+        """Whether step() uses the compiled loop when it can (False: PyBullet's C API was not found
+        or not trusted in this build, or the World was made with native_loop=False)."""
+        return self.native_enabled and self._native is not None
 
     @property
     def total_mass_kg(self) -> float:
@@ -212,14 +234,22 @@ class World:
 
     def step(self, n_steps: int = 1) -> None:
         """Advance the world by n physics steps: actuator kernel, torques, stepSimulation."""
+        q, qdot = self._joints if self._joints is not None else self._read_joints()
+        vel_before = self._base_vel[0] if self._base_vel is not None else self._read_base_vel()[0]
+        native = self._native if self.native_enabled else None
+        # Nothing may happen between the physics steps on the Python side for the compiled loop to
+        # run them; it calls the kernel itself, so a bank whose step() was replaced (a test's probe,
+        # a subclass) keeps the Python path, where that step() runs.
+        if (native is not None and self._push_steps_left == 0 and self._lowering is None and n_steps > 0
+                and type(self.actuators) is ActuatorBank and "step" not in self.actuators.__dict__):
+            self._native_step(native, q, qdot, vel_before, n_steps)
+            return
         # The raw pybullet functions with an explicit client id: BulletClient's per-call wrapper
         # costs about a microsecond, a noticeable share of a 25-50 us physics step. Joint states are
         # read once per physics step, right after it, and kept for the next step and for measure().
         cid, robot, joints = self._cid, self.robot, _JOINTS
         get_states, set_torques, step_sim = pb.getJointStates, pb.setJointMotorControlArray, self._step_sim
         actuators = self.actuators
-        q, qdot = self._joints if self._joints is not None else self._read_joints()
-        vel_before = self._base_vel[0] if self._base_vel is not None else self._read_base_vel()[0]
         for _ in range(n_steps):
             tau = actuators.step(q, qdot)
             set_torques(robot, joints, pb.TORQUE_CONTROL, forces=tau.tolist(), physicsClientId=cid)
@@ -234,10 +264,30 @@ class World:
             states = get_states(robot, joints, physicsClientId=cid)
             q = np.array([s[0] for s in states])
             qdot = np.array([s[1] for s in states])
+        self._finish_step(n_steps, q, qdot, tau, vel_before, self._read_base_vel()[0])
+        self._pose = self._link_com = self._touching = None
+
+    def _native_step(self, native: NativeLoop, q: Vec, qdot: Vec, vel_before: tuple[float, ...],
+                     n_steps: int) -> None:
+        """step() through the compiled loop: the same C calls in the same order as the Python path
+        (worker/native_loop.py), then the readings measure() takes next, kept for it."""
+        n_contacts = native.steps(q, qdot, n_steps)
+        s = native.sense.tolist()
+        self._base_vel = (tuple(s[7:10]), tuple(s[10:13]))
+        self._finish_step(n_steps, native.q.copy(), native.qdot.copy(), native.tau.copy(), vel_before,
+                          self._base_vel[0])
+        self._pose = (tuple(s[0:3]), tuple(s[3:7]))
+        self._link_com = native.link_com.copy()
+        # With more points than the loop reports, measure() asks getContactPoints itself.
+        self._touching = set(native.contact_links[:n_contacts].tolist()) if n_contacts <= MAX_CONTACTS else None
+
+    def _finish_step(self, n_steps: int, q: Vec, qdot: Vec, tau: Vec, vel_before: tuple[float, ...],
+                     vel_after: tuple[float, ...]) -> None:
+        """Keep the readings after n_steps physics steps; the torso acceleration (m/s^2) is the base
+        velocity change over them."""
         self._joints = (q, qdot)
         self._torques = tau
         self.time_s += n_steps * self.cfg.physics_dt_s
-        vel_after = self._read_base_vel()[0]
         inv = 1.0 / (n_steps * self.cfg.physics_dt_s)
         self._accel = np.array([(a - b) * inv for a, b in zip(vel_after, vel_before, strict=True)])
         self._last_vel = np.array(vel_after)
@@ -252,9 +302,14 @@ class World:
         return self._base_vel
 
     def _forget_readings(self) -> None:
-        """Drop the kept joint and base readings after the state was changed from outside step()."""
+        """Drop the kept joint, base and link readings after the state was changed from outside step()."""
         self._joints = None
         self._base_vel = None
+        # Kept by the native loop only: what getBasePositionAndOrientation, getLinkStates (link COMs)
+        # and getContactPoints (links of the robot touching the plane) return after its last step.
+        self._pose: tuple[tuple[float, ...], tuple[float, ...]] | None = None
+        self._link_com: Vec | None = None
+        self._touching: set[int] | None = None
 
     def step_control(self) -> None:
         """Advance by one control period (control_dt_s)."""
@@ -278,14 +333,20 @@ class World:
         """Everything the controller and the task read at a control tick."""
         cid, robot, cfg = self._cid, self.robot, self.cfg
         q, qdot = self._joints if self._joints is not None else self._read_joints()
-        pos, orn = pb.getBasePositionAndOrientation(robot, physicsClientId=cid)
+        # The native loop keeps the pose, link COMs and contacts it read after its last step; the
+        # Python path reads them here. Both are the same numbers.
+        pose = self._pose
+        pos, orn = pose if pose is not None else pb.getBasePositionAndOrientation(robot, physicsClientId=cid)
         vel, omega = self._base_vel if self._base_vel is not None else self._read_base_vel()
-        links = pb.getLinkStates(robot, _ALL_LINKS, physicsClientId=cid)
-        link_com = np.array([ls[0] for ls in links])
+        link_com = self._link_com
+        if link_com is None:
+            link_com = np.array([ls[0] for ls in pb.getLinkStates(robot, _ALL_LINKS, physicsClientId=cid)])
         torso_pos = np.array(pos)
         com = (self._masses[0] * torso_pos + self._masses[1:] @ link_com) * self._inv_mass
         feet_centre = 0.5 * (link_com[_FOOT_A] + link_com[_FOOT_B])
-        touching = {pt[3] for pt in pb.getContactPoints(bodyA=robot, bodyB=self.plane, physicsClientId=cid)}
+        touching = self._touching
+        if touching is None:
+            touching = {pt[3] for pt in pb.getContactPoints(bodyA=robot, bodyB=self.plane, physicsClientId=cid)}
         rot = quat_to_matrix(orn)
         imu = imu_reading(rot, self._accel, np.array(omega), cfg.gravity_m_s2)
         inputs = controller_inputs(rot, vel)

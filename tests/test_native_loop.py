@@ -1,0 +1,149 @@
+"""The compiled physics loop (worker/native_loop.py) against the Python path, in real PyBullet worlds.
+
+Both paths must make the same C calls with the same values: every reading, torque and actuator state
+is compared bit for bit, never to a tolerance. Nothing here asserts on timings.
+"""
+
+from pathlib import Path
+
+import numpy as np
+import pybullet as pb
+import pytest
+
+from common.config import RunConfig
+from common.genome import GenomeLayout
+from common.robot import N_JOINTS, joints_to_actuators
+from common.trajectories import standing_pose
+from worker import native_loop as nl
+from worker.trial import TrialRunner
+from worker.world import World
+
+CFG = RunConfig()
+Q0 = standing_pose(CFG.trajectory)
+
+pytestmark = pytest.mark.skipif(nl.find_c_api() is None, reason="this pybullet build hides its client table")
+
+
+def _record(world: World, seconds: float, wobble: float = 0.05, push_at: int | None = None) -> list[tuple]:
+    """Lower the robot, then hold a slowly varying pose for `seconds`, pushing once; every tick's
+    readings, torques and actuator state."""
+    world.place(Q0, height_m=0.02)
+    world.set_command(joints_to_actuators(Q0))
+    world.lower(0.2)
+    out = []
+    for i in range(round(seconds / CFG.world.control_dt_s)):
+        if i == push_at:
+            world.push(np.array([30.0, -20.0, 0.0]), 0.05)
+        m = world.measure()
+        world.set_command(joints_to_actuators(Q0) + wobble * np.sin(0.07 * i + np.arange(N_JOINTS)))
+        world.step_control()
+        out.append((m.q, m.qdot, m.torso_pos, np.array(m.torso_rpy), m.com, m.feet_centre,
+                    np.array(m.foot_contacts), m.inputs, m.imu.accel_m_s2, m.imu.gyro_rad_s,
+                    np.array([m.fallen, m.diverged, m.time_s]), world._torques.copy(), world.actuators.get_state()))
+    return out
+
+
+def _assert_identical(a: list[tuple], b: list[tuple]) -> None:
+    assert len(a) == len(b)
+    for tick, (x, y) in enumerate(zip(a, b, strict=True)):
+        for k, (u, v) in enumerate(zip(x, y, strict=True)):
+            assert np.array_equal(u, v, equal_nan=True), f"tick {tick}, field {k}: {u} != {v}"
+
+
+def test_standing_and_a_push_are_bit_identical_with_and_without_the_native_loop():
+    with World(CFG.world, CFG.pneumatics, native_loop=False) as py, World(CFG.world, CFG.pneumatics) as nat:
+        assert not py.native_loop
+        assert nat.native_loop, "the C API was found but not trusted in this build"
+        a = _record(py, 2.5, push_at=150)
+        b = _record(nat, 2.5, push_at=150)
+    assert not nat.lowering, "the crane let go, so the native block ran for most of the run"
+    _assert_identical(a, b)
+
+
+def test_a_walk_trial_gives_the_same_result_with_the_native_loop_forced_off_and_on():
+    layout = GenomeLayout.from_config(CFG.trajectory, CFG.network)
+    genome = np.random.default_rng(7).normal(0.0, 0.3, layout.n_weights).astype(np.float32)
+    results = []
+    for native in (False, True):
+        with TrialRunner(CFG) as runner:
+            runner.world.native_enabled = native
+            results.append([runner.run_trial(genome, runner.tests[10], seed) for seed in (11, 22)])
+            assert runner.world.native_loop == native
+    assert results[0] == results[1]
+    assert any(tr.time_survived_s > 0.5 for tr in results[0]), "the walk ran long enough to compare"
+
+
+def test_two_worlds_at_once_each_drive_their_own_client():
+    # Interleaved stepping with different commands: a handle mixed up between the clients would
+    # send one robot's torques to the other, or read the other's joints.
+    def interleaved(native: bool) -> tuple[list[tuple], list[tuple]]:
+        with World(CFG.world, CFG.pneumatics, native_loop=native) as a, \
+                World(CFG.world, CFG.pneumatics, native_loop=native) as b:
+            assert a._cid != b._cid
+            assert a.native_loop == b.native_loop == native
+            out_a, out_b = [], []
+            for w in (a, b):
+                w.place(Q0, height_m=0.0)
+                w.set_command(joints_to_actuators(Q0))
+            for i in range(120):
+                for w, wobble, out in ((a, 0.0, out_a), (b, 0.15, out_b)):
+                    w.set_command(joints_to_actuators(Q0) + wobble * np.sin(0.1 * i))
+                    w.step_control()
+                    q, qdot = w.joint_state()
+                    states = pb.getJointStates(w.robot, list(range(N_JOINTS)), physicsClientId=w._cid)
+                    assert np.array_equal(q, [s[0] for s in states]), "the kept joints are this client's"
+                    out.append((q, qdot, w._torques.copy(), w.actuators.get_state()))
+            return out_a, out_b
+
+    py_a, py_b = interleaved(False)
+    nat_a, nat_b = interleaved(True)
+    assert not np.array_equal(py_a[-1][0], py_b[-1][0])
+    _assert_identical(py_a, nat_a)
+    _assert_identical(py_b, nat_b)
+
+
+def test_without_the_client_table_the_world_falls_back_to_the_python_path(monkeypatch):
+    monkeypatch.setattr(nl, "_validated", {})
+    monkeypatch.setattr(nl, "find_c_api", lambda so_path=None: None)
+    with World(CFG.world, CFG.pneumatics) as w:
+        assert not w.native_loop and w.native_timer() is None
+        a = _record(w, 0.6)
+    with World(CFG.world, CFG.pneumatics, native_loop=False) as w:
+        b = _record(w, 0.6)
+    _assert_identical(a, b)
+
+
+def test_the_disable_variable_and_a_file_without_the_symbols_give_no_c_api(monkeypatch, tmp_path):
+    monkeypatch.setenv(nl.DISABLE_ENV, "1")
+    assert nl.find_c_api() is None
+    monkeypatch.delenv(nl.DISABLE_ENV)
+    not_elf = tmp_path / "x.so"
+    not_elf.write_bytes(b"not an ELF file at all" * 10)
+    assert nl.elf_symbols(not_elf, {"sPhysicsClients1"}) == {}
+    assert nl.find_c_api(str(not_elf)) is None
+
+
+def test_the_client_table_is_found_in_the_symbol_table():
+    syms = nl.elf_symbols(Path(pb.__file__), {"sPhysicsClients1", "b3GetStatusType", "no_such_symbol"})
+    assert set(syms) == {"sPhysicsClients1", "b3GetStatusType"}
+    api = nl.find_c_api()
+    assert api is not None and api.table_len == syms["sPhysicsClients1"][1] // 8
+    cid = pb.connect(pb.DIRECT)
+    try:
+        assert nl.client_handle(api, cid) != 0
+    finally:
+        pb.disconnect(physicsClientId=cid)
+    assert nl.client_handle(api, cid) == 0, "pybullet clears the slot of a closed client"
+
+
+def test_a_closed_world_raises_instead_of_touching_a_freed_client():
+    w = World(CFG.world, CFG.pneumatics)
+    assert w.native_loop
+    w.place(Q0, height_m=0.0)
+    w.step(2)
+    loop = w.native_timer()
+    assert loop is not None
+    w.close()
+    q = np.zeros(N_JOINTS)
+    with pytest.raises(nl.NativeLoopError):
+        loop.steps(q, q, 1)

@@ -1,0 +1,561 @@
+"""The physics loop in compiled code: PyBullet's C API called from numba, without its Python wrappers.
+
+Each physics step of World.step() makes the same C calls as pybullet's Python functions would:
+setJointMotorControlArray(TORQUE_CONTROL) is b3JointControlCommandInit2, one
+b3JointControlSetDesiredForceTorque per joint at its u-index and a submit; stepSimulation is
+b3InitStepSimulationCommand and a submit; getJointStates is b3RequestActualStateCommandInit, a submit
+and one b3GetJointState per joint; getBaseVelocity reads the actual state's qdot. Doing them from one
+numba function saves the wrappers' argument parsing and tuple building, about a quarter of a step.
+
+The C functions are exported by pybullet's extension module, but the table that maps a
+physicsClientId to its client handle (`sPhysicsClients1` in pybullet.c) is a static variable: it is
+found through the ELF symbol table (.symtab) of the extension file. Where that fails (another build,
+a stripped file, another platform), or the loop does not reproduce pybullet's own results on a scratch
+client, `native_loop_for()` returns None and World keeps its Python path.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import pybullet as pb
+import pybullet_data
+from llvmlite import ir
+from numba import njit, types
+from numba.extending import intrinsic
+
+from common.robot import N_JOINTS
+from worker import pneumatics as pn
+from worker.actuators import ActuatorBank
+
+Vec = npt.NDArray[np.float64]
+
+#: Setting this environment variable to 1 keeps every World on the Python path.
+DISABLE_ENV = "DEMEWALK_NO_NATIVE_LOOP"
+
+_TABLE_SYMBOL = "sPhysicsClients1"  # b3PhysicsClientHandle sPhysicsClients1[MAX_PHYSICS_CLIENTS]
+_ANCHOR_SYMBOL = "b3GetStatusType"  # any exported function: its address gives the load base
+_SENSOR_DOUBLES = 9  # struct b3JointSensorState: position, velocity, force/torque[6], motor torque
+
+# Indices into the function address vector handed to the compiled loop.
+(F_CAN_SUBMIT, F_CONTROL_INIT, F_SET_TORQUE, F_SUBMIT, F_STEP_INIT, F_STATUS_TYPE, F_STATE_INIT,
+ F_JOINT_STATE, F_ACTUAL_STATE, F_LINK_STATE, F_CONTACT_INIT, F_CONTACT_BODY_A, F_CONTACT_BODY_B,
+ F_CONTACT_INFO, F_CLOCK) = range(15)
+_C_FUNCTIONS = (
+    "b3CanSubmitCommand", "b3JointControlCommandInit2", "b3JointControlSetDesiredForceTorque",
+    "b3SubmitClientCommandAndWaitStatus", "b3InitStepSimulationCommand", "b3GetStatusType",
+    "b3RequestActualStateCommandInit", "b3GetJointState", "b3GetStatusActualState", "b3GetLinkState",
+    "b3InitRequestContactPointInformation", "b3SetContactFilterBodyA", "b3SetContactFilterBodyB",
+    "b3GetContactPointInformation",
+)
+#: struct b3ContactPointData: five ints (flags, body A, body B, link A, link B), padding, then 19
+#: doubles; the validation checks this layout against getContactPoints before it is trusted.
+_CONTACT_STRIDE = 176
+_CONTACT_LINK_A, _CONTACT_BODY_A, _CONTACT_LINK_B, _CONTACT_BODY_B = 12, 4, 16, 8
+_CONTACT_DISTANCE = 96
+#: Contact points the loop reports; with more, World asks getContactPoints itself.
+MAX_CONTACTS = 64
+#: struct b3LinkState is 33 doubles in pybullet 3.2; the buffer leaves room for a larger one.
+_LINK_STATE_DOUBLES = 64
+#: The sensing vector the loop fills after its last step: base position (3, m), orientation
+#: (4, quaternion x y z w), linear velocity (3, m/s), angular velocity (3, rad/s), then the world
+#: position of each link's centre of mass (3 per link, m).
+SENSE_POS, SENSE_ORN, SENSE_VEL, SENSE_LINKS = 0, 3, 7, 13
+
+# Failures of the compiled loop (returned negated).
+ERR_NOT_CONNECTED, ERR_STEP, ERR_STATE, ERR_CONTACTS = 1, 2, 3, 4
+
+
+class NativeLoopError(RuntimeError):
+    """The compiled loop met a client state that pybullet's wrappers would have raised on."""
+
+
+# -- reading the ELF symbol table ------------------------------------------------------------------
+def elf_symbols(path: str | Path, names: set[str]) -> dict[str, tuple[int, int]]:
+    """(st_value, st_size) of the named symbols in the .symtab of a 64-bit little-endian ELF file.
+
+    Returns only the names found; an empty dict if the file is not such an ELF or has no .symtab.
+    """
+    with open(path, "rb") as f:
+        head = f.read(64)
+        if len(head) < 64 or head[:4] != b"\x7fELF" or head[4] != 2 or head[5] != 1:
+            return {}
+        shoff, = struct.unpack_from("<Q", head, 0x28)
+        shentsize, shnum = struct.unpack_from("<HH", head, 0x3A)
+        if shentsize != 64 or shnum == 0:
+            return {}
+        f.seek(shoff)
+        table = f.read(shentsize * shnum)
+        sections = [struct.unpack_from("<IIQQQQIIQQ", table, i * shentsize) for i in range(shnum)]
+        symtabs = [s for s in sections if s[1] == 2]  # SHT_SYMTAB
+        if not symtabs:
+            return {}
+        _, _, _, _, sym_off, sym_size, strtab_index, _, _, sym_entsize = symtabs[0]
+        if sym_entsize != 24 or not 0 <= strtab_index < shnum:
+            return {}
+        str_off, str_size = sections[strtab_index][4], sections[strtab_index][5]
+        f.seek(str_off)
+        strtab = f.read(str_size)
+        f.seek(sym_off)
+        symbols = f.read(sym_size)
+    wanted = {n.encode(): n for n in names}
+    found: dict[str, tuple[int, int]] = {}
+    for off in range(0, len(symbols) - 23, 24):
+        st_name, _info, _other, _shndx, st_value, st_size = struct.unpack_from("<IBBHQQ", symbols, off)
+        end = strtab.find(b"\0", st_name)
+        name = wanted.get(strtab[st_name:end])
+        if name is not None and st_value:
+            found[name] = (st_value, st_size)
+    return found
+
+
+@dataclass(frozen=True, slots=True)
+class CApi:
+    """Run-time addresses of pybullet's client table and of the C functions the loop calls."""
+
+    table_addr: int  # address of sPhysicsClients1[0]
+    table_len: int  # MAX_PHYSICS_CLIENTS
+    functions: npt.NDArray[np.int64]  # indexed by the F_* constants
+
+
+def find_c_api(so_path: str | None = None) -> CApi | None:
+    """Locate the client table and the C functions in the loaded pybullet extension, or None."""
+    if os.environ.get(DISABLE_ENV, "") == "1":
+        return None
+    so_path = so_path or pb.__file__
+    if not so_path or not os.path.isfile(so_path):
+        return None
+    syms = elf_symbols(so_path, {_TABLE_SYMBOL, _ANCHOR_SYMBOL})
+    if _TABLE_SYMBOL not in syms or _ANCHOR_SYMBOL not in syms:
+        return None
+    table_value, table_size = syms[_TABLE_SYMBOL]
+    if table_size == 0 or table_size % 8:
+        return None
+    try:
+        # RTLD_NOLOAD: the module pybullet already loaded, never a second copy of it.
+        lib = ctypes.CDLL(so_path, mode=os.RTLD_NOLOAD | os.RTLD_NOW)
+        addrs = [ctypes.cast(getattr(lib, n), ctypes.c_void_p).value for n in _C_FUNCTIONS]
+        anchor = ctypes.cast(getattr(lib, _ANCHOR_SYMBOL), ctypes.c_void_p).value
+        libc = ctypes.CDLL(None)
+        clock = ctypes.cast(libc.clock_gettime, ctypes.c_void_p).value
+    except (OSError, AttributeError):
+        return None
+    if anchor is None or clock is None or any(a is None for a in addrs):
+        return None
+    base = anchor - syms[_ANCHOR_SYMBOL][0]
+    functions = np.array([*addrs, clock], dtype=np.int64)
+    return CApi(base + table_value, table_size // 8, functions)
+
+
+def client_handle(api: CApi, client_id: int) -> int:
+    """The b3PhysicsClientHandle of a physicsClientId (0 if none), read from pybullet's table."""
+    if not 0 <= client_id < api.table_len:
+        return 0
+    return ctypes.c_int64.from_address(api.table_addr + 8 * client_id).value
+
+
+# -- calling C from numba --------------------------------------------------------------------------
+def _c_function(restype: types.Type, *argtypes: types.Type) -> Any:
+    """An intrinsic call(address, (args...)) that calls the C function at an int64 address.
+
+    Pointers are int64 (same x86-64 calling convention). Addresses are run-time arguments, not
+    constants baked into the code, so the compiled loop can be cached across processes.
+    """
+    n = len(argtypes)
+
+    @intrinsic
+    def call(typingctx: Any, addr: types.Type, args: types.Type) -> Any:
+        if not isinstance(addr, types.Integer) or not isinstance(args, types.BaseTuple) or len(args) != n:
+            return None
+
+        def codegen(context: Any, builder: Any, sig: Any, llargs: Any) -> Any:
+            fnty = ir.FunctionType(context.get_value_type(restype), [context.get_value_type(t) for t in argtypes])
+            fn = builder.inttoptr(llargs[0], fnty.as_pointer())
+            vals = [context.cast(builder, builder.extract_value(llargs[1], i), args[i], argtypes[i])
+                    for i in range(n)]
+            return builder.call(fn, vals)
+
+        return restype(addr, args), codegen
+
+    return call
+
+
+@intrinsic
+def _load_i64(typingctx: Any, addr: types.Type) -> Any:
+    """The int64 stored at an address."""
+    if not isinstance(addr, types.Integer):
+        return None
+
+    def codegen(context: Any, builder: Any, sig: Any, llargs: Any) -> Any:
+        return builder.load(builder.inttoptr(llargs[0], ir.IntType(64).as_pointer()))
+
+    return types.int64(addr), codegen
+
+
+@intrinsic
+def _load_i32(typingctx: Any, addr: types.Type) -> Any:
+    """The int32 stored at an address, as an int64."""
+    if not isinstance(addr, types.Integer):
+        return None
+
+    def codegen(context: Any, builder: Any, sig: Any, llargs: Any) -> Any:
+        value = builder.load(builder.inttoptr(llargs[0], ir.IntType(32).as_pointer()))
+        return builder.sext(value, ir.IntType(64))
+
+    return types.int64(addr), codegen
+
+
+@intrinsic
+def _load_f64(typingctx: Any, addr: types.Type) -> Any:
+    """The double stored at an address."""
+    if not isinstance(addr, types.Integer):
+        return None
+
+    def codegen(context: Any, builder: Any, sig: Any, llargs: Any) -> Any:
+        return builder.load(builder.inttoptr(llargs[0], ir.DoubleType().as_pointer()))
+
+    return types.float64(addr), codegen
+
+
+_i64, _i32, _f64 = types.int64, types.int32, types.float64
+_call_p = _c_function(_i64, _i64)  # handle f(handle)
+_call_i_p = _c_function(_i32, _i64)  # int f(handle)
+_call_p_pi = _c_function(_i64, _i64, _i32)  # handle f(handle, int)
+_call_p_pii = _c_function(_i64, _i64, _i32, _i32)  # handle f(handle, int, int)
+_call_i_pid = _c_function(_i32, _i64, _i32, _f64)  # int f(handle, int, double)
+_call_p_pp = _c_function(_i64, _i64, _i64)  # handle f(handle, handle)
+_call_i_ppip = _c_function(_i32, _i64, _i64, _i32, _i64)  # int f(handle, handle, int, ptr)
+_call_i_pppppppp = _c_function(_i32, _i64, _i64, _i64, _i64, _i64, _i64, _i64, _i64)
+_call_i_ip = _c_function(_i32, _i32, _i64)  # clock_gettime(clockid, timespec*)
+_call_kernel = _c_function(types.void, *[_i64] * 12, _f64, _i64)  # pn.bank_step_c
+_call_v_pi = _c_function(types.void, _i64, _i32)  # void f(handle, int)
+_call_v_pp = _c_function(types.void, _i64, _i64)  # void f(handle, ptr)
+
+_CLOCK_MONOTONIC = 1  # what time.perf_counter() reads on Linux
+
+
+@njit(cache=True)
+def _now_ns(fns: npt.NDArray[np.int64], ts: npt.NDArray[np.int64]) -> int:
+    """CLOCK_MONOTONIC in ns, into the two-int64 timespec buffer ts."""
+    _call_i_ip(fns[F_CLOCK], (_CLOCK_MONOTONIC, ts.ctypes.data))
+    return ts[0] * 1_000_000_000 + ts[1]
+
+
+@njit(cache=True)
+def _send_torques(fns: npt.NDArray[np.int64], sm: int, body: int, mode: int, uidx: npt.NDArray[np.int64],
+                  tau: Vec) -> None:
+    """setJointMotorControlArray(body, joints, TORQUE_CONTROL, forces=tau): one command, then submit."""
+    cmd = _call_p_pii(fns[F_CONTROL_INIT], (sm, body, mode))
+    for j in range(tau.shape[0]):
+        _call_i_pid(fns[F_SET_TORQUE], (cmd, uidx[j], tau[j]))
+    _call_p_pp(fns[F_SUBMIT], (sm, cmd))
+
+
+@njit(cache=True)
+def _step(fns: npt.NDArray[np.int64], sm: int, step_ok: int) -> bool:
+    """stepSimulation(); False unless the server reports the step completed."""
+    status = _call_p_pp(fns[F_SUBMIT], (sm, _call_p(fns[F_STEP_INIT], (sm,))))
+    return _call_i_p(fns[F_STATUS_TYPE], (status,)) == step_ok
+
+
+@njit(cache=True)
+def _request_state(fns: npt.NDArray[np.int64], sm: int, body: int, state_ok: int) -> int:
+    """Submit an actual-state request for body; its status handle, or 0 if it failed."""
+    status = _call_p_pp(fns[F_SUBMIT], (sm, _call_p_pi(fns[F_STATE_INIT], (sm, body))))
+    if _call_i_p(fns[F_STATUS_TYPE], (status,)) != state_ok:
+        return 0
+    return status
+
+
+@njit(cache=True)
+def _read_joints(fns: npt.NDArray[np.int64], sm: int, status: int, sensor: Vec, q: Vec, qdot: Vec) -> bool:
+    """getJointStates' positions and velocities of joints 0..len(q)-1 from a state status."""
+    addr = sensor.ctypes.data
+    for j in range(q.shape[0]):
+        if _call_i_ppip(fns[F_JOINT_STATE], (sm, status, j, addr)) == 0:
+            return False
+        q[j] = sensor[0]
+        qdot[j] = sensor[1]
+    return True
+
+
+@njit(cache=True)
+def _read_sensing(fns: npt.NDArray[np.int64], sm: int, status: int, ptr: npt.NDArray[np.int64], link_buf: Vec,
+                  out: Vec) -> bool:
+    """From one state status, what getBasePositionAndOrientation (actual q[0:7]), getBaseVelocity
+    (actual qdot[0:6]) and getLinkStates (each link's world COM position) return, into out
+    (SENSE_* layout)."""
+    _call_i_pppppppp(fns[F_ACTUAL_STATE], (status, 0, 0, 0, 0, ptr.ctypes.data, ptr.ctypes.data + 8, 0))
+    for i in range(7):
+        out[SENSE_POS + i] = _load_f64(ptr[0] + 8 * i)
+    for i in range(6):
+        out[SENSE_VEL + i] = _load_f64(ptr[1] + 8 * i)
+    addr = link_buf.ctypes.data
+    for link in range((out.shape[0] - SENSE_LINKS) // 3):
+        if _call_i_ppip(fns[F_LINK_STATE], (sm, status, link, addr)) == 0:
+            return False
+        for i in range(3):
+            out[SENSE_LINKS + 3 * link + i] = link_buf[i]
+    return True
+
+
+@njit(cache=True)
+def _read_contacts(fns: npt.NDArray[np.int64], sm: int, body_a: int, body_b: int, contact_ok: int,
+                   info: npt.NDArray[np.int64], links: npt.NDArray[np.int64], dist: Vec) -> int:
+    """getContactPoints(bodyA=body_a, bodyB=body_b): the number of points (-1 if the request failed),
+    each point's link index on A and distance (m) into links and dist, up to their length."""
+    cmd = _call_p(fns[F_CONTACT_INIT], (sm,))
+    _call_v_pi(fns[F_CONTACT_BODY_A], (cmd, body_a))
+    _call_v_pi(fns[F_CONTACT_BODY_B], (cmd, body_b))
+    status = _call_p_pp(fns[F_SUBMIT], (sm, cmd))
+    if _call_i_p(fns[F_STATUS_TYPE], (status,)) != contact_ok:
+        return -1
+    _call_v_pp(fns[F_CONTACT_INFO], (sm, info.ctypes.data))
+    n = _load_i32(info.ctypes.data)
+    base = info[1]
+    for k in range(min(n, links.shape[0])):
+        rec = base + _CONTACT_STRIDE * k
+        links[k] = _load_i32(rec + _CONTACT_LINK_A)
+        dist[k] = _load_f64(rec + _CONTACT_DISTANCE)
+    return n
+
+
+@njit(cache=True)
+def _physics_block(
+    n_steps: int, q_in: Vec, qdot_in: Vec,
+    fns: npt.NDArray[np.int64], slot_addr: int, body: int, plane: int, torque_mode: int,
+    uidx: npt.NDArray[np.int64], status_ok: npt.NDArray[np.int64], kernel: int,
+    state: Vec, cyl: Vec, geo: Vec, gas: Vec, idx: npt.NDArray[np.int64], coef: Vec, work: Vec,
+    dt: float, n_sub: int, q: Vec, qdot: Vec, tau: Vec, sense: Vec, scratch: Vec, link_buf: Vec,
+    ptr: npt.NDArray[np.int64], contact_info: npt.NDArray[np.int64], contact_links: npt.NDArray[np.int64],
+    contact_dist: Vec, timing: npt.NDArray[np.int64],
+) -> int:
+    """n_steps physics steps of World.step() from joint angles q_in (rad) and rates qdot_in (rad/s):
+    kernel (pn.bank_step_c at address `kernel`), torques, stepSimulation, joint read. Then what
+    World.measure() reads next: base pose, velocity and link COMs into sense (SENSE_* layout) from one
+    state request, and the robot's contacts with the plane. Leaves the joints in q, qdot, the last
+    torques (N·m) in tau. status_ok holds the completion codes of a step, a state request and a
+    contact request. timing[0] >= 0 asks for the ns spent in stepSimulation to be added to
+    timing[1]. Returns the number of contact points, or a negative ERR_* code."""
+    sm = _load_i64(slot_addr)
+    if sm == 0 or _call_i_p(fns[F_CAN_SUBMIT], (sm,)) == 0:
+        return -ERR_NOT_CONNECTED
+    q[:] = q_in
+    qdot[:] = qdot_in
+    timed = timing[0] >= 0
+    n_act, n_joints = state.shape[0], q.shape[0]
+    for _ in range(n_steps):
+        _call_kernel(kernel, (state.ctypes.data, cyl.ctypes.data, geo.ctypes.data, gas.ctypes.data,
+                              idx.ctypes.data, coef.ctypes.data, work.ctypes.data, q.ctypes.data,
+                              qdot.ctypes.data, tau.ctypes.data, n_act, n_joints, dt, n_sub))
+        _send_torques(fns, sm, body, torque_mode, uidx, tau)
+        t0 = _now_ns(fns, timing[2:4]) if timed else 0
+        ok = _step(fns, sm, status_ok[0])
+        if timed:
+            timing[1] += _now_ns(fns, timing[2:4]) - t0
+        if not ok:
+            return -ERR_STEP
+        status = _request_state(fns, sm, body, status_ok[1])
+        if status == 0 or not _read_joints(fns, sm, status, scratch, q, qdot):
+            return -ERR_STATE
+    # getBaseVelocity at the end of World.step(); the pose, link COMs and contacts that measure()
+    # reads next come from requests made here instead, as nothing changes the simulation in between.
+    status = _request_state(fns, sm, body, status_ok[1])
+    if status == 0 or not _read_sensing(fns, sm, status, ptr, link_buf, sense):
+        return -ERR_STATE
+    n_contacts = _read_contacts(fns, sm, body, plane, status_ok[2], contact_info, contact_links, contact_dist)
+    return n_contacts if n_contacts >= 0 else -ERR_CONTACTS
+
+
+@njit(cache=True)
+def _probe(
+    fns: npt.NDArray[np.int64], slot_addr: int, body: int, plane: int, torque_mode: int,
+    uidx: npt.NDArray[np.int64], torques: Vec, q: Vec, qdot: Vec, status_types: npt.NDArray[np.int64],
+    scratch: Vec, sense: Vec, contact_links: npt.NDArray[np.int64], contact_dist: Vec,
+) -> int:
+    """Validation with the loop's own helpers: read the joints, then per row of torques send them,
+    step and read the joints again, then the sensing vector and the contacts. Records the status
+    types of the first read, the first step and the contact request; returns the number of
+    contacts, or -1 on a failure."""
+    sm = _load_i64(slot_addr)
+    if sm == 0 or _call_i_p(fns[F_CAN_SUBMIT], (sm,)) == 0:
+        return -1
+    status = _call_p_pp(fns[F_SUBMIT], (sm, _call_p_pi(fns[F_STATE_INIT], (sm, body))))
+    status_types[1] = _call_i_p(fns[F_STATUS_TYPE], (status,))
+    if not _read_joints(fns, sm, status, scratch, q[0], qdot[0]):
+        return -1
+    for k in range(torques.shape[0]):
+        _send_torques(fns, sm, body, torque_mode, uidx, torques[k])
+        status = _call_p_pp(fns[F_SUBMIT], (sm, _call_p(fns[F_STEP_INIT], (sm,))))
+        if k == 0:
+            status_types[0] = _call_i_p(fns[F_STATUS_TYPE], (status,))
+        status = _request_state(fns, sm, body, status_types[1])
+        if status == 0 or not _read_joints(fns, sm, status, scratch, q[k + 1], qdot[k + 1]):
+            return -1
+    status = _request_state(fns, sm, body, status_types[1])
+    if status == 0 or not _read_sensing(fns, sm, status, np.zeros(2, dtype=np.int64),
+                                        np.zeros(_LINK_STATE_DOUBLES), sense):
+        return -1
+    cmd = _call_p(fns[F_CONTACT_INIT], (sm,))
+    _call_v_pi(fns[F_CONTACT_BODY_A], (cmd, body))
+    _call_v_pi(fns[F_CONTACT_BODY_B], (cmd, plane))
+    status = _call_p_pp(fns[F_SUBMIT], (sm, cmd))
+    status_types[2] = _call_i_p(fns[F_STATUS_TYPE], (status,))
+    return _read_contacts(fns, sm, body, plane, status_types[2], np.zeros(2, dtype=np.int64), contact_links,
+                          contact_dist)
+
+
+# -- validation and the per-World loop -------------------------------------------------------------
+@dataclass(frozen=True, slots=True)
+class _Validated:
+    api: CApi
+    status_ok: npt.NDArray[np.int64]  # completion codes: step, actual-state request, contact request
+
+
+_validated: dict[str, _Validated | None] = {}
+
+
+def _scratch_world(urdf: str, n_joints: int) -> tuple[int, int, int]:
+    """A DIRECT client with a plane and a robot dropped into it, velocity motors off: (client, robot,
+    plane). The legs start inside the plane, so that the first step makes contacts."""
+    cid = pb.connect(pb.DIRECT)
+    pb.setGravity(0.0, 0.0, -9.81, physicsClientId=cid)
+    pb.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=cid)
+    plane = pb.loadURDF("plane.urdf", flags=pb.URDF_IGNORE_VISUAL_SHAPES, physicsClientId=cid)
+    body = pb.loadURDF(urdf, [0.0, 0.0, 0.8], flags=pb.URDF_IGNORE_VISUAL_SHAPES, physicsClientId=cid)
+    joints = list(range(n_joints))
+    pb.setJointMotorControlArray(body, joints, pb.VELOCITY_CONTROL, forces=[0.0] * n_joints, physicsClientId=cid)
+    for j in joints:
+        pb.resetJointState(body, j, 0.05 * (j + 1), -0.3 + 0.1 * j, physicsClientId=cid)
+    return cid, body, plane
+
+
+def _validate(api: CApi, urdf: str, n_joints: int) -> _Validated | None:
+    """Run a few torque-driven steps on two scratch clients, one through the compiled helpers and
+    one through pybullet's Python functions; trust the C API only if both agree bit for bit."""
+    rng = np.random.default_rng(12345)
+    torques = rng.uniform(-20.0, 20.0, (4, n_joints))
+    a, body_a, plane_a = _scratch_world(urdf, n_joints)
+    b, body_b, plane_b = _scratch_world(urdf, n_joints)
+    try:
+        if client_handle(api, a) == 0 or client_handle(api, a) == client_handle(api, b):
+            return None
+        uidx = np.array([pb.getJointInfo(body_a, j, physicsClientId=a)[4] for j in range(n_joints)], dtype=np.int64)
+        q = np.zeros((len(torques) + 1, n_joints))
+        qdot = np.zeros_like(q)
+        codes = np.full(3, -1, dtype=np.int64)
+        sense = np.zeros(SENSE_LINKS + 3 * n_joints)
+        links = np.zeros(MAX_CONTACTS, dtype=np.int64)
+        dist = np.zeros(MAX_CONTACTS)
+        n_contacts = _probe(api.functions, api.table_addr + 8 * a, body_a, plane_a, pb.TORQUE_CONTROL, uidx, torques,
+                            q, qdot, codes, np.zeros(_SENSOR_DOUBLES), sense, links, dist)
+        if n_contacts < 2 or n_contacts > MAX_CONTACTS or len(set(codes.tolist())) != 3:
+            return None
+        joints = list(range(n_joints))
+        ref = [pb.getJointStates(body_b, joints, physicsClientId=b)]
+        for row in torques:
+            pb.setJointMotorControlArray(body_b, joints, pb.TORQUE_CONTROL, forces=row.tolist(), physicsClientId=b)
+            pb.stepSimulation(physicsClientId=b)
+            ref.append(pb.getJointStates(body_b, joints, physicsClientId=b))
+        q_ref = np.array([[s[0] for s in states] for states in ref])
+        qdot_ref = np.array([[s[1] for s in states] for states in ref])
+        pos, orn = pb.getBasePositionAndOrientation(body_b, physicsClientId=b)
+        lin, ang = pb.getBaseVelocity(body_b, physicsClientId=b)
+        link_states = pb.getLinkStates(body_b, joints, physicsClientId=b)
+        sense_ref = np.array([*pos, *orn, *lin, *ang, *(x for ls in link_states for x in ls[0])])
+        contacts = pb.getContactPoints(bodyA=body_b, bodyB=plane_b, physicsClientId=b)
+        moved = not np.array_equal(q_ref[0], q_ref[-1])
+        # The completion codes are read from the helpers' own calls, so a wrong code cannot pass
+        # unnoticed: the scratch robot must also have moved, sensed and touched identically.
+        same = (np.array_equal(q, q_ref) and np.array_equal(qdot, qdot_ref) and np.array_equal(sense, sense_ref)
+                and len(contacts) == n_contacts
+                and links[:n_contacts].tolist() == [c[3] for c in contacts]
+                and dist[:n_contacts].tolist() == [c[8] for c in contacts])
+        return _Validated(api, codes) if moved and same else None
+    finally:
+        pb.disconnect(physicsClientId=a)
+        pb.disconnect(physicsClientId=b)
+
+
+def validated_api(urdf: str, n_joints: int) -> _Validated | None:
+    """The C API, checked once per process (and robot description) against pybullet's Python
+    functions; None if it cannot be used."""
+    key = str(urdf)
+    if key not in _validated:
+        api = find_c_api()
+        _validated[key] = _validate(api, key, n_joints) if api is not None else None
+    return _validated[key]
+
+
+class NativeLoop:
+    """The compiled physics loop bound to one client, robot, plane and actuator bank.
+
+    After steps(), the buffers q, qdot (rad, rad/s), tau (N·m), sense (SENSE_* layout), link_com
+    ((n_links, 3) m) and contact_links hold the results until the next call; callers copy them.
+    """
+
+    def __init__(self, checked: _Validated, client_id: int, body: int, plane: int, bank: ActuatorBank) -> None:
+        n = N_JOINTS
+        self.client_id, self.body, self.plane, self.bank = client_id, body, plane, bank
+        uidx = np.array([pb.getJointInfo(body, j, physicsClientId=client_id)[4] for j in range(n)], dtype=np.int64)
+        arrays = bank.kernel_arrays
+        for arr, dtype in zip(arrays, (np.float64,) * 4 + (np.int64,) + (np.float64,) * 2, strict=True):
+            # pn.bank_step_c reads them through raw pointers.
+            if arr.dtype != dtype or not arr.flags.c_contiguous:
+                raise ValueError("actuator kernel arrays must be C-contiguous float64 (idx: int64)")
+        self._arrays = arrays
+        self.q, self.qdot, self.tau = np.zeros(n), np.zeros(n), np.zeros(n)
+        self.sense = np.zeros(SENSE_LINKS + 3 * n)
+        #: A view of sense: each link's COM (m, world frame), as getLinkStates()[i][0].
+        self.link_com = self.sense[SENSE_LINKS:].reshape(n, 3)
+        self.contact_links = np.zeros(MAX_CONTACTS, dtype=np.int64)
+        self._contact_dist = np.zeros(MAX_CONTACTS)
+        #: [-1 or 0 (time stepSimulation), ns spent in stepSimulation, timespec seconds, nanoseconds].
+        self._timing = np.array([-1, 0, 0, 0], dtype=np.int64)
+        self._args = (
+            checked.api.functions, checked.api.table_addr + 8 * client_id, body, plane, pb.TORQUE_CONTROL, uidx,
+            checked.status_ok, pn.bank_step_c.address, *arrays, bank.physics_dt_s, bank.n_substeps,
+            self.q, self.qdot, self.tau, self.sense, np.zeros(_SENSOR_DOUBLES), np.zeros(_LINK_STATE_DOUBLES),
+            np.zeros(2, dtype=np.int64), np.zeros(2, dtype=np.int64), self.contact_links, self._contact_dist,
+            self._timing,
+        )
+
+    def time_steps(self, on: bool = True) -> None:
+        """Start (and zero) or stop timing the stepSimulation calls alone, for benchmarks."""
+        self._timing[:] = (0 if on else -1, 0, 0, 0)
+
+    @property
+    def step_time_s(self) -> float:
+        """Seconds spent inside stepSimulation since time_steps(True)."""
+        return float(self._timing[1]) * 1e-9
+
+    def steps(self, q: Vec, qdot: Vec, n_steps: int) -> int:
+        """n_steps physics steps from joint angles q (rad) and rates qdot (rad/s), both float64 (12,);
+        returns the number of contact points between robot and plane after them (their link indices
+        are contact_links[:n] if n <= MAX_CONTACTS)."""
+        if self.bank.kernel_arrays is not self._arrays:
+            raise NativeLoopError("the actuator bank's arrays changed under the native loop")
+        rc = _physics_block(n_steps, q, qdot, *self._args)
+        if rc < 0:
+            what = {ERR_NOT_CONNECTED: "Not connected to physics server.", ERR_STEP: "stepSimulation failed.",
+                    ERR_STATE: "getJointStates failed.", ERR_CONTACTS: "getContactPoints failed."}
+            raise NativeLoopError(what.get(-rc, f"native loop error {-rc}"))
+        return int(rc)
+
+
+def native_loop_for(client_id: int, body: int, plane: int, urdf: str, bank: ActuatorBank) -> NativeLoop | None:
+    """The compiled loop for this client's robot and plane, or None where pybullet's C API cannot be
+    trusted (see the module docstring)."""
+    checked = validated_api(urdf, N_JOINTS)
+    if checked is None:
+        return None
+    if client_handle(checked.api, client_id) == 0 or pb.getNumJoints(body, physicsClientId=client_id) != N_JOINTS:
+        return None
+    return NativeLoop(checked, client_id, body, plane, bank)
