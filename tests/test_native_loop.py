@@ -146,4 +146,32 @@ def test_a_closed_world_raises_instead_of_touching_a_freed_client():
     w.close()
     q = np.zeros(N_JOINTS)
     with pytest.raises(nl.NativeLoopError):
-        loop.steps(q, q, 1)
+        loop.steps(q, q, (0.0, 0.0, 0.0), 1)
+
+
+def test_a_client_table_in_the_wrong_place_is_never_trusted_nor_driven(monkeypatch):
+    api = nl.find_c_api()
+    assert api is not None
+    stepped = []
+    real_probe = nl._probe
+    monkeypatch.setattr(nl, "_probe", lambda *a: stepped.append(1) or real_probe(*a))
+    for offset in (-8, 8):
+        # One slot off, the handle found is another client's: the read-only check must refuse it
+        # before any torque or step reaches that client.
+        shifted = nl.CApi(api.table_addr + offset, api.table_len, api.functions)
+        assert nl._validate(shifted, str(CFG.world.urdf), N_JOINTS) is None
+    assert not stepped
+    monkeypatch.setattr(nl, "_validated", {})
+    monkeypatch.setattr(nl, "find_c_api", lambda so_path=None: nl.CApi(api.table_addr + 8, api.table_len,
+                                                                       api.functions))
+    with World(CFG.world, CFG.pneumatics) as w:
+        assert not w.native_loop
+
+
+def test_bench_sim_reports_which_path_it_timed():
+    from worker.benchmarks import bench_sim
+
+    out = bench_sim(CFG, seconds=0.2)
+    assert out["native_loop"] is True
+    assert out["still_standing"]
+    assert out["bare_steps_per_s"] > 0 and out["loop_steps_per_s"] > 0

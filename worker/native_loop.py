@@ -1,17 +1,26 @@
 """The physics loop in compiled code: PyBullet's C API called from numba, without its Python wrappers.
 
-Each physics step of World.step() makes the same C calls as pybullet's Python functions would:
-setJointMotorControlArray(TORQUE_CONTROL) is b3JointControlCommandInit2, one
-b3JointControlSetDesiredForceTorque per joint at its u-index and a submit; stepSimulation is
-b3InitStepSimulationCommand and a submit; getJointStates is b3RequestActualStateCommandInit, a submit
-and one b3GetJointState per joint; getBaseVelocity reads the actual state's qdot. Doing them from one
-numba function saves the wrappers' argument parsing and tuple building, about a quarter of a step.
+Each physics step of World.step() makes the same C calls, with the same values, as pybullet's Python
+functions do (examples/pybullet/pybullet.c): setJointMotorControlArray(TORQUE_CONTROL) is
+b3JointControlCommandInit2, one b3JointControlSetDesiredForceTorque per joint at its u-index and a
+submit; stepSimulation is b3InitStepSimulationCommand and a submit; getJointStates is
+b3RequestActualStateCommandInit, a submit and one b3GetJointState per joint. After the block, one more
+actual-state request gives what getBaseVelocity, getBasePositionAndOrientation and getLinkStates
+return, and a contact request what getContactPoints(robot, plane) returns: World.step() reads the
+base velocity there anyway, and World.measure() reads the rest next, with no simulation command in
+between, so these read-only requests return the same numbers. The actuator kernel is called through
+its C entry point (pneumatics.bank_step_c), so the loop runs whole blocks of physics steps in one call
+from Python and saves the wrappers' argument parsing and tuple building.
 
 The C functions are exported by pybullet's extension module, but the table that maps a
 physicsClientId to its client handle (`sPhysicsClients1` in pybullet.c) is a static variable: it is
-found through the ELF symbol table (.symtab) of the extension file. Where that fails (another build,
-a stripped file, another platform), or the loop does not reproduce pybullet's own results on a scratch
-client, `native_loop_for()` returns None and World keeps its Python path.
+found through the ELF symbol table (.symtab) of the extension file, read here without nm or any ELF
+library. Once per process, two scratch DIRECT clients run the same torques, one through these calls
+and one through pybullet's Python functions; only if joints, base, links and contacts agree bit for
+bit is the C API used. Where anything fails (another build or platform, a stripped file, a changed
+struct layout, the DEMEWALK_NO_NATIVE_LOOP=1 environment variable), `native_loop_for()` returns None
+and World keeps its Python path. The compiled functions take every address at run time, so numba
+caches them across processes.
 """
 
 from __future__ import annotations
@@ -329,21 +338,23 @@ def _read_contacts(fns: npt.NDArray[np.int64], sm: int, body_a: int, body_b: int
 
 @njit(cache=True)
 def _physics_block(
-    n_steps: int, q_in: Vec, qdot_in: Vec,
+    n_steps: int, q_in: Vec, qdot_in: Vec, vx: float, vy: float, vz: float,
     fns: npt.NDArray[np.int64], slot_addr: int, body: int, plane: int, torque_mode: int,
     uidx: npt.NDArray[np.int64], status_ok: npt.NDArray[np.int64], kernel: int,
     state: Vec, cyl: Vec, geo: Vec, gas: Vec, idx: npt.NDArray[np.int64], coef: Vec, work: Vec,
     dt: float, n_sub: int, q: Vec, qdot: Vec, tau: Vec, sense: Vec, scratch: Vec, link_buf: Vec,
     ptr: npt.NDArray[np.int64], contact_info: npt.NDArray[np.int64], contact_links: npt.NDArray[np.int64],
-    contact_dist: Vec, timing: npt.NDArray[np.int64],
+    contact_dist: Vec, accel: Vec, timing: npt.NDArray[np.int64],
 ) -> int:
     """n_steps physics steps of World.step() from joint angles q_in (rad) and rates qdot_in (rad/s):
     kernel (pn.bank_step_c at address `kernel`), torques, stepSimulation, joint read. Then what
     World.measure() reads next: base pose, velocity and link COMs into sense (SENSE_* layout) from one
     state request, and the robot's contacts with the plane. Leaves the joints in q, qdot, the last
-    torques (N·m) in tau. status_ok holds the completion codes of a step, a state request and a
-    contact request. timing[0] >= 0 asks for the ns spent in stepSimulation to be added to
-    timing[1]. Returns the number of contact points, or a negative ERR_* code."""
+    torques (N·m) in tau, and in accel the base acceleration (m/s^2) over the block from the linear
+    velocity (vx, vy, vz) before it, as World.step() computes it. status_ok holds the completion
+    codes of a step, a state request and a contact request. timing[0] >= 0 asks for the ns spent in
+    stepSimulation to be added to timing[1]. Returns the number of contact points, or a negative
+    ERR_* code."""
     sm = _load_i64(slot_addr)
     if sm == 0 or _call_i_p(fns[F_CAN_SUBMIT], (sm,)) == 0:
         return -ERR_NOT_CONNECTED
@@ -371,7 +382,23 @@ def _physics_block(
     if status == 0 or not _read_sensing(fns, sm, status, ptr, link_buf, sense):
         return -ERR_STATE
     n_contacts = _read_contacts(fns, sm, body, plane, status_ok[2], contact_info, contact_links, contact_dist)
+    inv = 1.0 / (n_steps * dt)
+    accel[0] = (sense[SENSE_VEL] - vx) * inv
+    accel[1] = (sense[SENSE_VEL + 1] - vy) * inv
+    accel[2] = (sense[SENSE_VEL + 2] - vz) * inv
     return n_contacts if n_contacts >= 0 else -ERR_CONTACTS
+
+
+@njit(cache=True)
+def _read_probe(fns: npt.NDArray[np.int64], slot_addr: int, body: int, q: Vec, qdot: Vec, scratch: Vec) -> int:
+    """Validation, read-only: the joints of `body` through the handle at slot_addr; returns the
+    state request's status type, or -1 if there is no handle or the read failed."""
+    sm = _load_i64(slot_addr)
+    if sm == 0 or _call_i_p(fns[F_CAN_SUBMIT], (sm,)) == 0:
+        return -1
+    status = _call_p_pp(fns[F_SUBMIT], (sm, _call_p_pi(fns[F_STATE_INIT], (sm, body))))
+    status_type = _call_i_p(fns[F_STATUS_TYPE], (status,))
+    return status_type if _read_joints(fns, sm, status, scratch, q, qdot) else -1
 
 
 @njit(cache=True)
@@ -422,7 +449,7 @@ class _Validated:
 _validated: dict[str, _Validated | None] = {}
 
 
-def _scratch_world(urdf: str, n_joints: int) -> tuple[int, int, int]:
+def _scratch_world(urdf: str, n_joints: int, seed: int) -> tuple[int, int, int]:
     """A DIRECT client with a plane and a robot dropped into it, velocity motors off: (client, robot,
     plane). The legs start inside the plane, so that the first step makes contacts."""
     cid = pb.connect(pb.DIRECT)
@@ -432,8 +459,10 @@ def _scratch_world(urdf: str, n_joints: int) -> tuple[int, int, int]:
     body = pb.loadURDF(urdf, [0.0, 0.0, 0.8], flags=pb.URDF_IGNORE_VISUAL_SHAPES, physicsClientId=cid)
     joints = list(range(n_joints))
     pb.setJointMotorControlArray(body, joints, pb.VELOCITY_CONTROL, forces=[0.0] * n_joints, physicsClientId=cid)
+    # Joint angles and rates no World would have: the read-only check in _validate() recognises them.
+    rng = np.random.default_rng(seed)
     for j in joints:
-        pb.resetJointState(body, j, 0.05 * (j + 1), -0.3 + 0.1 * j, physicsClientId=cid)
+        pb.resetJointState(body, j, float(rng.uniform(-0.3, 0.3)), float(rng.uniform(-1.0, 1.0)), physicsClientId=cid)
     return cid, body, plane
 
 
@@ -442,14 +471,28 @@ def _validate(api: CApi, urdf: str, n_joints: int) -> _Validated | None:
     one through pybullet's Python functions; trust the C API only if both agree bit for bit."""
     rng = np.random.default_rng(12345)
     torques = rng.uniform(-20.0, 20.0, (4, n_joints))
-    a, body_a, plane_a = _scratch_world(urdf, n_joints)
-    b, body_b, plane_b = _scratch_world(urdf, n_joints)
+    a, body_a, plane_a = _scratch_world(urdf, n_joints, 271828)
+    b, body_b, plane_b = _scratch_world(urdf, n_joints, 314159)
     try:
         if client_handle(api, a) == 0 or client_handle(api, a) == client_handle(api, b):
             return None
-        uidx = np.array([pb.getJointInfo(body_a, j, physicsClientId=a)[4] for j in range(n_joints)], dtype=np.int64)
+        joints = list(range(n_joints))
         q = np.zeros((len(torques) + 1, n_joints))
         qdot = np.zeros_like(q)
+        # Read-only first: were the table in the wrong place, the handle found could belong to another
+        # client of this process (a World, or the other scratch client), which must never receive the
+        # probe's torques and steps. Each scratch robot has joints of its own until this passes.
+        for cid, body in ((a, body_a), (b, body_b)):
+            if _read_probe(api.functions, api.table_addr + 8 * cid, body, q[0], qdot[0],
+                           np.zeros(_SENSOR_DOUBLES)) < 0:
+                return None
+            states = pb.getJointStates(body, joints, physicsClientId=cid)
+            if q[0].tolist() != [s[0] for s in states] or qdot[0].tolist() != [s[1] for s in states]:
+                return None
+        # Now make b the twin of a.
+        for j, (pos, vel, *_) in enumerate(pb.getJointStates(body_a, joints, physicsClientId=a)):
+            pb.resetJointState(body_b, j, pos, vel, physicsClientId=b)
+        uidx = np.array([pb.getJointInfo(body_a, j, physicsClientId=a)[4] for j in range(n_joints)], dtype=np.int64)
         codes = np.full(3, -1, dtype=np.int64)
         sense = np.zeros(SENSE_LINKS + 3 * n_joints)
         links = np.zeros(MAX_CONTACTS, dtype=np.int64)
@@ -458,7 +501,6 @@ def _validate(api: CApi, urdf: str, n_joints: int) -> _Validated | None:
                             q, qdot, codes, np.zeros(_SENSOR_DOUBLES), sense, links, dist)
         if n_contacts < 2 or n_contacts > MAX_CONTACTS or len(set(codes.tolist())) != 3:
             return None
-        joints = list(range(n_joints))
         ref = [pb.getJointStates(body_b, joints, physicsClientId=b)]
         for row in torques:
             pb.setJointMotorControlArray(body_b, joints, pb.TORQUE_CONTROL, forces=row.tolist(), physicsClientId=b)
@@ -516,6 +558,8 @@ class NativeLoop:
         #: A view of sense: each link's COM (m, world frame), as getLinkStates()[i][0].
         self.link_com = self.sense[SENSE_LINKS:].reshape(n, 3)
         self.contact_links = np.zeros(MAX_CONTACTS, dtype=np.int64)
+        #: Base acceleration (m/s^2, world frame) over the last steps() call.
+        self.accel = np.zeros(3)
         self._contact_dist = np.zeros(MAX_CONTACTS)
         #: [-1 or 0 (time stepSimulation), ns spent in stepSimulation, timespec seconds, nanoseconds].
         self._timing = np.array([-1, 0, 0, 0], dtype=np.int64)
@@ -524,7 +568,7 @@ class NativeLoop:
             checked.status_ok, pn.bank_step_c.address, *arrays, bank.physics_dt_s, bank.n_substeps,
             self.q, self.qdot, self.tau, self.sense, np.zeros(_SENSOR_DOUBLES), np.zeros(_LINK_STATE_DOUBLES),
             np.zeros(2, dtype=np.int64), np.zeros(2, dtype=np.int64), self.contact_links, self._contact_dist,
-            self._timing,
+            self.accel, self._timing,
         )
 
     def time_steps(self, on: bool = True) -> None:
@@ -536,13 +580,14 @@ class NativeLoop:
         """Seconds spent inside stepSimulation since time_steps(True)."""
         return float(self._timing[1]) * 1e-9
 
-    def steps(self, q: Vec, qdot: Vec, n_steps: int) -> int:
-        """n_steps physics steps from joint angles q (rad) and rates qdot (rad/s), both float64 (12,);
-        returns the number of contact points between robot and plane after them (their link indices
-        are contact_links[:n] if n <= MAX_CONTACTS)."""
+    def steps(self, q: Vec, qdot: Vec, vel_before: tuple[float, ...], n_steps: int) -> int:
+        """n_steps physics steps from joint angles q (rad) and rates qdot (rad/s), both float64 (12,),
+        and the base's linear velocity vel_before (m/s); returns the number of contact points between
+        robot and plane after them (their link indices are contact_links[:n] if n <= MAX_CONTACTS)."""
         if self.bank.kernel_arrays is not self._arrays:
             raise NativeLoopError("the actuator bank's arrays changed under the native loop")
-        rc = _physics_block(n_steps, q, qdot, *self._args)
+        vx, vy, vz = vel_before
+        rc = _physics_block(n_steps, q, qdot, vx, vy, vz, *self._args)
         if rc < 0:
             what = {ERR_NOT_CONNECTED: "Not connected to physics server.", ERR_STEP: "stepSimulation failed.",
                     ERR_STATE: "getJointStates failed.", ERR_CONTACTS: "getContactPoints failed."}

@@ -22,7 +22,7 @@ from common.config import PneumaticConfig, WorldConfig
 from common.config.world import urdf_sha256
 from common.robot import FOOT_LINK_INDICES, LINKS, N_JOINTS, joints_to_actuators
 from worker.actuators import ActuatorBank
-from worker.native_loop import MAX_CONTACTS, NativeLoop, native_loop_for
+from worker.native_loop import MAX_CONTACTS, SENSE_ORN, SENSE_POS, SENSE_VEL, NativeLoop, native_loop_for
 from worker.sensors import Imu, controller_inputs, euler_zyx, imu_reading, quat_to_matrix, tilt_rad
 
 Vec = npt.NDArray[np.float64]
@@ -271,12 +271,16 @@ class World:
                      n_steps: int) -> None:
         """step() through the compiled loop: the same C calls in the same order as the Python path
         (worker/native_loop.py), then the readings measure() takes next, kept for it."""
-        n_contacts = native.steps(q, qdot, n_steps)
+        n_contacts = native.steps(q, qdot, vel_before, n_steps)
+        self._joints = (native.q.copy(), native.qdot.copy())
+        self._torques = native.tau.copy()
+        self.time_s += n_steps * self.cfg.physics_dt_s
+        # The loop computed the acceleration as _finish_step() does, with the same operations.
+        self._accel = native.accel.copy()
         s = native.sense.tolist()
-        self._base_vel = (tuple(s[7:10]), tuple(s[10:13]))
-        self._finish_step(n_steps, native.q.copy(), native.qdot.copy(), native.tau.copy(), vel_before,
-                          self._base_vel[0])
-        self._pose = (tuple(s[0:3]), tuple(s[3:7]))
+        self._base_vel = (tuple(s[SENSE_VEL:SENSE_VEL + 3]), tuple(s[SENSE_VEL + 3:SENSE_VEL + 6]))
+        self._last_vel = np.array(self._base_vel[0])
+        self._pose = (tuple(s[SENSE_POS:SENSE_POS + 3]), tuple(s[SENSE_ORN:SENSE_ORN + 4]))
         self._link_com = native.link_com.copy()
         # With more points than the loop reports, measure() asks getContactPoints itself.
         self._touching = set(native.contact_links[:n_contacts].tolist()) if n_contacts <= MAX_CONTACTS else None
