@@ -175,3 +175,13 @@ def test_bench_sim_reports_which_path_it_timed():
     assert out["native_loop"] is True
     assert out["still_standing"]
     assert out["bare_steps_per_s"] > 0 and out["loop_steps_per_s"] > 0
+
+
+def test_a_rebuild_keeps_the_loop_and_a_trial_runner_uses_it():
+    with TrialRunner(CFG) as runner:
+        loop = runner.world.native_timer()
+        assert loop is not None
+        loop.time_steps(True)
+        runner.run_trial(runner.layout.zeros(), runner.tests[0], 11)
+        assert runner.world.native_timer() is loop, "restoring the snapshot rebuilt the world, same loop"
+        assert loop.step_time_s > 0.0, "the walk ran through the native loop"

@@ -341,13 +341,15 @@ def _physics_block(
     n_steps: int, q_in: Vec, qdot_in: Vec, vx: float, vy: float, vz: float,
     fns: npt.NDArray[np.int64], slot_addr: int, body: int, plane: int, torque_mode: int,
     uidx: npt.NDArray[np.int64], status_ok: npt.NDArray[np.int64], kernel: int,
-    state: Vec, cyl: Vec, geo: Vec, gas: Vec, idx: npt.NDArray[np.int64], coef: Vec, work: Vec,
+    arrays: npt.NDArray[np.int64], n_act: int,
     dt: float, n_sub: int, q: Vec, qdot: Vec, tau: Vec, sense: Vec, scratch: Vec, link_buf: Vec,
     ptr: npt.NDArray[np.int64], contact_info: npt.NDArray[np.int64], contact_links: npt.NDArray[np.int64],
     contact_dist: Vec, accel: Vec, timing: npt.NDArray[np.int64],
 ) -> int:
     """n_steps physics steps of World.step() from joint angles q_in (rad) and rates qdot_in (rad/s):
-    kernel (pn.bank_step_c at address `kernel`), torques, stepSimulation, joint read. Then what
+    kernel (pn.bank_step_c at address `kernel`, on the n_act actuators whose state, cyl, geo, gas,
+    idx, coef and work arrays are at the addresses in `arrays`), torques, stepSimulation, joint
+    read. Then what
     World.measure() reads next: base pose, velocity and link COMs into sense (SENSE_* layout) from one
     state request, and the robot's contacts with the plane. Leaves the joints in q, qdot, the last
     torques (N·m) in tau, and in accel the base acceleration (m/s^2) over the block from the linear
@@ -361,11 +363,10 @@ def _physics_block(
     q[:] = q_in
     qdot[:] = qdot_in
     timed = timing[0] >= 0
-    n_act, n_joints = state.shape[0], q.shape[0]
+    n_joints = q.shape[0]
     for _ in range(n_steps):
-        _call_kernel(kernel, (state.ctypes.data, cyl.ctypes.data, geo.ctypes.data, gas.ctypes.data,
-                              idx.ctypes.data, coef.ctypes.data, work.ctypes.data, q.ctypes.data,
-                              qdot.ctypes.data, tau.ctypes.data, n_act, n_joints, dt, n_sub))
+        _call_kernel(kernel, (arrays[0], arrays[1], arrays[2], arrays[3], arrays[4], arrays[5], arrays[6],
+                              q.ctypes.data, qdot.ctypes.data, tau.ctypes.data, n_act, n_joints, dt, n_sub))
         _send_torques(fns, sm, body, torque_mode, uidx, tau)
         t0 = _now_ns(fns, timing[2:4]) if timed else 0
         ok = _step(fns, sm, status_ok[0])
@@ -387,6 +388,43 @@ def _physics_block(
     accel[1] = (sense[SENSE_VEL + 1] - vy) * inv
     accel[2] = (sense[SENSE_VEL + 2] - vz) * inv
     return n_contacts if n_contacts >= 0 else -ERR_CONTACTS
+
+
+# The loop's arguments packed into one int64 and one float64 vector, so that a call from Python
+# types two arrays rather than thirty arguments (numba's dispatch costs about 70 ns per argument).
+_N_FNS = F_CLOCK + 1
+(I_SLOT, I_BODY, I_PLANE, I_MODE, I_KERNEL, I_NACT, I_NSUB) = range(_N_FNS, _N_FNS + 7)
+I_OK = _N_FNS + 7  # 3 completion codes
+I_ARRAYS = I_OK + 3  # 7 kernel array addresses
+I_PTR = I_ARRAYS + 7  # 2 pointer slots for b3GetStatusActualState
+I_CINFO = I_PTR + 2  # struct b3ContactInformation (16 bytes)
+I_TIMING = I_CINFO + 2  # 4, see _physics_block
+I_UIDX = I_TIMING + 4  # N_JOINTS u-indices
+I_CLINKS = I_UIDX + N_JOINTS  # MAX_CONTACTS link indices
+N_INTS = I_CLINKS + MAX_CONTACTS
+D_DT, D_Q = 0, 1
+D_QDOT = D_Q + N_JOINTS
+D_TAU = D_QDOT + N_JOINTS
+D_ACCEL = D_TAU + N_JOINTS
+D_SENSE = D_ACCEL + 3
+D_SCRATCH = D_SENSE + SENSE_LINKS + 3 * N_JOINTS
+D_LINK_BUF = D_SCRATCH + _SENSOR_DOUBLES
+D_CDIST = D_LINK_BUF + _LINK_STATE_DOUBLES
+N_FLOATS = D_CDIST + MAX_CONTACTS
+
+
+@njit(cache=True)
+def _packed_block(n_steps: int, q_in: Vec, qdot_in: Vec, vx: float, vy: float, vz: float,
+                  ints: npt.NDArray[np.int64], flt: Vec) -> int:
+    """_physics_block() with its arguments unpacked from the I_* and D_* layouts of ints and flt."""
+    n = N_JOINTS
+    return _physics_block(
+        n_steps, q_in, qdot_in, vx, vy, vz, ints[:_N_FNS], ints[I_SLOT], ints[I_BODY], ints[I_PLANE],
+        ints[I_MODE], ints[I_UIDX:I_UIDX + n], ints[I_OK:I_OK + 3], ints[I_KERNEL], ints[I_ARRAYS:I_ARRAYS + 7],
+        ints[I_NACT], flt[D_DT], ints[I_NSUB], flt[D_Q:D_Q + n], flt[D_QDOT:D_QDOT + n], flt[D_TAU:D_TAU + n],
+        flt[D_SENSE:D_SCRATCH], flt[D_SCRATCH:D_LINK_BUF], flt[D_LINK_BUF:D_CDIST], ints[I_PTR:I_PTR + 2],
+        ints[I_CINFO:I_CINFO + 2], ints[I_CLINKS:I_CLINKS + MAX_CONTACTS], flt[D_CDIST:D_CDIST + MAX_CONTACTS],
+        flt[D_ACCEL:D_ACCEL + 3], ints[I_TIMING:I_TIMING + 4])
 
 
 @njit(cache=True)
@@ -546,30 +584,35 @@ class NativeLoop:
     def __init__(self, checked: _Validated, client_id: int, body: int, plane: int, bank: ActuatorBank) -> None:
         n = N_JOINTS
         self.client_id, self.body, self.plane, self.bank = client_id, body, plane, bank
-        uidx = np.array([pb.getJointInfo(body, j, physicsClientId=client_id)[4] for j in range(n)], dtype=np.int64)
         arrays = bank.kernel_arrays
         for arr, dtype in zip(arrays, (np.float64,) * 4 + (np.int64,) + (np.float64,) * 2, strict=True):
             # pn.bank_step_c reads them through raw pointers.
             if arr.dtype != dtype or not arr.flags.c_contiguous:
                 raise ValueError("actuator kernel arrays must be C-contiguous float64 (idx: int64)")
+        # The loop holds their addresses; keeping the arrays here keeps that memory alive.
         self._arrays = arrays
-        self.q, self.qdot, self.tau = np.zeros(n), np.zeros(n), np.zeros(n)
-        self.sense = np.zeros(SENSE_LINKS + 3 * n)
-        #: A view of sense: each link's COM (m, world frame), as getLinkStates()[i][0].
-        self.link_com = self.sense[SENSE_LINKS:].reshape(n, 3)
-        self.contact_links = np.zeros(MAX_CONTACTS, dtype=np.int64)
+        ints = np.zeros(N_INTS, dtype=np.int64)
+        ints[:_N_FNS] = checked.api.functions
+        ints[I_SLOT] = checked.api.table_addr + 8 * client_id
+        ints[I_BODY], ints[I_PLANE], ints[I_MODE] = body, plane, pb.TORQUE_CONTROL
+        ints[I_KERNEL], ints[I_NACT], ints[I_NSUB] = pn.bank_step_c.address, arrays[0].shape[0], bank.n_substeps
+        ints[I_OK:I_OK + 3] = checked.status_ok
+        ints[I_ARRAYS:I_ARRAYS + 7] = [a.ctypes.data for a in arrays]
+        ints[I_TIMING] = -1
+        ints[I_UIDX:I_UIDX + n] = [pb.getJointInfo(body, j, physicsClientId=client_id)[4] for j in range(n)]
+        flt = np.zeros(N_FLOATS)
+        flt[D_DT] = bank.physics_dt_s
+        self._ints, self._flt = ints, flt
+        # Views of the two vectors, overwritten by each steps() call.
+        self.q, self.qdot, self.tau = flt[D_Q:D_Q + n], flt[D_QDOT:D_QDOT + n], flt[D_TAU:D_TAU + n]
         #: Base acceleration (m/s^2, world frame) over the last steps() call.
-        self.accel = np.zeros(3)
-        self._contact_dist = np.zeros(MAX_CONTACTS)
+        self.accel = flt[D_ACCEL:D_ACCEL + 3]
+        self.sense = flt[D_SENSE:D_SCRATCH]
+        #: Each link's COM (m, world frame), as getLinkStates()[i][0]; a view of sense.
+        self.link_com = self.sense[SENSE_LINKS:].reshape(n, 3)
+        self.contact_links = ints[I_CLINKS:I_CLINKS + MAX_CONTACTS]
         #: [-1 or 0 (time stepSimulation), ns spent in stepSimulation, timespec seconds, nanoseconds].
-        self._timing = np.array([-1, 0, 0, 0], dtype=np.int64)
-        self._args = (
-            checked.api.functions, checked.api.table_addr + 8 * client_id, body, plane, pb.TORQUE_CONTROL, uidx,
-            checked.status_ok, pn.bank_step_c.address, *arrays, bank.physics_dt_s, bank.n_substeps,
-            self.q, self.qdot, self.tau, self.sense, np.zeros(_SENSOR_DOUBLES), np.zeros(_LINK_STATE_DOUBLES),
-            np.zeros(2, dtype=np.int64), np.zeros(2, dtype=np.int64), self.contact_links, self._contact_dist,
-            self.accel, self._timing,
-        )
+        self._timing = ints[I_TIMING:I_TIMING + 4]
 
     def time_steps(self, on: bool = True) -> None:
         """Start (and zero) or stop timing the stepSimulation calls alone, for benchmarks."""
@@ -587,7 +630,7 @@ class NativeLoop:
         if self.bank.kernel_arrays is not self._arrays:
             raise NativeLoopError("the actuator bank's arrays changed under the native loop")
         vx, vy, vz = vel_before
-        rc = _physics_block(n_steps, q, qdot, vx, vy, vz, *self._args)
+        rc = _packed_block(n_steps, q, qdot, vx, vy, vz, self._ints, self._flt)
         if rc < 0:
             what = {ERR_NOT_CONNECTED: "Not connected to physics server.", ERR_STEP: "stepSimulation failed.",
                     ERR_STATE: "getJointStates failed.", ERR_CONTACTS: "getContactPoints failed."}

@@ -130,13 +130,15 @@ class World:
         self._torques = np.zeros(N_JOINTS)
         self._forget_readings()
         if self.native_enabled:
-            self._native = native_loop_for(self._cid, self.robot, self.plane, str(cfg.urdf), self.actuators)
+            old = self._native
+            # A rebuild loads the same bodies under the same ids into the same client: the loop bound
+            # to them stays valid (and a benchmark's timer on it keeps counting).
+            if old is None or (old.body, old.plane) != (self.robot, self.plane):
+                self._native = native_loop_for(self._cid, self.robot, self.plane, str(cfg.urdf), self.actuators)
 
     def native_timer(self) -> NativeLoop | None:
-        """The compiled loop, for benchmarks that time its stepSimulation calls (None if unused).
-
-        It lasts until the next rebuild(); the Python path's calls are timed by wrapping _step_sim.
-        """
+        """The compiled loop, for benchmarks that time its stepSimulation calls (None if unused); the
+        Python path's calls are timed by wrapping _step_sim."""
         return self._native if self.native_enabled else None
 
     @property
