@@ -185,3 +185,28 @@ def test_a_rebuild_keeps_the_loop_and_a_trial_runner_uses_it():
         runner.run_trial(runner.layout.zeros(), runner.tests[0], 11)
         assert runner.world.native_timer() is loop, "restoring the snapshot rebuilt the world, same loop"
         assert loop.step_time_s > 0.0, "the walk ran through the native loop"
+
+
+def test_collapse_and_divergence_read_the_same_with_and_without_the_native_loop():
+    # Vented actuators topple the robot (fallen, contacts off the feet); a NaN command then makes
+    # the simulation diverge: the cheap finiteness check must give way to the full one identically.
+    def run(native: bool) -> list[tuple]:
+        with World(CFG.world, CFG.pneumatics, native_loop=native) as w:
+            w.place(Q0, height_m=0.0)
+            w.set_command(joints_to_actuators(Q0))
+            out = []
+            for i in range(200):
+                if i == 20:
+                    w.vent_actuators()
+                if i == 150:
+                    w.actuators.reset(Q0, np.full(N_JOINTS, np.nan))
+                m = w.measure()
+                out.append((m.q, m.qdot, m.torso_pos, np.array(m.torso_rpy), m.com, m.feet_centre,
+                            np.array(m.foot_contacts), m.imu.accel_m_s2, np.array([m.fallen, m.diverged])))
+                w.step_control()
+            return out
+
+    a, b = run(False), run(True)
+    _assert_identical(a, b)
+    assert any(x[-1][0] for x in a), "it fell"
+    assert a[-1][-1][1], "it diverged"

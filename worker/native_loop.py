@@ -40,7 +40,7 @@ from llvmlite import ir
 from numba import njit, types
 from numba.extending import intrinsic
 
-from common.robot import N_JOINTS
+from common.robot import FOOT_LINK_INDICES, N_JOINTS
 from worker import pneumatics as pn
 from worker.actuators import ActuatorBank
 
@@ -392,39 +392,74 @@ def _physics_block(
 
 # The loop's arguments packed into one int64 and one float64 vector, so that a call from Python
 # types two arrays rather than thirty arguments (numba's dispatch costs about 70 ns per argument).
+# Compiled code must not bake in constants from other modules (numba's cache would not notice them
+# change), so the parts whose length is the number of joints come last, at offsets from _layout().
 _N_FNS = F_CLOCK + 1
-(I_SLOT, I_BODY, I_PLANE, I_MODE, I_KERNEL, I_NACT, I_NSUB) = range(_N_FNS, _N_FNS + 7)
-I_OK = _N_FNS + 7  # 3 completion codes
+(I_SLOT, I_BODY, I_PLANE, I_MODE, I_KERNEL, I_NACT, I_NSUB, I_NJ, I_FOOT_A, I_FOOT_B) = range(_N_FNS, _N_FNS + 10)
+I_OK = _N_FNS + 10  # 3 completion codes
 I_ARRAYS = I_OK + 3  # 7 kernel array addresses
 I_PTR = I_ARRAYS + 7  # 2 pointer slots for b3GetStatusActualState
 I_CINFO = I_PTR + 2  # struct b3ContactInformation (16 bytes)
 I_TIMING = I_CINFO + 2  # 4, see _physics_block
-I_UIDX = I_TIMING + 4  # N_JOINTS u-indices
-I_CLINKS = I_UIDX + N_JOINTS  # MAX_CONTACTS link indices
-N_INTS = I_CLINKS + MAX_CONTACTS
-D_DT, D_Q = 0, 1
-D_QDOT = D_Q + N_JOINTS
-D_TAU = D_QDOT + N_JOINTS
-D_ACCEL = D_TAU + N_JOINTS
-D_SENSE = D_ACCEL + 3
-D_SCRATCH = D_SENSE + SENSE_LINKS + 3 * N_JOINTS
+I_CLINKS = I_TIMING + 4  # MAX_CONTACTS link indices
+I_UIDX = I_CLINKS + MAX_CONTACTS  # then one u-index per joint
+D_DT = 0
+D_BOUND = 1  # largest |q|, |qdot|, |base position| after the block; inf if any is NaN or infinite
+D_QDOT_MAX = 2  # largest |qdot| (rad/s)
+D_FEET = 3  # mean of the two foot COMs (3, m)
+D_ACCEL = 6  # base acceleration over the block (3, m/s^2)
+D_SCRATCH = 9
 D_LINK_BUF = D_SCRATCH + _SENSOR_DOUBLES
 D_CDIST = D_LINK_BUF + _LINK_STATE_DOUBLES
-N_FLOATS = D_CDIST + MAX_CONTACTS
+D_VAR = D_CDIST + MAX_CONTACTS  # then q, qdot, tau (n each) and sense (SENSE_LINKS + 3 n)
+
+
+@njit(cache=True)
+def _layout(n: int) -> tuple[int, int, int, int, int, int]:
+    """Sizes and offsets that depend on the number of joints n: (len(ints), offset of qdot, of
+    tau, of sense, of the end of sense = len(flt), offset of q)."""
+    d_q = D_VAR
+    d_sense = d_q + 3 * n
+    return I_UIDX + n, d_q + n, d_q + 2 * n, d_sense, d_sense + SENSE_LINKS + 3 * n, d_q
 
 
 @njit(cache=True)
 def _packed_block(n_steps: int, q_in: Vec, qdot_in: Vec, vx: float, vy: float, vz: float,
                   ints: npt.NDArray[np.int64], flt: Vec) -> int:
-    """_physics_block() with its arguments unpacked from the I_* and D_* layouts of ints and flt."""
-    n = N_JOINTS
-    return _physics_block(
+    """_physics_block() with its arguments unpacked from the I_* and D_* layouts of ints and flt,
+    then the extras measure() uses (D_BOUND, D_QDOT_MAX, D_FEET)."""
+    n = ints[I_NJ]
+    _, d_qdot, d_tau, d_sense, d_end, d_q = _layout(n)
+    q, qdot, sense = flt[d_q:d_q + n], flt[d_qdot:d_qdot + n], flt[d_sense:d_end]
+    rc = _physics_block(
         n_steps, q_in, qdot_in, vx, vy, vz, ints[:_N_FNS], ints[I_SLOT], ints[I_BODY], ints[I_PLANE],
         ints[I_MODE], ints[I_UIDX:I_UIDX + n], ints[I_OK:I_OK + 3], ints[I_KERNEL], ints[I_ARRAYS:I_ARRAYS + 7],
-        ints[I_NACT], flt[D_DT], ints[I_NSUB], flt[D_Q:D_Q + n], flt[D_QDOT:D_QDOT + n], flt[D_TAU:D_TAU + n],
-        flt[D_SENSE:D_SCRATCH], flt[D_SCRATCH:D_LINK_BUF], flt[D_LINK_BUF:D_CDIST], ints[I_PTR:I_PTR + 2],
-        ints[I_CINFO:I_CINFO + 2], ints[I_CLINKS:I_CLINKS + MAX_CONTACTS], flt[D_CDIST:D_CDIST + MAX_CONTACTS],
-        flt[D_ACCEL:D_ACCEL + 3], ints[I_TIMING:I_TIMING + 4])
+        ints[I_NACT], flt[D_DT], ints[I_NSUB], q, qdot, flt[d_tau:d_tau + n], sense,
+        flt[D_SCRATCH:D_LINK_BUF], flt[D_LINK_BUF:D_CDIST], ints[I_PTR:I_PTR + 2], ints[I_CINFO:I_CINFO + 2],
+        ints[I_CLINKS:I_CLINKS + MAX_CONTACTS], flt[D_CDIST:D_CDIST + MAX_CONTACTS], flt[D_ACCEL:D_ACCEL + 3],
+        ints[I_TIMING:I_TIMING + 4])
+    if rc < 0:
+        return rc
+    # Written with `not (x <= bound)` so that a NaN makes the bound infinite.
+    bound, qdot_max = 0.0, 0.0
+    for j in range(n):
+        a, b = abs(q[j]), abs(qdot[j])
+        if not a <= bound:
+            bound = a if a == a else np.inf
+        if not b <= bound:
+            bound = b if b == b else np.inf
+        if not b <= qdot_max:
+            qdot_max = b if b == b else np.inf
+    for i in range(3):
+        a = abs(sense[SENSE_POS + i])
+        if not a <= bound:
+            bound = a if a == a else np.inf
+    flt[D_BOUND], flt[D_QDOT_MAX] = bound, qdot_max
+    # 0.5 * (a + b) per coordinate, the operations World.measure() does on the two foot COMs.
+    fa, fb = SENSE_LINKS + 3 * ints[I_FOOT_A], SENSE_LINKS + 3 * ints[I_FOOT_B]
+    for i in range(3):
+        flt[D_FEET + i] = 0.5 * (sense[fa + i] + sense[fb + i])
+    return rc
 
 
 @njit(cache=True)
@@ -591,23 +626,27 @@ class NativeLoop:
                 raise ValueError("actuator kernel arrays must be C-contiguous float64 (idx: int64)")
         # The loop holds their addresses; keeping the arrays here keeps that memory alive.
         self._arrays = arrays
-        ints = np.zeros(N_INTS, dtype=np.int64)
+        n_ints, d_qdot, d_tau, d_sense, d_end, d_q = _layout(n)
+        ints = np.zeros(n_ints, dtype=np.int64)
         ints[:_N_FNS] = checked.api.functions
         ints[I_SLOT] = checked.api.table_addr + 8 * client_id
         ints[I_BODY], ints[I_PLANE], ints[I_MODE] = body, plane, pb.TORQUE_CONTROL
         ints[I_KERNEL], ints[I_NACT], ints[I_NSUB] = pn.bank_step_c.address, arrays[0].shape[0], bank.n_substeps
+        ints[I_NJ], (ints[I_FOOT_A], ints[I_FOOT_B]) = n, FOOT_LINK_INDICES
         ints[I_OK:I_OK + 3] = checked.status_ok
         ints[I_ARRAYS:I_ARRAYS + 7] = [a.ctypes.data for a in arrays]
         ints[I_TIMING] = -1
         ints[I_UIDX:I_UIDX + n] = [pb.getJointInfo(body, j, physicsClientId=client_id)[4] for j in range(n)]
-        flt = np.zeros(N_FLOATS)
+        flt = np.zeros(d_end)
         flt[D_DT] = bank.physics_dt_s
         self._ints, self._flt = ints, flt
         # Views of the two vectors, overwritten by each steps() call.
-        self.q, self.qdot, self.tau = flt[D_Q:D_Q + n], flt[D_QDOT:D_QDOT + n], flt[D_TAU:D_TAU + n]
+        self.q, self.qdot, self.tau = flt[d_q:d_q + n], flt[d_qdot:d_qdot + n], flt[d_tau:d_tau + n]
         #: Base acceleration (m/s^2, world frame) over the last steps() call.
         self.accel = flt[D_ACCEL:D_ACCEL + 3]
-        self.sense = flt[D_SENSE:D_SCRATCH]
+        #: The mean of the two foot COMs (m, world frame), as World.measure() computes it.
+        self.feet_centre = flt[D_FEET:D_FEET + 3]
+        self.sense = flt[d_sense:d_end]
         #: Each link's COM (m, world frame), as getLinkStates()[i][0]; a view of sense.
         self.link_com = self.sense[SENSE_LINKS:].reshape(n, 3)
         self.contact_links = ints[I_CLINKS:I_CLINKS + MAX_CONTACTS]
@@ -622,6 +661,17 @@ class NativeLoop:
     def step_time_s(self) -> float:
         """Seconds spent inside stepSimulation since time_steps(True)."""
         return float(self._timing[1]) * 1e-9
+
+    @property
+    def bound(self) -> float:
+        """The largest |q|, |qdot| and |base position| after the last steps() call; inf if any of
+        them is NaN or infinite."""
+        return float(self._flt[D_BOUND])
+
+    @property
+    def qdot_max(self) -> float:
+        """The largest |qdot| (rad/s) after the last steps() call."""
+        return float(self._flt[D_QDOT_MAX])
 
     def steps(self, q: Vec, qdot: Vec, vel_before: tuple[float, ...], n_steps: int) -> int:
         """n_steps physics steps from joint angles q (rad) and rates qdot (rad/s), both float64 (12,),

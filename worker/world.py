@@ -30,6 +30,9 @@ _FOOT_SET = frozenset(FOOT_LINK_INDICES)
 _FOOT_A, _FOOT_B = FOOT_LINK_INDICES
 _ALL_LINKS = list(range(len(LINKS)))
 _JOINTS = list(range(N_JOINTS))
+#: Below this bound on |q|, |qdot| and |torso position| no sum in measure()'s finiteness check can
+#: overflow: 27 terms stay far below the largest double.
+_SAFE_BOUND = 1e300
 
 
 @dataclass(frozen=True, slots=True)
@@ -267,7 +270,7 @@ class World:
             q = np.array([s[0] for s in states])
             qdot = np.array([s[1] for s in states])
         self._finish_step(n_steps, q, qdot, tau, vel_before, self._read_base_vel()[0])
-        self._pose = self._link_com = self._touching = None
+        self._pose = self._link_com = self._touching = self._feet = self._bounds = None
 
     def _native_step(self, native: NativeLoop, q: Vec, qdot: Vec, vel_before: tuple[float, ...],
                      n_steps: int) -> None:
@@ -284,6 +287,8 @@ class World:
         self._last_vel = np.array(self._base_vel[0])
         self._pose = (tuple(s[SENSE_POS:SENSE_POS + 3]), tuple(s[SENSE_ORN:SENSE_ORN + 4]))
         self._link_com = native.link_com.copy()
+        self._feet = native.feet_centre.copy()
+        self._bounds = (native.bound, native.qdot_max)
         # With more points than the loop reports, measure() asks getContactPoints itself.
         self._touching = set(native.contact_links[:n_contacts].tolist()) if n_contacts <= MAX_CONTACTS else None
 
@@ -316,6 +321,10 @@ class World:
         self._pose: tuple[tuple[float, ...], tuple[float, ...]] | None = None
         self._link_com: Vec | None = None
         self._touching: set[int] | None = None
+        # Also the mean foot COM, and the largest |q|, |qdot|, |base position| (inf with a NaN) and
+        # largest |qdot| after the block, which decide measure()'s finite and diverged cheaply.
+        self._feet: Vec | None = None
+        self._bounds: tuple[float, float] | None = None
 
     def step_control(self) -> None:
         """Advance by one control period (control_dt_s)."""
@@ -349,7 +358,12 @@ class World:
             link_com = np.array([ls[0] for ls in pb.getLinkStates(robot, _ALL_LINKS, physicsClientId=cid)])
         torso_pos = np.array(pos)
         com = (self._masses[0] * torso_pos + self._masses[1:] @ link_com) * self._inv_mass
-        feet_centre = 0.5 * (link_com[_FOOT_A] + link_com[_FOOT_B])
+        feet = self._feet
+        if feet is not None:
+            self._feet = None  # handed out once: no two Measurements share an array
+            feet_centre = feet
+        else:
+            feet_centre = 0.5 * (link_com[_FOOT_A] + link_com[_FOOT_B])
         touching = self._touching
         if touching is None:
             touching = {pt[3] for pt in pb.getContactPoints(bodyA=robot, bodyB=self.plane, physicsClientId=cid)}
@@ -368,8 +382,15 @@ class World:
             dt = cfg.control_dt_s
             g, a = cfg.imu_gyro_noise_rad_s * dt, cfg.imu_accel_noise_m_s2 * dt
             inputs = inputs + noise.normal(0.0, 1.0, 5) * np.array((g, g, a, a, g))
-        finite = math.isfinite(float(qdot.sum() + q.sum() + torso_pos.sum()))
-        diverged = (not finite) or float(np.abs(qdot).max()) > cfg.max_joint_speed_rad_s
+        bounds = self._bounds
+        if bounds is not None and not self._noisy and bounds[0] < _SAFE_BOUND:
+            # Every term finite and none large enough for a sum to overflow: the check below would
+            # give True, and its max |qdot| is the loop's, so both flags come out the same.
+            finite = True
+            diverged = bounds[1] > cfg.max_joint_speed_rad_s
+        else:
+            finite = math.isfinite(float(qdot.sum() + q.sum() + torso_pos.sum()))
+            diverged = (not finite) or float(np.abs(qdot).max()) > cfg.max_joint_speed_rad_s
         fallen = (
             diverged
             or pos[2] < cfg.fall_torso_height_m
