@@ -404,33 +404,37 @@ I_TIMING = I_CINFO + 2  # 4, see _physics_block
 I_CLINKS = I_TIMING + 4  # MAX_CONTACTS link indices
 I_UIDX = I_CLINKS + MAX_CONTACTS  # then one u-index per joint
 D_DT = 0
-D_BOUND = 1  # largest |q|, |qdot|, |base position| after the block; inf if any is NaN or infinite
-D_QDOT_MAX = 2  # largest |qdot| (rad/s)
-D_FEET = 3  # mean of the two foot COMs (3, m)
-D_ACCEL = 6  # base acceleration over the block (3, m/s^2)
-D_SCRATCH = 9
+D_FEET = 1  # mean of the two foot COMs (3, m)
+D_ACCEL = 4  # base acceleration over the block (3, m/s^2)
+D_SCRATCH = 7
 D_LINK_BUF = D_SCRATCH + _SENSOR_DOUBLES
 D_CDIST = D_LINK_BUF + _LINK_STATE_DOUBLES
-D_VAR = D_CDIST + MAX_CONTACTS  # then q, qdot, tau (n each) and sense (SENSE_LINKS + 3 n)
+D_VAR = D_CDIST + MAX_CONTACTS  # then q, qdot, tau (n each) and the summary, sense last
+#: The summary after a block, read from Python with one tolist(): the largest |q|, |qdot|, |base
+#: position| (inf if any is NaN or infinite), the largest |qdot| (rad/s), whether foot A, foot B,
+#: any other link touches the plane (1.0 or 0.0; all 0.0 with more than MAX_CONTACTS points, see
+#: NativeLoop.steps), then the sensing vector (SENSE_* layout).
+SUM_BOUND, SUM_QDOT_MAX, SUM_TOUCH, SUM_SENSE = 0, 1, 2, 5
 
 
 @njit(cache=True)
 def _layout(n: int) -> tuple[int, int, int, int, int, int]:
-    """Sizes and offsets that depend on the number of joints n: (len(ints), offset of qdot, of
-    tau, of sense, of the end of sense = len(flt), offset of q)."""
+    """Sizes and offsets that depend on the number of joints n: (len(ints), offset of q, of qdot,
+    of tau, of the summary, len(flt)); sense is the summary from SUM_SENSE on."""
     d_q = D_VAR
-    d_sense = d_q + 3 * n
-    return I_UIDX + n, d_q + n, d_q + 2 * n, d_sense, d_sense + SENSE_LINKS + 3 * n, d_q
+    d_summary = d_q + 3 * n
+    return I_UIDX + n, d_q, d_q + n, d_q + 2 * n, d_summary, d_summary + SUM_SENSE + SENSE_LINKS + 3 * n
 
 
 @njit(cache=True)
 def _packed_block(n_steps: int, q_in: Vec, qdot_in: Vec, vx: float, vy: float, vz: float,
                   ints: npt.NDArray[np.int64], flt: Vec) -> int:
     """_physics_block() with its arguments unpacked from the I_* and D_* layouts of ints and flt,
-    then the extras measure() uses (D_BOUND, D_QDOT_MAX, D_FEET)."""
+    then the extras measure() uses (the summary's first entries, D_FEET)."""
     n = ints[I_NJ]
-    _, d_qdot, d_tau, d_sense, d_end, d_q = _layout(n)
-    q, qdot, sense = flt[d_q:d_q + n], flt[d_qdot:d_qdot + n], flt[d_sense:d_end]
+    _, d_q, d_qdot, d_tau, d_summary, d_end = _layout(n)
+    q, qdot, summary = flt[d_q:d_q + n], flt[d_qdot:d_qdot + n], flt[d_summary:d_end]
+    sense = summary[SUM_SENSE:]
     rc = _physics_block(
         n_steps, q_in, qdot_in, vx, vy, vz, ints[:_N_FNS], ints[I_SLOT], ints[I_BODY], ints[I_PLANE],
         ints[I_MODE], ints[I_UIDX:I_UIDX + n], ints[I_OK:I_OK + 3], ints[I_KERNEL], ints[I_ARRAYS:I_ARRAYS + 7],
@@ -454,11 +458,22 @@ def _packed_block(n_steps: int, q_in: Vec, qdot_in: Vec, vx: float, vy: float, v
         a = abs(sense[SENSE_POS + i])
         if not a <= bound:
             bound = a if a == a else np.inf
-    flt[D_BOUND], flt[D_QDOT_MAX] = bound, qdot_max
+    summary[SUM_BOUND], summary[SUM_QDOT_MAX] = bound, qdot_max
     # 0.5 * (a + b) per coordinate, the operations World.measure() does on the two foot COMs.
-    fa, fb = SENSE_LINKS + 3 * ints[I_FOOT_A], SENSE_LINKS + 3 * ints[I_FOOT_B]
+    foot_a, foot_b = ints[I_FOOT_A], ints[I_FOOT_B]
     for i in range(3):
-        flt[D_FEET + i] = 0.5 * (sense[fa + i] + sense[fb + i])
+        flt[D_FEET + i] = 0.5 * (sense[SENSE_LINKS + 3 * foot_a + i] + sense[SENSE_LINKS + 3 * foot_b + i])
+    has_a = has_b = other = 0.0
+    if rc <= MAX_CONTACTS:
+        for k in range(rc):
+            link = ints[I_CLINKS + k]
+            if link == foot_a:
+                has_a = 1.0
+            elif link == foot_b:
+                has_b = 1.0
+            else:
+                other = 1.0
+    summary[SUM_TOUCH], summary[SUM_TOUCH + 1], summary[SUM_TOUCH + 2] = has_a, has_b, other
     return rc
 
 
@@ -626,7 +641,7 @@ class NativeLoop:
                 raise ValueError("actuator kernel arrays must be C-contiguous float64 (idx: int64)")
         # The loop holds their addresses; keeping the arrays here keeps that memory alive.
         self._arrays = arrays
-        n_ints, d_qdot, d_tau, d_sense, d_end, d_q = _layout(n)
+        n_ints, d_q, d_qdot, d_tau, d_summary, d_end = _layout(n)
         ints = np.zeros(n_ints, dtype=np.int64)
         ints[:_N_FNS] = checked.api.functions
         ints[I_SLOT] = checked.api.table_addr + 8 * client_id
@@ -646,7 +661,9 @@ class NativeLoop:
         self.accel = flt[D_ACCEL:D_ACCEL + 3]
         #: The mean of the two foot COMs (m, world frame), as World.measure() computes it.
         self.feet_centre = flt[D_FEET:D_FEET + 3]
-        self.sense = flt[d_sense:d_end]
+        #: The summary after the last steps() call (SUM_* layout), and the sensing vector in it.
+        self.summary = flt[d_summary:d_end]
+        self.sense = self.summary[SUM_SENSE:]
         #: Each link's COM (m, world frame), as getLinkStates()[i][0]; a view of sense.
         self.link_com = self.sense[SENSE_LINKS:].reshape(n, 3)
         self.contact_links = ints[I_CLINKS:I_CLINKS + MAX_CONTACTS]
@@ -661,17 +678,6 @@ class NativeLoop:
     def step_time_s(self) -> float:
         """Seconds spent inside stepSimulation since time_steps(True)."""
         return float(self._timing[1]) * 1e-9
-
-    @property
-    def bound(self) -> float:
-        """The largest |q|, |qdot| and |base position| after the last steps() call; inf if any of
-        them is NaN or infinite."""
-        return float(self._flt[D_BOUND])
-
-    @property
-    def qdot_max(self) -> float:
-        """The largest |qdot| (rad/s) after the last steps() call."""
-        return float(self._flt[D_QDOT_MAX])
 
     def steps(self, q: Vec, qdot: Vec, vel_before: tuple[float, ...], n_steps: int) -> int:
         """n_steps physics steps from joint angles q (rad) and rates qdot (rad/s), both float64 (12,),

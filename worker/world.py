@@ -22,7 +22,18 @@ from common.config import PneumaticConfig, WorldConfig
 from common.config.world import urdf_sha256
 from common.robot import FOOT_LINK_INDICES, LINKS, N_JOINTS, joints_to_actuators
 from worker.actuators import ActuatorBank
-from worker.native_loop import MAX_CONTACTS, SENSE_ORN, SENSE_POS, SENSE_VEL, NativeLoop, native_loop_for
+from worker.native_loop import (
+    MAX_CONTACTS,
+    SENSE_ORN,
+    SENSE_POS,
+    SENSE_VEL,
+    SUM_BOUND,
+    SUM_QDOT_MAX,
+    SUM_SENSE,
+    SUM_TOUCH,
+    NativeLoop,
+    native_loop_for,
+)
 from worker.sensors import Imu, controller_inputs, euler_zyx, imu_reading, quat_to_matrix, tilt_rad
 
 Vec = npt.NDArray[np.float64]
@@ -270,7 +281,7 @@ class World:
             q = np.array([s[0] for s in states])
             qdot = np.array([s[1] for s in states])
         self._finish_step(n_steps, q, qdot, tau, vel_before, self._read_base_vel()[0])
-        self._pose = self._link_com = self._touching = self._feet = self._bounds = None
+        self._pose = self._link_com = self._touch = self._feet = self._bounds = None
 
     def _native_step(self, native: NativeLoop, q: Vec, qdot: Vec, vel_before: tuple[float, ...],
                      n_steps: int) -> None:
@@ -282,15 +293,18 @@ class World:
         self.time_s += n_steps * self.cfg.physics_dt_s
         # The loop computed the acceleration as _finish_step() does, with the same operations.
         self._accel = native.accel.copy()
-        s = native.sense.tolist()
+        summary = native.summary.tolist()
+        s = summary[SUM_SENSE:]
         self._base_vel = (tuple(s[SENSE_VEL:SENSE_VEL + 3]), tuple(s[SENSE_VEL + 3:SENSE_VEL + 6]))
         self._last_vel = np.array(self._base_vel[0])
         self._pose = (tuple(s[SENSE_POS:SENSE_POS + 3]), tuple(s[SENSE_ORN:SENSE_ORN + 4]))
         self._link_com = native.link_com.copy()
         self._feet = native.feet_centre.copy()
-        self._bounds = (native.bound, native.qdot_max)
+        self._bounds = (summary[SUM_BOUND], summary[SUM_QDOT_MAX])
         # With more points than the loop reports, measure() asks getContactPoints itself.
-        self._touching = set(native.contact_links[:n_contacts].tolist()) if n_contacts <= MAX_CONTACTS else None
+        t = SUM_TOUCH
+        self._touch = ((summary[t] > 0.0, summary[t + 1] > 0.0, summary[t + 2] > 0.0)
+                       if n_contacts <= MAX_CONTACTS else None)
 
     def _finish_step(self, n_steps: int, q: Vec, qdot: Vec, tau: Vec, vel_before: tuple[float, ...],
                      vel_after: tuple[float, ...]) -> None:
@@ -317,10 +331,11 @@ class World:
         self._joints = None
         self._base_vel = None
         # Kept by the native loop only: what getBasePositionAndOrientation, getLinkStates (link COMs)
-        # and getContactPoints (links of the robot touching the plane) return after its last step.
+        # and getContactPoints (which links of the robot touch the plane) return after its last step.
         self._pose: tuple[tuple[float, ...], tuple[float, ...]] | None = None
         self._link_com: Vec | None = None
-        self._touching: set[int] | None = None
+        # (foot A touches, foot B touches, another link touches)
+        self._touch: tuple[bool, bool, bool] | None = None
         # Also the mean foot COM, and the largest |q|, |qdot|, |base position| (inf with a NaN) and
         # largest |qdot| after the block, which decide measure()'s finite and diverged cheaply.
         self._feet: Vec | None = None
@@ -364,9 +379,10 @@ class World:
             feet_centre = feet
         else:
             feet_centre = 0.5 * (link_com[_FOOT_A] + link_com[_FOOT_B])
-        touching = self._touching
-        if touching is None:
+        touch = self._touch
+        if touch is None:
             touching = {pt[3] for pt in pb.getContactPoints(bodyA=robot, bodyB=self.plane, physicsClientId=cid)}
+            touch = (_FOOT_A in touching, _FOOT_B in touching, not touching <= _FOOT_SET)
         rot = quat_to_matrix(orn)
         imu = imu_reading(rot, self._accel, np.array(omega), cfg.gravity_m_s2)
         inputs = controller_inputs(rot, vel)
@@ -395,7 +411,7 @@ class World:
             diverged
             or pos[2] < cfg.fall_torso_height_m
             or tilt_rad(rot) > cfg.fall_tilt_rad
-            or not touching <= _FOOT_SET
+            or touch[2]
         )
         rpy = euler_zyx(rot) if finite else (math.nan, math.nan, math.nan)
         return Measurement(
@@ -406,7 +422,7 @@ class World:
             torso_rpy=rpy,
             com=com,
             feet_centre=feet_centre,
-            foot_contacts=(_FOOT_A in touching, _FOOT_B in touching),
+            foot_contacts=(touch[0], touch[1]),
             inputs=inputs,
             imu=imu,
             fallen=fallen,
