@@ -67,8 +67,8 @@ _C_FUNCTIONS = (
 #: struct b3ContactPointData: five ints (flags, body A, body B, link A, link B), padding, then 19
 #: doubles; the validation checks this layout against getContactPoints before it is trusted.
 _CONTACT_STRIDE = 176
-_CONTACT_LINK_A, _CONTACT_BODY_A, _CONTACT_LINK_B, _CONTACT_BODY_B = 12, 4, 16, 8
-_CONTACT_DISTANCE = 96
+_CONTACT_LINK_A = 12  # byte offset of m_linkIndexA
+_CONTACT_DISTANCE = 96  # byte offset of m_contactDistance
 #: Contact points the loop reports; with more, World asks getContactPoints itself.
 MAX_CONTACTS = 64
 #: struct b3LinkState is 33 doubles in pybullet 3.2; the buffer leaves room for a larger one.
@@ -185,11 +185,14 @@ def _c_function(restype: types.Type, *argtypes: types.Type) -> Any:
             return None
 
         def codegen(context: Any, builder: Any, sig: Any, llargs: Any) -> Any:
-            fnty = ir.FunctionType(context.get_value_type(restype), [context.get_value_type(t) for t in argtypes])
+            void = restype is types.void
+            ret = ir.VoidType() if void else context.get_value_type(restype)
+            fnty = ir.FunctionType(ret, [context.get_value_type(t) for t in argtypes])
             fn = builder.inttoptr(llargs[0], fnty.as_pointer())
             vals = [context.cast(builder, builder.extract_value(llargs[1], i), args[i], argtypes[i])
                     for i in range(n)]
-            return builder.call(fn, vals)
+            result = builder.call(fn, vals)
+            return context.get_dummy_value() if void else result
 
         return restype(addr, args), codegen
 
@@ -349,14 +352,13 @@ def _physics_block(
     """n_steps physics steps of World.step() from joint angles q_in (rad) and rates qdot_in (rad/s):
     kernel (pn.bank_step_c at address `kernel`, on the n_act actuators whose state, cyl, geo, gas,
     idx, coef and work arrays are at the addresses in `arrays`), torques, stepSimulation, joint
-    read. Then what
-    World.measure() reads next: base pose, velocity and link COMs into sense (SENSE_* layout) from one
-    state request, and the robot's contacts with the plane. Leaves the joints in q, qdot, the last
-    torques (N·m) in tau, and in accel the base acceleration (m/s^2) over the block from the linear
-    velocity (vx, vy, vz) before it, as World.step() computes it. status_ok holds the completion
-    codes of a step, a state request and a contact request. timing[0] >= 0 asks for the ns spent in
-    stepSimulation to be added to timing[1]. Returns the number of contact points, or a negative
-    ERR_* code."""
+    read. Then what World.measure() reads next: base pose, velocity and link COMs into sense
+    (SENSE_* layout) from one state request, and the robot's contacts with the plane. Leaves the
+    joints in q, qdot, the last torques (N·m) in tau, and in accel the base acceleration (m/s^2)
+    over the block from the linear velocity (vx, vy, vz) before it, as World.step() computes it.
+    status_ok holds the completion codes of a step, a state request and a contact request.
+    timing[0] >= 0 asks for the ns spent in stepSimulation to be added to timing[1]. Returns the
+    number of contact points, or a negative ERR_* code."""
     sm = _load_i64(slot_addr)
     if sm == 0 or _call_i_p(fns[F_CAN_SUBMIT], (sm,)) == 0:
         return -ERR_NOT_CONNECTED
@@ -627,8 +629,9 @@ def validated_api(urdf: str, n_joints: int) -> _Validated | None:
 class NativeLoop:
     """The compiled physics loop bound to one client, robot, plane and actuator bank.
 
-    After steps(), the buffers q, qdot (rad, rad/s), tau (N·m), sense (SENSE_* layout), link_com
-    ((n_links, 3) m) and contact_links hold the results until the next call; callers copy them.
+    After steps(), the views q, qdot (rad, rad/s), tau (N·m), accel, feet_centre, summary (SUM_*
+    layout) with sense (SENSE_* layout) in it, link_com ((n_links, 3) m) and contact_links hold the
+    results until the next call; callers copy what they keep.
     """
 
     def __init__(self, checked: _Validated, client_id: int, body: int, plane: int, bank: ActuatorBank) -> None:
