@@ -4,9 +4,14 @@ SQLAlchemy 2.0 typed models over one SQLite file in WAL mode. Every row is keyed
 several runs can share a file. Reads return plain frozen dataclasses, never ORM rows; each write
 is one transaction (`with Session.begin()`), and a generation's life cycle is written in one.
 
-Tables: demewalk_meta (schema version), runs, config_changes, generations, individuals,
+Tables: demewalk_meta (schema version), runs, config_changes, generations, individuals, genomes,
 evaluations, deme_stats, migrations, invasions. A failed evaluation's score is stored as NULL (and
-read as None); SQLite cannot hold NaN. Genomes are raw little-endian float32, the wire format.
+read as None); SQLite cannot hold NaN. Genomes are raw little-endian float32, the wire format, in
+their own table so that pruning one deletes its row and frees whole pages for the next ones (a
+NULLed blob in the individuals row left ~1.6 KB of every individual ever born in the file).
+
+Schema versions: 1 kept the genome in the individuals row; 2 keeps it in genomes. Opening a
+version-1 file upgrades it in one transaction (a failure leaves it as it was), then VACUUMs it.
 
 Durability: synchronous=NORMAL in WAL mode survives a killed process (the case that matters);
 after a power cut the file is still consistent but may have lost the last few evaluations, which
@@ -17,9 +22,13 @@ from __future__ import annotations
 
 import contextlib
 import math
+import os
 import sqlite3
+import struct
+import sys
 import time
-from collections.abc import Iterator
+import warnings
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Final
@@ -30,6 +39,7 @@ from sqlalchemy import (
     JSON,
     Float,
     ForeignKey,
+    ForeignKeyConstraint,
     Index,
     Integer,
     LargeBinary,
@@ -44,15 +54,18 @@ from sqlalchemy import (
     update,
 )
 from sqlalchemy import exc as sa_exc
+from sqlalchemy.dialects import sqlite as sqlite_dialect
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.engine import Engine as SAEngine
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
+from sqlalchemy.schema import CreateTable
+from sqlalchemy.sql import Select
 
 from common.config import RunConfig
 from common.messages import EvalResult
 from master.lifecycle import Advance, Population
 
-SCHEMA_VERSION: Final = 1
+SCHEMA_VERSION: Final = 2
 _SQLITE_MAGIC: Final = b"SQLite format 3\x00"
 RETENTIONS: Final = ("population_and_best", "all")
 
@@ -118,7 +131,7 @@ class GenerationRow(Base):
 
 
 class IndividualRow(Base):
-    """One individual; its genome may be pruned by retention."""
+    """One individual; its genome, while retention keeps it, is a GenomeRow."""
 
     __tablename__ = "individuals"
     __table_args__ = (Index("ix_individuals_run_generation", "run_id", "birth_generation"),)
@@ -129,7 +142,18 @@ class IndividualRow(Base):
     position: Mapped[float] = mapped_column(Float)
     parent_a: Mapped[int | None] = mapped_column(Integer, nullable=True)
     parent_b: Mapped[int | None] = mapped_column(Integer, nullable=True)
-    genome: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)  # NULL once pruned
+
+
+class GenomeRow(Base):
+    """An individual's genome, until retention prunes it (deletes the row)."""
+
+    __tablename__ = "genomes"
+    __table_args__ = (
+        ForeignKeyConstraint(["run_id", "individual_id"], ["individuals.run_id", "individuals.id"]),
+    )
+    run_id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    individual_id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=False)
+    genome: Mapped[bytes] = mapped_column(LargeBinary)
 
 
 class EvaluationRow(Base):
@@ -332,9 +356,16 @@ def _run_rec(r: RunRow) -> RunRecord:
     )
 
 
-def _ind_rec(r: IndividualRow) -> IndividualRecord:
+def _ind_rec(r: IndividualRow, genome: bytes | None) -> IndividualRecord:
     parents = None if r.parent_a is None or r.parent_b is None else (r.parent_a, r.parent_b)
-    return IndividualRecord(r.run_id, r.id, r.birth_generation, r.deme, r.position, parents, r.genome)
+    return IndividualRecord(r.run_id, r.id, r.birth_generation, r.deme, r.position, parents, genome)
+
+
+def _with_genome() -> Select[tuple[IndividualRow, bytes | None]]:
+    """Individuals with their genome, None where pruned: select it, then filter and order."""
+    return select(IndividualRow, GenomeRow.genome).outerjoin(
+        GenomeRow, (GenomeRow.run_id == IndividualRow.run_id) & (GenomeRow.individual_id == IndividualRow.id)
+    )
 
 
 def _eval_rec(r: EvaluationRow) -> EvaluationRecord:
@@ -427,7 +458,44 @@ class Store:
                 f"{str(self.path)!r} has store schema version {version}, newer than this demewalk's "
                 f"{SCHEMA_VERSION}; open it with a newer demewalk"
             )
+        if version < SCHEMA_VERSION:
+            self._engine.dispose()  # the upgrade and VACUUM run on their own connection
+            self._upgrade(version)
         Base.metadata.create_all(self._engine)  # tables added within this version, if any
+
+    def _upgrade(self, version: int) -> None:
+        """Bring an older file to SCHEMA_VERSION in one transaction, then VACUUM away its dead space."""
+        con = sqlite3.connect(self.path, isolation_level=None)  # explicit BEGIN: DDL is transactional
+        try:
+            con.execute("PRAGMA busy_timeout = 30000")
+            con.execute("BEGIN IMMEDIATE")
+            try:
+                row = con.execute("SELECT value FROM demewalk_meta WHERE key = 'schema_version'").fetchone()
+                if row is not None and row[0] == str(SCHEMA_VERSION):  # another process just did it
+                    con.execute("ROLLBACK")
+                    return
+                other = _other_process_on(self.path)
+                if other is not None:
+                    # An older demewalk still writing this file would fail on the new schema.
+                    raise StoreError(
+                        f"{str(self.path)!r} has store schema version {version} and must be upgraded to "
+                        f"{SCHEMA_VERSION}, but process {other} has it open (a run of an older demewalk?); "
+                        f"open it again once that process has finished"
+                    )
+                _UPGRADES[version](con)
+                con.execute("UPDATE demewalk_meta SET value = ? WHERE key = 'schema_version'", (str(SCHEMA_VERSION),))
+                con.execute("COMMIT")
+            except BaseException:
+                if con.in_transaction:  # some errors (disk full) have rolled it back already
+                    con.execute("ROLLBACK")
+                raise
+            try:
+                con.execute("VACUUM")
+                con.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+            except sqlite3.Error as err:  # the file is upgraded and sound, only larger than it need be
+                warnings.warn(f"store {str(self.path)!r} upgraded but not vacuumed: {err}", stacklevel=4)
+        finally:
+            con.close()
 
     @contextlib.contextmanager
     def _guard(self) -> Iterator[None]:
@@ -535,20 +603,22 @@ class Store:
         """The individuals of a generation (default: the current one), by id."""
         with self._tx() as s:
             g = self._run_row(s, run_id).generation if generation is None else generation
-            rows = s.scalars(
-                select(IndividualRow)
+            rows = s.execute(
+                _with_genome()
                 .where(IndividualRow.run_id == run_id, IndividualRow.birth_generation == g)
                 .order_by(IndividualRow.id)
             )
-            return tuple(_ind_rec(r) for r in rows)
+            return tuple(_ind_rec(r, genome) for r, genome in rows)
 
     def individual(self, run_id: int, individual_id: int) -> IndividualRecord:
         """One individual by id."""
         with self._tx() as s:
-            row = s.get(IndividualRow, (run_id, individual_id))
-            if row is None:
+            found = s.execute(
+                _with_genome().where(IndividualRow.run_id == run_id, IndividualRow.id == individual_id)
+            ).one_or_none()
+            if found is None:
                 raise StoreError(f"run {run_id} has no individual {individual_id}")
-            return _ind_rec(row)
+            return _ind_rec(found[0], found[1])
 
     def add_evaluation(
         self, run_id: int, individual_id: int, deme: int, generation: int, result: EvalResult
@@ -603,27 +673,26 @@ class Store:
 
     def best(self, run_id: int, deme: int) -> tuple[IndividualRecord, EvaluationRecord] | None:
         """The best-scoring individual of a deme whose genome is still stored, from its latest generation."""
+        stored = (GenomeRow.run_id == EvaluationRow.run_id) & (GenomeRow.individual_id == EvaluationRow.individual_id)
         with self._tx() as s:
             latest = s.scalar(
                 select(func.max(EvaluationRow.generation))
-                .join(IndividualRow, (IndividualRow.run_id == EvaluationRow.run_id)
-                      & (IndividualRow.id == EvaluationRow.individual_id))
-                .where(EvaluationRow.run_id == run_id, EvaluationRow.deme == deme,
-                       EvaluationRow.score.is_not(None), IndividualRow.genome.is_not(None))
+                .join(GenomeRow, stored)
+                .where(EvaluationRow.run_id == run_id, EvaluationRow.deme == deme, EvaluationRow.score.is_not(None))
             )
             if latest is None:
                 return None
-            pair = s.execute(
-                select(IndividualRow, EvaluationRow)
+            ind, ev, genome = s.execute(
+                select(IndividualRow, EvaluationRow, GenomeRow.genome)
                 .join(EvaluationRow, (IndividualRow.run_id == EvaluationRow.run_id)
                       & (IndividualRow.id == EvaluationRow.individual_id))
+                .join(GenomeRow, stored)
                 .where(EvaluationRow.run_id == run_id, EvaluationRow.deme == deme,
-                       EvaluationRow.generation == latest, EvaluationRow.score.is_not(None),
-                       IndividualRow.genome.is_not(None))
+                       EvaluationRow.generation == latest, EvaluationRow.score.is_not(None))
                 .order_by(EvaluationRow.score.desc(), IndividualRow.id)
                 .limit(1)
             ).one()
-            return _ind_rec(pair[0]), _eval_rec(pair[1])
+            return _ind_rec(ind, genome), _eval_rec(ev)
 
     # --- a generation's life cycle ----------------------------------------------------------------
 
@@ -678,11 +747,12 @@ class Store:
             )
             if retention == "population_and_best":
                 keep = [st.best_id for st in adv.stats if st.best_id is not None]
+                scored = select(IndividualRow.id).where(IndividualRow.run_id == run_id,
+                                                        IndividualRow.birth_generation == g)
                 s.execute(
-                    update(IndividualRow)
-                    .where(IndividualRow.run_id == run_id, IndividualRow.birth_generation == g,
-                           IndividualRow.id.not_in(keep))
-                    .values(genome=None)
+                    delete(GenomeRow)
+                    .where(GenomeRow.run_id == run_id, GenomeRow.individual_id.in_(scored),
+                           GenomeRow.individual_id.not_in(keep))
                 )
                 # The scored generation's evaluations go too, but for each deme's best: statistics,
                 # events and the evaluation count (generation sizes) keep what the plots need.
@@ -708,9 +778,11 @@ class Store:
                 "position": i.position,
                 "parent_a": i.parents[0] if i.parents else None,
                 "parent_b": i.parents[1] if i.parents else None,
-                "genome": genome_bytes(i.genome),
             }
             for i in pop.individuals
+        ])
+        s.execute(sqlite_insert(GenomeRow), [
+            {"run_id": run_id, "individual_id": i.id, "genome": genome_bytes(i.genome)} for i in pop.individuals
         ])
 
     # --- statistics and events ------------------------------------------------------------------
@@ -757,6 +829,41 @@ class Store:
                 InvasionRecord(r.run_id, r.deme, r.generation, r.evaluations_so_far, r.individual_id, r.score)
                 for r in rows
             )
+
+
+def _v1_to_v2(con: sqlite3.Connection) -> None:
+    """Move version 1's genome column into the genomes table (inside the caller's transaction)."""
+    table = Base.metadata.tables[GenomeRow.__tablename__]  # the DDL create_all emits, so both agree
+    con.execute(str(CreateTable(table).compile(dialect=sqlite_dialect.dialect())))
+    con.execute(
+        "INSERT INTO genomes (run_id, individual_id, genome) "
+        "SELECT run_id, id, genome FROM individuals WHERE genome IS NOT NULL"
+    )
+    con.execute("ALTER TABLE individuals DROP COLUMN genome")
+
+
+# The step from each older schema version to the current one.
+_UPGRADES: Final[dict[int, Callable[[sqlite3.Connection], None]]] = {1: _v1_to_v2}
+
+_SHM_DMS_BYTE: Final = 128  # SQLite's unix VFS: each connection in WAL mode read-locks this byte of -shm
+
+
+def _other_process_on(path: Path) -> int | None:
+    """The pid of another process with this WAL-mode SQLite file open, if any (Linux; else None)."""
+    shm = path.with_name(path.name + "-shm")
+    if sys.platform != "linux" or not shm.exists():
+        return None
+    import fcntl  # POSIX only
+
+    fd = os.open(shm, os.O_RDONLY)
+    try:
+        query = struct.pack("hhqqi4x", fcntl.F_WRLCK, os.SEEK_SET, _SHM_DMS_BYTE, 1, 0)
+        kind, _whence, _start, _len, pid = struct.unpack("hhqqi4x", fcntl.fcntl(fd, fcntl.F_GETLK, query))
+    except OSError:
+        return None
+    finally:
+        os.close(fd)
+    return None if kind == fcntl.F_UNLCK else pid  # this process's own locks never show
 
 
 def _on_connect(dbapi_conn: Any, _record: Any) -> None:

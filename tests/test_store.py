@@ -269,3 +269,57 @@ def test_a_missing_file_is_refused_without_create(tmp_path: Path) -> None:
     with pytest.raises(StoreError, match="does not exist"):
         Store(tmp_path / "nope.sqlite", create=False)
     assert not (tmp_path / "nope.sqlite").exists()
+
+
+# A full-size genome (2,452 float32, ~9.8 KB) over a few demes of many individuals: most of each
+# generation is pruned, so what is kept differs widely from what was ever born.
+BIG_SIZES = (111,) * 21 + (121,)
+BIG_LAYOUT = GenomeLayout({}, ("walk_right",) * 22, BIG_SIZES, tuple(int(x) for x in np.cumsum((0, *BIG_SIZES[:-1]))),
+                          sum(BIG_SIZES))
+BIG_CFG = RunConfig.model_validate(
+    {"evolution": {"n_demes": 4, "deme_size": 20, "max_alive": 80}, "trial": small_ladder(4)}
+)
+BIG_LADDER = Ladder.from_config(BIG_CFG.evolution, (NO_THRESHOLD,) * 4)
+GENOME_BYTES = 4 * 2452
+
+
+def file_size(path: Path) -> int:
+    """The store file's size in bytes once its WAL is checkpointed into it."""
+    con = sqlite3.connect(path)
+    try:
+        assert con.execute("PRAGMA wal_checkpoint(TRUNCATE)").fetchone()[0] == 0  # not blocked
+    finally:
+        con.close()
+    return path.stat().st_size
+
+
+@pytest.mark.parametrize("retention", ["population_and_best", "all"])
+def test_the_file_grows_with_the_genomes_it_keeps(tmp_path: Path, retention: str) -> None:
+    path = tmp_path / "s.sqlite"
+    pop = found(BIG_LADDER, BIG_LAYOUT, BIG_CFG.evolution, founders_rng(BIG_CFG.seed))
+    assert BIG_LAYOUT.n_weights == 2452
+    points = {}
+    with Store(path) as store:
+        rid = store.create_run("r", BIG_CFG, pop)
+        for g in range(60):
+            scores = score_all(store, rid, pop)
+            adv = advance(pop, scores, BIG_LADDER, BIG_LAYOUT, BIG_CFG.evolution, lifecycle_rng(BIG_CFG.seed, g))
+            store.commit_generation(rid, adv, retention=retention)
+            pop = adv.population
+            if g + 1 in (30, 60):
+                born = pop.next_id
+                kept = sum(r.genome is not None for h in range(g + 2) for r in store.population(rid, h))
+                points[g + 1] = (file_size(path), born, kept)
+    (size_a, born_a, kept_a), (size_b, born_b, kept_b) = points[30], points[60]
+    grown, born, kept = size_b - size_a, born_b - born_a, kept_b - kept_a
+    if retention == "all":
+        assert kept == born
+    else:
+        assert born > 10 * kept  # the case that matters: most of what is born is pruned
+    # Each kept genome costs its bytes plus at most half again (B-tree pages, its evaluation); every
+    # individual ever born costs its small row (~100 bytes with its index entry and statistics),
+    # not the ~1.6 KB a pruned genome used to leave behind in the individuals table.
+    assert kept * GENOME_BYTES <= grown < 1.5 * kept * GENOME_BYTES + 300 * born
+    assert size_b < 1.5 * kept_b * GENOME_BYTES + 300 * born_b + 500_000
+    if retention == "population_and_best":
+        assert grown < 1600 * born  # what the genome-in-the-individuals-row layout left, pruned or not
