@@ -15,6 +15,7 @@ from common.genome import GenomeLayout
 from common.robot import N_JOINTS, joints_to_actuators
 from common.trajectories import standing_pose
 from worker import native_loop as nl
+from worker.actuators import ActuatorBank
 from worker.trial import TrialRunner
 from worker.world import World
 
@@ -210,3 +211,20 @@ def test_collapse_and_divergence_read_the_same_with_and_without_the_native_loop(
     _assert_identical(a, b)
     assert any(x[-1][0] for x in a), "it fell"
     assert a[-1][-1][1], "it diverged"
+
+
+def test_a_swapped_actuator_bank_is_stepped_not_the_one_the_loop_was_bound_to():
+    def run(native: bool) -> list[tuple]:
+        with World(CFG.world, CFG.pneumatics, native_loop=native) as w:
+            w.place(Q0, height_m=0.0)
+            w.set_command(joints_to_actuators(Q0))
+            w.step_control()
+            w.actuators = ActuatorBank(CFG.pneumatics, CFG.world.physics_dt_s)
+            w.actuators.reset(Q0)
+            out = []
+            for _ in range(20):
+                w.step_control()
+                out.append((*w.joint_state(), w.actuators.get_state()))
+            return out
+
+    _assert_identical(run(False), run(True))

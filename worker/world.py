@@ -254,10 +254,12 @@ class World:
         vel_before = self._base_vel[0] if self._base_vel is not None else self._read_base_vel()[0]
         native = self._native if self.native_enabled else None
         # Nothing may happen between the physics steps on the Python side for the compiled loop to
-        # run them; it calls the kernel itself, so a bank whose step() was replaced (a test's probe,
-        # a subclass) keeps the Python path, where that step() runs.
+        # run them. It calls the kernel on the arrays of the bank it was bound to, so a bank swapped
+        # in since, or one whose step() was replaced (a test's probe, a subclass), keeps the Python
+        # path, where that bank's step() runs.
+        bank = self.actuators
         if (native is not None and self._push_steps_left == 0 and self._lowering is None and n_steps > 0
-                and type(self.actuators) is ActuatorBank and "step" not in self.actuators.__dict__):
+                and native.bank is bank and type(bank) is ActuatorBank and "step" not in bank.__dict__):
             self._native_step(native, q, qdot, vel_before, n_steps)
             return
         # The raw pybullet functions with an explicit client id: BulletClient's per-call wrapper
