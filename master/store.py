@@ -422,7 +422,7 @@ class Store:
         self._session = sessionmaker(self._engine, expire_on_commit=False)
         try:
             with self._guard():
-                self._open_schema()
+                self._open_schema(create)
         except BaseException:
             self._engine.dispose()
             raise
@@ -436,7 +436,7 @@ class Store:
         if head and head != _SQLITE_MAGIC:
             raise StoreError(f"{str(self.path)!r} is not a SQLite database (a demewalk store is one)")
 
-    def _open_schema(self) -> None:
+    def _open_schema(self, create: bool) -> None:
         tables = set(inspect(self._engine).get_table_names())
         if MetaRow.__tablename__ not in tables:
             if tables:
@@ -444,15 +444,13 @@ class Store:
                     f"{str(self.path)!r} is a SQLite database but not a demewalk store "
                     f"(it has tables {', '.join(sorted(tables))} and no {MetaRow.__tablename__})"
                 )
-            Base.metadata.create_all(self._engine)
-            with self._session.begin() as s:
-                s.add(MetaRow(key="schema_version", value=str(SCHEMA_VERSION)))
-            return
-        with self._session() as s:
-            row = s.get(MetaRow, "schema_version")
-        version = int(row.value) if row is not None and row.value.isdigit() else None
-        if version is None:
-            raise StoreError(f"{str(self.path)!r} has no readable schema version")
+            if not create:
+                # Empty: either not a store, or one another process is creating right now; a
+                # reader must not race it to create the schema.
+                raise StoreError(f"store {str(self.path)!r} has no tables yet (being created, or not a store)")
+            if self._create_schema():
+                return
+        version = self._schema_version()
         if version > SCHEMA_VERSION:
             raise StoreError(
                 f"{str(self.path)!r} has store schema version {version}, newer than this demewalk's "
@@ -462,6 +460,31 @@ class Store:
             self._engine.dispose()  # the upgrade and VACUUM run on their own connection
             self._upgrade(version)
         Base.metadata.create_all(self._engine)  # tables added within this version, if any
+
+    def _create_schema(self) -> bool:
+        """Create the tables and the version row; False if another process created them first."""
+        try:
+            Base.metadata.create_all(self._engine)
+            with self._session.begin() as s:
+                s.add(MetaRow(key="schema_version", value=str(SCHEMA_VERSION)))
+        except (sa_exc.OperationalError, sa_exc.IntegrityError) as err:
+            # Two processes creating one new file: the loser finds a table or the version row there.
+            if "already exists" not in str(err) and "UNIQUE" not in str(err):
+                raise
+            return False
+        return True
+
+    def _schema_version(self) -> int:
+        """The file's schema version, waiting briefly for a store another process is creating."""
+        deadline = time.monotonic() + 5.0
+        while True:
+            with self._session() as s:
+                row = s.get(MetaRow, "schema_version")
+            if row is not None and row.value.isdigit():
+                return int(row.value)
+            if time.monotonic() > deadline:
+                raise StoreError(f"{str(self.path)!r} has no readable schema version")
+            time.sleep(0.05)
 
     def _upgrade(self, version: int) -> None:
         """Bring an older file to SCHEMA_VERSION in one transaction, then VACUUM away its dead space."""

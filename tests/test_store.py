@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 import math
 import sqlite3
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +20,8 @@ from master.demes import NO_THRESHOLD, Ladder
 from master.lifecycle import Advance, Population, advance, found
 from master.store import SCHEMA_VERSION, IndividualRecord, RunRecord, Store, StoreError, genome_bytes
 from tests.helpers import small_ladder
+
+ROOT = Path(__file__).resolve().parents[1]
 
 CFG = RunConfig.model_validate({"evolution": {"n_demes": 4, "deme_size": 6, "max_alive": 12}, "trial": small_ladder(4)})
 SIZES = (5,) * 22
@@ -323,3 +327,25 @@ def test_the_file_grows_with_the_genomes_it_keeps(tmp_path: Path, retention: str
     assert size_b < 1.5 * kept_b * GENOME_BYTES + 300 * born_b + 500_000
     if retention == "population_and_best":
         assert grown < 1600 * born  # what the genome-in-the-individuals-row layout left, pruned or not
+
+
+def test_a_reader_never_creates_the_schema_of_a_file_being_created(tmp_path: Path) -> None:
+    db = tmp_path / "new.db"
+    db.touch()  # what a reader polling a run's file can meet before the run made its tables
+    with pytest.raises(StoreError, match="no tables yet"):
+        Store(db, create=False)
+    assert sqlite3.connect(db).execute("select count(*) from sqlite_master").fetchone() == (0,)
+    with Store(db) as store:  # the creator then makes it as usual
+        assert store.runs() == ()
+
+
+def test_processes_creating_one_new_file_at_once_all_open_it(tmp_path: Path) -> None:
+    db = tmp_path / "raced.db"
+    code = ("import sys; from master.store import Store\n"
+            "with Store(sys.argv[1]) as s: print(len(s.runs()))")
+    procs = [subprocess.Popen([sys.executable, "-c", code, str(db)], cwd=ROOT, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for _ in range(6)]
+    outs = [p.communicate(timeout=120) for p in procs]
+    assert [p.returncode for p in procs] == [0] * 6, [err[-500:] for _, err in outs]
+    assert sqlite3.connect(db).execute("select value from demewalk_meta where key='schema_version'").fetchall() == [
+        (str(SCHEMA_VERSION),)]
