@@ -1,4 +1,4 @@
-"""The commands that show a run: plot, filmstrip, animate, replay, export, report, progress.
+"""The commands that show a run: plot, filmstrip, animate, replay, export, report, progress, verify.
 
 `register(subparsers)` adds them to the `demewalk` parser; `python -m master.viz_cli ...` runs them
 alone. Each reads a run's SQLite database (`--run NAME` picks a run, default the file's first).
@@ -252,6 +252,25 @@ def cmd_progress(args: argparse.Namespace) -> int:
     return 0
 
 
+@_guarded
+def cmd_verify(args: argparse.Namespace) -> int:
+    from master.verify import Check, verify_run
+
+    store, run = _open(args)
+    with store:
+        print(f"run {run.name!r}: re-evaluating stored evaluations of every {args.every} generation(s)")
+
+        def show(c: Check) -> None:
+            stored = "failed" if c.stored_score is None else f"{c.stored_score:.6f}"
+            print(f"  generation {c.generation:>6} deme {c.deme:>2} individual {c.individual_id:>8}: stored {stored} "
+                  f"now {c.new_score:.6f} {'same' if c.same else 'DIFFERENT'}", flush=True)
+
+        checks = verify_run(store, run, every=args.every, limit=args.limit, on_check=show)
+    bad = [c for c in checks if not c.same]
+    print(f"{len(checks) - len(bad)} of {len(checks)} evaluations reproduced bit for bit")
+    return 1 if bad else 0
+
+
 # --------------------------------------------------------------------------------------------
 # Parser
 
@@ -273,7 +292,7 @@ def _size(p: argparse.ArgumentParser, w: int, h: int) -> None:
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    """Add plot, filmstrip, animate, replay, export, report and progress to the demewalk subcommands."""
+    """Add plot, filmstrip, animate, replay, export, report, progress and verify to the demewalk subcommands."""
     p = sub.add_parser("plot", help="Figure 6: mean score per deme by generation, and the highest deme")
     _common(p)
     p.add_argument("--out", default="deme-scores.png", metavar="FILE", help="PNG, SVG or PDF (by extension)")
@@ -327,6 +346,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--out", metavar="FILE", help="also plot the curves (PNG, SVG or PDF)")
     p.add_argument("--csv", metavar="FILE", help="also write the points as CSV")
     p.set_defaults(func=cmd_progress)
+
+    p = sub.add_parser("verify", help="re-evaluate stored evaluations, compare them bit for bit (exit 1 if any differ)")
+    _common(p)
+    p.add_argument("--every", type=int, default=10, metavar="N", help="check every N-th generation (default 10)")
+    p.add_argument("--limit", type=int, metavar="N", help="stop after N evaluations")
+    p.set_defaults(func=cmd_verify)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
