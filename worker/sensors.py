@@ -19,28 +19,35 @@ from common.robot import CONTROLLER_INPUTS
 Vec = npt.NDArray[np.float64]
 
 
-def quat_to_matrix(q: tuple[float, float, float, float] | Vec) -> Vec:
-    """Rotation matrix (3x3) of a unit quaternion (x, y, z, w), body to world."""
+Rows = tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
+
+
+def quat_to_rows(q: tuple[float, float, float, float] | Vec) -> Rows:
+    """Rotation matrix of a unit quaternion (x, y, z, w), body to world, as three row tuples."""
     x, y, z, w = q
-    return np.array(
-        (
-            (1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)),
-            (2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)),
-            (2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)),
-        )
+    return (
+        (1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)),
+        (2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)),
+        (2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)),
     )
 
 
-def euler_zyx(rot: Vec) -> tuple[float, float, float]:
+def quat_to_matrix(q: tuple[float, float, float, float] | Vec) -> Vec:
+    """Rotation matrix (3x3) of a unit quaternion (x, y, z, w), body to world."""
+    return np.array(quat_to_rows(q))
+
+
+def euler_zyx(rot: Vec | Rows) -> tuple[float, float, float]:
     """(roll, pitch, yaw) in rad of a body-to-world rotation R = Rz(yaw) Ry(pitch) Rx(roll)."""
-    r0, r1, r2 = rot.tolist()
+    r0, r1, r2 = rot.tolist() if isinstance(rot, np.ndarray) else rot
     pitch = math.asin(max(-1.0, min(1.0, -r2[0])))
     return math.atan2(r2[1], r2[2]), pitch, math.atan2(r1[0], r0[0])
 
 
-def tilt_rad(rot: Vec) -> float:
+def tilt_rad(rot: Vec | Rows) -> float:
     """Angle (rad) between the torso's up axis and the world's up axis."""
-    return math.acos(max(-1.0, min(1.0, float(rot[2, 2]))))
+    r22 = rot[2, 2] if isinstance(rot, np.ndarray) else rot[2][2]
+    return math.acos(max(-1.0, min(1.0, float(r22))))
 
 
 @dataclass(frozen=True, slots=True)
@@ -60,13 +67,17 @@ def imu_reading(
     return Imu(accel_m_s2=specific @ rot, gyro_rad_s=np.asarray(omega_world_rad_s) @ rot)
 
 
-def controller_inputs(rot: Vec, vel_world_m_s: Vec | tuple[float, float, float]) -> Vec:
+def controller_inputs(
+    rot: Vec | Rows,
+    vel_world_m_s: Vec | tuple[float, float, float],
+    rpy: tuple[float, float, float] | None = None,
+) -> Vec:
     """The networks' inputs in CONTROLLER_INPUTS order from the torso's attitude and velocity.
 
     Lean is pitch and roll of the torso; velocity is rotated into the heading (yaw) frame so that
-    'forward' follows the robot's heading.
+    'forward' follows the robot's heading. rpy, if given, is euler_zyx(rot), computed already.
     """
-    roll, pitch, yaw = euler_zyx(rot)
+    roll, pitch, yaw = euler_zyx(rot) if rpy is None else rpy
     c, s = math.cos(yaw), math.sin(yaw)
     v_fwd = c * vel_world_m_s[0] + s * vel_world_m_s[1]
     v_lat = -s * vel_world_m_s[0] + c * vel_world_m_s[1]

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -34,7 +34,7 @@ from worker.native_loop import (
     NativeLoop,
     native_loop_for,
 )
-from worker.sensors import Imu, controller_inputs, euler_zyx, imu_reading, quat_to_matrix, tilt_rad
+from worker.sensors import Imu, Rows, controller_inputs, euler_zyx, imu_reading, quat_to_rows, tilt_rad
 
 Vec = npt.NDArray[np.float64]
 _FOOT_SET = frozenset(FOOT_LINK_INDICES)
@@ -59,9 +59,22 @@ class Measurement:
     feet_centre: Vec  # mean of the two foot COMs
     foot_contacts: tuple[bool, bool]  # left, right
     inputs: Vec  # controller inputs, common.robot.CONTROLLER_INPUTS order
-    imu: Imu
     fallen: bool
     diverged: bool
+    # The IMU reading, or what makes it: nothing in a trial reads it, so without sensor noise (whose
+    # draws must keep their order) it is only computed when asked for.
+    _imu: Imu | tuple[Rows, Vec, Vec, float] = field(repr=False)
+
+    @property
+    def imu(self) -> Imu:
+        """The torso IMU's reading (specific acceleration m/s^2 and angular rate rad/s, torso frame)."""
+        src = self._imu
+        if isinstance(src, Imu):
+            return src
+        rows, accel, omega, g = src
+        imu = imu_reading(np.array(rows), accel, np.array(omega), g)
+        object.__setattr__(self, "_imu", imu)
+        return imu
 
 
 class World:
@@ -385,11 +398,13 @@ class World:
         if touch is None:
             touching = {pt[3] for pt in pb.getContactPoints(bodyA=robot, bodyB=self.plane, physicsClientId=cid)}
             touch = (_FOOT_A in touching, _FOOT_B in touching, not touching <= _FOOT_SET)
-        rot = quat_to_matrix(orn)
-        imu = imu_reading(rot, self._accel, np.array(omega), cfg.gravity_m_s2)
-        inputs = controller_inputs(rot, vel)
+        rot = quat_to_rows(orn)
+        imu: Imu | tuple[Rows, Vec, Vec, float] = (rot, self._accel, omega, cfg.gravity_m_s2)
+        rpy_true = euler_zyx(rot)
+        inputs = controller_inputs(rot, vel, rpy_true)
         if self._noisy:
             noise = self._noise
+            imu = imu_reading(np.array(rot), self._accel, np.array(omega), cfg.gravity_m_s2)
             imu = Imu(
                 imu.accel_m_s2 + noise.normal(0, cfg.imu_accel_noise_m_s2, 3),
                 imu.gyro_rad_s + noise.normal(0, cfg.imu_gyro_noise_rad_s, 3),
@@ -415,7 +430,7 @@ class World:
             or tilt_rad(rot) > cfg.fall_tilt_rad
             or touch[2]
         )
-        rpy = euler_zyx(rot) if finite else (math.nan, math.nan, math.nan)
+        rpy = rpy_true if finite else (math.nan, math.nan, math.nan)
         return Measurement(
             time_s=self.time_s,
             q=q,
@@ -426,9 +441,9 @@ class World:
             feet_centre=feet_centre,
             foot_contacts=(touch[0], touch[1]),
             inputs=inputs,
-            imu=imu,
             fallen=fallen,
             diverged=diverged,
+            _imu=imu,
         )
 
     # -- snapshots ----------------------------------------------------------------------------
