@@ -35,11 +35,12 @@ def _run_tables(db: Path) -> str:
         busy = sum(float(g.completed_at) - g.created_at for g in gens)  # type: ignore[operator]
         span = float(gens[-1].completed_at) - gens[0].created_at  # type: ignore[operator]
         invasions = store.invasions(run.id)
+        highest = "(one deme)" if cfg.evolution.single_deme else max([i.deme for i in invasions], default=0)
         lines += [f"### {run.name} (`{db.name}`, config `{cfg.digest()[:12]}`)", ""]
         lines += ["| completed generations | evaluations | wall time | evaluated per s | highest deme invaded |",
                   "|---|---|---|---|---|",
                   f"| {len(gens)} | {evals:,} | {span / 60:.0f} min ({busy / 60:.0f} min in generations) | "
-                  f"{evals / busy:.2f} | {max([i.deme for i in invasions], default=0)} |", ""]
+                  f"{evals / busy:.2f} | {highest} |", ""]
         if not cfg.evolution.single_deme and invasions:
             lines += ["| deme | first invaded in generation | evaluations so far | founder's score |",
                       "|---|---|---|---|"]
