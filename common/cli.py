@@ -335,7 +335,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=2, help="cluster: worker processes")
     p.add_argument("--jobs", type=int, default=60, help="cluster: evaluations to time")
     p.add_argument("--json", action="store_true", help="end with one JSON line")
-    p.add_argument("--seconds", type=float, default=20.0, help="simulated seconds to time (default 20; shorter runs vary more)")
+    p.add_argument("--seconds", type=float, default=20.0,
+                   help="simulated seconds to time (default 20; shorter runs vary more)")
     _config_args(p)
     p.set_defaults(func=_cmd_bench)
 
