@@ -17,15 +17,19 @@ import csv
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Final, Protocol
+from typing import TYPE_CHECKING, Final
 
 import numpy as np
 
-from common.config import RunConfig
 from common.genome import GenomeLayout
 from common.seeding import held_out_seeds
 from master.export import VizError, config_at
 from master.store import RunRecord, Store
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+    from worker.trial import TrialRunner
 
 #: Trials per try on the whole task: the paper's five.
 DEFAULT_TRIALS: Final = 5
@@ -43,23 +47,6 @@ class ProgressPoint:
     score: float  # mean total on the whole task's test
     task_length_s: float  # the whole task's length after the walk starts
     n_tried: int  # how many demes' bests were tried
-
-
-class _Runner(Protocol):
-    tests: Sequence[object]
-
-    def run_trial(self, genome: np.ndarray, test: object, seed: int) -> object: ...
-
-    def close(self) -> None: ...
-
-
-RunnerFactory = Callable[[RunConfig], _Runner]
-
-
-def _trial_runner(cfg: RunConfig) -> _Runner:
-    from worker.trial import TrialRunner
-
-    return TrialRunner(cfg)  # type: ignore[return-value]
 
 
 def sample_generations(completed: Sequence[int], every: int) -> list[int]:
@@ -80,10 +67,11 @@ def run_progress(
     every: int = 10,
     n_trials: int = DEFAULT_TRIALS,
     seed: int = 0,
-    runner_factory: RunnerFactory = _trial_runner,
     on_point: Callable[[ProgressPoint], None] | None = None,
 ) -> list[ProgressPoint]:
     """The run's best time survived in the whole task at every `every`-th completed generation."""
+    from worker.trial import TrialRunner
+
     if n_trials < 1:
         raise VizError(f"--trials must be at least 1, got {n_trials}")
     done = [g for g in store.generations(run.id) if g.completed_at is not None]
@@ -95,14 +83,14 @@ def run_progress(
         if s.best_individual is not None:
             bests.setdefault(s.generation, []).append((s.deme, s.best_individual))
     seeds = held_out_seeds(seed, n_trials)
-    runners: dict[str, tuple[_Runner, GenomeLayout]] = {}
+    runners: dict[str, tuple[TrialRunner, GenomeLayout]] = {}
     points: list[ProgressPoint] = []
     try:
         for g in sample_generations([g.generation for g in done], every):
             cfg = config_at(store, run, g)
             key = cfg.digest()
             if key not in runners:
-                runners[key] = (runner_factory(cfg), GenomeLayout.from_config(cfg.trajectory, cfg.network))
+                runners[key] = (TrialRunner(cfg), GenomeLayout.from_config(cfg.trajectory, cfg.network))
             runner, layout = runners[key]
             task = runner.tests[-1]
             best: tuple[float, float, int, int] | None = None
@@ -114,14 +102,14 @@ def run_progress(
                 genome = layout.from_bytes(ind.genome)
                 trials = [runner.run_trial(genome, task, s) for s in seeds]
                 tried += 1
-                t = float(np.mean([tr.time_survived_s for tr in trials]))  # type: ignore[attr-defined]
-                sc = float(np.mean([tr.total for tr in trials]))  # type: ignore[attr-defined]
+                t = float(np.mean([tr.time_survived_s for tr in trials]))
+                sc = float(np.mean([tr.total for tr in trials]))
                 if best is None or (t, sc, deme) > best[:3]:  # ties go to the higher deme
                     best = (t, sc, deme, ind_id)
             if best is None:
                 continue
             point = ProgressPoint(g, int(so_far[g]), best[2], best[3], round(best[0], 6), round(best[1], 6),
-                                  float(task.end_s), tried)  # type: ignore[attr-defined]
+                                  float(task.end_s), tried)
             points.append(point)
             if on_point is not None:
                 on_point(point)
@@ -146,7 +134,7 @@ def write_csv(series: Sequence[tuple[str, Sequence[ProgressPoint]]], path: Path)
     return path
 
 
-def progress_figure(series: Sequence[tuple[str, Sequence[ProgressPoint]]]) -> object:
+def progress_figure(series: Sequence[tuple[str, Sequence[ProgressPoint]]]) -> Figure:
     """Time survived in the whole task (s) against evaluations, one line per run."""
     from matplotlib.figure import Figure
 

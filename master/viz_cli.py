@@ -247,7 +247,7 @@ def cmd_progress(args: argparse.Namespace) -> int:
     if out is not None:
         fig = progress_figure(series)
         out.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(out)  # type: ignore[attr-defined]
+        fig.savefig(out)
         print(f"wrote {out}")
     return 0
 
