@@ -11,7 +11,6 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from common.genome import GenomeLayout
 from common.messages import EvalJob, EvalResult
 from master.export import VizError, config_at
 from master.progress import sample_generations
@@ -66,13 +65,12 @@ def verify_run(
             runner = runners.get(cfg.digest())
             if runner is None:
                 runner = runners[cfg.digest()] = TrialRunner(cfg)
-            layout = GenomeLayout.from_config(cfg.trajectory, cfg.network)
             for ev in sorted(store.evaluations(run.id, g), key=lambda e: e.individual_id):
                 ind = store.individual(run.id, ev.individual_id)
                 if ind.genome is None or not ev.trials:
                     continue
                 job = EvalJob(run_id=run.name, job_id=ev.job_id, generation=g, deme=ev.deme,
-                              genome=layout.to_bytes(layout.from_bytes(ind.genome)),
+                              genome=ind.genome,
                               trial_seeds=tuple(t.seed for t in ev.trials), config_digest=cfg.digest())
                 new = runner.evaluate(job, worker="verify")
                 check = Check(g, ev.deme, ev.individual_id, ev.score, new.score, _same(ev, new))
