@@ -28,7 +28,10 @@ class TrialConfig(Section):
     # velocity) cannot prevent.
     push_impulse_min_n_s: float = Field(default=10.5, ge=0.0)
     push_impulse_max_n_s: float = Field(default=15.0, ge=0.0)
-    recover_s: float = Field(default=2.0, gt=0.0, le=20.0, description="balancing after the push")
+    # 4 s, not 2 s: the stance is under-damped and still rings 2 s after a push, so the state at the
+    # walk's start decided more than the genome did (held-out survival of the zero genome on deme 6,
+    # 20 conditions: 10 % at 2 s, 40 % at 4 s; docs/results.md). The paper balances "several seconds".
+    recover_s: float = Field(default=4.0, gt=0.0, le=20.0, description="balancing after the push")
     foot_spacing_range_m: float = Field(
         default=0.03, ge=0.0, le=0.1, description="stance widened by U[-r, r] m per trial"
     )
