@@ -13,7 +13,8 @@ from collections.abc import Callable, Sequence
 
 from common.config import ConfigError, RunConfig, load_config
 from common.genome import GenomeError
-from master import viz_cli
+from master import archive_cli, viz_cli
+from master.archive import ArchiveError
 from master.dispatch import JobFailedError
 from master.store import StoreError
 
@@ -237,7 +238,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args) if (args.config or args.overrides) else None
     generations = args.generations if args.generations is not None else (DEMO_GENERATIONS if args.demo else 50)
     db = Path(args.db or ("runs/demo.db" if args.demo else "runs/demewalk.db"))
-    outcome = run_local(db, cfg, name=args.run, generations=generations, processes=args.processes,
+    name = args.run or "main"
+    if args.from_archive:
+        from master.archive import restore_for_run
+
+        name, restored = restore_for_run(args.from_archive, db, args.run)
+        print(f"run {name!r} restored from {args.from_archive} into {db}" if restored else
+              f"run {name!r} is already in {db}: resuming it, --from-archive is not used")
+    outcome = run_local(db, cfg, name=name, generations=generations, processes=args.processes,
                         single_process=args.single_process, lease_s=args.lease,
                         allow_change=args.allow_config_change, seed_from=[Path(p) for p in args.seed_from],
                         evaluations=args.evaluations)
@@ -342,12 +350,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("run", help="start or resume a run and evolve it on this machine")
     p.add_argument("--db", metavar="PATH", help="SQLite file (default runs/demewalk.db; runs/demo.db with --demo)")
-    p.add_argument("--run", default="main", metavar="NAME", help="run name inside the file (default main)")
+    p.add_argument("--run", metavar="NAME", help="run name inside the file (default main, or the archived name)")
     p.add_argument("--generations", type=int, help="run until this many generations are done in total")
     _evaluations_arg(p)
     p.add_argument("--processes", type=int, default=0, help="local worker processes (0: one per core)")
     p.add_argument("--single-process", action="store_true", help="evaluate in this process")
     p.add_argument("--demo", action="store_true", help="a short demonstration run (make run)")
+    p.add_argument("--from-archive", metavar="FILE",
+                   help="continue the run of an archive (`demewalk archive`): restored into --db unless it is there")
     p.add_argument("--allow-config-change", action="store_true",
                    help="resume an existing run with a different config (recorded)")
     p.add_argument("--lease", type=float, default=DEFAULT_LEASE_S, metavar="S",
@@ -446,6 +456,7 @@ def build_parser() -> argparse.ArgumentParser:
     _config_args(p)
     p.set_defaults(func=_cmd_ladder_check)
     viz_cli.register(sub)
+    archive_cli.register(sub)
     return parser
 
 
@@ -457,7 +468,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ConfigError as err:
         print(f"demewalk: {err}", file=sys.stderr)
         return 2
-    except (StoreError, GenomeError) as err:
+    except (StoreError, GenomeError, ArchiveError) as err:
         print(f"demewalk: {err}", file=sys.stderr)
         return 2
     except JobFailedError as err:

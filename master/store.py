@@ -534,6 +534,15 @@ class Store:
         with self._guard(), self._session.begin() as s:
             yield s
 
+    @contextlib.contextmanager
+    def transaction(self) -> Iterator[Session]:
+        """One transaction over the file's tables: a consistent snapshot to read, all or nothing to write.
+
+        For whole-run reads and writes (archives); the driver's errors come out as StoreError.
+        """
+        with self._tx() as s:
+            yield s
+
     def close(self) -> None:
         """Release the file."""
         self._engine.dispose()
