@@ -95,10 +95,25 @@ def _genome_arg(args: argparse.Namespace) -> tuple[RunConfig, object | None, byt
     if args.genome == "zero":
         return cfg, None, None
     if args.genome.endswith(".json"):
+        from common.config import apply_overrides
+        from common.genome import GenomeLayout
         from master.export import load_controller
 
-        # An exported controller carries its own config: the walk is evaluated as it was evolved.
-        cfg, controller = load_controller(args.genome)
+        # An exported controller carries its own config: the walk is evaluated as it was evolved,
+        # with --set changing fields of that config (never silently ignored).
+        file_cfg, controller = load_controller(args.genome)
+        if getattr(args, "config", None):
+            raise ConfigError(f"{args.genome!r} carries its own config; change fields of it with --set, "
+                              "not --config")
+        overrides = getattr(args, "overrides", None) or []
+        cfg = apply_overrides(file_cfg, overrides)
+        if GenomeLayout.from_config(cfg.trajectory, cfg.network).sizes != \
+                GenomeLayout.from_config(file_cfg.trajectory, file_cfg.network).sizes:
+            raise ConfigError(f"the --set overrides change the genome layout of {args.genome!r}; its weights "
+                              "would not fit")
+        if overrides:
+            print(f"config: {args.genome}'s own ({file_cfg.digest()[:12]}) with {' '.join(overrides)} "
+                  f"-> {cfg.digest()[:12]}", file=sys.stderr)
         return cfg, controller, None
     return cfg, None, _read_file(args.genome)
 

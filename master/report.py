@@ -208,7 +208,11 @@ def _page(
 ) -> str:
     stats = store.deme_stats(run.id)
     n_gen = stats[-1].generation + 1
-    highest = max(s.deme for s in stats if s.occupancy > 0)
+    # Occupied and invaded differ: a migrant occupies a deme before (or without) reproducing in it.
+    occupied = max(s.deme for s in stats if s.occupancy > 0)
+    evo = run.config().evolution
+    home = evo.n_demes - 1 if evo.single_deme else 0  # founded, so invaded from the start
+    invaded = max((i.deme for i in store.invasions(run.id)), default=home)
     inv = invasion_rows(store, run)
     th, tr = term_rows(bests)
     cfg_json = json.dumps(run.config().model_dump(mode="json"), indent=1, sort_keys=True)
@@ -220,7 +224,8 @@ def _page(
         f"<h1>demewalk run {_e(run.name)}</h1>",
         f"<p>Database {_e(store.path.name)}, run id {run.id}: {n_gen} generations completed "
         f"(generation {run.generation} current), {store.count_evaluations(run.id)} evaluations, "
-        f"highest deme reached {highest}. Report made {made}.</p>",
+        f"highest deme invaded (reproduced in) {invaded}, highest ever occupied {occupied}. "
+        f"Report made {made}.</p>",
         "<h2>Config</h2>", _table(["field", "value"], config_rows(run), left=2),
         f"<details><summary>Full config (JSON)</summary><pre>{_e(cfg_json)}</pre></details>",
         "<h2>Progress through the demes (paper Figure 6)</h2>",

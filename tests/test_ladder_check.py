@@ -63,3 +63,28 @@ def test_bad_input_is_refused_with_a_clear_message() -> None:
     res = subprocess.run([sys.executable, "-m", "common.cli", "ladder-check", "--demes", "zero-3"],
                          capture_output=True, text=True, timeout=120)
     assert res.returncode == 2 and "deme list" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_set_applies_to_an_exported_controllers_config(tmp_path, capsys) -> None:
+    from common.cli import main
+    from tests.viz_fixtures import run_cli, tiny_db_path
+
+    class _Factory:  # tiny_db_path wants a TempPathFactory; one directory is all it uses
+        def mktemp(self, name: str):
+            d = tmp_path / name
+            d.mkdir()
+            return d
+
+    ctrl = tmp_path / "c.json"
+    assert run_cli("export", str(tiny_db_path(_Factory())), "--deme", "0", "--out", str(ctrl)).code == 0
+    base = ["ladder-check", "--genome", str(ctrl), "--demes", "0", "--conditions", "1", "--json"]
+    assert main([*base, "--set", "trial.n_trials=1"]) == 0
+    plain = capsys.readouterr()
+    assert main([*base, "--set", "trial.n_trials=1", "--set", "trial.recover_s=2.5"]) == 0
+    changed = capsys.readouterr()
+    # The override reaches the trials: another config digest, said on stderr, and other trial outcomes.
+    assert "trial.recover_s=2.5" in changed.err
+    assert plain.out.splitlines()[0] != changed.out.splitlines()[0]  # the header names the digest
+    assert plain.out.splitlines()[-1] != changed.out.splitlines()[-1]  # the JSON rows
+    assert main([*base, "--set", "network.hidden_walk=4"]) == 2
+    assert "genome layout" in capsys.readouterr().err

@@ -90,6 +90,10 @@ def test_the_tables_come_from_the_store(report, tiny_store):
     for inv in tiny_store.invasions(run.id):
         row = [str(inv.deme), str(inv.generation), str(inv.evaluations_so_far), str(inv.individual_id)]
         assert any(page.cells[i: i + 4] == row for i in range(len(page.cells))), row
+    # The header's highest invaded deme is the last row of the first-invasions table, not an occupied one.
+    top = max((inv.deme for inv in tiny_store.invasions(run.id)), default=0)
+    occupied = max(s.deme for s in tiny_store.deme_stats(run.id) if s.occupancy > 0)
+    assert f"highest deme invaded (reproduced in) {top}, highest ever occupied {occupied}." in html
     demes = demes_with_best(tiny_store, run)
     for d in demes:
         best = tiny_store.best(run.id, d)
