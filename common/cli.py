@@ -10,7 +10,9 @@ import argparse
 import json
 import sys
 from collections.abc import Callable, Sequence
+from typing import NoReturn
 
+from common.argtypes import nonnegative_int, positive_float, positive_int
 from common.config import ConfigError, RunConfig, load_config
 from common.genome import GenomeError
 from master import archive_cli, viz_cli
@@ -19,6 +21,16 @@ from master.dispatch import JobFailedError
 from master.store import StoreError
 
 Handler = Callable[[argparse.Namespace], int]
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """An argument parser whose usage errors are one line on stderr and exit code 2, like every bad input.
+
+    Subcommand parsers inherit the class (argparse makes them with the parent's type).
+    """
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
 def _config_args(p: argparse.ArgumentParser) -> None:
@@ -36,18 +48,8 @@ def _client_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run", metavar="ID", help="run name (default: the only run on the network)")
 
 
-def _nonnegative_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"{value} is negative")
-    return value
-
-
 def _evaluations_arg(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--evaluations", type=_nonnegative_int, metavar="N",
+    p.add_argument("--evaluations", type=nonnegative_int, metavar="N",
                    help="also stop at the first generation boundary with N evaluations done in total "
                         "(an evaluation budget)")
 
@@ -291,8 +293,10 @@ def _cmd_master(args: argparse.Namespace) -> int:
 def _cmd_worker(args: argparse.Namespace) -> int:
     import os
 
+    from common.zconf import make_config
     from worker.service import run_worker
 
+    make_config("client", connect=args.connect)  # a bad endpoint is one line here, not one per process
     return run_worker(args.connect, args.processes or os.cpu_count() or 1, config_file=args.zenoh_config)
 
 
@@ -343,7 +347,7 @@ def _read_file(path: str) -> bytes:
 def build_parser() -> argparse.ArgumentParser:
     from master.run_cmd import DEFAULT_LEASE_S
 
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="demewalk",
         description="Evolve neural walking controllers for a pneumatic biped over a ladder of demes.",
     )
@@ -355,10 +359,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bench", help="benchmarks that print their figures")
     p.add_argument("what", choices=["sim", "eval", "master", "cluster"], help="which benchmark")
-    p.add_argument("--workers", type=int, default=2, help="cluster: worker processes")
-    p.add_argument("--jobs", type=int, default=60, help="cluster: evaluations to time")
+    p.add_argument("--workers", type=positive_int, default=2, help="cluster: worker processes")
+    p.add_argument("--jobs", type=positive_int, default=60, help="cluster: evaluations to time")
     p.add_argument("--json", action="store_true", help="end with one JSON line")
-    p.add_argument("--seconds", type=float, default=20.0,
+    p.add_argument("--seconds", type=positive_float, default=20.0,
                    help="simulated seconds to time (default 20; shorter runs vary more)")
     _config_args(p)
     p.set_defaults(func=_cmd_bench)
@@ -366,16 +370,16 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="start or resume a run and evolve it on this machine")
     p.add_argument("--db", metavar="PATH", help="SQLite file (default runs/demewalk.db; runs/demo.db with --demo)")
     p.add_argument("--run", metavar="NAME", help="run name inside the file (default main, or the archived name)")
-    p.add_argument("--generations", type=int, help="run until this many generations are done in total")
+    p.add_argument("--generations", type=nonnegative_int, help="run until this many generations are done in total")
     _evaluations_arg(p)
-    p.add_argument("--processes", type=int, default=0, help="local worker processes (0: one per core)")
+    p.add_argument("--processes", type=nonnegative_int, default=0, help="local worker processes (0: one per core)")
     p.add_argument("--single-process", action="store_true", help="evaluate in this process")
     p.add_argument("--demo", action="store_true", help="a short demonstration run (make run)")
     p.add_argument("--from-archive", metavar="FILE",
                    help="continue the run of an archive (`demewalk archive`): restored into --db unless it is there")
     p.add_argument("--allow-config-change", action="store_true",
                    help="resume an existing run with a different config (recorded)")
-    p.add_argument("--lease", type=float, default=DEFAULT_LEASE_S, metavar="S",
+    p.add_argument("--lease", type=positive_float, default=DEFAULT_LEASE_S, metavar="S",
                    help=f"seconds before a silent worker's job is re-issued (default {DEFAULT_LEASE_S:g})")
     p.add_argument("--seed-from", action="append", default=[], metavar="FILE",
                    help="start a new run from an exported controller (demewalk export), in its deme (repeatable)")
@@ -385,13 +389,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("master", help="run (or resume) the evolution, dispatching jobs over Zenoh")
     p.add_argument("--db", required=True, metavar="PATH", help="SQLite file of the run")
     p.add_argument("--run", default="main", metavar="NAME", help="run name inside the file (default main)")
-    p.add_argument("--generations", type=int, default=5000, help="run until this many generations in total")
+    p.add_argument("--generations", type=nonnegative_int, default=5000, help="run until this many generations in total")
     _evaluations_arg(p)
     p.add_argument("--listen", action="append", default=[], metavar="EP",
                    help="Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
     p.add_argument("--connect", action="append", default=[], metavar="EP",
                    help="Zenoh router to connect to, e.g. tcp/router:7447 (repeatable)")
-    p.add_argument("--lease", type=float, default=DEFAULT_LEASE_S, metavar="S",
+    p.add_argument("--lease", type=positive_float, default=DEFAULT_LEASE_S, metavar="S",
                    help=f"seconds before a silent worker's job is re-issued (default {DEFAULT_LEASE_S:g})")
     p.add_argument("--allow-config-change", action="store_true",
                    help="resume an existing run with a different config (recorded)")
@@ -402,7 +406,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("worker", help="evaluate jobs for any run on the network")
     p.add_argument("--connect", action="append", default=[], metavar="EP",
                    help="Zenoh endpoint of a router or master, e.g. tcp/router:7447 (repeatable)")
-    p.add_argument("--processes", type=int, default=0, help="evaluating processes (0: one per core)")
+    p.add_argument("--processes", type=nonnegative_int, default=0, help="evaluating processes (0: one per core)")
     _zenoh_config_arg(p)
     p.set_defaults(func=_cmd_worker)
 
@@ -415,7 +419,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("status", help="ask a running master for its run's status")
     _client_args(p)
     p.add_argument("--json", action="store_true", help="print the status as JSON")
-    p.add_argument("--watch", type=float, nargs="?", const=2.0, default=None, metavar="S",
+    p.add_argument("--watch", type=positive_float, nargs="?", const=2.0, default=None, metavar="S",
                    help="repeat every S seconds (default 2) until Ctrl-C")
     _zenoh_config_arg(p)
     p.set_defaults(func=_cmd_status)
@@ -430,23 +434,23 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("balance", help="evolve or check the pre-evolved balance network")
     bsub = p.add_subparsers(dest="action", required=True, metavar="ACTION")
     e = bsub.add_parser("evolve", help="evolve the balance network and write it to the shipped file")
-    e.add_argument("--generations", type=int, default=25)
-    e.add_argument("--population", type=int, default=24)
-    e.add_argument("--trials", type=int, default=6, help="pushed standing trials per individual")
-    e.add_argument("--check-trials", type=int, default=40)
-    e.add_argument("--check-duration", type=float, default=10.0, help="seconds of standing per check trial")
-    e.add_argument("--duration", type=float, default=10.0, help="seconds of standing per trial")
+    e.add_argument("--generations", type=positive_int, default=25)
+    e.add_argument("--population", type=positive_int, default=24)
+    e.add_argument("--trials", type=positive_int, default=6, help="pushed standing trials per individual")
+    e.add_argument("--check-trials", type=positive_int, default=40)
+    e.add_argument("--check-duration", type=positive_float, default=10.0, help="seconds of standing per check trial")
+    e.add_argument("--duration", type=positive_float, default=10.0, help="seconds of standing per trial")
     e.add_argument("--seed", type=int, default=1)
-    e.add_argument("--processes", type=int, default=0, help="0: one per core")
+    e.add_argument("--processes", type=nonnegative_int, default=0, help="0: one per core")
     e.add_argument("--out", help="network file to write (default: the shipped one)")
     e.add_argument("--start", metavar="FILE", help="start from this balance network instead of zero weights")
     _config_args(e)
     e.set_defaults(func=_cmd_balance)
     c = bsub.add_parser("check", help="survival rate of the balancer and of the fixed pose under pushes")
-    c.add_argument("--trials", type=int, default=20)
-    c.add_argument("--duration", type=float, default=10.0, help="seconds of standing per trial")
+    c.add_argument("--trials", type=positive_int, default=20)
+    c.add_argument("--duration", type=positive_float, default=10.0, help="seconds of standing per trial")
     c.add_argument("--seed", type=int, default=12345)
-    c.add_argument("--processes", type=int, default=0, help="0: one per core")
+    c.add_argument("--processes", type=nonnegative_int, default=0, help="0: one per core")
     c.add_argument("--file", help="network file (default: the config's balancer, i.e. the shipped one)")
     c.add_argument("--json", action="store_true", help="end with one JSON line")
     _config_args(c)
@@ -465,7 +469,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--genome", default="zero",
                    help="exported controller (.json), raw float32 genome, or 'zero' (default: the suggested walk)")
     p.add_argument("--demes", type=_deme_list, metavar="LIST", help="deme tests to check, e.g. 0-7 (default all)")
-    p.add_argument("--conditions", type=int, default=60, metavar="N", help="held-out trial conditions (default 60)")
+    p.add_argument("--conditions", type=positive_int, default=60, metavar="N",
+                   help="held-out trial conditions (default 60)")
     p.add_argument("--seed", type=int, default=0, help="seed of the held-out conditions (default 0)")
     p.add_argument("--json", action="store_true", help="end with the table as one JSON line")
     _config_args(p)

@@ -18,6 +18,8 @@ from typing import Any, Literal
 
 import zenoh
 
+from common.config import ConfigError
+
 log = logging.getLogger(__name__)
 
 Mode = Literal["peer", "client", "router"]
@@ -32,7 +34,12 @@ DEFAULT_CONNECT = (f"tcp/127.0.0.1:{DEFAULT_PORT}",)
 
 def _set(conf: zenoh.Config, key: str, value: Any) -> None:
     # insert_json5 takes JSON5 text, not a Python value (zenoh.md (e)).
-    conf.insert_json5(key, json.dumps(value))
+    try:
+        conf.insert_json5(key, json.dumps(value))
+    except zenoh.ZError as err:
+        # Zenoh's message carries its source location; the first clause is the part that helps.
+        why = str(err).split(' at /', 1)[0].split('msg: "', 1)[-1]
+        raise ConfigError(f"bad Zenoh setting {key}={json.dumps(value)}: {why}") from None
 
 
 def make_config(

@@ -11,6 +11,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
+from common.argtypes import positive_int
 from master.archive import DEFAULT_KEEP_EVERY, ArchiveError, ArchiveSummary
 
 Handler = Callable[[argparse.Namespace], int]
@@ -68,7 +69,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("db", help="SQLite file of the run")
     p.add_argument("--run", metavar="NAME", help="run name inside the file (default: its only run)")
     p.add_argument("--out", required=True, metavar="FILE", help="archive to write (replaced atomically)")
-    p.add_argument("--keep-every", type=int, default=DEFAULT_KEEP_EVERY, metavar="N",
+    p.add_argument("--keep-every", type=positive_int, default=DEFAULT_KEEP_EVERY, metavar="N",
                    help=f"keep each deme's best genome every N generations (default {DEFAULT_KEEP_EVERY})")
     p.set_defaults(func=_guarded(cmd_archive))
     p = sub.add_parser("restore", help="put an archived run into a SQLite file, ready to continue")

@@ -17,6 +17,8 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Final, TextIO
 
+from common.argtypes import positive_float, positive_int
+
 if TYPE_CHECKING:
     from master.export import Best
     from master.store import RunRecord, Store
@@ -369,8 +371,8 @@ def _walk_source(p: argparse.ArgumentParser) -> None:
 
 
 def _size(p: argparse.ArgumentParser, w: int, h: int) -> None:
-    p.add_argument("--width", type=int, default=w, help=f"frame width, px (default {w})")
-    p.add_argument("--height", type=int, default=h, help=f"frame height, px (default {h})")
+    p.add_argument("--width", type=positive_int, default=w, help=f"frame width, px (default {w})")
+    p.add_argument("--height", type=positive_int, default=h, help=f"frame height, px (default {h})")
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -388,7 +390,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                         "--controller, a row per deme test (default: the whole task)")
     p.add_argument("--generation", type=int, metavar="G",
                    help="the best at generation G (default: each deme's latest with a stored best)")
-    p.add_argument("--frames", type=int, default=8, help="frames per row (default 8)")
+    p.add_argument("--frames", type=positive_int, default=8, help="frames per row (default 8)")
     _size(p, 240, 180)
     p.add_argument("--out", default="filmstrip.png", metavar="FILE", help="PNG, JPEG or WebP (by extension)")
     p.set_defaults(func=cmd_filmstrip)
@@ -396,7 +398,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("animate", help="an animation of a deme's best walking, at real speed")
     _walk_source(p)
     _deme_generation(p, required=False)
-    p.add_argument("--frame-ms", type=float, default=40.0, help="time between frames, ms (default 40)")
+    p.add_argument("--frame-ms", type=positive_float, default=40.0, help="time between frames, ms (default 40)")
     _size(p, 320, 240)
     p.add_argument("--out", default="walk.gif", metavar="FILE", help="walk.gif, or .mp4 if ffmpeg is installed")
     p.set_defaults(func=cmd_animate)
@@ -404,7 +406,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("replay", help="a deme's best walking in PyBullet's GUI (needs a display)")
     _walk_source(p)
     _deme_generation(p, required=False)
-    p.add_argument("--speed", type=float, default=1.0, help="times real speed (default 1)")
+    p.add_argument("--speed", type=positive_float, default=1.0, help="times real speed (default 1)")
     p.set_defaults(func=cmd_replay)
 
     p = sub.add_parser("export", help="write a deme's best controller as a versioned JSON file")
@@ -416,15 +418,15 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("report", help="an HTML report of the run: index.html and its images in DIR")
     _common(p)
     p.add_argument("--out", required=True, metavar="DIR", help="folder to write the report into")
-    p.add_argument("--rows", type=int, default=3, help="filmstrip rows: the highest demes with a best")
-    p.add_argument("--frames", type=int, default=8, help="filmstrip frames per row")
+    p.add_argument("--rows", type=positive_int, default=3, help="filmstrip rows: the highest demes with a best")
+    p.add_argument("--frames", type=positive_int, default=8, help="filmstrip frames per row")
     p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("progress", help="the best individual's time survived in the whole task, over evaluations")
     p.add_argument("db", nargs="+", metavar="DB", help="run databases (one curve each)")
     p.add_argument("--run", metavar="NAME", help="run name inside each file (default: its first run)")
-    p.add_argument("--every", type=int, default=10, metavar="N", help="try every N-th generation (default 10)")
-    p.add_argument("--trials", type=int, default=5, metavar="N", help="held-out trials per try (default 5)")
+    p.add_argument("--every", type=positive_int, default=10, metavar="N", help="try every N-th generation (default 10)")
+    p.add_argument("--trials", type=positive_int, default=5, metavar="N", help="held-out trials per try (default 5)")
     p.add_argument("--seed", type=int, default=0, help="seed of the held-out trial conditions (default 0)")
     p.add_argument("--out", metavar="FILE", help="also plot the curves (PNG, SVG or PDF)")
     p.add_argument("--csv", metavar="FILE", help="also write the points as CSV")
@@ -432,8 +434,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
     p = sub.add_parser("verify", help="re-evaluate stored evaluations, compare them bit for bit (exit 1 if any differ)")
     _common(p)
-    p.add_argument("--every", type=int, default=10, metavar="N", help="check every N-th generation (default 10)")
-    p.add_argument("--limit", type=int, metavar="N", help="stop after N evaluations")
+    p.add_argument("--every", type=positive_int, default=10, metavar="N",
+                   help="check every N-th generation (default 10)")
+    p.add_argument("--limit", type=positive_int, metavar="N", help="stop after N evaluations")
     p.set_defaults(func=cmd_verify)
 
 

@@ -74,11 +74,12 @@ class RunConfig(Section):
 
 
 def _explain(err: ValidationError, source: str) -> ConfigError:
-    lines = []
+    # One line, naming every bad field: bad input gets one clear line.
+    parts = []
     for e in err.errors():
         loc = ".".join(str(p) for p in e["loc"]) or "(top level)"
-        lines.append(f"  {loc}: {e['msg']}")
-    return ConfigError(f"invalid config ({source}):\n" + "\n".join(lines))
+        parts.append(f"{loc}: {e['msg']}")
+    return ConfigError(f"invalid config ({source}): " + "; ".join(parts))
 
 
 def validate_config(data: dict[str, Any], source: str = "config") -> RunConfig:
