@@ -220,9 +220,10 @@ def test_commands_move_a_real_run_and_every_viewer_reads_it(tmp_path: Path) -> N
                  ["animate", moved, "--deme", "0", "--frame-ms", "400", "--width", "64", "--height", "48",
                   "--out", str(out / "walk.gif")],
                  ["verify", moved, "--every", "1", "--limit", "2"],
+                 ["report", moved, "--rows", "1", "--frames", "2", "--out", str(out / "report")],
                  ["progress", moved, "--every", "2", "--trials", "1"]):
         assert viz_cli.main(argv) == 0, argv
-    for f in ("fig6.png", "strip.png", "walk.gif", "best.json"):
+    for f in ("fig6.png", "strip.png", "walk.gif", "best.json", "report/index.html"):
         assert (out / f).stat().st_size > 100, f
     assert json.loads((out / "best.json").read_text())["provenance"]["run"] == "main"
 
