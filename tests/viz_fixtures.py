@@ -6,7 +6,6 @@ and only read afterwards; thresholds of zero and long migration steps let it rea
 
 from __future__ import annotations
 
-import argparse
 import io
 import sqlite3
 from contextlib import redirect_stderr, redirect_stdout
@@ -17,6 +16,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from common.cli import OneLineParser
 from common.config import RunConfig, apply_overrides
 from common.genome import GenomeLayout
 from master import viz_cli
@@ -91,12 +91,15 @@ class CliResult:
 
 def run_cli(*argv: Any) -> CliResult:
     """Run a visualisation command through a parser built like demewalk's, capturing its output."""
-    parser = argparse.ArgumentParser(prog="demewalk")
+    parser = OneLineParser(prog="demewalk")
     viz_cli.register(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args([str(a) for a in argv])
     out, err = io.StringIO(), io.StringIO()
     with redirect_stdout(out), redirect_stderr(err):
-        code = int(args.func(args))
+        try:
+            args = parser.parse_args([str(a) for a in argv])
+            code = int(args.func(args))
+        except SystemExit as stop:  # a usage error: the parser's one line and exit code
+            code = int(stop.code or 0)
     return CliResult(code, out.getvalue(), err.getvalue())
 
 
