@@ -1,0 +1,64 @@
+"""Shared cases of the control-tick tests: configs with and without sensor noise, genomes of every size.
+
+The pinned results in tests/data/tick_pins.json were recorded with the Python control tick of the
+code before the compiled tick existed (main at dcc231c); tests/test_tick_pins.py holds both paths to
+them. `python tests/tick_cases.py` writes the file again (only ever from a checkout whose results are
+known to be the reference ones).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+
+from common.config import RunConfig, apply_overrides
+from common.genome import GenomeLayout
+from common.messages import TrialResult
+
+CFG = RunConfig()
+#: Sensor noise on every channel, of the size a real IMU and encoders have.
+NOISY = apply_overrides(CFG, ["world.imu_accel_noise_m_s2=0.05", "world.imu_gyro_noise_rad_s=0.01",
+                              "world.joint_angle_noise_rad=0.002"])
+CONFIGS = {"quiet": CFG, "noisy": NOISY}
+#: Random genomes' weight sizes (standard deviation of a normal draw); 0.0 is the zero genome.
+SCALES = (0.0, 0.01, 0.1, 1.0, 10.0)
+PIN_FILE = Path(__file__).resolve().parent / "data" / "tick_pins.json"
+#: (config, genome scale, deme, trial seed) of the pinned trials.
+PIN_CASES = tuple((c, s, d, seed) for c in CONFIGS for s, d in ((0.0, 18), (0.1, 6), (1.0, 12), (10.0, 3))
+                  for seed in (101, 202))
+
+
+def genome(layout: GenomeLayout, scale: float, seed: int = 5) -> npt.NDArray[np.float32]:
+    """A genome of normal weights of this standard deviation (all zero for 0.0)."""
+    if scale == 0.0:
+        return layout.zeros()
+    return (np.random.default_rng(seed).normal(0.0, scale, layout.n_weights)).astype(np.float32)
+
+
+def as_record(tr: TrialResult) -> dict[str, object]:
+    """A trial result with every float as its exact hex form, for comparing bit for bit."""
+    return {"time_survived_s": tr.time_survived_s.hex(), "fell": tr.fell, "diverged": tr.diverged,
+            "condition": tr.condition, "total": tr.total.hex(),
+            "terms": {k: float(v).hex() for k, v in sorted(tr.terms.items())}}
+
+
+def _write_pins() -> None:
+    from worker.trial import TrialRunner
+
+    out = []
+    for name, cfg in CONFIGS.items():
+        with TrialRunner(cfg) as runner:
+            for c, scale, deme, seed in PIN_CASES:
+                if c != name:
+                    continue
+                tr = runner.run_trial(genome(runner.layout, scale), runner.tests[deme], seed)
+                out.append({"config": c, "scale": scale, "deme": deme, "seed": seed, "result": as_record(tr)})
+    PIN_FILE.write_text(json.dumps(out, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    sys.exit(_write_pins())
