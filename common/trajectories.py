@@ -359,6 +359,16 @@ class SuggestedWalk:
             return None
         return min(max(kr, 0), self._n_table)
 
+    def table_row(self, t_s: float) -> int | None:
+        """The row of control_tables() that joints(), actuators() and com() return at t_s (s), or
+        None if t_s is off the 10 ms control grid (they are then evaluated exactly)."""
+        return self._table_row(t_s)
+
+    def control_tables(self) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """The read-only tables of every 10 ms control time of the walk: joint angles (n, 12) rad,
+        actuator coordinates (n, 12) rad and COM displacement (n, 3) m, indexed by table_row()."""
+        return self._table_q, self._table_a, self._table_com
+
     def joints(self, t_s: float) -> FloatArray:
         """(12,) suggested joint angles (rad) at t_s (s); the standing pose before and after."""
         k = self._table_row(t_s)

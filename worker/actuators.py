@@ -162,6 +162,12 @@ class ActuatorBank:
         av = av * self._orientation
         pn.bank_reset(self._state, self._cyl, self._geo, self._gas, self._idx, self._coef, qv, av)
 
+    @property
+    def orientation(self) -> npt.NDArray[np.float64]:
+        """(12,) +1, or -1 for a cylinder mounted as the mirror image of the left leg's: set_command()
+        stores a_nom * orientation as the kernel state's nominal position."""
+        return self._orientation.copy()
+
     def set_command(self, a_nom: npt.ArrayLike) -> None:
         """Nominal positions (12,) in actuator coordinates (rad), held until changed."""
         self._state[:, pn.S_NOMINAL] = _as_vector(a_nom, "a_nom") * self._orientation

@@ -26,6 +26,7 @@ caches them across processes.
 from __future__ import annotations
 
 import ctypes
+import math
 import os
 import struct
 from dataclasses import dataclass
@@ -706,3 +707,439 @@ def native_loop_for(client_id: int, body: int, plane: int, urdf: str, bank: Actu
     if client_handle(checked.api, client_id) == 0 or pb.getNumJoints(body, physicsClientId=client_id) != N_JOINTS:
         return None
     return NativeLoop(checked, client_id, body, plane, bank)
+
+
+# -- the whole control tick in compiled code -------------------------------------------------------
+# World.measure(), the controller and the score make a few numpy calls whose results depend on how
+# numpy computes them: `masses[1:] @ link_com` and the dot product inside np.linalg.norm go to its
+# BLAS (OpenBLAS, whose kernels sum in their own order and fuse multiplies and adds), and np.sum uses
+# pairwise summation. The compiled tick calls the very BLAS functions numpy loaded, with the arguments
+# numpy passes, and sums as numpy's pairwise code does for these sizes; the BLAS calls are checked
+# against numpy once per process (blas_api()) and tests hold every piece to numpy bit for bit.
+_BLAS_DGEMV, _BLAS_DDOT = "scipy_cblas_dgemv64_", "scipy_cblas_ddot64_"
+_CBLAS_ROW_MAJOR, _CBLAS_TRANS = 101, 112
+_call_dgemv = _c_function(types.void, _i32, _i32, _i64, _i64, _f64, _i64, _i64, _i64, _i64, _f64, _i64, _i64)
+_call_ddot = _c_function(_f64, _i64, _i64, _i64, _i64, _i64)
+#: Function addresses of blas_api(): dgemv, ddot.
+B_DGEMV, B_DDOT = 0, 1
+
+
+def _loaded_openblas() -> str | None:
+    """The path of the OpenBLAS numpy loaded (its scipy-openblas build with 64-bit ints), if any."""
+    try:
+        maps = Path("/proc/self/maps").read_text()
+    except OSError:
+        return None
+    for line in maps.splitlines():
+        path = line.split(maxsplit=5)[-1] if line.count(" ") >= 5 else ""
+        if "scipy_openblas64_" in Path(path).name and path.endswith(".so"):
+            return path
+    return None
+
+
+@njit(cache=True)
+def _com_blas(fns: npt.NDArray[np.int64], masses: Vec, link_com_addr: int, y: Vec) -> None:
+    """y = masses[1:] @ link_com as numpy's matmul computes it: one dgemv of the (n, 3) row-major
+    link COMs at link_com_addr, transposed, against the link masses (masses[0] is the torso's)."""
+    y[:] = 0.0
+    _call_dgemv(fns[B_DGEMV], (_CBLAS_ROW_MAJOR, _CBLAS_TRANS, masses.shape[0] - 1, 3, 1.0, link_com_addr, 3,
+                               masses.ctypes.data + 8, 1, 0.0, y.ctypes.data, 1))
+
+
+@njit(cache=True)
+def _dot_blas(fns: npt.NDArray[np.int64], x: Vec) -> float:
+    """np.dot(x, x) of a contiguous float64 vector: numpy's ddot."""
+    return _call_ddot(fns[B_DDOT], (x.shape[0], x.ctypes.data, 1, x.ctypes.data, 1))
+
+
+@njit(cache=True)
+def _pairwise_sum(a: Vec) -> float:
+    """np.sum of a contiguous float64 vector of up to 128 entries, in numpy's order: one running
+    sum below 8 entries, else 8 running sums combined pairwise, then the remainder in turn."""
+    n = a.shape[0]
+    if n < 8:
+        res = 0.0
+        for i in range(n):
+            res += a[i]
+        return res
+    r0, r1, r2, r3, r4, r5, r6, r7 = a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7]
+    i = 8
+    while i < n - (n % 8):
+        r0 += a[i]
+        r1 += a[i + 1]
+        r2 += a[i + 2]
+        r3 += a[i + 3]
+        r4 += a[i + 4]
+        r5 += a[i + 5]
+        r6 += a[i + 6]
+        r7 += a[i + 7]
+        i += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < n:
+        res += a[i]
+        i += 1
+    return res
+
+
+@njit(cache=True)
+def _clip_unit(x: float) -> float:
+    """max(-1.0, min(1.0, x)) with Python's builtins' rules (the first argument wins a tie or a NaN)."""
+    m = 1.0
+    if x < m:
+        m = x
+    r = -1.0
+    if m > r:
+        r = m
+    return r
+
+
+@njit(cache=True)
+def _forward(w: npt.NDArray[Any], x: Vec, in_idx: npt.NDArray[np.int64], in_sign: Vec, n_in: int, n_hidden: int,
+             n_out: int, conn: npt.NDArray[np.int64], conn_sign: Vec, n_conn: int, scale: float, dev: Vec) -> None:
+    """common.networks' forward pass with the same operations in the same order, into dev (12,):
+    hidden tanh layer, bounded outputs scattered onto the actuators. A test holds the two equal."""
+    row1 = n_in + 1
+    hidden = np.empty(n_hidden)
+    for j in range(n_hidden):
+        base = j * row1
+        s = np.float64(w[base + n_in])
+        for i in range(n_in):
+            s += np.float64(w[base + i]) * (in_sign[i] * x[in_idx[i]])
+        hidden[j] = np.tanh(s)
+    off = n_hidden * row1
+    row2 = n_hidden + 1
+    out = np.empty(n_out)
+    for k in range(n_out):
+        base = off + k * row2
+        s = np.float64(w[base + n_hidden])
+        for j in range(n_hidden):
+            s += np.float64(w[base + j]) * hidden[j]
+        out[k] = scale * np.tanh(s)
+    dev[:] = 0.0
+    for c in range(n_conn):
+        dev[conn[c, 1]] += conn_sign[c] * out[conn[c, 0]]
+
+
+# Tick plan columns (int64): walk-table row, number of blend parts, then (chromosome, topology) per
+# part; float64: walk time t (s), then the weight of each part. A chromosome of -1 is the balancer.
+PI_ROW, PI_NPARTS, PI_PARTS = 0, 1, 2
+PF_T, PF_WEIGHTS = 0, 1
+MAX_PARTS = 2
+# Topology table columns: number of inputs, hidden neurons, outputs, output connections.
+TT_NIN, TT_NHID, TT_NOUT, TT_NCONN = 0, 1, 2, 3
+# Parameters (float64): fall height (m), fall tilt (rad), max joint speed (rad/s), the three noise
+# sizes, the five inputs' noise factors, physics dt (s), time at the start (s).
+(P_FALL_H, P_FALL_TILT, P_MAX_QDOT, P_NOISE_ACC, P_NOISE_GYRO, P_NOISE_Q) = range(6)
+P_INPUT_NOISE = 6
+P_DT = 11
+P_TIME = 12
+N_PARAMS = 13
+# Settings (int64): steps per control tick, noisy, the nominal column of the kernel state, the six
+# error forms (1 = square, 0 = abs) in scoring.ERROR_TERMS order, foot links A and B.
+(Q_STEPS, Q_NOISY, Q_NOMINAL) = range(3)
+Q_FORMS = 3
+Q_FOOT_A, Q_FOOT_B = 9, 10
+N_SETTINGS = 11
+# Results (int64): the tick reached, how the block ended (W_*), diverged, com0 known, contacts after
+# the last physics block; (float64) the six error sums, com0 (3), the world's time (s) at the end.
+R_TICK, R_STATUS, R_DIVERGED, R_HAVE_COM0, R_CONTACTS, R_BLOCKS = range(6)
+N_RESULTS_I = 6
+RF_SUMS, RF_COM0, RF_TIME = 0, 6, 9
+N_RESULTS_F = 10
+#: How a compiled walk ended: the test's end, a fall, or a hand-over to the Python tick at R_TICK
+#: (with more contact points than the loop reports, measure() must ask getContactPoints itself).
+W_END, W_FELL, W_HANDOFF = 0, 1, 2
+_SAFE_BOUND_C = 1e300  # World._SAFE_BOUND
+
+
+@njit(cache=True)
+def _walk(
+    first_tick: int, n_ticks: int, ints: npt.NDArray[np.int64], flt: Vec, state: Vec,
+    plan_i: npt.NDArray[np.int64], plan_f: Vec, genome: npt.NDArray[np.float32], balancer: Vec,
+    offsets: npt.NDArray[np.int64], topo_dims: npt.NDArray[np.int64], topo_in: npt.NDArray[np.int64],
+    topo_sign: Vec, topo_conn: npt.NDArray[np.int64], topo_conn_sign: Vec, topo_scale: Vec,
+    masses: Vec, inv_mass: float, walk_q: Vec, walk_a: Vec, walk_com: Vec, orientation: Vec,
+    blas: npt.NDArray[np.int64], params: Vec, settings: npt.NDArray[np.int64], noise: Any,
+    res_i: npt.NDArray[np.int64], res_f: Vec,
+) -> int:
+    """The walk loop of TrialRunner.run_trial() from a freshly restored world, ticks first_tick..n_ticks:
+    per tick what World.measure(), the score, Controller.command(), World.set_command() and
+    World.step_control() do, with the same operations in the same order. Returns 0 or a negative
+    ERR_* code; the outcome is in res_i and res_f (R_*, RF_* layouts)."""
+    n = ints[I_NJ]
+    _, d_q, d_qdot, _, d_summary, d_end = _layout(n)
+    q, qdot, summary = flt[d_q:d_q + n], flt[d_qdot:d_qdot + n], flt[d_summary:d_end]
+    sense = summary[SUM_SENSE:]
+    fns = ints[:_N_FNS]
+    foot_a, foot_b = settings[Q_FOOT_A], settings[Q_FOOT_B]
+    n_steps, noisy, nominal = settings[Q_STEPS], settings[Q_NOISY] != 0, settings[Q_NOMINAL]
+    link_com_addr = sense.ctypes.data + 8 * SENSE_LINKS
+    la, lb = SENSE_LINKS + 3 * foot_a, SENSE_LINKS + 3 * foot_b
+    com, mv, feet = np.empty(3), np.empty(3), np.empty(3)
+    qm, err, diff3 = np.empty(n), np.empty(n), np.empty(3)
+    inputs, dev, total, cmd = np.empty(5), np.empty(12), np.empty(12), np.empty(12)
+    com0 = res_f[RF_COM0:RF_COM0 + 3]
+    sums = res_f[RF_SUMS:RF_SUMS + 6]
+    time_s = params[P_TIME]
+    res_i[R_BLOCKS] = 0
+    # The first measure() after a restore reads everything itself: joints, base, links, contacts.
+    sm = _load_i64(ints[I_SLOT])
+    if sm == 0 or _call_i_p(fns[F_CAN_SUBMIT], (sm,)) == 0:
+        return -ERR_NOT_CONNECTED
+    status = _request_state(fns, sm, ints[I_BODY], ints[I_OK + 1])
+    if status == 0 or not _read_joints(fns, sm, status, flt[D_SCRATCH:D_LINK_BUF], q, qdot):
+        return -ERR_STATE
+    if not _read_sensing(fns, sm, status, ints[I_PTR:I_PTR + 2], flt[D_LINK_BUF:D_CDIST], sense):
+        return -ERR_STATE
+    rc = _read_contacts(fns, sm, ints[I_BODY], ints[I_PLANE], ints[I_OK + 2], ints[I_CINFO:I_CINFO + 2],
+                        ints[I_CLINKS:I_CLINKS + MAX_CONTACTS], flt[D_CDIST:D_CDIST + MAX_CONTACTS])
+    if rc < 0:
+        return -ERR_CONTACTS
+    res_i[R_CONTACTS] = rc
+    have_bounds = False
+    for i in range(first_tick, n_ticks + 1):
+        res_i[R_TICK] = i
+        n_contacts = res_i[R_CONTACTS]
+        if n_contacts > MAX_CONTACTS:
+            res_i[R_STATUS] = W_HANDOFF
+            res_f[RF_TIME] = time_s
+            return 0
+        # A link other than the feet on the plane is a fall (which foot touches, nothing here reads).
+        other = False
+        for k in range(n_contacts):
+            link = ints[I_CLINKS + k]
+            if link != foot_a and link != foot_b:
+                other = True
+        # -- World.measure()
+        _com_blas(blas, masses, link_com_addr, mv)
+        m0 = masses[0]
+        for j in range(3):
+            com[j] = (m0 * sense[SENSE_POS + j] + mv[j]) * inv_mass
+            feet[j] = 0.5 * (sense[la + j] + sense[lb + j])
+        x, y, z, w = sense[SENSE_ORN], sense[SENSE_ORN + 1], sense[SENSE_ORN + 2], sense[SENSE_ORN + 3]
+        r00 = 1 - 2 * (y * y + z * z)
+        r10 = 2 * (x * y + z * w)
+        r20 = 2 * (x * z - y * w)
+        r21 = 2 * (y * z + x * w)
+        r22 = 1 - 2 * (x * x + y * y)
+        pitch = math.asin(_clip_unit(-r20))
+        roll, yaw = math.atan2(r21, r22), math.atan2(r10, r00)
+        c, s = math.cos(yaw), math.sin(yaw)
+        v0, v1 = sense[SENSE_VEL], sense[SENSE_VEL + 1]
+        inputs[0], inputs[1] = pitch, roll
+        inputs[2] = c * v0 + s * v1
+        inputs[3] = -s * v0 + c * v1
+        inputs[4] = yaw
+        qm[:] = q
+        if noisy:
+            # The IMU's accelerometer and gyro draws come first; nothing in a trial reads the IMU.
+            for _ in range(3):
+                noise.normal(0.0, params[P_NOISE_ACC])
+            for _ in range(3):
+                noise.normal(0.0, params[P_NOISE_GYRO])
+            for j in range(n):
+                qm[j] = q[j] + noise.normal(0.0, params[P_NOISE_Q])
+            for j in range(5):
+                inputs[j] = inputs[j] + noise.normal(0.0, 1.0) * params[P_INPUT_NOISE + j]
+        if have_bounds and not noisy and summary[SUM_BOUND] < _SAFE_BOUND_C:
+            finite = True
+            diverged = summary[SUM_QDOT_MAX] > params[P_MAX_QDOT]
+        else:
+            for j in range(3):
+                diff3[j] = sense[SENSE_POS + j]
+            finite = math.isfinite(_pairwise_sum(qdot) + _pairwise_sum(qm) + _pairwise_sum(diff3))
+            big = False
+            for j in range(n):
+                if abs(qdot[j]) > params[P_MAX_QDOT]:
+                    big = True
+            diverged = (not finite) or big
+        fallen = (diverged or sense[SENSE_POS + 2] < params[P_FALL_H]
+                  or math.acos(_clip_unit(r22)) > params[P_FALL_TILT] or other)
+        # -- TrialRunner.run_trial()
+        t = plan_f[i, PF_T]
+        row = plan_i[i, PI_ROW]
+        if t >= -1e-9:
+            if res_i[R_HAVE_COM0] == 0:
+                for j in range(3):
+                    com0[j] = com[j] - walk_com[0, j]
+                res_i[R_HAVE_COM0] = 1
+            if fallen:
+                res_i[R_STATUS] = W_FELL
+                res_i[R_DIVERGED] = 1 if diverged else 0
+                res_f[RF_TIME] = time_s
+                return 0
+            if i == n_ticks:
+                break
+            for j in range(3):
+                diff3[j] = com[j] - (com0[j] + walk_com[row, j])
+            com_err = math.sqrt(_dot_blas(blas, diff3))
+            support = math.hypot(sense[SENSE_POS] - feet[0], sense[SENSE_POS + 1] - feet[1])
+            for j in range(n):
+                err[j] = qm[j] - walk_q[row, j]
+            # ScoreAccumulator.add(): pitch, roll, yaw, com, joints, support.
+            sums[0] += pitch * pitch if settings[Q_FORMS] else abs(pitch)
+            sums[1] += roll * roll if settings[Q_FORMS + 1] else abs(roll)
+            sums[2] += yaw * yaw if settings[Q_FORMS + 2] else abs(yaw)
+            sums[3] += com_err * com_err if settings[Q_FORMS + 3] else abs(com_err)
+            if settings[Q_FORMS + 4]:
+                sums[4] += _dot_blas(blas, err)
+            else:
+                for j in range(n):
+                    err[j] = abs(err[j])
+                sums[4] += _pairwise_sum(err)
+            sums[5] += support * support if settings[Q_FORMS + 5] else abs(support)
+        # -- Controller.command(): the blended deviations on the suggested actuator coordinates.
+        total[:] = 0.0
+        for p in range(plan_i[i, PI_NPARTS]):
+            chrom, topo = plan_i[i, PI_PARTS + 2 * p], plan_i[i, PI_PARTS + 2 * p + 1]
+            dims = topo_dims[topo]
+            if chrom < 0:
+                _forward(balancer, inputs, topo_in[topo], topo_sign[topo], dims[TT_NIN], dims[TT_NHID],
+                         dims[TT_NOUT], topo_conn[topo], topo_conn_sign[topo], dims[TT_NCONN], topo_scale[topo], dev)
+            else:
+                off = offsets[chrom]
+                _forward(genome[off:offsets[chrom + 1]], inputs, topo_in[topo], topo_sign[topo], dims[TT_NIN],
+                         dims[TT_NHID], dims[TT_NOUT], topo_conn[topo], topo_conn_sign[topo], dims[TT_NCONN],
+                         topo_scale[topo], dev)
+            wgt = plan_f[i, PF_WEIGHTS + p]
+            for j in range(12):
+                total[j] += wgt * dev[j]
+        for j in range(12):
+            cmd[j] = walk_a[row, j] + total[j]
+            state[j, nominal] = cmd[j] * orientation[j]
+        # -- World.step_control() through the physics block.
+        rc = _packed_block(n_steps, q, qdot, sense[SENSE_VEL], sense[SENSE_VEL + 1], sense[SENSE_VEL + 2], ints, flt)
+        if rc < 0:
+            return rc
+        time_s += n_steps * params[P_DT]
+        res_i[R_CONTACTS] = rc
+        res_i[R_BLOCKS] += 1
+        have_bounds = True
+    res_i[R_STATUS] = W_END
+    res_f[RF_TIME] = time_s
+    return 0
+
+
+_blas_checked: list[npt.NDArray[np.int64] | None] = []
+
+
+def _check_blas(fns: npt.NDArray[np.int64]) -> bool:
+    """Whether the compiled BLAS calls give numpy's results bit for bit, on random link COMs, COM
+    errors and joint errors of every size from 1e-3 to 1e3 (the sizes the tick uses: 12 x 3, 3, 12)."""
+    rng = np.random.default_rng(20261215)
+    y = np.empty(3)
+    for _ in range(200):
+        scale = 10.0 ** rng.uniform(-3.0, 3.0)
+        masses = rng.uniform(0.5, 25.0, 13)
+        buf = rng.normal(0.0, scale, 3 + 36)  # the links at an offset, as in the summary vector
+        links = buf[3:].reshape(12, 3)
+        _com_blas(fns, masses, buf.ctypes.data + 24, y)
+        v3, v12 = rng.normal(0.0, scale, 3), rng.normal(0.0, scale, 12)
+        if (not np.array_equal(y, masses[1:] @ links) or _dot_blas(fns, v3) != float(np.dot(v3, v3))
+                or math.sqrt(_dot_blas(fns, v3)) != float(np.linalg.norm(v3))
+                or _dot_blas(fns, v12) != float(np.dot(v12, v12))):
+            return False
+    return True
+
+
+def blas_api() -> npt.NDArray[np.int64] | None:
+    """Addresses of the dgemv and ddot of the BLAS numpy loaded (B_* order), checked once per process
+    against numpy; None where numpy uses another BLAS or the check fails (the tick stays in Python)."""
+    if not _blas_checked:
+        fns: npt.NDArray[np.int64] | None = None
+        path = _loaded_openblas() if os.environ.get(DISABLE_ENV, "") != "1" else None
+        if path is not None:
+            try:
+                lib = ctypes.CDLL(path, mode=os.RTLD_NOLOAD | os.RTLD_NOW)
+                addrs = [ctypes.cast(getattr(lib, n), ctypes.c_void_p).value for n in (_BLAS_DGEMV, _BLAS_DDOT)]
+            except (OSError, AttributeError):
+                addrs = []
+            if addrs and all(a is not None for a in addrs):
+                fns = np.array(addrs, dtype=np.int64)
+                if not _check_blas(fns):
+                    fns = None
+        _blas_checked.append(fns)
+    return _blas_checked[0]
+
+
+@dataclass(frozen=True)
+class WalkOutcome:
+    """How a compiled walk ended: the tick reached (the fall's tick, n_ticks, or the tick the Python
+    path takes over at), W_* status, diverged, whether com0 was set, com0 (m), the six error sums in
+    scoring.ERROR_TERMS order, contacts after the last block, physics blocks run, world time (s)."""
+
+    tick: int
+    status: int
+    diverged: bool
+    have_com0: bool
+    com0: Vec
+    sums: tuple[float, ...]
+    contacts: int
+    blocks: int
+    time_s: float
+
+
+class NativeTick:
+    """The compiled control tick of one controller layout: networks, score forms, fall checks.
+
+    Built once per TrialRunner; walk() runs one trial's walk from a freshly restored world.
+    """
+
+    def __init__(self, blas: npt.NDArray[np.int64], topologies: list[Any], chromosome_offsets: list[int],
+                 balancer: Vec, masses: Vec, inv_mass: float, orientation: Vec, nominal_column: int,
+                 error_square: tuple[bool, ...], params: Vec, steps_per_control: int, noisy: bool) -> None:
+        """topologies: common.networks.Topology in the order plan topology indices refer to;
+        chromosome_offsets: the genome offset of each chromosome and, last, the genome length;
+        params: the P_* vector (its P_TIME entry is set per walk)."""
+        nt = len(topologies)
+        self.blas = blas
+        self.topo_dims = np.zeros((nt, 4), dtype=np.int64)
+        self.topo_in = np.zeros((nt, 5), dtype=np.int64)
+        self.topo_sign = np.zeros((nt, 5))
+        self.topo_conn = np.zeros((nt, 12, 2), dtype=np.int64)
+        self.topo_conn_sign = np.zeros((nt, 12))
+        self.topo_scale = np.zeros(nt)
+        for k, topo in enumerate(topologies):
+            n_in, n_conn = topo._in_idx.shape[0], topo._conn_out.shape[0]
+            self.topo_dims[k] = (n_in, topo.n_hidden, topo.n_outputs, n_conn)
+            self.topo_in[k, :n_in], self.topo_sign[k, :n_in] = topo._in_idx, topo._in_sign
+            self.topo_conn[k, :n_conn, 0], self.topo_conn[k, :n_conn, 1] = topo._conn_out, topo._conn_act
+            self.topo_conn_sign[k, :n_conn] = topo._conn_sign
+            self.topo_scale[k] = topo.output_scale_rad
+        self.offsets = np.array(chromosome_offsets, dtype=np.int64)
+        self.balancer = np.ascontiguousarray(balancer, dtype=np.float64)
+        self.masses = np.ascontiguousarray(masses, dtype=np.float64)
+        self.inv_mass = float(inv_mass)
+        self.orientation = np.ascontiguousarray(orientation, dtype=np.float64)
+        self.params = np.array(params, dtype=np.float64)
+        settings = np.zeros(N_SETTINGS, dtype=np.int64)
+        settings[Q_STEPS], settings[Q_NOISY], settings[Q_NOMINAL] = steps_per_control, noisy, nominal_column
+        settings[Q_FORMS:Q_FORMS + 6] = error_square
+        settings[Q_FOOT_A], settings[Q_FOOT_B] = FOOT_LINK_INDICES
+        self.settings = settings
+
+    def walk(self, native: NativeLoop, noise: np.random.Generator, genome: npt.NDArray[np.float32],
+             tables: tuple[Vec, Vec, Vec], plan_i: npt.NDArray[np.int64], plan_f: Vec, first_tick: int,
+             n_ticks: int, time_s: float) -> WalkOutcome:
+        """Ticks first_tick..n_ticks of a walk from the world native is bound to, just restored (no
+        reading kept), at world time time_s (s); tables are the walk's joint, actuator and COM rows."""
+        if native.bank.kernel_arrays is not native._arrays:
+            raise NativeLoopError("the actuator bank's arrays changed under the native loop")
+        params = self.params.copy()
+        params[P_TIME] = time_s
+        res_i = np.zeros(N_RESULTS_I, dtype=np.int64)
+        res_f = np.zeros(N_RESULTS_F)
+        walk_q, walk_a, walk_com = tables
+        rc = _walk(first_tick, n_ticks, native._ints, native._flt, native.bank.kernel_arrays[0], plan_i, plan_f,
+                   genome, self.balancer, self.offsets, self.topo_dims, self.topo_in, self.topo_sign,
+                   self.topo_conn, self.topo_conn_sign, self.topo_scale, self.masses, self.inv_mass,
+                   walk_q, walk_a, walk_com, self.orientation, self.blas, params, self.settings, noise,
+                   res_i, res_f)
+        if rc < 0:
+            what = {ERR_NOT_CONNECTED: "Not connected to physics server.", ERR_STEP: "stepSimulation failed.",
+                    ERR_STATE: "getJointStates failed.", ERR_CONTACTS: "getContactPoints failed."}
+            raise NativeLoopError(what.get(-rc, f"native loop error {-rc}"))
+        r, f = res_i.tolist(), res_f.tolist()
+        return WalkOutcome(r[R_TICK], r[R_STATUS], bool(r[R_DIVERGED]), bool(r[R_HAVE_COM0]),
+                           res_f[RF_COM0:RF_COM0 + 3].copy(), tuple(f[RF_SUMS:RF_SUMS + 6]), r[R_CONTACTS],
+                           r[R_BLOCKS], f[RF_TIME])

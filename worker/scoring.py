@@ -53,6 +53,14 @@ class ScoreAccumulator:
         s["support"] += _err(support_error_m, c.support_form)
         self.steps += 1
 
+    def load(self, sums: tuple[float, ...], steps: int) -> None:
+        """Take over error sums (ERROR_TERMS order) and a step count summed elsewhere, as the
+        compiled control tick does (worker/native_loop.py) with the same operations as add()."""
+        if len(sums) != len(ERROR_TERMS):
+            raise ValueError(f"{len(sums)} sums for the {len(ERROR_TERMS)} error terms")
+        self.sums = dict(zip(ERROR_TERMS, (float(v) for v in sums), strict=True))
+        self.steps = steps
+
     def weights(self) -> dict[str, float]:
         """Signed weight of every term: positive for time, negative for the errors."""
         c = self.cfg

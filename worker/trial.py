@@ -19,6 +19,7 @@ from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -27,10 +28,23 @@ from common.config import RunConfig
 from common.deme_tests import DemeTest, ladder
 from common.genome import GenomeLayout
 from common.messages import EvalJob, EvalResult, TrialResult
+from common.networks import TOPOLOGY_NAMES
 from common.robot import joints_to_actuators
-from common.schedule import Schedule
+from common.schedule import BALANCE, Schedule
 from common.trajectories import SuggestedWalk
 from worker.controller import Controller, load_balancer
+from worker.native_loop import (
+    MAX_PARTS,
+    PF_T,
+    PF_WEIGHTS,
+    PI_NPARTS,
+    PI_PARTS,
+    PI_ROW,
+    W_FELL,
+    W_HANDOFF,
+    NativeTick,
+    WalkOutcome,
+)
 from worker.scoring import ScoreAccumulator
 from worker.world import Measurement, World
 
@@ -117,6 +131,12 @@ class TrialRunner:
         #: Wall time (s) spent per phase, for benchmarks: the pre-walk simulation, the restore from
         #: its snapshot, and the walk itself (the deme's test).
         self.timing = {"prewalk_s": 0.0, "restore_s": 0.0, "walk_s": 0.0}
+        #: Whether a trial's walk may run its whole control tick in compiled code when nothing needs
+        #: Python between ticks (no on_tick hook, a trusted C API); False keeps the Python tick. Both
+        #: give bit-identical results.
+        self.native_tick = True
+        self._tick: NativeTick | Literal[False] | None = None
+        self._plans: dict[tuple[float, int, int], tuple[npt.NDArray[np.int64], Vec]] = {}
 
     def close(self) -> None:
         self.world.close()
@@ -226,7 +246,19 @@ class TrialRunner:
         first_walk_tick = round((pre.walk_start_abs_s - start_abs) / dt)
         com0: Vec | None = None
         survived, fell, diverged = test.end_s, False, False
-        for i in range(n_ticks + 1):
+        # The compiled tick runs the same loop (worker/native_loop.py); it hands over to the loop
+        # below at its tick if it cannot go on, and a hook or a missing C API keeps all of it here.
+        first = 0
+        walked = self._walk_native(ctrl, genome, test, first_walk_tick, n_ticks) if on_tick is None else None
+        if walked is not None:
+            plan_t = self._plans[(test.control_end_s, first_walk_tick, n_ticks)][1][:, PF_T]
+            score.load(walked.sums, int(np.count_nonzero(plan_t[:walked.tick] >= -1e-9)))
+            com0 = walked.com0 if walked.have_com0 else None
+            first = walked.tick if walked.status == W_HANDOFF else n_ticks + 1
+            if walked.status == W_FELL:
+                t = (walked.tick - first_walk_tick) * dt
+                survived, fell, diverged = max(0.0, t), True, walked.diverged
+        for i in range(first, n_ticks + 1):
             t = (i - first_walk_tick) * dt
             m = world.measure()
             if t >= -1e-9:
@@ -251,6 +283,56 @@ class TrialRunner:
         return TrialResult(seed=seed, condition=cond.attempt, time_survived_s=round(survived, 9),
                            test_length_s=test.end_s,
                            fell=fell, diverged=diverged, terms=terms, total=total)
+
+    # -- the compiled tick ---------------------------------------------------------------------
+    def _walk_native(self, ctrl: Controller, genome: npt.NDArray[np.float32], test: DemeTest, first_walk_tick: int,
+                     n_ticks: int) -> WalkOutcome | None:
+        """The walk loop of run_trial() in compiled code, or None if it must run in Python."""
+        if not self.native_tick:
+            return None
+        if self._tick is None:
+            cfg, layout = self.cfg, self.layout
+            c = cfg.score
+            forms = (c.pitch_form, c.roll_form, c.yaw_form, c.com_form, c.joint_form, c.support_form)
+            self._tick = self.world.native_tick(
+                [layout.topologies[name] for name in TOPOLOGY_NAMES], [*layout.offsets, layout.n_weights],
+                self.balancer, tuple(f == "square" for f in forms)) or False
+        if self._tick is False:
+            return None
+        plan = self._tick_plan(ctrl, test, first_walk_tick, n_ticks)
+        if plan is None:
+            return None
+        return self.world.walk_native(self._tick, ctrl.genome, ctrl.walk.control_tables(), plan[0], plan[1], 0,
+                                      n_ticks)
+
+    def _tick_plan(self, ctrl: Controller, test: DemeTest, first_walk_tick: int,
+                   n_ticks: int) -> tuple[npt.NDArray[np.int64], Vec] | None:
+        """Per tick of run_trial()'s loop what depends on the time alone: the walk-table row, the
+        blend's networks and weights after inhibition (int and float PI_* / PF_* columns), taken
+        from the Python functions themselves; None if a tick is off the walk's 10 ms table."""
+        key = (test.control_end_s, first_walk_tick, n_ticks)
+        if key in self._plans:
+            return self._plans[key]
+        dt = self.cfg.world.control_dt_s
+        plan_i = np.zeros((n_ticks + 1, PI_PARTS + 2 * MAX_PARTS), dtype=np.int64)
+        plan_f = np.zeros((n_ticks + 1, PF_WEIGHTS + MAX_PARTS))
+        for i in range(n_ticks + 1):
+            t = (i - first_walk_tick) * dt
+            row = ctrl.walk.table_row(t)
+            if row is None:
+                return None
+            parts = self.schedule.blend(t)
+            if t >= test.control_end_s - 1e-9:
+                parts = tuple(p for p in parts if p.chromosome == BALANCE)
+            plan_i[i, PI_ROW], plan_i[i, PI_NPARTS], plan_f[i, PF_T] = row, len(parts), t
+            for k, part in enumerate(parts):
+                plan_i[i, PI_PARTS + 2 * k] = part.chromosome
+                plan_i[i, PI_PARTS + 2 * k + 1] = TOPOLOGY_NAMES.index(part.topology)
+                plan_f[i, PF_WEIGHTS + k] = part.weight
+        if len(self._plans) > 4 * len(self.tests):
+            self._plans.clear()
+        self._plans[key] = (plan_i, plan_f)
+        return plan_i, plan_f
 
     # -- a job --------------------------------------------------------------------------------
     def evaluate(self, job: EvalJob, worker: str = "", use_cache: bool = True) -> EvalResult:

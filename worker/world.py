@@ -20,10 +20,15 @@ from pybullet_utils.bullet_client import BulletClient
 
 from common.config import PneumaticConfig, WorldConfig
 from common.config.world import urdf_sha256
+from common.networks import Topology
 from common.robot import FOOT_LINK_INDICES, LINKS, N_JOINTS, joints_to_actuators
+from worker import pneumatics as pn
 from worker.actuators import ActuatorBank
 from worker.native_loop import (
     MAX_CONTACTS,
+    N_PARAMS,
+    P_DT,
+    P_INPUT_NOISE,
     SENSE_ORN,
     SENSE_POS,
     SENSE_VEL,
@@ -32,6 +37,9 @@ from worker.native_loop import (
     SUM_SENSE,
     SUM_TOUCH,
     NativeLoop,
+    NativeTick,
+    WalkOutcome,
+    blas_api,
     native_loop_for,
 )
 from worker.sensors import Imu, Rows, controller_inputs, euler_zyx, imu_reading, quat_to_rows, tilt_rad
@@ -265,14 +273,8 @@ class World:
         """Advance the world by n physics steps: actuator kernel, torques, stepSimulation."""
         q, qdot = self._joints if self._joints is not None else self._read_joints()
         vel_before = self._base_vel[0] if self._base_vel is not None else self._read_base_vel()[0]
-        native = self._native if self.native_enabled else None
-        # Nothing may happen between the physics steps on the Python side for the compiled loop to
-        # run them. It calls the kernel on the arrays of the bank it was bound to, so a bank swapped
-        # in since, or one whose step() was replaced (a test's probe, a subclass), keeps the Python
-        # path, where that bank's step() runs.
-        bank = self.actuators
-        if (native is not None and self._push_steps_left == 0 and self._lowering is None and n_steps > 0
-                and native.bank is bank and type(bank) is ActuatorBank and "step" not in bank.__dict__):
+        native = self.native_walk_loop()
+        if native is not None and n_steps > 0:
             self._native_step(native, q, qdot, vel_before, n_steps)
             return
         # The raw pybullet functions with an explicit client id: BulletClient's per-call wrapper
@@ -303,9 +305,62 @@ class World:
         """step() through the compiled loop: the same C calls in the same order as the Python path
         (worker/native_loop.py), then the readings measure() takes next, kept for it."""
         n_contacts = native.steps(q, qdot, vel_before, n_steps)
+        self.time_s += n_steps * self.cfg.physics_dt_s
+        self._keep_native_readings(native, n_contacts)
+
+    def native_walk_loop(self) -> NativeLoop | None:
+        """The compiled loop, if World.step() would run its next steps through it and a compiled
+        walk (worker/native_loop.NativeTick) may drive it: else None."""
+        native = self._native if self.native_enabled else None
+        # Nothing may happen between the physics steps on the Python side for the compiled loop to
+        # run them. It calls the kernel on the arrays of the bank it was bound to, so a bank swapped
+        # in since, or one whose step() was replaced (a test's probe, a subclass), keeps the Python
+        # path, where that bank's step() runs.
+        bank = self.actuators
+        if (native is not None and self._push_steps_left == 0 and self._lowering is None
+                and native.bank is bank and type(bank) is ActuatorBank and "step" not in bank.__dict__):
+            return native
+        return None
+
+    def native_tick(self, topologies: list[Topology], chromosome_offsets: list[int], balancer: Vec,
+                    error_square: tuple[bool, ...]) -> NativeTick | None:
+        """The compiled control tick for a controller of these networks (topologies in the order of
+        the plans' topology indices, the genome's chromosome offsets and its length, the balancer's
+        weights) and score forms (scoring.ERROR_TERMS order, True for square) measured as measure()
+        does in this world; None where the tick must stay in Python (no trusted C API or BLAS)."""
+        blas = blas_api()
+        if blas is None or not self.native_loop:
+            return None
+        cfg = self.cfg
+        dt = cfg.control_dt_s
+        g, a = cfg.imu_gyro_noise_rad_s * dt, cfg.imu_accel_noise_m_s2 * dt
+        params = np.zeros(N_PARAMS)
+        params[:P_INPUT_NOISE] = (cfg.fall_torso_height_m, cfg.fall_tilt_rad, cfg.max_joint_speed_rad_s,
+                                  cfg.imu_accel_noise_m_s2, cfg.imu_gyro_noise_rad_s, cfg.joint_angle_noise_rad)
+        params[P_INPUT_NOISE:P_INPUT_NOISE + 5] = (g, g, a, a, g)
+        params[P_DT] = cfg.physics_dt_s
+        return NativeTick(blas, topologies, chromosome_offsets, balancer, self._masses, self._inv_mass,
+                          self.actuators.orientation, pn.S_NOMINAL, error_square, params, cfg.steps_per_control,
+                          self._noisy)
+
+    def walk_native(self, tick: NativeTick, genome: npt.NDArray[np.float32], tables: tuple[Vec, Vec, Vec],
+                    plan_i: npt.NDArray[np.int64], plan_f: Vec, first_tick: int, n_ticks: int) -> WalkOutcome | None:
+        """A trial's walk loop in compiled code (NativeTick.walk) from this world just restored, or
+        None if it must run in Python (see native_walk_loop()); afterwards the world holds the same
+        time and readings as after the same ticks on the Python path."""
+        native = self.native_walk_loop()
+        if native is None or self._joints is not None or self._base_vel is not None:
+            return None
+        out = tick.walk(native, self._noise, genome, tables, plan_i, plan_f, first_tick, n_ticks, self.time_s)
+        self.time_s = out.time_s
+        if out.blocks > 0:
+            self._keep_native_readings(native, out.contacts)
+        return out
+
+    def _keep_native_readings(self, native: NativeLoop, n_contacts: int) -> None:
+        """Keep what the compiled loop read after its last physics block, for measure() and step()."""
         self._joints = (native.q.copy(), native.qdot.copy())
         self._torques = native.tau.copy()
-        self.time_s += n_steps * self.cfg.physics_dt_s
         # The loop computed the acceleration as _finish_step() does, with the same operations.
         self._accel = native.accel.copy()
         summary = native.summary.tolist()
