@@ -835,11 +835,13 @@ P_DT = 11
 P_TIME = 12
 N_PARAMS = 13
 # Settings (int64): steps per control tick, noisy, the nominal column of the kernel state, the six
-# error forms (1 = square, 0 = abs) in scoring.ERROR_TERMS order, foot links A and B.
+# error forms (1 = square, 0 = abs) in scoring.ERROR_TERMS order, foot links A and B, the most
+# contact points the tick reads itself, and a tick at which to hand over to Python regardless (-1:
+# none; tests use it to check that a hand-over mid-walk changes nothing).
 (Q_STEPS, Q_NOISY, Q_NOMINAL) = range(3)
 Q_FORMS = 3
-Q_FOOT_A, Q_FOOT_B = 9, 10
-N_SETTINGS = 11
+Q_FOOT_A, Q_FOOT_B, Q_MAX_CONTACTS, Q_HANDOFF_TICK = 9, 10, 11, 12
+N_SETTINGS = 13
 # Results (int64): the tick reached, how the block ended (W_*), diverged, com0 known, contacts after
 # the last physics block; (float64) the six error sums, com0 (3), the world's time (s) at the end.
 R_TICK, R_STATUS, R_DIVERGED, R_HAVE_COM0, R_CONTACTS, R_BLOCKS = range(6)
@@ -900,7 +902,7 @@ def _walk(
     for i in range(first_tick, n_ticks + 1):
         res_i[R_TICK] = i
         n_contacts = res_i[R_CONTACTS]
-        if n_contacts > MAX_CONTACTS:
+        if n_contacts > settings[Q_MAX_CONTACTS] or i == settings[Q_HANDOFF_TICK]:
             res_i[R_STATUS] = W_HANDOFF
             res_f[RF_TIME] = time_s
             return 0
@@ -1116,6 +1118,8 @@ class NativeTick:
         settings[Q_STEPS], settings[Q_NOISY], settings[Q_NOMINAL] = steps_per_control, noisy, nominal_column
         settings[Q_FORMS:Q_FORMS + 6] = error_square
         settings[Q_FOOT_A], settings[Q_FOOT_B] = FOOT_LINK_INDICES
+        settings[Q_MAX_CONTACTS], settings[Q_HANDOFF_TICK] = MAX_CONTACTS, -1
+        #: The Q_* settings; tests may set Q_HANDOFF_TICK or lower Q_MAX_CONTACTS to force hand-overs.
         self.settings = settings
 
     def walk(self, native: NativeLoop, noise: np.random.Generator, genome: npt.NDArray[np.float32],

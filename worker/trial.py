@@ -137,6 +137,8 @@ class TrialRunner:
         self.native_tick = True
         self._tick: NativeTick | Literal[False] | None = None
         self._plans: dict[tuple[float, int, int], tuple[npt.NDArray[np.int64], Vec]] = {}
+        #: Walks that started in the compiled tick (it may have handed over to Python later on).
+        self.native_walks = 0
 
     def close(self) -> None:
         self.world.close()
@@ -251,6 +253,7 @@ class TrialRunner:
         first = 0
         walked = self._walk_native(ctrl, genome, test, first_walk_tick, n_ticks) if on_tick is None else None
         if walked is not None:
+            self.native_walks += 1
             plan_t = self._plans[(test.control_end_s, first_walk_tick, n_ticks)][1][:, PF_T]
             score.load(walked.sums, int(np.count_nonzero(plan_t[:walked.tick] >= -1e-9)))
             com0 = walked.com0 if walked.have_com0 else None

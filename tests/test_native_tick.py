@@ -1,0 +1,168 @@
+"""The compiled control tick (worker/native_loop.NativeTick) against the Python tick, bit for bit.
+
+Every trial result (time survived, each score term, the total) must be identical on both paths:
+over all 19 deme tests, with sensor noise on and off, for the zero genome and random genomes with
+weights from 0.01 to 10 in size, through hand-overs to Python mid-walk and through a divergence.
+The pieces that reproduce numpy's own arithmetic (its BLAS calls, its pairwise sums, Python's
+min and max, the network forward pass) are held to numpy directly. Nothing asserts on timings.
+"""
+
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common.networks import _forward as reference_forward
+from common.networks import make_topologies
+from tests.tick_cases import CFG, CONFIGS, SCALES, as_record, genome
+from worker import native_loop as nl
+from worker.trial import TrialRunner
+
+ROOT = Path(__file__).resolve().parents[1]
+SEEDS = (11, 22)
+
+pytestmark = pytest.mark.skipif(nl.find_c_api() is None or nl.blas_api() is None,
+                                reason="this build hides pybullet's client table or numpy's BLAS")
+
+
+def _both_paths(runner: TrialRunner, g: np.ndarray, deme: int, seed: int) -> tuple[dict, dict]:
+    out = []
+    for native in (False, True):
+        runner.native_tick = native
+        before = runner.native_walks
+        out.append(as_record(runner.run_trial(g, runner.tests[deme], seed)))
+        assert runner.native_walks == before + native, "the compiled tick ran exactly when asked"
+    return out[0], out[1]
+
+
+@pytest.mark.parametrize("name", sorted(CONFIGS))
+def test_every_deme_gives_identical_trials_on_the_compiled_and_the_python_tick(name):
+    random_scales = SCALES[1:]
+    survived = []
+    with TrialRunner(CONFIGS[name]) as runner:
+        for deme in range(len(runner.tests)):
+            seed = SEEDS[deme % 2]
+            for scale in (0.0, random_scales[deme % len(random_scales)]):
+                py, native = _both_paths(runner, genome(runner.layout, scale, seed=deme), deme, seed)
+                assert native == py, f"deme {deme}, weights of size {scale}"
+                survived.append((py["fell"], float.fromhex(py["time_survived_s"])))
+    assert len(runner.tests) == 19
+    assert any(fell for fell, _ in survived) and not all(fell for fell, _ in survived), "falls and whole tests"
+    assert max(t for _, t in survived) > 2.0
+
+
+def test_every_weight_size_at_the_longest_deme():
+    with TrialRunner(CFG) as runner:
+        for scale in SCALES:
+            py, native = _both_paths(runner, genome(runner.layout, scale, seed=3), 18, SEEDS[1])
+            assert native == py, f"weights of size {scale}"
+
+
+@pytest.mark.parametrize("name", sorted(CONFIGS))
+def test_a_hand_over_to_python_mid_walk_changes_nothing(name):
+    with TrialRunner(CONFIGS[name]) as runner:
+        g = genome(runner.layout, 0.1, seed=4)
+        runner.native_tick = False
+        ref = as_record(runner.run_trial(g, runner.tests[14], SEEDS[0]))
+        runner.native_tick = True
+        runner.run_trial(g, runner.tests[14], SEEDS[0])
+        assert runner._tick, "the compiled tick is built"
+        for tick in (0, 1, 5, 6, 77, 150):
+            runner._tick.settings[nl.Q_HANDOFF_TICK] = tick
+            assert as_record(runner.run_trial(g, runner.tests[14], SEEDS[0])) == ref, f"hand-over at tick {tick}"
+        # More contact points than the tick reads itself: World.measure() asks for them from Python.
+        runner._tick.settings[nl.Q_HANDOFF_TICK] = -1
+        runner._tick.settings[nl.Q_MAX_CONTACTS] = 0
+        assert as_record(runner.run_trial(g, runner.tests[14], SEEDS[0])) == ref
+    assert float.fromhex(ref["time_survived_s"]) > 1.5, "the hand-overs fell inside the walk"
+
+
+def test_a_tick_hook_takes_the_python_tick_and_sees_the_same_trial():
+    with TrialRunner(CFG) as runner:
+        g = genome(runner.layout, 0.1, seed=8)
+        native = as_record(runner.run_trial(g, runner.tests[9], SEEDS[0]))
+        seen = []
+        before = runner.native_walks
+        hooked = as_record(runner.run_trial(g, runner.tests[9], SEEDS[0], on_tick=lambda t, m, c: seen.append(t)))
+        assert runner.native_walks == before
+    assert hooked == native
+    assert len(seen) > 100
+
+
+def test_a_diverging_simulation_is_the_same_fall_on_both_ticks_and_in_python_physics():
+    results = []
+    for native_physics, native_tick in ((False, False), (True, False), (True, True)):
+        with TrialRunner(CFG) as runner:
+            runner.world.native_enabled = native_physics
+            runner.native_tick = native_tick
+            g = runner.layout.zeros()
+            runner.run_trial(g, runner.tests[5], SEEDS[1])
+            # A NaN in one cylinder's parameters makes its torque NaN from the first physics step on.
+            runner.world.actuators._cyl[4, 0] = np.nan
+            results.append(runner.run_trial(g, runner.tests[5], SEEDS[1]))
+            assert runner.native_walks == (2 if native_tick else 0)
+    assert results[0] == results[1] == results[2]
+    assert results[0].fell and results[0].diverged and math.isfinite(results[0].total)
+    assert results[0].time_survived_s < 0.1
+
+
+def test_the_disable_variable_keeps_the_tick_in_python():
+    code = ("from worker import native_loop as nl; from common.config import RunConfig; "
+            "from worker.trial import TrialRunner\n"
+            "with TrialRunner(RunConfig()) as r:\n"
+            "    r.run_trial(r.layout.zeros(), r.tests[0], 11)\n"
+            "    print(nl.blas_api() is None, r.native_walks, r.world.native_loop)")
+    env = {**os.environ, nl.DISABLE_ENV: "1"}
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, env=env,
+                       timeout=300, check=True)
+    assert p.stdout.split()[-3:] == ["True", "0", "False"]
+
+
+# -- the pieces that reproduce numpy ---------------------------------------------------------------
+def test_the_blas_calls_and_the_pairwise_sum_are_numpys():
+    fns = nl.blas_api()
+    rng = np.random.default_rng(99)
+    y = np.empty(3)
+    for _ in range(300):
+        scale = 10.0 ** rng.uniform(-4.0, 4.0)
+        masses = rng.uniform(0.1, 30.0, 13)
+        buf = rng.normal(0.0, scale, 5 + 36)
+        nl._com_blas(fns, masses, buf.ctypes.data + 40, y)
+        assert np.array_equal(y, masses[1:] @ buf[5:].reshape(12, 3))
+        for n in (3, 12):
+            v = rng.normal(0.0, scale, n)
+            assert nl._dot_blas(fns, v) == float(np.dot(v, v))
+        v = rng.normal(0.0, scale, 3)
+        assert math.sqrt(nl._dot_blas(fns, v)) == float(np.linalg.norm(v))
+        for n in range(1, 30):
+            a = rng.normal(0.0, scale, n) * rng.choice([1.0, 1e8, 1e-8], n)
+            assert nl._pairwise_sum(a) == float(a.sum()), n
+            assert nl._pairwise_sum(np.abs(a)) == float(np.abs(a).sum()), n
+
+
+def test_clipping_follows_pythons_min_and_max():
+    for x in (-2.0, -1.0, -0.5, -0.0, 0.0, 0.3, 1.0, 1.5, math.inf, -math.inf, math.nan):
+        want = max(-1.0, min(1.0, x))
+        got = nl._clip_unit(x)
+        assert (got == want and math.copysign(1.0, got) == math.copysign(1.0, want)) or (got != got and want != want)
+
+
+def test_the_forward_pass_is_the_networks_own():
+    rng = np.random.default_rng(5)
+    dev = np.empty(12)
+    for topo in make_topologies(CFG.network).values():
+        n_conn = topo._conn_out.shape[0]
+        conn = np.stack([topo._conn_out, topo._conn_act], axis=1)
+        for scale in SCALES[1:]:
+            for dtype in (np.float32, np.float64):
+                w = rng.normal(0.0, scale, topo.n_weights).astype(dtype)
+                x = rng.normal(0.0, 0.5, 5)
+                ref = reference_forward(w, x, topo._in_idx, topo._in_sign, topo.n_hidden, topo.n_outputs,
+                                        topo._conn_out, topo._conn_act, topo._conn_sign, topo.output_scale_rad)
+                nl._forward(w, x, topo._in_idx, topo._in_sign, topo._in_idx.shape[0], topo.n_hidden,
+                            topo.n_outputs, conn, topo._conn_sign, n_conn, topo.output_scale_rad, dev)
+                assert np.array_equal(dev, ref), (topo.name, scale, dtype)
