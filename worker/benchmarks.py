@@ -76,14 +76,20 @@ def bench_eval(cfg: RunConfig, demes: tuple[int, ...] = (0, 8, 18), repeats: int
 
     eval_over_test_sim is an evaluation's wall time over that of simulating its test alone (the
     walk loops of its five trials); prewalk costs are per evaluation, cold cache against warm.
+    physics_share is the share of an evaluation's wall time spent in whole physics steps (actuator
+    kernel, torques, stepSimulation, joint read), step_share that in stepSimulation alone.
+    speedup_over_python_tick times the same jobs, in turn, with the control tick in Python (the
+    physics block still compiled) and in compiled code. native_loop and native_tick say which
+    paths ran; without the compiled tick the Python one is timed twice and the speedup is 1.
     """
     from common.messages import EvalJob
     from common.seeding import trial_seeds
     from worker.trial import TrialRunner
 
-    out: dict[str, Any] = {"evals_per_s": {}, "eval_over_test_sim": {}, "prewalk_cost_s": {}}
+    out: dict[str, Any] = {"evals_per_s": {}, "eval_over_test_sim": {}, "prewalk_cost_s": {},
+                           "physics_share": {}, "step_share_by_deme": {}, "speedup_over_python_tick": {},
+                           "python_tick_evals_per_s": {}}
     step_time = [0.0]
-    total_eval = 0.0
     with TrialRunner(cfg) as runner:
         inner = runner.world._step_sim
 
@@ -102,24 +108,38 @@ def bench_eval(cfg: RunConfig, demes: tuple[int, ...] = (0, 8, 18), repeats: int
             t = time.perf_counter()
             runner.evaluate(job)  # cold: simulates the five pre-walk phases
             cold = time.perf_counter() - t
-            runner.timing = dict.fromkeys(runner.timing, 0.0)
-            step_time[0] = 0.0
-            if native is not None:
-                native.time_steps(True)
-            t = time.perf_counter()
+            # The two ticks alternate over the repeats, so that both see the same load on the machine.
+            warm = {True: 0.0, False: 0.0}
+            walk = restore = physics = steps = 0.0
             for _ in range(repeats):
-                runner.evaluate(job)
-            warm = (time.perf_counter() - t) / repeats
-            if native is not None:
-                step_time[0] += native.step_time_s
-                native.time_steps(False)
-            total_eval += warm * repeats
-            walk = runner.timing["walk_s"] / repeats
-            out["evals_per_s"][str(deme)] = round(1.0 / warm, 3)
-            out["eval_over_test_sim"][str(deme)] = round(warm / walk, 3)
-            out["prewalk_cost_s"][str(deme)] = {"uncached": round(cold - warm, 4),
-                                                "cached": round(runner.timing["restore_s"] / repeats, 4)}
-            out.setdefault("step_share_by_deme", {})[str(deme)] = round(step_time[0] / (warm * repeats), 3)
+                for compiled in (False, True):
+                    runner.native_tick = compiled
+                    runner.timing = dict.fromkeys(runner.timing, 0.0)
+                    step_time[0] = 0.0
+                    if native is not None:
+                        native.time_steps(True)
+                    t = time.perf_counter()
+                    runner.evaluate(job)
+                    warm[compiled] += time.perf_counter() - t
+                    if compiled:
+                        walk += runner.timing["walk_s"]
+                        restore += runner.timing["restore_s"]
+                        steps += step_time[0] + (native.step_time_s if native is not None else 0.0)
+                        physics += native.physics_time_s if native is not None else 0.0
+                    if native is not None:
+                        native.time_steps(False)
+            runner.native_tick = True
+            d = str(deme)
+            per_eval = warm[True] / repeats
+            out["evals_per_s"][d] = round(1.0 / per_eval, 3)
+            out["python_tick_evals_per_s"][d] = round(repeats / warm[False], 3)
+            out["speedup_over_python_tick"][d] = round(warm[False] / warm[True], 3)
+            out["eval_over_test_sim"][d] = round(warm[True] / walk, 3)
+            out["prewalk_cost_s"][d] = {"uncached": round(cold - per_eval, 4), "cached": round(restore / repeats, 4)}
+            out["physics_share"][d] = round(physics / warm[True], 3) if native is not None else None
+            out["step_share_by_deme"][d] = round(steps / warm[True], 3)
+        out["native_loop"] = runner.world.native_loop
+        out["native_tick"] = runner.native_walks > 0
     shares = out["step_share_by_deme"].values()
     out["step_share"] = round(sum(shares) / len(shares), 3)
     out["eval_over_test_sim_worst"] = max(out["eval_over_test_sim"].values())

@@ -358,7 +358,8 @@ def _physics_block(
     joints in q, qdot, the last torques (N·m) in tau, and in accel the base acceleration (m/s^2)
     over the block from the linear velocity (vx, vy, vz) before it, as World.step() computes it.
     status_ok holds the completion codes of a step, a state request and a contact request.
-    timing[0] >= 0 asks for the ns spent in stepSimulation to be added to timing[1]. Returns the
+    timing[0] >= 0 asks for the ns spent in stepSimulation to be added to timing[1], and those spent
+    in the physics steps as a whole (kernel, torques, stepSimulation, joint read) to timing[4]. Returns the
     number of contact points, or a negative ERR_* code."""
     sm = _load_i64(slot_addr)
     if sm == 0 or _call_i_p(fns[F_CAN_SUBMIT], (sm,)) == 0:
@@ -367,6 +368,7 @@ def _physics_block(
     qdot[:] = qdot_in
     timed = timing[0] >= 0
     n_joints = q.shape[0]
+    t_block = _now_ns(fns, timing[2:4]) if timed else 0
     for _ in range(n_steps):
         _call_kernel(kernel, (arrays[0], arrays[1], arrays[2], arrays[3], arrays[4], arrays[5], arrays[6],
                               q.ctypes.data, qdot.ctypes.data, tau.ctypes.data, n_act, n_joints, dt, n_sub))
@@ -380,6 +382,8 @@ def _physics_block(
         status = _request_state(fns, sm, body, status_ok[1])
         if status == 0 or not _read_joints(fns, sm, status, scratch, q, qdot):
             return -ERR_STATE
+    if timed:
+        timing[4] += _now_ns(fns, timing[2:4]) - t_block
     # getBaseVelocity at the end of World.step(); the pose, link COMs and contacts that measure()
     # reads next come from requests made here instead, as nothing changes the simulation in between.
     status = _request_state(fns, sm, body, status_ok[1])
@@ -403,8 +407,8 @@ I_OK = _N_FNS + 10  # 3 completion codes
 I_ARRAYS = I_OK + 3  # 7 kernel array addresses
 I_PTR = I_ARRAYS + 7  # 2 pointer slots for b3GetStatusActualState
 I_CINFO = I_PTR + 2  # struct b3ContactInformation (16 bytes)
-I_TIMING = I_CINFO + 2  # 4, see _physics_block
-I_CLINKS = I_TIMING + 4  # MAX_CONTACTS link indices
+I_TIMING = I_CINFO + 2  # 5, see _physics_block
+I_CLINKS = I_TIMING + 5  # MAX_CONTACTS link indices
 I_UIDX = I_CLINKS + MAX_CONTACTS  # then one u-index per joint
 D_DT = 0
 D_FEET = 1  # mean of the two foot COMs (3, m)
@@ -444,7 +448,7 @@ def _packed_block(n_steps: int, q_in: Vec, qdot_in: Vec, vx: float, vy: float, v
         ints[I_NACT], flt[D_DT], ints[I_NSUB], q, qdot, flt[d_tau:d_tau + n], sense,
         flt[D_SCRATCH:D_LINK_BUF], flt[D_LINK_BUF:D_CDIST], ints[I_PTR:I_PTR + 2], ints[I_CINFO:I_CINFO + 2],
         ints[I_CLINKS:I_CLINKS + MAX_CONTACTS], flt[D_CDIST:D_CDIST + MAX_CONTACTS], flt[D_ACCEL:D_ACCEL + 3],
-        ints[I_TIMING:I_TIMING + 4])
+        ints[I_TIMING:I_TIMING + 5])
     if rc < 0:
         return rc
     # Written with `not (x <= bound)` so that a NaN makes the bound infinite.
@@ -671,17 +675,24 @@ class NativeLoop:
         #: Each link's COM (m, world frame), as getLinkStates()[i][0]; a view of sense.
         self.link_com = self.sense[SENSE_LINKS:].reshape(n, 3)
         self.contact_links = ints[I_CLINKS:I_CLINKS + MAX_CONTACTS]
-        #: [-1 or 0 (time stepSimulation), ns spent in stepSimulation, timespec seconds, nanoseconds].
-        self._timing = ints[I_TIMING:I_TIMING + 4]
+        #: [-1 or 0 (time the steps), ns spent in stepSimulation, timespec seconds, nanoseconds, ns spent
+        #: in whole physics steps].
+        self._timing = ints[I_TIMING:I_TIMING + 5]
 
     def time_steps(self, on: bool = True) -> None:
         """Start (and zero) or stop timing the stepSimulation calls alone, for benchmarks."""
-        self._timing[:] = (0 if on else -1, 0, 0, 0)
+        self._timing[:] = (0 if on else -1, 0, 0, 0, 0)
 
     @property
     def step_time_s(self) -> float:
         """Seconds spent inside stepSimulation since time_steps(True)."""
         return float(self._timing[1]) * 1e-9
+
+    @property
+    def physics_time_s(self) -> float:
+        """Seconds spent in whole physics steps (actuator kernel, torques, stepSimulation, joint read)
+        since time_steps(True)."""
+        return float(self._timing[4]) * 1e-9
 
     def steps(self, q: Vec, qdot: Vec, vel_before: tuple[float, ...], n_steps: int) -> int:
         """n_steps physics steps from joint angles q (rad) and rates qdot (rad/s), both float64 (12,),
@@ -842,10 +853,11 @@ N_PARAMS = 13
 Q_FORMS = 3
 Q_FOOT_A, Q_FOOT_B, Q_MAX_CONTACTS, Q_HANDOFF_TICK = 9, 10, 11, 12
 N_SETTINGS = 13
-# Results (int64): the tick reached, how the block ended (W_*), diverged, com0 known, contacts after
-# the last physics block; (float64) the six error sums, com0 (3), the world's time (s) at the end.
-R_TICK, R_STATUS, R_DIVERGED, R_HAVE_COM0, R_CONTACTS, R_BLOCKS = range(6)
-N_RESULTS_I = 6
+# Results (int64): the tick reached, how the block ended (W_*), diverged (at the fall), com0 known,
+# contacts after the last physics block, blocks run, whether any tick's reading diverged; (float64)
+# the six error sums, com0 (3), the world's time (s) at the end.
+R_TICK, R_STATUS, R_DIVERGED, R_HAVE_COM0, R_CONTACTS, R_BLOCKS, R_SAW_DIVERGED = range(7)
+N_RESULTS_I = 7
 RF_SUMS, RF_COM0, RF_TIME = 0, 6, 9
 N_RESULTS_F = 10
 #: How a compiled walk ended: the test's end, a fall, or a hand-over to the Python tick at R_TICK
@@ -955,6 +967,8 @@ def _walk(
                 if abs(qdot[j]) > params[P_MAX_QDOT]:
                     big = True
             diverged = (not finite) or big
+        if diverged:
+            res_i[R_SAW_DIVERGED] = 1
         fallen = (diverged or sense[SENSE_POS + 2] < params[P_FALL_H]
                   or math.acos(_clip_unit(r22)) > params[P_FALL_TILT] or other)
         # -- TrialRunner.run_trial()
@@ -1067,8 +1081,9 @@ def blas_api() -> npt.NDArray[np.int64] | None:
 @dataclass(frozen=True)
 class WalkOutcome:
     """How a compiled walk ended: the tick reached (the fall's tick, n_ticks, or the tick the Python
-    path takes over at), W_* status, diverged, whether com0 was set, com0 (m), the six error sums in
-    scoring.ERROR_TERMS order, contacts after the last block, physics blocks run, world time (s)."""
+    path takes over at), W_* status, diverged (the fall's), whether com0 was set, com0 (m), the six
+    error sums in scoring.ERROR_TERMS order, contacts after the last block, physics blocks run, world
+    time (s), and whether any tick's reading diverged."""
 
     tick: int
     status: int
@@ -1079,6 +1094,7 @@ class WalkOutcome:
     contacts: int
     blocks: int
     time_s: float
+    saw_divergence: bool
 
 
 class NativeTick:
@@ -1146,4 +1162,4 @@ class NativeTick:
         r, f = res_i.tolist(), res_f.tolist()
         return WalkOutcome(r[R_TICK], r[R_STATUS], bool(r[R_DIVERGED]), bool(r[R_HAVE_COM0]),
                            res_f[RF_COM0:RF_COM0 + 3].copy(), tuple(f[RF_SUMS:RF_SUMS + 6]), r[R_CONTACTS],
-                           r[R_BLOCKS], f[RF_TIME])
+                           r[R_BLOCKS], f[RF_TIME], bool(r[R_SAW_DIVERGED]))

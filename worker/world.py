@@ -121,6 +121,9 @@ class World:
         #: nothing must happen between them; False keeps the Python path. Both give identical results.
         self.native_enabled = native_loop and not gui
         self._native: NativeLoop | None = None
+        #: Whether restore_snapshot() may keep the loaded bodies when that is bit-exact; False rebuilds
+        #: the world before every restore. Both give identical results.
+        self.reuse_bodies = True
         self.rebuild()
 
     # -- construction -------------------------------------------------------------------------
@@ -164,6 +167,8 @@ class World:
         self._lowering: int | None = None
         self._torques = np.zeros(N_JOINTS)
         self._forget_readings()
+        # Fresh bodies: restore_snapshot() may restore onto them as they are.
+        self._bodies_clean = not self._gui
         if self.native_enabled:
             old = self._native
             # A rebuild loads the same bodies under the same ids into the same client: the loop bound
@@ -190,6 +195,7 @@ class World:
     def place(self, q: Vec, height_m: float | None = None, yaw_rad: float = 0.0) -> None:
         """Put the robot upright with joint angles q, its lowest sole height_m above the plane."""
         c = self.client
+        self._bodies_clean = False
         for j in range(N_JOINTS):
             c.resetJointState(self.robot, j, float(q[j]), 0.0)
         orn = c.getQuaternionFromEuler([0.0, 0.0, yaw_rad])
@@ -215,6 +221,7 @@ class World:
         legs take the weight gradually (see _crane_step()).
         """
         c = self.client
+        self._bodies_clean = False
         pos, orn = c.getBasePositionAndOrientation(self.robot)
         self._crane = c.createConstraint(
             self.robot, -1, -1, -1, pb.JOINT_FIXED, [0, 0, 0], [0, 0, 0], pos, [0, 0, 0, 1], orn
@@ -266,6 +273,7 @@ class World:
 
     def push(self, force_n: Vec, duration_s: float) -> None:
         """Apply a horizontal force (N, world frame) to the torso COM for duration_s."""
+        self._bodies_clean = False
         self._push_force = np.asarray(force_n, dtype=np.float64)
         self._push_steps_left = max(1, round(duration_s / self.cfg.physics_dt_s))
 
@@ -353,6 +361,8 @@ class World:
             return None
         out = tick.walk(native, self._noise, genome, tables, plan_i, plan_f, first_tick, n_ticks, self.time_s)
         self.time_s = out.time_s
+        if out.saw_divergence:
+            self._bodies_clean = False
         if out.blocks > 0:
             self._keep_native_readings(native, out.contacts)
         return out
@@ -486,6 +496,8 @@ class World:
             or touch[2]
         )
         rpy = rpy_true if finite else (math.nan, math.nan, math.nan)
+        if diverged:
+            self._bodies_clean = False
         return Measurement(
             time_s=self.time_s,
             q=q,
@@ -521,14 +533,24 @@ class World:
         np.save(path.with_suffix(".npy"), extra)
 
     def restore_snapshot(self, path: str | Path) -> None:
-        """Rebuild the world from nothing and restore a snapshot, bit-reproducibly.
+        """Reset the world to a snapshot, bit-reproducibly: the same as a world rebuilt from nothing
+        and restored from the .bullet file.
 
-        restoreState in memory leaks contact history into the result; a fresh world restored from a
-        .bullet file does not (see the project's PyBullet notes).
+        restoreState from memory leaks contact history into the result (see the project's PyBullet
+        notes); restoreState from the file does not, on the bodies of a fresh world nor on the same
+        bodies after a walk that only stepped them: the file brings their contact manifolds back with
+        them. So the bodies are kept when nothing but stepping and finite readings happened since the
+        last rebuild or restore, which skips the rebuild's resetSimulation and URDF loads (most of a
+        restore's cost; bench/restore.py measures the options, tests hold the two equal). Anything
+        else (placing, the crane, a push, a diverged reading, a GUI, reuse_bodies False) rebuilds.
         """
         path = Path(path)
-        self.rebuild()
+        if not (self._bodies_clean and self.reuse_bodies):
+            self.rebuild()
         self.client.restoreState(fileName=str(path))
+        self._bodies_clean = not self._gui
+        self._lowering = None
+        self._torques = np.zeros(N_JOINTS)
         self._forget_readings()
         extra = np.load(path.with_suffix(".npy"))
         self.time_s = float(extra[0])
