@@ -9,6 +9,7 @@ calls (the C command and its submit, without pybullet's Python wrapper).
 from __future__ import annotations
 
 import json
+import statistics
 import time
 from typing import Any
 
@@ -71,16 +72,18 @@ def bench_sim(cfg: RunConfig, seconds: float = 5.0) -> dict[str, Any]:
     }
 
 
-def bench_eval(cfg: RunConfig, demes: tuple[int, ...] = (0, 8, 18), repeats: int = 3) -> dict[str, Any]:
+def bench_eval(cfg: RunConfig, demes: tuple[int, ...] = (0, 8, 18), repeats: int = 5) -> dict[str, Any]:
     """Evaluations per second of a zero genome per deme, with the pre-walk cache warm.
 
     eval_over_test_sim is an evaluation's wall time over that of simulating its test alone (the
     walk loops of its five trials); prewalk costs are per evaluation, cold cache against warm.
     physics_share is the share of an evaluation's wall time spent in whole physics steps (actuator
     kernel, torques, stepSimulation, joint read), step_share that in stepSimulation alone.
-    speedup_over_python_tick times the same jobs, in turn, with the control tick in Python (the
-    physics block still compiled) and in compiled code. native_loop and native_tick say which
-    paths ran; without the compiled tick the Python one is timed twice and the speedup is 1.
+    speedup_over_python_tick times the same job, in turn, with the control tick in Python (the
+    physics block still compiled) and in compiled code: the median over the repeats of the ratio of
+    each back-to-back pair, so that a burst of other work on the machine hits both sides of a pair
+    alike. native_loop and native_tick say which paths ran; without the compiled tick the Python
+    one is timed twice and the speedup is about 1.
     """
     from common.messages import EvalJob
     from common.seeding import trial_seeds
@@ -111,7 +114,9 @@ def bench_eval(cfg: RunConfig, demes: tuple[int, ...] = (0, 8, 18), repeats: int
             # The two ticks alternate over the repeats, so that both see the same load on the machine.
             warm = {True: 0.0, False: 0.0}
             walk = restore = physics = steps = 0.0
+            ratios = []
             for _ in range(repeats):
+                pair = {}
                 for compiled in (False, True):
                     runner.native_tick = compiled
                     runner.timing = dict.fromkeys(runner.timing, 0.0)
@@ -120,7 +125,8 @@ def bench_eval(cfg: RunConfig, demes: tuple[int, ...] = (0, 8, 18), repeats: int
                         native.time_steps(True)
                     t = time.perf_counter()
                     runner.evaluate(job)
-                    warm[compiled] += time.perf_counter() - t
+                    pair[compiled] = time.perf_counter() - t
+                    warm[compiled] += pair[compiled]
                     if compiled:
                         walk += runner.timing["walk_s"]
                         restore += runner.timing["restore_s"]
@@ -128,12 +134,13 @@ def bench_eval(cfg: RunConfig, demes: tuple[int, ...] = (0, 8, 18), repeats: int
                         physics += native.physics_time_s if native is not None else 0.0
                     if native is not None:
                         native.time_steps(False)
+                ratios.append(pair[False] / pair[True])
             runner.native_tick = True
             d = str(deme)
             per_eval = warm[True] / repeats
             out["evals_per_s"][d] = round(1.0 / per_eval, 3)
             out["python_tick_evals_per_s"][d] = round(repeats / warm[False], 3)
-            out["speedup_over_python_tick"][d] = round(warm[False] / warm[True], 3)
+            out["speedup_over_python_tick"][d] = round(statistics.median(ratios), 3)
             out["eval_over_test_sim"][d] = round(warm[True] / walk, 3)
             out["prewalk_cost_s"][d] = {"uncached": round(cold - per_eval, 4), "cached": round(restore / repeats, 4)}
             out["physics_share"][d] = round(physics / warm[True], 3) if native is not None else None

@@ -21,6 +21,12 @@ bit is the C API used. Where anything fails (another build or platform, a stripp
 struct layout, the DEMEWALK_NO_NATIVE_LOOP=1 environment variable), `native_loop_for()` returns None
 and World keeps its Python path. The compiled functions take every address at run time, so numba
 caches them across processes.
+
+On top of the physics block, NativeTick runs a trial's whole walk in one call: per 10 ms tick what
+World.measure(), the score, the controller's blend of networks and World.set_command() do, then the
+block, with the same floating-point operations in the same order as the Python tick (numpy's BLAS
+and pairwise sums included, see _com_blas), so that every trial result is bit-identical. It hands
+over to the Python tick at any tick it cannot do itself (more contact points than it reads).
 """
 
 from __future__ import annotations

@@ -5,9 +5,13 @@ holds it, a random horizontal impulse hits it while it balances, its stance widt
 the walk begins under the 22 networks and, for the longest tests, control returns to the balancer.
 
 The phase before the walk does not depend on the genome. It ends with a snapshot written to a
-.bullet file, and the walk always starts from a world rebuilt and restored from that file; the
-cache keeps the file per trial condition, so the cached and uncached paths are the same
-computation (and a test holds them to identical scores).
+.bullet file, and the walk always starts from a world restored from that file (World.restore_snapshot:
+bit for bit a world rebuilt from nothing); the cache keeps the file per trial condition, so the
+cached and uncached paths are the same computation (and a test holds them to identical scores).
+
+The walk's control tick runs in compiled code when nothing needs Python between ticks
+(worker/native_loop.NativeTick: a whole trial in one call); the loop in run_trial() is the reference
+it reproduces bit for bit, and runs with an on_tick hook, in a GUI, or without a trusted C API.
 """
 
 from __future__ import annotations
