@@ -4,9 +4,9 @@ Each physics step of World.step() makes the same C calls, with the same values, 
 functions do (examples/pybullet/pybullet.c): setJointMotorControlArray(TORQUE_CONTROL) is
 b3JointControlCommandInit2, one b3JointControlSetDesiredForceTorque per joint at its u-index and a
 submit; stepSimulation is b3InitStepSimulationCommand and a submit; getJointStates is
-b3RequestActualStateCommandInit, a submit and one b3GetJointState per joint. After the block, one more
-actual-state request gives what getBaseVelocity, getBasePositionAndOrientation and getLinkStates
-return, and a contact request what getContactPoints(robot, plane) returns: World.step() reads the
+b3RequestActualStateCommandInit, a submit and one b3GetJointState per joint. After the block, the last
+step's actual-state request also gives what getBaseVelocity, getBasePositionAndOrientation and
+getLinkStates return, and a contact request what getContactPoints(robot, plane) returns: World.step() reads the
 base velocity there anyway, and World.measure() reads the rest next, with no simulation command in
 between, so these read-only requests return the same numbers. The actuator kernel is called through
 its C entry point (pneumatics.bank_step_c), so the loop runs whole blocks of physics steps in one call
@@ -374,6 +374,7 @@ def _physics_block(
     qdot[:] = qdot_in
     timed = timing[0] >= 0
     n_joints = q.shape[0]
+    status = 0
     t_block = _now_ns(fns, timing[2:4]) if timed else 0
     for _ in range(n_steps):
         _call_kernel(kernel, (arrays[0], arrays[1], arrays[2], arrays[3], arrays[4], arrays[5], arrays[6],
@@ -392,7 +393,9 @@ def _physics_block(
         timing[4] += _now_ns(fns, timing[2:4]) - t_block
     # getBaseVelocity at the end of World.step(); the pose, link COMs and contacts that measure()
     # reads next come from requests made here instead, as nothing changes the simulation in between.
-    status = _request_state(fns, sm, body, status_ok[1])
+    # The last step's joint read is such a request already: its status serves them all.
+    if n_steps <= 0:
+        status = _request_state(fns, sm, body, status_ok[1])
     if status == 0 or not _read_sensing(fns, sm, status, ptr, link_buf, sense):
         return -ERR_STATE
     n_contacts = _read_contacts(fns, sm, body, plane, status_ok[2], contact_info, contact_links, contact_dist)
