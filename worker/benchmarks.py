@@ -82,8 +82,10 @@ def bench_eval(cfg: RunConfig, demes: tuple[int, ...] = (0, 8, 18), repeats: int
     speedup_over_python_tick times the same job, in turn, with the control tick in Python (the
     physics block still compiled) and in compiled code: the median over the repeats of the ratio of
     each back-to-back pair, so that a burst of other work on the machine hits both sides of a pair
-    alike. native_loop and native_tick say which paths ran; without the compiled tick the Python
-    one is timed twice and the speedup is about 1.
+    alike. speedup_over_before does the same against the Python tick with every restore rebuilding
+    the world (the code before the compiled tick and the kept-body restore). native_loop and
+    native_tick say which paths ran; without the compiled tick the Python one is timed twice and
+    the speedup is about 1.
     """
     from common.messages import EvalJob
     from common.seeding import trial_seeds
@@ -91,7 +93,7 @@ def bench_eval(cfg: RunConfig, demes: tuple[int, ...] = (0, 8, 18), repeats: int
 
     out: dict[str, Any] = {"evals_per_s": {}, "eval_over_test_sim": {}, "prewalk_cost_s": {},
                            "physics_share": {}, "step_share_by_deme": {}, "speedup_over_python_tick": {},
-                           "python_tick_evals_per_s": {}}
+                           "python_tick_evals_per_s": {}, "speedup_over_before": {}}
     step_time = [0.0]
     with TrialRunner(cfg) as runner:
         inner = runner.world._step_sim
@@ -111,22 +113,25 @@ def bench_eval(cfg: RunConfig, demes: tuple[int, ...] = (0, 8, 18), repeats: int
             t = time.perf_counter()
             runner.evaluate(job)  # cold: simulates the five pre-walk phases
             cold = time.perf_counter() - t
-            # The two ticks alternate over the repeats, so that both see the same load on the machine.
+            # The variants alternate over the repeats, so that all see the same load on the machine:
+            # the Python tick with rebuilding restores (as before this change), the Python tick, the compiled.
+            variants = ((False, False), (False, True), (True, True))
             warm = {True: 0.0, False: 0.0}
             walk = restore = physics = steps = 0.0
-            ratios = []
+            ratios, ratios_before = [], []
             for _ in range(repeats):
                 pair = {}
-                for compiled in (False, True):
-                    runner.native_tick = compiled
+                for compiled, reuse in variants:
+                    runner.native_tick, runner.world.reuse_bodies = compiled, reuse
                     runner.timing = dict.fromkeys(runner.timing, 0.0)
                     step_time[0] = 0.0
                     if native is not None:
                         native.time_steps(True)
                     t = time.perf_counter()
                     runner.evaluate(job)
-                    pair[compiled] = time.perf_counter() - t
-                    warm[compiled] += pair[compiled]
+                    pair[compiled, reuse] = time.perf_counter() - t
+                    if reuse:
+                        warm[compiled] += pair[compiled, reuse]
                     if compiled:
                         walk += runner.timing["walk_s"]
                         restore += runner.timing["restore_s"]
@@ -134,13 +139,15 @@ def bench_eval(cfg: RunConfig, demes: tuple[int, ...] = (0, 8, 18), repeats: int
                         physics += native.physics_time_s if native is not None else 0.0
                     if native is not None:
                         native.time_steps(False)
-                ratios.append(pair[False] / pair[True])
-            runner.native_tick = True
+                ratios.append(pair[False, True] / pair[True, True])
+                ratios_before.append(pair[False, False] / pair[True, True])
+            runner.native_tick = runner.world.reuse_bodies = True
             d = str(deme)
             per_eval = warm[True] / repeats
             out["evals_per_s"][d] = round(1.0 / per_eval, 3)
             out["python_tick_evals_per_s"][d] = round(repeats / warm[False], 3)
             out["speedup_over_python_tick"][d] = round(statistics.median(ratios), 3)
+            out["speedup_over_before"][d] = round(statistics.median(ratios_before), 3)
             out["eval_over_test_sim"][d] = round(warm[True] / walk, 3)
             out["prewalk_cost_s"][d] = {"uncached": round(cold - per_eval, 4), "cached": round(restore / repeats, 4)}
             out["physics_share"][d] = round(physics / warm[True], 3) if native is not None else None

@@ -140,7 +140,7 @@ class TrialRunner:
         #: give bit-identical results.
         self.native_tick = True
         self._tick: NativeTick | Literal[False] | None = None
-        self._plans: dict[tuple[float, int, int], tuple[npt.NDArray[np.int64], Vec]] = {}
+        self._plans: dict[tuple[float, int, int], tuple[npt.NDArray[np.int64], Vec] | None] = {}
         #: Walks that started in the compiled tick (it may have handed over to Python later on).
         self.native_walks = 0
 
@@ -258,8 +258,9 @@ class TrialRunner:
         walked = self._walk_native(ctrl, genome, test, first_walk_tick, n_ticks) if on_tick is None else None
         if walked is not None:
             self.native_walks += 1
-            plan_t = self._plans[(test.control_end_s, first_walk_tick, n_ticks)][1][:, PF_T]
-            score.load(walked.sums, int(np.count_nonzero(plan_t[:walked.tick] >= -1e-9)))
+            plan = self._plans[(test.control_end_s, first_walk_tick, n_ticks)]
+            assert plan is not None
+            score.load(walked.sums, int(np.count_nonzero(plan[1][:walked.tick, PF_T] >= -1e-9)))
             com0 = walked.com0 if walked.have_com0 else None
             first = walked.tick if walked.status == W_HANDOFF else n_ticks + 1
             if walked.status == W_FELL:
@@ -320,6 +321,9 @@ class TrialRunner:
         key = (test.control_end_s, first_walk_tick, n_ticks)
         if key in self._plans:
             return self._plans[key]
+        if len(self._plans) > 4 * len(self.tests):
+            self._plans.clear()
+        self._plans[key] = None
         dt = self.cfg.world.control_dt_s
         plan_i = np.zeros((n_ticks + 1, PI_PARTS + 2 * MAX_PARTS), dtype=np.int64)
         plan_f = np.zeros((n_ticks + 1, PF_WEIGHTS + MAX_PARTS))
@@ -336,8 +340,6 @@ class TrialRunner:
                 plan_i[i, PI_PARTS + 2 * k] = part.chromosome
                 plan_i[i, PI_PARTS + 2 * k + 1] = TOPOLOGY_NAMES.index(part.topology)
                 plan_f[i, PF_WEIGHTS + k] = part.weight
-        if len(self._plans) > 4 * len(self.tests):
-            self._plans.clear()
         self._plans[key] = (plan_i, plan_f)
         return plan_i, plan_f
 

@@ -537,12 +537,13 @@ class World:
         and restored from the .bullet file.
 
         restoreState from memory leaks contact history into the result (see the project's PyBullet
-        notes); restoreState from the file does not, on the bodies of a fresh world nor on the same
-        bodies after a walk that only stepped them: the file brings their contact manifolds back with
-        them. So the bodies are kept when nothing but stepping and finite readings happened since the
-        last rebuild or restore, which skips the rebuild's resetSimulation and URDF loads (most of a
-        restore's cost; bench/restore.py measures the options, tests hold the two equal). Anything
-        else (placing, the crane, a push, a diverged reading, a GUI, reuse_bodies False) rebuilds.
+        notes). restoreState from the file does not, on the bodies of a fresh world, and, as measured,
+        neither on the same bodies after a walk that only stepped them (bench/restore.py compares the
+        options; tests hold kept and rebuilt worlds equal, in one process and across two). So the
+        bodies are kept when nothing but stepping and finite readings happened since the last rebuild
+        or restore, which skips the rebuild's resetSimulation and URDF loads, most of a restore's
+        cost. Anything else (placing, the crane, a push, a diverged reading, a GUI, reuse_bodies
+        False) rebuilds first.
         """
         path = Path(path)
         if not (self._bodies_clean and self.reuse_bodies):
