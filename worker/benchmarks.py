@@ -9,7 +9,6 @@ calls (the C command and its submit, without pybullet's Python wrapper).
 from __future__ import annotations
 
 import json
-import statistics
 import time
 from typing import Any
 
@@ -80,10 +79,10 @@ def bench_eval(cfg: RunConfig, demes: tuple[int, ...] = (0, 8, 18), repeats: int
     physics_share is the share of an evaluation's wall time spent in whole physics steps (actuator
     kernel, torques, stepSimulation, joint read), step_share that in stepSimulation alone.
     speedup_over_python_tick times the same job, in turn, with the control tick in Python (the
-    physics block still compiled) and in compiled code: the median over the repeats of the ratio of
-    each back-to-back pair, so that a burst of other work on the machine hits both sides of a pair
-    alike. speedup_over_before does the same against the Python tick with every restore rebuilding
-    the world (the code before the compiled tick and the kept-body restore). native_loop and
+    physics block still compiled) and in compiled code, and divides the CPU time (process time) the
+    one took by that of the other: on a shared machine wall time also counts the waits for a core,
+    which other work decides. speedup_over_before does the same against the Python tick with every
+    restore rebuilding the world (the code before the compiled tick and the kept-body restore). native_loop and
     native_tick say which paths ran; without the compiled tick the Python one is timed twice and
     the speedup is about 1.
     """
@@ -118,20 +117,20 @@ def bench_eval(cfg: RunConfig, demes: tuple[int, ...] = (0, 8, 18), repeats: int
             variants = ((False, False), (False, True), (True, True))
             warm = {True: 0.0, False: 0.0}
             walk = restore = physics = steps = 0.0
-            ratios, ratios_before = [], []
+            cpu = dict.fromkeys(variants, 0.0)
             for _ in range(repeats):
-                pair = {}
                 for compiled, reuse in variants:
                     runner.native_tick, runner.world.reuse_bodies = compiled, reuse
                     runner.timing = dict.fromkeys(runner.timing, 0.0)
                     step_time[0] = 0.0
                     if native is not None:
                         native.time_steps(True)
-                    t = time.perf_counter()
+                    t, c = time.perf_counter(), time.process_time()
                     runner.evaluate(job)
-                    pair[compiled, reuse] = time.perf_counter() - t
+                    spent = time.perf_counter() - t
+                    cpu[compiled, reuse] += time.process_time() - c
                     if reuse:
-                        warm[compiled] += pair[compiled, reuse]
+                        warm[compiled] += spent
                     if compiled:
                         walk += runner.timing["walk_s"]
                         restore += runner.timing["restore_s"]
@@ -139,15 +138,13 @@ def bench_eval(cfg: RunConfig, demes: tuple[int, ...] = (0, 8, 18), repeats: int
                         physics += native.physics_time_s if native is not None else 0.0
                     if native is not None:
                         native.time_steps(False)
-                ratios.append(pair[False, True] / pair[True, True])
-                ratios_before.append(pair[False, False] / pair[True, True])
             runner.native_tick = runner.world.reuse_bodies = True
             d = str(deme)
             per_eval = warm[True] / repeats
             out["evals_per_s"][d] = round(1.0 / per_eval, 3)
             out["python_tick_evals_per_s"][d] = round(repeats / warm[False], 3)
-            out["speedup_over_python_tick"][d] = round(statistics.median(ratios), 3)
-            out["speedup_over_before"][d] = round(statistics.median(ratios_before), 3)
+            out["speedup_over_python_tick"][d] = round(cpu[False, True] / cpu[True, True], 3)
+            out["speedup_over_before"][d] = round(cpu[False, False] / cpu[True, True], 3)
             out["eval_over_test_sim"][d] = round(warm[True] / walk, 3)
             out["prewalk_cost_s"][d] = {"uncached": round(cold - per_eval, 4), "cached": round(restore / repeats, 4)}
             out["physics_share"][d] = round(physics / warm[True], 3) if native is not None else None
