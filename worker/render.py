@@ -31,6 +31,7 @@ from PIL import Image, ImageDraw, ImageFont
 from pybullet_utils.bullet_client import BulletClient
 
 from common.config import RunConfig
+from common.cstdout import quiet_c_output
 from common.deme_tests import DemeTest
 from common.messages import TrialResult
 from common.robot import N_JOINTS
@@ -192,7 +193,8 @@ class Scene:
     """A render-only world (own client, DIRECT unless gui, never stepped): the plane and a robot to pose."""
 
     def __init__(self, urdf: str | Path, gui: bool = False) -> None:
-        self.client = BulletClient(connection_mode=pb.GUI if gui else pb.DIRECT)
+        with quiet_c_output():  # BulletClient's connect prints "argv[0]=" to the C stdout
+            self.client = BulletClient(connection_mode=pb.GUI if gui else pb.DIRECT)
         c = self.client
         c.setAdditionalSearchPath(pybullet_data.getDataPath())
         self.plane = c.loadURDF("plane.urdf")

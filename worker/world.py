@@ -20,6 +20,7 @@ from pybullet_utils.bullet_client import BulletClient
 
 from common.config import PneumaticConfig, WorldConfig
 from common.config.world import urdf_sha256
+from common.cstdout import quiet_c_output
 from common.networks import Topology
 from common.robot import FOOT_LINK_INDICES, LINKS, N_JOINTS, joints_to_actuators
 from worker import pneumatics as pn
@@ -107,7 +108,8 @@ class World:
             )
         self.cfg = world_cfg
         self._gui = gui
-        self.client = BulletClient(connection_mode=pb.GUI if gui else pb.DIRECT)
+        with quiet_c_output():  # BulletClient's connect prints "argv[0]=" to the C stdout
+            self.client = BulletClient(connection_mode=pb.GUI if gui else pb.DIRECT)
         self._cid: int = self.client._client
         #: The stepSimulation function called by step() on its Python path; a benchmark may wrap it to
         #: time it alone (the native loop times its own calls, see native_timer()).
