@@ -6,6 +6,7 @@ Layout, all under PREFIX = "demewalk":
     demewalk/<run>/results           master queryable: a worker's ResultBatch -> ResultAck
     demewalk/<run>/config/<digest>   master queryable: ConfigReply, the run's canonical config JSON
     demewalk/<run>/status            master queryable: StatusReport as JSON (application/json)
+    demewalk/<run>/history?since=G   master queryable: HistoryReport as JSON, generations G onwards
     demewalk/<run>/best/<deme>       master queryable: BestGenome of that deme
     demewalk/runs/<run>              master queryable: RunInfo, for discovery (get demewalk/runs/*)
     demewalk/workers/<worker-id>     liveliness token of one evaluating process
@@ -80,6 +81,11 @@ def config(run_id: str, digest: str) -> str:
 def status(run_id: str) -> str:
     """Queryable on the master answering JSON status."""
     return f"{run_root(run_id)}/status"
+
+
+def history(run_id: str) -> str:
+    """Queryable on the master answering per-generation statistics as JSON (parameter since=G)."""
+    return f"{run_root(run_id)}/history"
 
 
 def best(run_id: str, deme: int) -> str:

@@ -6,6 +6,7 @@ Exchanges (keys in common/keys.py; all payloads msgpack via common/wire.py excep
     worker -> config queryable    (no payload)       -> ConfigReply
     anyone -> runs/* queryable    (no payload)       -> RunInfo
     anyone -> status queryable    (no payload)       -> StatusReport as JSON
+    anyone -> history?since=G     (no payload)       -> HistoryReport as JSON
     anyone -> best/<deme>         (no payload)       -> BestGenome
 """
 
@@ -133,7 +134,7 @@ class StatusReport(EngineStatus):
 
 
 class BestGenome(Message):
-    """The best individual of a deme: its raw float32 genome and score."""
+    """The best individual of a deme: its raw float32 genome and score, and the seeds it was scored on."""
 
     run_id: str = _ID
     deme: int = Field(ge=0)
@@ -141,3 +142,36 @@ class BestGenome(Message):
     score: float
     genome: bytes
     individual: str = ""
+    trial_seeds: tuple[int, ...] = ()
+
+
+class GenerationStats(Message):
+    """One completed generation in a history: its occupied demes and the evaluations up to its end."""
+
+    generation: int = Field(ge=0)
+    evaluations: int = Field(ge=0, description="evaluations of the run up to and including this generation")
+    demes: tuple[DemeStatus, ...] = Field(default=(), description="the demes with residents, by deme")
+
+
+class InvasionStats(Message):
+    """A deme's first invasion: the generation it first reproduced, and the founder's score."""
+
+    deme: int = Field(ge=0)
+    generation: int = Field(ge=0)
+    score: float
+    evaluations: int = Field(ge=0, description="evaluations of the run before the invasion")
+
+
+#: The most generations one history reply carries; a client asks again from `next_since`.
+HISTORY_PAGE = 500
+
+
+class HistoryReport(Message):
+    """The history queryable's answer: completed generations `since` onwards (at most HISTORY_PAGE),
+    the first invasions of those generations, and where to ask next (None: nothing more yet)."""
+
+    run_id: str = _ID
+    since: int = Field(ge=0)
+    generations: tuple[GenerationStats, ...] = ()
+    invasions: tuple[InvasionStats, ...] = ()
+    next_since: int | None = None

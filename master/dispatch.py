@@ -17,6 +17,11 @@
   "evals_per_s", "jobs_total", "jobs_done", "jobs_queued", "jobs_in_flight", "reissued_total",
   "time"}; the engine's part comes from `status_fn`.
 * best/<deme>: BestGenome (msgpack) from `best_fn(deme)`.
+* history: a plain `get demewalk/<run>/history?since=G` answers JSON, the HistoryReport of
+  common/protocol.py from `history_fn(G)`: {"protocol", "run_id", "since", "generations":
+  [{"generation", "evaluations", "demes": [{"deme", "occupancy", "threshold", "best", "mean"}]}],
+  "invasions": [{"deme", "generation", "score", "evaluations"}], "next_since"}: the completed
+  generations from G on (at most HISTORY_PAGE; next_since, when not null, is where the rest starts).
 
 One dispatcher thread owns all job state; zenoh callbacks only enqueue (a blocking callback stalls
 other keys, zenoh.md (g)). The dispatcher moves bytes: it never changes a job or a result, so the
@@ -53,6 +58,7 @@ from common.protocol import (
     ConfigReply,
     DemeStatus,
     EngineStatus,
+    HistoryReport,
     JobBatch,
     JobFailure,
     JobRequest,
@@ -69,6 +75,7 @@ JSON = "application/json"
 
 StatusFn = Callable[[], EngineStatus]
 BestFn = Callable[[int], BestGenome | None]
+HistoryFn = Callable[[int], HistoryReport]
 
 
 class JobFailedError(RuntimeError):
@@ -169,6 +176,7 @@ class Dispatcher:
         *,
         status_fn: StatusFn | None = None,
         best_fn: BestFn | None = None,
+        history_fn: HistoryFn | None = None,
         observer: Observer | None = None,
         max_batch: int = 256,
         max_wait_s: float = 10.0,
@@ -190,6 +198,7 @@ class Dispatcher:
         self.early_hold_s = early_hold_s
         self._status_fn = status_fn
         self._best_fn = best_fn
+        self._history_fn = history_fn
         #: When set (e.g. to the engine's stop event), a waiting result iterator ends early.
         self.stop: threading.Event | None = None
         self._observer = observer
@@ -246,6 +255,8 @@ class Dispatcher:
         add(s.declare_queryable(keys.run_info(run), self._on_info))
         add(s.declare_queryable(keys.status(run), lambda q: service.put(("status", q))))
         add(s.declare_queryable(keys.best_all(run), lambda q: service.put(("best", q))))
+        if self._history_fn is not None:
+            add(s.declare_queryable(keys.history(run), lambda q: service.put(("history", q))))
         add(s.liveliness().declare_subscriber(
             keys.workers_all(),
             lambda smp: inbox.put(("live", str(smp.key_expr), smp.kind == zenoh.SampleKind.PUT)),
@@ -648,6 +659,8 @@ class Dispatcher:
             try:
                 if kind == "status":
                     self._answer_status(q)
+                elif kind == "history":
+                    self._answer_history(q)
                 else:
                     self._answer_best(q)
             except Exception as err:
@@ -670,6 +683,15 @@ class Dispatcher:
 
     def _answer_status(self, q: zenoh.Query) -> None:
         q.reply(keys.status(self.run_id), self.status_report().model_dump_json(), encoding=JSON)
+
+    def _answer_history(self, q: zenoh.Query) -> None:
+        assert self._history_fn is not None  # declared only with one
+        text = q.parameters.get("since")
+        if text is not None and not text.isdigit():
+            _reply_err(q, f"since={text!r} is not a generation number: ask {keys.history(self.run_id)}?since=G")
+            return
+        report = self._history_fn(int(text) if text is not None else 0)
+        q.reply(keys.history(self.run_id), report.model_dump_json(), encoding=JSON)
 
     def _answer_best(self, q: zenoh.Query) -> None:
         deme = keys.deme_of(str(q.key_expr))

@@ -37,6 +37,7 @@ from common.zconf import (
 )
 from master.dispatch import Dispatcher, StatusBoard
 from master.engine import Engine, EvaluateBatch, GenerationReport, start_run, stop_on_sigint
+from master.history import HistorySource
 from master.store import Store, StoreError
 from worker.service import InProcessWorker, local_workers, trial_runner_factory
 
@@ -147,7 +148,7 @@ def _best_fn(db: Path, run_id: int, name: str) -> Callable[[int], BestGenome | N
         ind, ev = found
         assert ind.genome is not None and ev.score is not None
         return BestGenome(run_id=name, deme=deme, generation=ev.generation, score=ev.score, genome=ind.genome,
-                          individual=str(ind.id))
+                          individual=str(ind.id), trial_seeds=tuple(t.seed for t in ev.trials))
 
     return best
 
@@ -202,7 +203,8 @@ def _drive(
         printer(rep)
 
     with Dispatcher(session, name, cfg, lease_s, status_fn=board.status,
-                    best_fn=_best_fn(store.path, run_id, name)) as dispatcher, workers:
+                    best_fn=_best_fn(store.path, run_id, name),
+                    history_fn=HistorySource(Path(store.path), run_id, name)) as dispatcher, workers:
         engine = Engine(store, run_id, cfg, layout, _with_ticker(dispatcher.evaluate_batch, out),
                         allow_config_change=allow_change, on_generation=on_generation)
         # A Ctrl-C in a terminal reaches the local workers too; the engine must not wait for them.

@@ -16,7 +16,7 @@ from pathlib import Path
 import zenoh
 
 from common import keys, wire
-from common.protocol import BestGenome, RunInfo, StatusReport
+from common.protocol import BestGenome, HistoryReport, RunInfo, StatusReport
 from common.wire import WireError
 
 log = logging.getLogger(__name__)
@@ -52,6 +52,12 @@ def list_runs(session: zenoh.Session, timeout_s: float = 3.0) -> list[RunInfo]:
 def fetch_status(session: zenoh.Session, run_id: str, timeout_s: float = 5.0) -> StatusReport:
     """The run's StatusReport (QueryError if no master answers)."""
     return StatusReport.model_validate_json(_one_reply(session, keys.status(run_id), timeout_s))
+
+
+def fetch_history(session: zenoh.Session, run_id: str, since: int = 0, timeout_s: float = 5.0) -> HistoryReport:
+    """The run's completed generations from `since` on, one page (QueryError if no master answers)."""
+    return HistoryReport.model_validate_json(
+        _one_reply(session, f"{keys.history(run_id)}?since={int(since)}", timeout_s))
 
 
 def fetch_best(session: zenoh.Session, run_id: str, deme: int, timeout_s: float = 5.0) -> BestGenome:
