@@ -250,7 +250,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     import os
     from pathlib import Path
 
-    from master.run_cmd import DEMO_GENERATIONS, run_local
+    from master.dashboard.server import DashboardError
+    from master.run_cmd import DEMO_GENERATIONS, run_local, write_demo_pictures
 
     cfg = config_from_args(args) if (args.config or args.overrides) else None
     generations = args.generations if args.generations is not None else (DEMO_GENERATIONS if args.demo else 50)
@@ -262,11 +263,19 @@ def _cmd_run(args: argparse.Namespace) -> int:
         name, restored = restore_for_run(args.from_archive, db, args.run)
         print(f"run {name!r} restored from {args.from_archive} into {db}" if restored else
               f"run {name!r} is already in {db}: resuming it, --from-archive is not used")
-    outcome = run_local(db, cfg, name=name, generations=generations, processes=args.processes,
-                        single_process=args.single_process, lease_s=args.lease,
-                        allow_change=args.allow_config_change, seed_from=[Path(p) for p in args.seed_from],
-                        evaluations=args.evaluations)
+    try:
+        outcome = run_local(db, cfg, name=name, generations=generations, processes=args.processes,
+                            single_process=args.single_process, lease_s=args.lease,
+                            allow_change=args.allow_config_change, seed_from=[Path(p) for p in args.seed_from],
+                            evaluations=args.evaluations, dashboard_port=args.dashboard)
+    except DashboardError as err:
+        print(f"demewalk run: {err}", file=sys.stderr)
+        return 2
     prog = os.path.relpath(sys.argv[0]) if os.sep in sys.argv[0] else "demewalk"
+    if args.demo and not outcome.stopped:
+        fig, index = write_demo_pictures(outcome)
+        print(f"Figure 6:    {fig.resolve()}")
+        print(f"the report:  {index.resolve()}  (open it in a browser)")
     print(f"database: {outcome.db.resolve()} (run {outcome.run_name!r}, generation {outcome.generation})")
     print(f"  look at it:  {prog} plot {outcome.db} --out deme-scores.png   (Figure 6)")
     print(f"               {prog} report {outcome.db} --out report/   (an HTML page with a filmstrip and an animation)")
@@ -274,6 +283,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     budget = f" --evaluations {args.evaluations}" if outcome.stopped and args.evaluations is not None else ""
     print(f"  {'resume' if outcome.stopped else 'continue'}:    {prog} run --db {outcome.db} --run {outcome.run_name} "
           f"--generations {target}{budget}")
+    print(f"  watch it:    {prog} run --db {outcome.db} --run {outcome.run_name} --generations {target}{budget} "
+          "--dashboard 8080   (then open http://127.0.0.1:8080/)")
     return 130 if outcome.stopped else 0
 
 
@@ -335,6 +346,16 @@ def _cmd_best(args: argparse.Namespace) -> int:
         return _unreachable(args, err)
 
 
+def _cmd_dashboard(args: argparse.Namespace) -> int:
+    from master.dashboard.server import DashboardError, dashboard_main
+
+    try:
+        return dashboard_main(args.connect, args.run, args.port, args.host, config_file=args.zenoh_config)
+    except DashboardError as err:
+        print(f"demewalk dashboard: {err}", file=sys.stderr)
+        return 2
+
+
 def _read_file(path: str) -> bytes:
     from pathlib import Path
 
@@ -377,6 +398,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--demo", action="store_true", help="a short demonstration run (make run)")
     p.add_argument("--from-archive", metavar="FILE",
                    help="continue the run of an archive (`demewalk archive`): restored into --db unless it is there")
+    p.add_argument("--dashboard", type=int, nargs="?", const=8080, default=None, metavar="PORT",
+                   help="serve the live dashboard on this machine's PORT (default 8080) while the run goes")
     p.add_argument("--allow-config-change", action="store_true",
                    help="resume an existing run with a different config (recorded)")
     p.add_argument("--lease", type=positive_float, default=DEFAULT_LEASE_S, metavar="S",
@@ -423,6 +446,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="repeat every S seconds (default 2) until Ctrl-C")
     _zenoh_config_arg(p)
     p.set_defaults(func=_cmd_status)
+
+    p = sub.add_parser("dashboard", help="a local web page that follows live runs over Zenoh")
+    _client_args(p)
+    p.add_argument("--port", type=int, default=8080, help="TCP port of the page (default 8080)")
+    p.add_argument("--host", default="127.0.0.1", help="address to serve on (default 127.0.0.1: this machine only)")
+    _zenoh_config_arg(p)
+    p.set_defaults(func=_cmd_dashboard)
 
     p = sub.add_parser("best", help="fetch a deme's best genome from a running master")
     _client_args(p)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import socket
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -154,22 +155,29 @@ def _best_fn(db: Path, run_id: int, name: str) -> Callable[[int], BestGenome | N
 
 
 def _with_ticker(evaluate_batch: EvaluateBatch, out: TextIO) -> EvaluateBatch:
-    """evaluate_batch that, on a terminal, keeps a line of how far the generation has got."""
+    """evaluate_batch that, on a terminal, shows a progress bar of the generation's evaluations
+    (gone when the generation's line is printed); elsewhere evaluate_batch itself."""
     if not out.isatty():
         return evaluate_batch
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    console = Console(file=out)
 
     def ticking(jobs: list[EvalJob]) -> Iterator[EvalResult]:
         t0, n = time.perf_counter(), 0
         results = evaluate_batch(jobs)
+        bar = Progress(TextColumn(f"  generation {jobs[0].generation if jobs else '-'}"), BarColumn(),
+                       MofNCompleteColumn(), TextColumn("evaluations {task.fields[rate]}"), TimeElapsedColumn(),
+                       console=console, transient=True)
+        task = bar.add_task("evaluations", total=len(jobs), rate="")
         try:
-            for res in results:
-                n += 1
-                rate = n / max(1e-9, time.perf_counter() - t0)
-                print(f"\r  generation {jobs[0].generation}: {n}/{len(jobs)} evaluated, {rate:.1f}/s ",
-                      end="", file=out, flush=True)
-                yield res
+            with bar:
+                for res in results:
+                    n += 1
+                    bar.update(task, completed=n, rate=f"{n / max(1e-9, time.perf_counter() - t0):.1f}/s")
+                    yield res
         finally:
-            print("\r\033[K", end="", file=out, flush=True)
             close = getattr(results, "close", None)
             if callable(close):
                 close()
@@ -189,6 +197,7 @@ def _drive(
     out: TextIO,
     workers: contextlib.AbstractContextManager[object],
     evaluations: int | None = None,
+    dashboard: socket.socket | None = None,
 ) -> RunOutcome:
     """Run the engine with its jobs dispatched over `session` while `workers` serve them."""
     layout = GenomeLayout.from_config(cfg.trajectory, cfg.network)
@@ -204,7 +213,8 @@ def _drive(
 
     with Dispatcher(session, name, cfg, lease_s, status_fn=board.status,
                     best_fn=_best_fn(store.path, run_id, name),
-                    history_fn=HistorySource(Path(store.path), run_id, name)) as dispatcher, workers:
+                    history_fn=HistorySource(Path(store.path), run_id, name)) as dispatcher, workers, \
+            _dashboard(session, dashboard, name, out):
         engine = Engine(store, run_id, cfg, layout, _with_ticker(dispatcher.evaluate_batch, out),
                         allow_config_change=allow_change, on_generation=on_generation)
         # A Ctrl-C in a terminal reaches the local workers too; the engine must not wait for them.
@@ -214,6 +224,19 @@ def _drive(
     if progress.stopped:
         print(f"stopped at generation {progress.generation}; run the same command again to resume", file=out)
     return RunOutcome(Path(store.path), name, run_id, progress.generation, progress.stopped)
+
+
+@contextlib.contextmanager
+def _dashboard(session: zenoh.Session, sock: socket.socket | None, name: str, out: TextIO) -> Iterator[None]:
+    """Serve the dashboard of this run on sock while the block runs (nothing without a socket)."""
+    if sock is None:
+        yield
+        return
+    from master.dashboard.server import Dashboard, default_renderer
+
+    with Dashboard(session, sock, default_run=name, renderer=default_renderer()) as dash:
+        print(f"  dashboard: {dash.url}?run={name}", file=out, flush=True)
+        yield
 
 
 def run_local(
@@ -228,16 +251,44 @@ def run_local(
     allow_change: bool = False,
     seed_from: Sequence[Path] = (),
     evaluations: int | None = None,
+    dashboard_port: int | None = None,
     out: TextIO = sys.stdout,
 ) -> RunOutcome:
     """Start or resume run `name` in db and advance it until `generations` life cycles are done
-    (or, with `evaluations`, that many evaluations in total).
+    (or, with `evaluations`, that many evaluations in total); with dashboard_port, serve the
+    dashboard on 127.0.0.1:dashboard_port meanwhile (a port in use is a DashboardError, at once).
 
     Jobs go through the Zenoh protocol either way: to local worker processes over loopback (no port
     beyond 127.0.0.1), or, with single_process, to a worker thread over an in-process session.
     """
-    db.parent.mkdir(parents=True, exist_ok=True)
     check_run_id(name)
+    with contextlib.ExitStack() as stack:
+        sock = None
+        if dashboard_port is not None:
+            from master.dashboard.server import bind
+
+            sock = stack.enter_context(bind(dashboard_port))  # before anything starts: a taken port stops here
+        return _run_local(db, cfg, name=name, generations=generations, processes=processes,
+                          single_process=single_process, lease_s=lease_s, allow_change=allow_change,
+                          seed_from=seed_from, evaluations=evaluations, dashboard=sock, out=out)
+
+
+def _run_local(
+    db: Path,
+    cfg: RunConfig | None,
+    *,
+    name: str,
+    generations: int,
+    processes: int,
+    single_process: bool,
+    lease_s: float,
+    allow_change: bool,
+    seed_from: Sequence[Path],
+    evaluations: int | None,
+    dashboard: socket.socket | None,
+    out: TextIO,
+) -> RunOutcome:
+    db.parent.mkdir(parents=True, exist_ok=True)
     with Store(db) as store:
         run_id, run_cfg = open_or_start(store, cfg, name, allow_change, seed_from)
         n = processes or os.cpu_count() or 1
@@ -247,12 +298,12 @@ def run_local(
         if single_process:
             with zenoh.open(embedded_config()) as session:
                 return _drive(store, run_id, name, run_cfg, session, generations, lease_s, allow_change, out,
-                              InProcessWorker(session, trial_runner_factory), evaluations)
+                              InProcessWorker(session, trial_runner_factory), evaluations, dashboard)
         port = free_port()
         print(f"  live status: demewalk status --connect {loopback_endpoint(port)} [--watch]", file=out, flush=True)
         with zenoh.open(loopback_master_config(port)) as session:
             return _drive(store, run_id, name, run_cfg, session, generations, lease_s, allow_change, out,
-                          local_workers([loopback_endpoint(port)], n), evaluations)
+                          local_workers([loopback_endpoint(port)], n), evaluations, dashboard)
 
 
 def run_master(
@@ -279,3 +330,19 @@ def run_master(
         with open_session(master_config(listen, connect, zenoh_config), retry_s=None) as session:
             return _drive(store, run_id, name, run_cfg, session, generations, lease_s, allow_change, out,
                           contextlib.nullcontext(), evaluations)
+
+
+def write_demo_pictures(outcome: RunOutcome, out: TextIO = sys.stdout) -> tuple[Path, Path]:
+    """After the demo: Figure 6 as PNG and the HTML report, beside its database; their paths."""
+    from master.export import pick_run
+    from master.plots import plot_run
+    from master.report import build_report
+
+    fig = outcome.db.with_name(f"{outcome.db.stem}-fig6.png")
+    report_dir = outcome.db.with_name(f"{outcome.db.stem}-report")
+    print("writing Figure 6 and the HTML report (it simulates and draws the best walks) ...", file=out, flush=True)
+    with Store(outcome.db, create=False) as store:
+        run = pick_run(store, outcome.run_name)
+        plot_run(store, run, fig)
+        index, _ = build_report(store, run, report_dir)
+    return fig, index

@@ -1,0 +1,226 @@
+"""The dashboard and the history queryable, against a live master on loopback.
+
+The master here is the real one: a SQLite store, the engine, the dispatcher and its queryables on a
+Zenoh peer listening on 127.0.0.1; only the physics of its evaluations is a hash (the test steps
+the engine one generation at a time). The dashboard follows it over its own Zenoh session, its
+animation is simulated and drawn for real, and the page is opened in headless Chromium.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import socket
+import struct
+from collections.abc import Iterator
+from pathlib import Path
+
+import msgpack
+import pytest
+import zenoh
+
+from common import keys
+from common.cli import main
+from common.config import RunConfig, apply_overrides
+from common.genome import GenomeLayout
+from common.messages import EvalJob, EvalResult, TrialResult
+from common.protocol import HistoryReport
+from common.zconf import free_port, loopback_endpoint, loopback_master_config, make_config
+from master import history as history_mod
+from master.dashboard.server import Dashboard, bind, default_renderer
+from master.dispatch import Dispatcher, StatusBoard
+from master.engine import Engine, start_run
+from master.history import HistorySource
+from master.run_cmd import _best_fn
+from master.status_client import fetch_history
+from master.store import Store
+from tests.cdp import CHROMIUM, Browser
+
+OVERRIDES = ["evolution.deme_size=6", "evolution.max_alive=12", "trial.n_trials=1",
+             "evolution.migration_step_sd=1.0", "evolution.threshold_fraction=0.0"]
+RUN = "live"
+
+
+def fake_result(job: EvalJob) -> EvalResult:
+    """A deterministic stand-in for the physics: a hash of the job, higher in higher demes."""
+    h = hashlib.sha256(job.genome + struct.pack("<q", job.deme)).digest()
+    trials = tuple(TrialResult(seed=s, time_survived_s=1.0, test_length_s=1.0, fell=False, diverged=False,
+                               terms={"time": 1.0}, total=1.0 + job.deme + h[k] / 255.0)
+                   for k, s in enumerate(job.trial_seeds))
+    return EvalResult(run_id=job.run_id, job_id=job.job_id, score=sum(t.total for t in trials) / len(trials),
+                      trials=trials, worker="fake")
+
+
+def fake_evaluate(jobs: list[EvalJob]) -> Iterator[EvalResult]:
+    for job in jobs:
+        yield fake_result(job)
+
+
+class LiveMaster:
+    """A run's master on 127.0.0.1:port that the test advances a generation at a time, stops and restarts."""
+
+    def __init__(self, db: Path, port: int) -> None:
+        self.db, self.port = db, port
+        self.cfg = apply_overrides(RunConfig(), OVERRIDES)
+        self.layout = GenomeLayout.from_config(self.cfg.trajectory, self.cfg.network)
+        with Store(db) as store:
+            self.run_id = start_run(store, self.cfg, self.layout, RUN)
+        self.board = StatusBoard(0, 0)
+        self.session: zenoh.Session | None = None
+        self.dispatcher: Dispatcher | None = None
+
+    def up(self) -> None:
+        self.session = zenoh.open(loopback_master_config(self.port))
+        self.dispatcher = Dispatcher(self.session, RUN, self.cfg, 60.0, status_fn=self.board.status,
+                                     best_fn=_best_fn(self.db, self.run_id, RUN),
+                                     history_fn=HistorySource(self.db, self.run_id, RUN))
+
+    def down(self) -> None:
+        assert self.dispatcher is not None and self.session is not None
+        self.dispatcher.close()
+        self.session.close()
+        self.dispatcher = self.session = None
+
+    def step(self, generations: int = 1) -> int:
+        """Run the engine on to `generations` more life cycles; the generation now being evaluated."""
+        with Store(self.db) as store:
+            g = store.run(self.run_id).generation
+            Engine(store, self.run_id, self.cfg, self.layout, fake_evaluate,
+                   on_generation=self.board.update).run(g + generations)
+            return store.run(self.run_id).generation
+
+
+@pytest.fixture
+def master(tmp_path: Path) -> Iterator[LiveMaster]:
+    m = LiveMaster(tmp_path / "live.db", free_port())
+    m.step(3)
+    m.up()
+    yield m
+    if m.dispatcher is not None:
+        m.down()
+
+
+def client(port: int) -> zenoh.Session:
+    return zenoh.open(make_config("client", connect=[loopback_endpoint(port)]))
+
+
+# -- the history queryable ----------------------------------------------------------------------
+def test_history_is_the_stores_statistics(master: LiveMaster, monkeypatch: pytest.MonkeyPatch) -> None:
+    with client(master.port) as s:
+        rep = fetch_history(s, RUN, 0)
+        with Store(master.db, create=False) as store:
+            stats = store.deme_stats(master.run_id)
+            gens = store.generations(master.run_id)
+            invasions = store.invasions(master.run_id)
+        assert [g.generation for g in rep.generations] == [0, 1, 2] and rep.next_since is None
+        for g in rep.generations:
+            want = [(x.deme, x.occupancy, x.mean, x.max) for x in stats if x.generation == g.generation and x.occupancy]
+            assert [(d.deme, d.occupancy, d.mean, d.best) for d in g.demes] == want
+            assert g.evaluations == sum(r.n_individuals for r in gens[: g.generation + 1])
+        assert [(i.deme, i.generation) for i in rep.invasions] == [(i.deme, i.generation) for i in invasions]
+        assert len(rep.invasions) >= 2, "the fake's ladder climbs"
+        later = fetch_history(s, RUN, 2)
+        assert [g.generation for g in later.generations] == [2]
+        assert all(i.generation == 2 for i in later.invasions)
+        assert fetch_history(s, RUN, 3).generations == ()  # generation 3 is being evaluated
+        monkeypatch.setattr(history_mod, "HISTORY_PAGE", 2)
+        page = fetch_history(s, RUN, 0)
+        assert [g.generation for g in page.generations] == [0, 1] and page.next_since == 2
+        # The plain Zenoh get the README documents, and its bad input.
+        replies = list(s.get(f"{keys.history(RUN)}?since=zero", timeout=5))
+        assert replies[0].err is not None and b"not a generation number" in replies[0].err.payload.to_bytes()
+        (ok,) = list(s.get(keys.history(RUN), timeout=5))
+        assert HistoryReport.model_validate_json(ok.ok.payload.to_bytes()).since == 0
+
+
+# -- the page in a browser ----------------------------------------------------------------------
+def _occupancy(b: Browser) -> dict[int, int]:
+    rows = b.evaluate("[...document.querySelectorAll('#ladder .rung')]"
+                      ".map(g => [+g.dataset.deme, +g.dataset.occupancy])")
+    return {d: n for d, n in rows if n > 0}
+
+
+@pytest.mark.skipif(not CHROMIUM.exists(), reason=f"{CHROMIUM} is not installed (apt-get install -y chromium)")
+def test_the_page_follows_a_live_master(master: LiveMaster, tmp_path: Path) -> None:
+    sock = bind(free_port())
+    with zenoh.open(make_config("peer", connect=[loopback_endpoint(master.port)])) as s, \
+            Dashboard(s, sock, default_run=RUN, poll_s=0.3, animate_every=1, renderer=default_renderer()) as dash, \
+            Browser(tmp_path / "profile") as b:
+        b.goto(dash.url)
+        b.wait_for("document.getElementById('conn').textContent === 'live'", what="the live state")
+        # The run's occupancy, as the master reports it, drawn on the ladder.
+        want = {d.deme: d.occupancy for d in master.board.status().demes if d.occupancy}
+        assert b.wait_for(f"document.getElementById('generation').textContent === '{master.board.status().generation}'")
+        assert _occupancy(b) == want
+        assert b.evaluate("window.dashboard.history.length") == 3
+        assert b.evaluate("document.querySelectorAll('#fig6 path.curve').length") >= 2
+        assert b.evaluate("document.querySelectorAll('#fig6 circle.invasion').length") >= 2
+        # The next generation changes the page by itself.
+        gen = master.step()
+        b.wait_for(f"document.getElementById('generation').textContent === '{gen}'", what="the next generation")
+        b.wait_for("window.dashboard.history.length === 4", what="the fourth generation's curve point")
+        assert _occupancy(b) == {d.deme: d.occupancy for d in master.board.status().demes if d.occupancy}
+        # The walk of the highest deme's best, simulated and drawn by the dashboard's renderer.
+        b.wait_for("document.getElementById('walk').complete && document.getElementById('walk').naturalWidth > 0",
+                   timeout_s=90, what="the animation")
+        assert b.evaluate("document.getElementById('walk-label').textContent").startswith(f"run {RUN}: deme ")
+        # The master goes away: the page says so, and keeps what it drew.
+        master.down()
+        b.wait_for("document.getElementById('conn').textContent === 'disconnected'", what="the disconnected state")
+        assert "does not answer" in b.evaluate("document.getElementById('note').textContent")
+        assert b.evaluate("window.dashboard.history.length") == 4
+        # It comes back (on the same endpoint) and goes on: the page recovers by itself.
+        master.up()
+        gen = master.step()
+        b.wait_for("document.getElementById('conn').textContent === 'live'", timeout_s=60, what="recovery")
+        b.wait_for(f"document.getElementById('generation').textContent === '{gen}'", what="the generation after")
+        b.wait_for("window.dashboard.history.length === 5", what="the fifth generation")
+        b.screenshot(tmp_path / "dashboard.png")
+        assert b.errors == [], b.errors
+
+
+# -- bad input ----------------------------------------------------------------------------------
+def _one_line(capsys: pytest.CaptureFixture[str], *fragments: str) -> str:
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "Traceback" not in err, err
+    for f in fragments:
+        assert f in lines[0], (f, lines[0])
+    return lines[0]
+
+
+def test_a_port_in_use_is_refused_before_anything_starts(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen(1)
+        port = taken.getsockname()[1]
+        assert main(["dashboard", "--port", str(port), "--connect", loopback_endpoint(free_port())]) == 2
+        _one_line(capsys, f"port {port}", "already in use", "--port")
+        db = tmp_path / "never.db"
+        assert main(["run", "--db", str(db), "--dashboard", str(port), "--generations", "1"]) == 2
+        _one_line(capsys, "demewalk run:", "already in use")
+        assert not db.exists(), "the run did not start"
+
+
+def test_an_unknown_run_is_named(master: LiveMaster, capsys: pytest.CaptureFixture[str]) -> None:
+    code = main(["dashboard", "--port", str(free_port()), "--connect", loopback_endpoint(master.port),
+                 "--run", "nosuch"])
+    assert code == 2
+    _one_line(capsys, "no master", "'nosuch'", f"runs found: '{RUN}'")
+
+
+def test_a_master_of_another_protocol_version_is_named(capsys: pytest.CaptureFixture[str]) -> None:
+    port = free_port()
+    future = msgpack.packb({"protocol": 99, "run_id": "future", "config_digest": "0" * 64, "started_at": 0.0})
+    with zenoh.open(loopback_master_config(port)) as s:
+        def announce(q: zenoh.Query) -> None:
+            with q:
+                q.reply(keys.run_info("future"), future)
+        qa = s.declare_queryable(keys.run_info("future"), announce)
+        try:
+            assert main(["dashboard", "--port", str(free_port()), "--connect", loopback_endpoint(port),
+                         "--run", "future"]) == 2
+            _one_line(capsys, "'future'", "protocol version 99", "speaks version 1")
+            assert main(["dashboard", "--port", str(free_port()), "--connect", loopback_endpoint(port)]) == 2
+            _one_line(capsys, "another protocol version", "'future' (protocol 99)")
+        finally:
+            qa.undeclare()
