@@ -42,8 +42,8 @@ from master.history import HistorySource
 from master.store import Store, StoreError
 from worker.service import InProcessWorker, local_workers, trial_runner_factory
 
-#: The demonstration `make run` performs: small enough to finish in about two minutes here.
-DEMO_GENERATIONS = 12
+#: The demonstration `make run` performs (README "The first run" has its measured length).
+DEMO_GENERATIONS = 6
 #: A job not answered within this time (s) goes to another worker: a hung worker's lease. It is a
 #: process option, not part of the run's config, because it cannot change any result.
 DEFAULT_LEASE_S = 120.0
