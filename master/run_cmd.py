@@ -341,8 +341,10 @@ def write_demo_pictures(outcome: RunOutcome, out: TextIO = sys.stdout) -> tuple[
     fig = outcome.db.with_name(f"{outcome.db.stem}-fig6.png")
     report_dir = outcome.db.with_name(f"{outcome.db.stem}-report")
     print("writing Figure 6 and the HTML report (it simulates and draws the best walks) ...", file=out, flush=True)
+    t0 = time.perf_counter()
     with Store(outcome.db, create=False) as store:
         run = pick_run(store, outcome.run_name)
         plot_run(store, run, fig)
         index, _ = build_report(store, run, report_dir)
+    print(f"  written in {time.perf_counter() - t0:.0f} s", file=out, flush=True)
     return fig, index

@@ -9,14 +9,19 @@ animation is simulated and drawn for real, and the page is opened in headless Ch
 from __future__ import annotations
 
 import hashlib
+import io
+import shutil
 import socket
 import struct
+import subprocess
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 
 import msgpack
 import pytest
 import zenoh
+from PIL import Image
 
 from common import keys
 from common.cli import main
@@ -30,10 +35,14 @@ from master.dashboard.server import Dashboard, bind, default_renderer
 from master.dispatch import Dispatcher, StatusBoard
 from master.engine import Engine, start_run
 from master.history import HistorySource
-from master.run_cmd import _best_fn
+from master.run_cmd import RunOutcome, _best_fn, _with_ticker, write_demo_pictures
 from master.status_client import fetch_history
 from master.store import Store
+from tests import viz_fixtures as vf
 from tests.cdp import CHROMIUM, Browser
+
+tiny_db = vf.tiny_db
+ROOT = Path(__file__).resolve().parents[1]
 
 OVERRIDES = ["evolution.deme_size=6", "evolution.max_alive=12", "trial.n_trials=1",
              "evolution.migration_step_sd=1.0", "evolution.threshold_fraction=0.0"]
@@ -224,3 +233,40 @@ def test_a_master_of_another_protocol_version_is_named(capsys: pytest.CaptureFix
             _one_line(capsys, "another protocol version", "'future' (protocol 99)")
         finally:
             qa.undeclare()
+
+
+# -- the first run ------------------------------------------------------------------------------
+class _Terminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def test_the_progress_bar_passes_every_result_through() -> None:
+    jobs = [EvalJob(run_id=RUN, job_id=f"7:{i}", generation=7, deme=0, genome=bytes(8), trial_seeds=(i + 1,),
+                    config_digest="0" * 64) for i in range(5)]
+    out = _Terminal()
+    got = list(_with_ticker(fake_evaluate, out)(jobs))
+    assert got == [fake_result(j) for j in jobs]
+    assert "generation 7" in out.getvalue() and "5/5" in out.getvalue()
+    plain = io.StringIO()
+    assert _with_ticker(fake_evaluate, plain) is fake_evaluate  # no bar into a file or a pipe
+
+
+def test_no_pybullet_banner_on_the_screen(tmp_path: Path) -> None:
+    """Both streams of a command that imports PyBullet and connects clients (a world and a render scene)."""
+    res = subprocess.run([sys.executable, "-m", "common.cli", "evaluate", "--genome", "zero", "--deme", "0",
+                          "--set", "trial.n_trials=1"], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert "score (mean of 1 totals)" in res.stdout
+    for banner in ("pybullet build time", "argv[0]="):
+        assert banner not in res.stdout + res.stderr
+
+
+def test_the_demo_ends_with_figure6_and_the_report(tiny_db: Path, tmp_path: Path) -> None:
+    db = tmp_path / "demo.db"
+    shutil.copy(tiny_db, db)
+    out = io.StringIO()
+    fig, index = write_demo_pictures(RunOutcome(db, vf.TINY_RUN, 1, vf.TINY_GENERATIONS, False), out)
+    assert fig == tmp_path / "demo-fig6.png" and Image.open(fig).size == (900, 700)
+    assert index == tmp_path / "demo-report" / "index.html" and "<img" in index.read_text()
+    assert "writing Figure 6 and the HTML report" in out.getvalue()
