@@ -347,6 +347,8 @@ def _cmd_best(args: argparse.Namespace) -> int:
 
 
 def _cmd_dashboard(args: argparse.Namespace) -> int:
+    import zenoh
+
     from master.dashboard.server import DashboardError, dashboard_main
 
     try:
@@ -354,6 +356,8 @@ def _cmd_dashboard(args: argparse.Namespace) -> int:
     except DashboardError as err:
         print(f"demewalk dashboard: {err}", file=sys.stderr)
         return 2
+    except zenoh.ZError as err:
+        return _unreachable(args, err)
 
 
 def _read_file(path: str) -> bytes:

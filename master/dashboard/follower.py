@@ -24,7 +24,15 @@ import zenoh
 
 from common import keys, wire
 from common.messages import PROTOCOL_VERSION
-from common.protocol import BestGenome, ConfigReply, GenerationStats, InvasionStats, RunInfo, StatusReport
+from common.protocol import (
+    BestGenome,
+    ConfigReply,
+    GenerationStats,
+    HistoryReport,
+    InvasionStats,
+    RunInfo,
+    StatusReport,
+)
 from common.wire import WireError
 
 log = logging.getLogger(__name__)
@@ -316,9 +324,7 @@ def _one(replies: list[zenoh.Reply]) -> bytes:
     raise _Unanswered("; ".join(errors) or "no master answered")
 
 
-def _history_of(replies: list[zenoh.Reply], run_id: str) -> Any:
-    from common.protocol import HistoryReport
-
+def _history_of(replies: list[zenoh.Reply], run_id: str) -> HistoryReport:
     raw = _one(replies)
     try:
         return HistoryReport.model_validate_json(raw)
