@@ -402,7 +402,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--demo", action="store_true", help="a short demonstration run (make run)")
     p.add_argument("--from-archive", metavar="FILE",
                    help="continue the run of an archive (`demewalk archive`): restored into --db unless it is there")
-    p.add_argument("--dashboard", type=int, nargs="?", const=8080, default=None, metavar="PORT",
+    p.add_argument("--dashboard", type=positive_int, nargs="?", const=8080, default=None, metavar="PORT",
                    help="serve the live dashboard on this machine's PORT (default 8080) while the run goes")
     p.add_argument("--allow-config-change", action="store_true",
                    help="resume an existing run with a different config (recorded)")
@@ -453,7 +453,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("dashboard", help="a local web page that follows live runs over Zenoh")
     _client_args(p)
-    p.add_argument("--port", type=int, default=8080, help="TCP port of the page (default 8080)")
+    p.add_argument("--port", type=positive_int, default=8080, help="TCP port of the page (default 8080)")
     p.add_argument("--host", default="127.0.0.1", help="address to serve on (default 127.0.0.1: this machine only)")
     _zenoh_config_arg(p)
     p.set_defaults(func=_cmd_dashboard)
