@@ -13,6 +13,7 @@ from __future__ import annotations
 import concurrent.futures as cf
 import logging
 import multiprocessing as mp
+import signal
 import threading
 import time
 from collections.abc import Callable
@@ -301,7 +302,7 @@ class Follower:
     def _executor(self) -> cf.ProcessPoolExecutor:
         if self._pool is None:
             # A fresh interpreter: PyBullet and numba stay out of the web server's process.
-            self._pool = cf.ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"))
+            self._pool = cf.ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"), initializer=_ignore_sigint)
         return self._pool
 
     def _config(self, run_id: str, digest: str) -> str:
@@ -310,6 +311,11 @@ class Follower:
             reply.config()  # checks the text against its digest
             self._configs[digest] = reply.config_json
         return self._configs[digest]
+
+
+def _ignore_sigint() -> None:
+    # A Ctrl-C in the terminal reaches the renderer too; the dashboard ends it, without a traceback.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 class _Unanswered(RuntimeError):
