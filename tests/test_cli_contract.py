@@ -1,0 +1,112 @@
+"""The bad-input contract through the real `demewalk` entry point: one clear line on stderr, exit code 2.
+
+Every case the README lists, and a bad argument of each command, in a subprocess of the installed
+console script (the module's entry point where the script is not installed). Cases that name a
+file to write also check that nothing was created.
+"""
+
+from __future__ import annotations
+
+import sqlite3
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common.config import RunConfig
+from common.genome import GenomeLayout
+from master.engine import start_run
+from master.store import Store
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = Path(sys.executable).parent / "demewalk"
+ENTRY = [str(SCRIPT)] if SCRIPT.is_file() else [sys.executable, "-m", "common.cli"]
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    d = tmp_path_factory.mktemp("bad")
+    (d / "text.db").write_text("not a database\n")
+    con = sqlite3.connect(d / "newer.db")
+    con.execute("create table demewalk_meta (key text primary key, value text)")
+    con.execute("insert into demewalk_meta values ('schema_version', '99')")
+    con.commit()
+    con.close()
+    con = sqlite3.connect(d / "birds.db")
+    con.execute("create table birds (name text)")
+    con.commit()
+    con.close()
+    cfg = RunConfig()
+    with Store(d / "fresh.db") as store:
+        start_run(store, cfg, GenomeLayout.from_config(cfg.trajectory, cfg.network), "main")
+    np.zeros(7, dtype="<f4").tofile(d / "short.f32")
+    (d / "cfg.json").write_text('{"pneumatics": {"hip_pitch": {"bore_m": -0.01}}}')
+    (d / "notes.dwa").write_text("an archive? no\n")
+    return d
+
+
+# (argv, a fragment the one line must hold, a file that must not exist afterwards or None)
+CASES: list[tuple[tuple[str, ...], str, str | None]] = [
+    # The README's list.
+    (("config", "--set", "world.nonsense=1"), "unknown config key 'world.nonsense'", None),
+    (("config", "--config", "cfg.json"), "bore_m", None),
+    (("config", "--set", "world.control_dt_s=0.0037"), "not a whole multiple of the physics step", None),
+    (("config", "--set", "evolution.thresholds=[1,2]"), "thresholds has 2 values", None),
+    (("evaluate", "--genome", "short.f32", "--deme", "0"), "expected", None),
+    (("plot", "newer.db"), "newer than this demewalk", None),
+    (("plot", "text.db"), "is not a SQLite database", None),
+    (("plot", "birds.db"), "not a demewalk store", None),
+    (("run", "--db", "text.db", "--generations", "1", "--single-process"), "is not a SQLite database", None),
+    # A bad argument of each command.
+    (("nonsense",), "invalid choice", None),
+    (("bench", "sim", "--seconds", "-1"), "not above zero", None),
+    (("run", "--db", "new.db", "--processes", "-1"), "is negative", "new.db"),
+    (("run", "--db", "new.db", "--from-archive", "notes.dwa"), "not a demewalk run archive", "new.db"),
+    (("master", "--db", "m.db", "--listen", "bogus"), "bad Zenoh setting listen/endpoints", None),
+    (("worker", "--connect", "bogus"), "bad Zenoh setting connect/endpoints", None),
+    (("router", "--listen", "bogus"), "bad Zenoh setting listen/endpoints", None),
+    (("status", "--watch", "0"), "not above zero", None),
+    (("best", "--deme", "0"), "required: --out", None),
+    (("balance", "check", "--trials", "0"), "not at least 1", None),
+    (("evaluate", "--genome", "zero", "--deme", "99"), "outside the ladder", None),
+    (("ladder-check", "--demes", "a-b"), "not a deme list", None),
+    (("plot", "missing.db"), "does not exist", "missing.db"),
+    (("filmstrip", "fresh.db", "--deme", "99", "--out", "s.png"), "outside the ladder", "s.png"),
+    (("animate", "fresh.db", "--deme", "0", "--out", "walk.txt"), "walk.txt", "walk.txt"),
+    (("replay", "fresh.db"), "", None),  # no display here, or no --deme: either way one line
+    (("export", "fresh.db", "--deme", "0", "--out", "best.json"), "no stored best", "best.json"),
+    (("report", "fresh.db", "--out", "rep"), "no completed generation", "rep"),
+    (("progress", "fresh.db", "--every", "0"), "not at least 1", None),
+    (("verify", "fresh.db"), "no completed generation", None),
+    (("archive", "text.db", "--out", "a.dwa"), "is not a SQLite database", "a.dwa"),
+    (("restore", "notes.dwa", "--db", "r.db"), "not a demewalk run archive", "r.db"),
+]
+
+
+def _run(files: Path, argv: tuple[str, ...]) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([*ENTRY, *argv], cwd=files, capture_output=True, text=True, timeout=120,
+                          env={"PATH": "/usr/bin:/bin", "PYTHONPATH": str(ROOT), "HOME": str(files)})
+
+
+def test_every_bad_input_gets_one_line_and_exit_2(files: Path) -> None:
+    with ThreadPoolExecutor(max_workers=4) as pool:
+        done = list(pool.map(lambda case: _run(files, case[0]), CASES))
+    failures = []
+    for (argv, words, created), res in zip(CASES, done, strict=True):
+        lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+        ok = (res.returncode == 2 and len(lines) == 1 and words in lines[0] and "Traceback" not in res.stderr
+              and lines[0].startswith("demewalk") and (created is None or not (files / created).exists()))
+        if not ok:
+            failures.append(f"{' '.join(argv)} -> exit {res.returncode}, stderr {res.stderr[-400:]!r}")
+    assert not failures, "\n".join(failures)
+
+
+def test_the_contract_test_would_see_a_traceback(files: Path) -> None:
+    # A positive control: the same harness on a command that does work gives exit 0 and no error line.
+    res = _run(files, ("config", "--set", "trial.n_trials=3"))
+    assert res.returncode == 0 and '"n_trials": 3' in res.stdout
+    assert [ln for ln in res.stderr.splitlines() if ln.strip()] == [ln for ln in res.stderr.splitlines()
+                                                                   if ln.startswith("# digest ")]
