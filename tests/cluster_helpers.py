@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sqlite3
 from pathlib import Path
 
 from common.config import RunConfig, apply_overrides
@@ -27,3 +28,36 @@ def history(db: Path, name: str = "main") -> dict[str, object]:
         pop = [(r.id, r.deme, r.position, r.genome) for r in s.population(run.id, run.generation)]
         stats = [(d.generation, d.deme, d.occupancy, d.mean, d.max) for d in s.deme_stats(run.id)]
     return {"generation": run.generation, "evaluations": evals, "population": pop, "stats": stats}
+
+
+#: Columns that say when or where, not what: wall-clock times and the evaluating worker's name.
+_CIRCUMSTANCE = {"created_at", "completed_at", "changed_at", "wall_time_s", "worker"}
+
+
+def tables(db: Path) -> dict[str, list[tuple[object, ...]]]:
+    """Every table of the file, every row, in a canonical order, without the columns of _CIRCUMSTANCE:
+    runs and counters, individuals of all generations with parents and positions, genomes,
+    evaluations with their trials, deme statistics, migrations, invasions, config changes."""
+    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+    try:
+        names = [r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table' ORDER BY name")]
+        out: dict[str, list[tuple[object, ...]]] = {}
+        for t in names:
+            cols = [r[1] for r in con.execute(f"PRAGMA table_info({t})") if r[1] not in _CIRCUMSTANCE]
+            out[t] = sorted(con.execute(f"SELECT {', '.join(cols)} FROM {t}").fetchall(), key=repr)
+        return out
+    finally:
+        con.close()
+
+
+def fake_reference(db: Path, cfg: RunConfig, generations: int, name: str = "main") -> None:
+    """The undisturbed single-process run of cfg with tests/fake_eval.py's evaluator, to `generations`."""
+    from common.genome import GenomeLayout
+    from master.engine import Engine, start_run
+    from tests.fake_eval import FakeEvaluator
+
+    fake = FakeEvaluator(cfg, 0.0)
+    layout = GenomeLayout.from_config(cfg.trajectory, cfg.network)
+    with Store(db) as s:
+        run_id = start_run(s, cfg, layout, name)
+        Engine(s, run_id, cfg, layout, lambda jobs: (fake.evaluate(j, "reference") for j in jobs)).run(generations)

@@ -1,0 +1,386 @@
+"""Separate hosts on one machine: Linux network namespaces joined by a bridge, and the faults of real links.
+
+`Hosts(["router", "master", "w1", "w2"])` makes one namespace per host and one more that holds only
+a bridge; each host has one veth link to the bridge and one address in 10.77.0.0/24 (the bridge's
+namespace has no route anywhere else, so nothing can leave these namespaces). On a link:
+`cut`/`mend` take the bridge's end down and up (a pulled cable: neither host is told, packets
+vanish), `lose` drops a share of the packets both ways (nftables' numgen), `shape` limits its rate
+both ways (tc tbf). `spawn` runs a command inside a host; `close` kills every process it started
+and deletes the namespaces (their links go with them), whatever state the test left them in.
+
+Run as a module it is two small programs that tests start inside hosts:
+
+    python -m tests.netns_helpers master EVENTS -- <demewalk master args>
+        the real `demewalk master`, its dispatcher's events appended to EVENTS as JSON lines
+    python -m tests.netns_helpers relay --listen HOST:PORT --to HOST:PORT --delay-ms D --max-s T
+        a TCP relay that holds every chunk D ms in each direction (tc netem is missing here)
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import functools
+import itertools
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+from tests.cluster_helpers import cheap_config
+from tests.fake_eval import FACTORY, worker_env
+
+ROOT = Path(__file__).resolve().parents[1]
+SUBNET = "10.77.0"  # /24, inside the test's own namespaces only
+_counter = itertools.count()
+
+
+def unavailable() -> str | None:
+    """Why namespaces cannot be made here (None when they can): root, ip, nft and a trial namespace."""
+    if sys.platform != "linux":
+        return "network namespaces are Linux only"
+    if os.geteuid() != 0:
+        return "network namespaces need root"
+    for tool in ("ip", "nft", "tc"):
+        if shutil.which(tool) is None:
+            return f"`{tool}` is not installed (.ci/run installs iproute2 and nftables)"
+    name = f"dwprobe{os.getpid()}"
+    made = subprocess.run(["ip", "netns", "add", name], capture_output=True, text=True)
+    if made.returncode != 0:
+        return f"`ip netns add` failed: {made.stderr.strip()}"
+    try:
+        probe = subprocess.run(["ip", "netns", "exec", name, "nft", "list", "ruleset"], capture_output=True,
+                               text=True)
+        if probe.returncode != 0:
+            return f"nftables does not work inside a namespace: {probe.stderr.strip()}"
+    finally:
+        subprocess.run(["ip", "netns", "del", name], capture_output=True)
+    return None
+
+
+def _ip(*args: str) -> None:
+    subprocess.run(["ip", *args], check=True, capture_output=True, text=True)
+
+
+@dataclass(frozen=True, slots=True)
+class Host:
+    """One host: its namespace, address, its end of the link and the bridge's end."""
+
+    name: str
+    netns: str
+    address: str
+    dev: str = "eth0"
+    port: str = ""  # the link's end on the bridge
+
+
+class Hosts:
+    """Namespaced hosts on one bridge; a context manager that always cleans up."""
+
+    def __init__(self, names: Sequence[str]) -> None:
+        tag = f"dw{os.getpid() % 100000}x{next(_counter)}"
+        self.bridge_ns = f"{tag}-br"
+        self.hosts: dict[str, Host] = {}
+        self.procs: list[subprocess.Popen[bytes]] = []
+        self._namespaces: list[str] = []
+        self._made = False
+        try:
+            self._add_ns(self.bridge_ns)
+            _ip("-n", self.bridge_ns, "link", "add", "br0", "type", "bridge")
+            _ip("-n", self.bridge_ns, "link", "set", "br0", "up")
+            for k, name in enumerate(names, start=1):
+                ns = f"{tag}-{name}"
+                self._add_ns(ns)
+                port = f"p{k}"
+                # Made inside the bridge's namespace, then one end moved: no link ever touches the root one.
+                _ip("-n", self.bridge_ns, "link", "add", port, "type", "veth", "peer", "name", "eth0", "netns", ns)
+                _ip("-n", self.bridge_ns, "link", "set", port, "master", "br0", "up")
+                addr = f"{SUBNET}.{k}"
+                _ip("-n", ns, "addr", "add", f"{addr}/24", "dev", "eth0")
+                _ip("-n", ns, "link", "set", "eth0", "up")
+                _ip("-n", ns, "link", "set", "lo", "up")
+                self.hosts[name] = Host(name, ns, addr, "eth0", port)
+            self._made = True
+        except BaseException:
+            self.close()
+            raise
+
+    def _add_ns(self, ns: str) -> None:
+        _ip("netns", "add", ns)
+        self._namespaces.append(ns)
+
+    def __getitem__(self, name: str) -> Host:
+        return self.hosts[name]
+
+    # -- faults ---------------------------------------------------------------------------------
+    def cut(self, name: str) -> None:
+        """Take the host's link down at the bridge: a pulled cable."""
+        _ip("-n", self.bridge_ns, "link", "set", self.hosts[name].port, "down")
+
+    def mend(self, name: str) -> None:
+        """Bring the host's link back up."""
+        _ip("-n", self.bridge_ns, "link", "set", self.hosts[name].port, "up")
+
+    def lose(self, name: str, percent: int) -> None:
+        """Drop `percent` % of the packets on the host's link, each way, at random."""
+        h = self.hosts[name]
+        rules = (f"table inet dwloss {{\n"
+                 f" chain in {{ type filter hook input priority 0; policy accept; "
+                 f"iifname \"{h.dev}\" numgen random mod 100 < {percent} drop; }}\n"
+                 f" chain out {{ type filter hook output priority 0; policy accept; "
+                 f"oifname \"{h.dev}\" numgen random mod 100 < {percent} drop; }}\n}}\n")
+        subprocess.run(["ip", "netns", "exec", h.netns, "nft", "-f", "-"], input=rules, check=True,
+                       capture_output=True, text=True)
+
+    def shape(self, name: str, rate_kbit: int) -> None:
+        """Limit the host's link to rate_kbit both ways (tbf on the host's end and the bridge's)."""
+        h = self.hosts[name]
+        tbf = ["root", "tbf", "rate", f"{rate_kbit}kbit", "burst", "16kb", "latency", "400ms"]
+        _ip("netns", "exec", h.netns, "tc", "qdisc", "add", "dev", h.dev, *tbf)
+        _ip("netns", "exec", self.bridge_ns, "tc", "qdisc", "add", "dev", h.port, *tbf)
+
+    # -- processes ----------------------------------------------------------------------------
+    def spawn(self, name: str, args: Sequence[str], log: Path, env: dict[str, str] | None = None,
+              stdout: int | IO[bytes] | None = None) -> subprocess.Popen[bytes]:
+        """Start args inside the host (stderr, and stdout unless given, to log)."""
+        fh = open(log, "ab")  # noqa: SIM115 - the child keeps it; closed below once handed over
+        try:
+            p = subprocess.Popen(["ip", "netns", "exec", self.hosts[name].netns, *args], cwd=ROOT,
+                                 env={**(env or os.environ), "PYTHONUNBUFFERED": "1"},
+                                 stdout=fh if stdout is None else stdout, stderr=fh)
+        finally:
+            fh.close()
+        self.procs.append(p)  # `ip netns exec` execs the command: p.pid is the program's own
+        return p
+
+    def close(self) -> None:
+        """Kill what was started here, then delete every namespace (and so every link)."""
+        for p in self.procs:
+            if p.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(p.pid, signal.SIGCONT)
+                    p.kill()
+        for p in self.procs:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                p.wait(timeout=20)
+        for ns in reversed(self._namespaces):
+            subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+        self._namespaces.clear()
+
+    def __enter__(self) -> Hosts:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def wait_for(pred: Callable[[], bool], timeout_s: float, what: str, logs: Path | None = None) -> None:
+    """Poll pred until it holds; AssertionError naming `what` (with the logs' tails) after timeout_s."""
+    deadline = time.monotonic() + timeout_s
+    while not pred():
+        if time.monotonic() > deadline:
+            found = sorted(logs.glob("*.log")) if logs else []
+            tails = "".join(f"\n== {p.name}\n{p.read_text(errors='replace')[-2000:]}" for p in found)
+            raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}{tails}")
+        time.sleep(0.05)  # polling files another process writes, not synchronising on elapsed time
+
+
+# -- the master's events ------------------------------------------------------------------------
+@dataclass(frozen=True, slots=True)
+class Event:
+    """A DispatchEvent of the master, with its unix time (s)."""
+
+    t: float
+    kind: str
+    job_id: str
+    worker: str
+    detail: str
+
+
+def read_events(path: Path) -> list[Event]:
+    """The events written so far (a line being written is left for the next read)."""
+    if not path.exists():
+        return []
+    out = []
+    for line in path.read_text().splitlines():
+        try:
+            d = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        out.append(Event(d["t"], d["kind"], d["job_id"], d["worker"], d["detail"]))
+    return out
+
+
+class _EventLog:
+    """The dispatcher's observer: one JSON line per event, flushed at once (thread-safe)."""
+
+    def __init__(self, path: Path) -> None:
+        self._fh = open(path, "a", buffering=1)  # noqa: SIM115 - open for the life of the process
+        self._lock = threading.Lock()
+
+    def __call__(self, ev: Any) -> None:
+        line = json.dumps({"t": time.time(), "kind": ev.kind, "job_id": ev.job_id, "worker": ev.worker,
+                           "detail": ev.detail})
+        with self._lock:
+            self._fh.write(line + "\n")
+
+
+def _master_main(events: Path, argv: Sequence[str]) -> int:
+    import master.run_cmd as run_cmd
+    from common.cli import main
+
+    # The real command; only its dispatcher gets an observer.
+    run_cmd.Dispatcher = functools.partial(run_cmd.Dispatcher, observer=_EventLog(events))  # type: ignore[misc]
+    return main(["master", *argv])
+
+
+# -- a cluster on the hosts ------------------------------------------------------------------------
+PORT = 7447  # the router's, on its own address
+LEASE_S = 3.0  # the master's job lease (s)
+DELAY_S = 0.1  # the fake evaluation's time per job (s)
+
+
+class Cluster:
+    """A router, a `demewalk master` and fake-evaluating workers on Hosts, with the master's events."""
+
+    def __init__(self, hosts: Hosts, tmp: Path, generations: int, lease_s: float = LEASE_S) -> None:
+        self.hosts, self.tmp, self.generations, self.lease_s = hosts, tmp, generations, lease_s
+        self.router_ep = f"tcp/{hosts['router'].address}:{PORT}"
+        self.events = tmp / "events.jsonl"
+        self.db = tmp / "cluster.db"
+        self.cfg_file = tmp / "cfg.json"
+        self.cfg_file.write_text(cheap_config().canonical_json())
+        self.router: subprocess.Popen[bytes] | None = None
+        self.master: subprocess.Popen[bytes] | None = None
+        self.workers: dict[str, subprocess.Popen[bytes]] = {}
+
+    def start_router(self) -> None:
+        log = self.tmp / "router.log"
+        start = log.stat().st_size if log.exists() else 0
+        self.router = self.hosts.spawn("router", [sys.executable, "-m", "master.router", "--listen", self.router_ep],
+                                       log)
+        wait_for(lambda: b'"ready"' in log.read_bytes()[start:], 60, "the router", self.tmp)
+
+    def start_master(self) -> None:
+        self.master = self.hosts.spawn("master", [
+            sys.executable, "-m", "tests.netns_helpers", "master", str(self.events), "--", "--db", str(self.db),
+            "--config", str(self.cfg_file), "--connect", self.router_ep, "--generations", str(self.generations),
+            "--lease", str(self.lease_s)], self.tmp / "master.log")
+
+    def start_worker(self, name: str, connect: str | None = None, delay_s: float = DELAY_S) -> None:
+        self.workers[name] = self.hosts.spawn(name, [
+            sys.executable, "-m", "worker.service", "--connect", connect or self.router_ep, "--processes", "1",
+            "--factory", FACTORY, "-v"], self.tmp / f"{name}.log", env=worker_env(delay_s))
+
+    def tag(self, name: str) -> str:
+        """The part of a worker id that names that host's worker process."""
+        return f"-{self.workers[name].pid}-"
+
+    def ev(self) -> list[Event]:
+        return read_events(self.events)
+
+    def count(self, kind: str, worker: str = "", after: float = 0.0) -> int:
+        return sum(1 for e in self.ev() if e.kind == kind and worker in e.worker and e.t >= after)
+
+    def master_alive(self) -> bool:
+        assert self.master is not None
+        rc = self.master.poll()
+        assert rc is None, f"master exited ({rc}): {(self.tmp / 'master.log').read_text()[-3000:]}"
+        return True
+
+    def hold(self, seconds: float) -> None:
+        """Let `seconds` pass (a fault's duration), checking that the master stays up."""
+        end = time.monotonic() + seconds
+        while (left := end - time.monotonic()) > 0:
+            self.master_alive()
+            time.sleep(min(0.5, left))
+
+    def finish(self, timeout_s: float) -> None:
+        assert self.master is not None
+        try:
+            rc = self.master.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            raise AssertionError(f"the run did not finish in {timeout_s:g} s:\n"
+                                 f"{(self.tmp / 'master.log').read_text()[-3000:]}") from None
+        assert rc == 0, (self.tmp / "master.log").read_text()[-3000:]
+
+
+
+# -- a delaying relay ----------------------------------------------------------------------------
+async def _pump(reader: asyncio.StreamReader, writer: asyncio.StreamWriter, delay_s: float) -> None:
+    """Copy reader to writer, each chunk sent delay_s after it arrived, in order."""
+    held: asyncio.Queue[tuple[float, bytes]] = asyncio.Queue()
+    loop = asyncio.get_running_loop()
+
+    async def send() -> None:
+        while True:
+            due, data = await held.get()
+            if not data:
+                break
+            await asyncio.sleep(max(0.0, due - loop.time()))
+            writer.write(data)
+            await writer.drain()
+        with contextlib.suppress(OSError):
+            writer.write_eof()
+
+    sender = asyncio.create_task(send())
+    try:
+        while data := await reader.read(65536):
+            held.put_nowait((loop.time() + delay_s, data))
+    except OSError:
+        pass
+    held.put_nowait((loop.time() + delay_s, b""))
+    with contextlib.suppress(OSError):
+        await sender
+
+
+async def _relay(listen: tuple[str, int], to: tuple[str, int], delay_s: float, max_s: float) -> None:
+    async def handle(r: asyncio.StreamReader, w: asyncio.StreamWriter) -> None:
+        try:
+            ur, uw = await asyncio.open_connection(*to)
+        except OSError:
+            w.close()
+            return
+        await asyncio.gather(_pump(r, uw, delay_s), _pump(ur, w, delay_s), return_exceptions=True)
+        for x in (w, uw):
+            x.close()
+
+    server = await asyncio.start_server(handle, *listen)
+    print("relay ready", flush=True)
+    async with server:
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(server.serve_forever(), timeout=max_s)  # never outlives its test
+
+
+def _hostport(s: str) -> tuple[str, int]:
+    host, _, port = s.rpartition(":")
+    return host, int(port)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["master"]:
+        rest = argv[2:]
+        return _master_main(Path(argv[1]), rest[1:] if rest[:1] == ["--"] else rest)
+    ap = argparse.ArgumentParser(prog="netns_helpers")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("relay")
+    r.add_argument("--listen", type=_hostport, required=True)
+    r.add_argument("--to", type=_hostport, required=True)
+    r.add_argument("--delay-ms", type=float, required=True)
+    r.add_argument("--max-s", type=float, default=300.0)
+    args = ap.parse_args(argv)
+    asyncio.run(_relay(args.listen, args.to, args.delay_ms / 1000.0, args.max_s))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
