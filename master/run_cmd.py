@@ -103,6 +103,8 @@ def open_or_start(
         seeds = [_seed_genome(p, cfg, layout) for p in seed_from]
         run_id = start_run(store, cfg, layout, name, seeds=seeds)
         return run_id, cfg
+    # A resume trusts the file: one damaged on disk must stop here, not carry on with wrong state.
+    store.check_integrity()
     if seed_from:
         # The same command resumes the run it started; the seeds only ever found a new run.
         print(f"run {name!r} exists: resuming it, --seed-from is not used", file=sys.stderr)

@@ -21,6 +21,7 @@ a resumed run recomputes identically.
 from __future__ import annotations
 
 import contextlib
+import json
 import math
 import os
 import sqlite3
@@ -527,7 +528,37 @@ class Store:
             yield
         except (sa_exc.DBAPIError, sqlite3.Error) as err:
             orig = getattr(err, "orig", err)
+            code = getattr(orig, "sqlite_errorcode", None)
+            code = code & 0xFF if isinstance(code, int) else None  # the primary code of an extended one
+            if code == sqlite3.SQLITE_FULL:
+                # The failed transaction is rolled back whole; everything before it is in the file.
+                raise StoreError(
+                    f"store {str(self.path)!r}: the disk is full ({_free_space(self.path)} left on its "
+                    "filesystem); what was committed is kept: free space and run the same command to resume"
+                ) from None
+            if code in (sqlite3.SQLITE_CORRUPT, sqlite3.SQLITE_NOTADB):
+                raise StoreError(f"store {str(self.path)!r} is damaged ({orig}); restore it from a copy") from None
             raise StoreError(f"store {str(self.path)!r}: {type(orig).__name__}: {orig}") from None
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:  # a stored text damaged in place
+            raise StoreError(f"store {str(self.path)!r} is damaged (a stored value: {err}); restore it from a "
+                             "copy") from None
+
+    def check_integrity(self) -> None:
+        """Read every page of the file (SQLite's quick_check); StoreError naming the damage if any.
+
+        It finds damaged page structure (headers, cell pointers, overflow chains, the free list),
+        which is what bytes overwritten on disk almost always break; bytes changed inside one row's
+        value, with the structure intact, would need checksums the file does not keep.
+        """
+        with self._guard(), self._engine.connect() as con:
+            rows = [str(r[0]) for r in con.exec_driver_sql("PRAGMA quick_check(3)")]
+        if rows != ["ok"]:
+            # One line: SQLite's report has a line per problem under a "*** in database" heading.
+            found = [p.strip() for r in rows for p in r.splitlines() if p.strip() and not p.startswith("***")]
+            raise StoreError(
+                f"store {str(self.path)!r} is damaged ({'; '.join(found[:3])}); a run in it cannot be resumed "
+                "safely: restore the file from a copy"
+            )
 
     @contextlib.contextmanager
     def _tx(self) -> Iterator[Session]:
@@ -896,6 +927,15 @@ def _other_process_on(path: Path) -> int | None:
     finally:
         os.close(fd)
     return None if kind == fcntl.F_UNLCK else pid  # this process's own locks never show
+
+
+def _free_space(path: Path) -> str:
+    """The space left on the filesystem that holds path, for a message."""
+    try:
+        st = os.statvfs(path.parent)
+    except OSError:
+        return "unknown space"
+    return f"{st.f_bavail * st.f_frsize / 1e6:.1f} MB"
 
 
 def _on_connect(dbapi_conn: Any, _record: Any) -> None:
