@@ -587,6 +587,12 @@ class Dispatcher:
         e = self._lookup(fail.run_id, fail.job_id, worker, "a failure")
         if isinstance(e, str):
             return e
+        if e.state != _LEASED or e.worker != worker:
+            # Only the worker holding a job can fail it: a failure from anyone else (a copy whose
+            # lease ran out, or forged bytes naming a guessable job id) must not stop the run.
+            log.warning("ignored a failure of job %s from %s, which does not hold it", fail.job_id, worker)
+            self._emit("dropped", fail.job_id, worker, "not-holder")
+            return "rejected"
         log.warning("job %s failed on worker %s: %s", fail.job_id, worker, fail.error)
         e.errors.append(f"{worker}: {fail.error}")
         if len(e.errors) >= self.max_failures:
@@ -594,8 +600,7 @@ class Dispatcher:
             assert self._batch is not None
             self._batch.out.put(JobFailedError(fail.job_id, e.errors))
         else:
-            if e.state == _LEASED:
-                self._requeue(e, "failed")
+            self._requeue(e, "failed")
         return "accepted"
 
     def _on_liveliness(self, key: str, alive: bool) -> None:
@@ -675,6 +680,9 @@ class Dispatcher:
         deme = keys.deme_of(str(q.key_expr))
         if deme is None:
             _reply_err(q, f"ask {keys.best(self.run_id, 0)} with a deme number")
+            return
+        if deme >= self.cfg.evolution.n_demes:
+            _reply_err(q, f"run {self.run_id} has demes 0-{self.cfg.evolution.n_demes - 1}, not {deme}")
             return
         best = self._best_fn(deme) if self._best_fn else None
         if best is None:

@@ -138,12 +138,11 @@ def _seed_genome(path: Path, cfg: RunConfig, layout: GenomeLayout) -> tuple[npt.
     return genome, int(ctrl.provenance.get("deme", 0))
 
 
-def _best_fn(db: Path, run_id: int, name: str) -> Callable[[int], BestGenome | None]:
-    """The best-genome queryable's source: reads the store in the calling (dispatcher) thread."""
+def _best_fn(reader: Store, run_id: int, name: str) -> Callable[[int], BestGenome | None]:
+    """The best-genome queryable's source: reads `reader` (a Store of its own) in the calling thread."""
 
     def best(deme: int) -> BestGenome | None:
-        with Store(db, create=False) as store:
-            found = store.best(run_id, deme)
+        found = reader.best(run_id, deme)
         if found is None:
             return None
         ind, ev = found
@@ -203,8 +202,10 @@ def _drive(
         board.update(rep)
         printer(rep)
 
-    with Dispatcher(session, name, cfg, lease_s, status_fn=board.status,
-                    best_fn=_best_fn(store.path, run_id, name)) as dispatcher, workers:
+    # The queryable reads through a Store of its own, opened once: one per query cost ~10 ms.
+    with Store(store.path, create=False) as reader, Dispatcher(
+            session, name, cfg, lease_s, status_fn=board.status, best_fn=_best_fn(reader, run_id, name)
+    ) as dispatcher, workers:
         engine = Engine(store, run_id, cfg, layout, _with_ticker(dispatcher.evaluate_batch, out),
                         allow_config_change=allow_change, on_generation=on_generation)
         # A Ctrl-C in a terminal reaches the local workers too; the engine must not wait for them.
