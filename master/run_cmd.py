@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import re
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -24,7 +25,7 @@ import zenoh
 
 from common.config import ConfigError, RunConfig
 from common.genome import GenomeLayout
-from common.keys import check_run_id
+from common.keys import KeyExprError, check_run_id
 from common.messages import EvalJob, EvalResult
 from common.protocol import BestGenome
 from common.zconf import (
@@ -153,6 +154,26 @@ def _best_fn(reader: Store, run_id: int, name: str) -> Callable[[int], BestGenom
     return best
 
 
+def _check_args(name: str, lease_s: float) -> None:
+    """ConfigError (one line, exit 2) for a run name that cannot be a key chunk or a lease that is no time."""
+    try:
+        check_run_id(name)
+    except KeyExprError as err:
+        raise ConfigError(f"--run: {err}") from None
+    if not lease_s > 0:
+        raise ConfigError(f"--lease {lease_s:g}: a job lease is a positive number of seconds")
+
+
+def _session_config(listen: list[str], connect: list[str], zenoh_config: str | None) -> zenoh.Config:
+    """The master's zenoh config; ConfigError naming the bad endpoint or file instead of zenoh's error."""
+    try:
+        return master_config(listen, connect, zenoh_config)
+    except zenoh.ZError as err:
+        found = re.search(r'msg: "(.*?)(?: at /|")', str(err))
+        text = found.group(1) if found else str(err).split(" at /")[0]
+        raise ConfigError(f"--listen/--connect/--zenoh-config: {text}") from None
+
+
 def _with_ticker(evaluate_batch: EvaluateBatch, out: TextIO) -> EvaluateBatch:
     """evaluate_batch that, on a terminal, keeps a line of how far the generation has got."""
     if not out.isatty():
@@ -237,8 +258,8 @@ def run_local(
     Jobs go through the Zenoh protocol either way: to local worker processes over loopback (no port
     beyond 127.0.0.1), or, with single_process, to a worker thread over an in-process session.
     """
+    _check_args(name, lease_s)
     db.parent.mkdir(parents=True, exist_ok=True)
-    check_run_id(name)
     with Store(db) as store:
         run_id, run_cfg = open_or_start(store, cfg, name, allow_change, seed_from)
         n = processes or os.cpu_count() or 1
@@ -271,12 +292,13 @@ def run_master(
     out: TextIO = sys.stdout,
 ) -> RunOutcome:
     """`demewalk master`: the same run loop, its jobs served to whatever workers reach the session."""
+    _check_args(name, lease_s)
+    session_cfg = _session_config(listen, connect, zenoh_config)  # before the file is made
     db.parent.mkdir(parents=True, exist_ok=True)
-    check_run_id(name)
     with Store(db) as store:
         run_id, run_cfg = open_or_start(store, cfg, name, allow_change)
         print(f"master for run {name!r} (id {run_id}) in {db}: generation {store.run(run_id).generation}, "
               f"target {generations}, listen {listen or '-'}, connect {connect or '-'}", file=out, flush=True)
-        with open_session(master_config(listen, connect, zenoh_config), retry_s=None) as session:
+        with open_session(session_cfg, retry_s=None) as session:
             return _drive(store, run_id, name, run_cfg, session, generations, lease_s, allow_change, out,
                           contextlib.nullcontext(), evaluations)

@@ -450,3 +450,37 @@ def test_only_the_holder_of_a_job_can_fail_it() -> None:
         (r,) = c.get(keys.results("r"), payload=wire.encode(done), timeout=10)
         assert wire.decode(r.ok.payload, ResultAck).acks == {job.job_id: "accepted"}
         check_results(jobs, col.join())
+
+
+#: Arguments of `demewalk run` and `demewalk master` that once ended in a traceback.
+BAD_ARGUMENTS = (
+    ["run", "--run", "bad/name", "--generations", "1", "--single-process"],
+    ["master", "--run", "bad/name", "--generations", "1"],
+    ["master", "--lease", "-1", "--generations", "1"],
+    ["master", "--connect", "nonsense", "--generations", "1"],
+    ["master", "--zenoh-config", "/nonexistent/zenoh.json5", "--generations", "1"],
+)
+
+
+def test_a_bad_run_name_gets_one_line_and_exit_2_from_the_command(tmp_path: Path) -> None:
+    db = tmp_path / "never.db"
+    out = subprocess.run([sys.executable, "-m", "common.cli", *BAD_ARGUMENTS[0], "--db", str(db)], cwd=ROOT,
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2, out.stderr
+    assert out.stderr.strip().splitlines() == [out.stderr.strip()] and "Traceback" not in out.stderr, out.stderr
+    assert out.stderr.startswith("demewalk: --run: run id 'bad/name' is not a valid key chunk"), out.stderr
+    assert not db.exists(), "a refused command made no database"
+
+
+@pytest.mark.parametrize("args", BAD_ARGUMENTS[1:], ids=lambda a: "-".join(a[:3]))
+def test_bad_arguments_of_run_and_master_get_one_line_and_exit_2(tmp_path: Path, args: list[str],
+                                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    from common.cli import main
+
+    db = tmp_path / "never.db"
+    # Listening on loopback only: should a check give way, nothing listens beyond this machine.
+    assert main([*args, "--db", str(db), "--listen", loopback_endpoint(free_port())]) == 2
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("demewalk: "), err
+    assert not db.exists(), "a refused command made no database"
