@@ -154,14 +154,12 @@ def _best_fn(reader: Store, run_id: int, name: str) -> Callable[[int], BestGenom
     return best
 
 
-def _check_args(name: str, lease_s: float) -> None:
-    """ConfigError (one line, exit 2) for a run name that cannot be a key chunk or a lease that is no time."""
+def _check_name(name: str) -> None:
+    """ConfigError (one line, exit 2) for a run name that cannot be a key chunk."""
     try:
         check_run_id(name)
     except KeyExprError as err:
         raise ConfigError(f"--run: {err}") from None
-    if not lease_s > 0:
-        raise ConfigError(f"--lease {lease_s:g}: a job lease is a positive number of seconds")
 
 
 def _session_config(listen: list[str], connect: list[str], zenoh_config: str | None) -> zenoh.Config:
@@ -258,7 +256,7 @@ def run_local(
     Jobs go through the Zenoh protocol either way: to local worker processes over loopback (no port
     beyond 127.0.0.1), or, with single_process, to a worker thread over an in-process session.
     """
-    _check_args(name, lease_s)
+    _check_name(name)
     db.parent.mkdir(parents=True, exist_ok=True)
     with Store(db) as store:
         run_id, run_cfg = open_or_start(store, cfg, name, allow_change, seed_from)
@@ -292,7 +290,7 @@ def run_master(
     out: TextIO = sys.stdout,
 ) -> RunOutcome:
     """`demewalk master`: the same run loop, its jobs served to whatever workers reach the session."""
-    _check_args(name, lease_s)
+    _check_name(name)
     session_cfg = _session_config(listen, connect, zenoh_config)  # before the file is made
     db.parent.mkdir(parents=True, exist_ok=True)
     with Store(db) as store:

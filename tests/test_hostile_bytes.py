@@ -456,7 +456,6 @@ def test_only_the_holder_of_a_job_can_fail_it() -> None:
 BAD_ARGUMENTS = (
     ["run", "--run", "bad/name", "--generations", "1", "--single-process"],
     ["master", "--run", "bad/name", "--generations", "1"],
-    ["master", "--lease", "-1", "--generations", "1"],
     ["master", "--connect", "nonsense", "--generations", "1"],
     ["master", "--zenoh-config", "/nonexistent/zenoh.json5", "--generations", "1"],
 )
