@@ -36,9 +36,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
-from tests.cluster_helpers import cheap_config
-from tests.fake_eval import FACTORY, worker_env
-
 ROOT = Path(__file__).resolve().parents[1]
 SUBNET = "10.77.0"  # /24, inside the test's own namespaces only
 _counter = itertools.count()
@@ -257,6 +254,8 @@ class Cluster:
         self.events = tmp / "events.jsonl"
         self.db = tmp / "cluster.db"
         self.cfg_file = tmp / "cfg.json"
+        from tests.cluster_helpers import cheap_config  # here: the relay, started from this module, needs neither
+
         self.cfg_file.write_text(cheap_config().canonical_json())
         self.router: subprocess.Popen[bytes] | None = None
         self.master: subprocess.Popen[bytes] | None = None
@@ -276,6 +275,8 @@ class Cluster:
             "--lease", str(self.lease_s)], self.tmp / "master.log")
 
     def start_worker(self, name: str, connect: str | None = None, delay_s: float = DELAY_S) -> None:
+        from tests.fake_eval import FACTORY, worker_env
+
         self.workers[name] = self.hosts.spawn(name, [
             sys.executable, "-m", "worker.service", "--connect", connect or self.router_ep, "--processes", "1",
             "--factory", FACTORY, "-v"], self.tmp / f"{name}.log", env=worker_env(delay_s))

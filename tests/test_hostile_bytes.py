@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import json
 import queue
 import shutil
 import signal
@@ -48,8 +49,8 @@ from common.protocol import (
     RunInfo,
 )
 from common.wire import MSGPACK, WireError
-from common.zconf import free_port, loopback_endpoint, make_config
-from master.store import Store, StoreError
+from common.zconf import free_port, loopback_endpoint, make_config, open_session
+from master.store import Store
 from tests.cluster_helpers import cheap_config, fake_reference, tables
 from tests.fake_eval import WorkerProcs, fake_score
 
@@ -149,12 +150,12 @@ class Master:
         return [list(p) for p in pending]
 
 
-def _count(db: Path) -> int:
-    try:
-        with Store(db, create=False) as s:
-            return s.count_evaluations(s.run_by_name(RUN).id)
-    except StoreError:
-        return 0
+def _submitted(session: zenoh.Session) -> bool:
+    """Whether the master's status shows a batch of jobs."""
+    for r in session.get(keys.status(RUN), timeout=REPLY_TIMEOUT_S):
+        if r.ok is not None and json.loads(r.ok.payload.to_bytes())["jobs_total"] > 0:
+            return True
+    return False
 
 
 @pytest.fixture(scope="module")
@@ -171,15 +172,14 @@ def master(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Master]:
                                  str(cfg_file), "--listen", ep, "--generations", "1000", "--lease", "2"],
                                 cwd=ROOT, stdout=fh, stderr=subprocess.STDOUT)
     try:
-        with WorkerProcs() as workers:
+        with WorkerProcs() as workers, open_session(make_config("client", connect=[ep]), retry_s=120) as session:
             workers.start(ep, 0.02)
             deadline = time.monotonic() + 120
-            while _count(db) < 3:  # the run is under way: its first batch is out
+            while not _submitted(session):  # the first batch is out: results are no longer held back
                 assert proc.poll() is None, log.read_text()[-3000:]
-                assert time.monotonic() < deadline, f"no results in 120 s: {log.read_text()[-3000:]}"
-                time.sleep(0.1)  # polling the database file
-            with zenoh.open(make_config("client", connect=[ep])) as session:
-                yield Master(proc, session, db, log)
+                assert time.monotonic() < deadline, f"no batch in 120 s: {log.read_text()[-3000:]}"
+                time.sleep(0.1)  # asking the master again, not synchronising on elapsed time
+            yield Master(proc, session, db, log)
     finally:
         if proc.poll() is None:
             proc.kill()
