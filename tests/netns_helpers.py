@@ -25,6 +25,7 @@ import functools
 import itertools
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -131,11 +132,17 @@ class Hosts:
         h = self.hosts[name]
         rules = (f"table inet dwloss {{\n"
                  f" chain in {{ type filter hook input priority 0; policy accept; "
-                 f"iifname \"{h.dev}\" numgen random mod 100 < {percent} drop; }}\n"
+                 f"iifname \"{h.dev}\" numgen random mod 100 < {percent} counter drop; }}\n"
                  f" chain out {{ type filter hook output priority 0; policy accept; "
-                 f"oifname \"{h.dev}\" numgen random mod 100 < {percent} drop; }}\n}}\n")
+                 f"oifname \"{h.dev}\" numgen random mod 100 < {percent} counter drop; }}\n}}\n")
         subprocess.run(["ip", "netns", "exec", h.netns, "nft", "-f", "-"], input=rules, check=True,
                        capture_output=True, text=True)
+
+    def lost(self, name: str) -> int:
+        """Packets dropped so far by `lose` on the host's link, both ways."""
+        out = subprocess.run(["ip", "netns", "exec", self.hosts[name].netns, "nft", "list", "table", "inet", "dwloss"],
+                             check=True, capture_output=True, text=True).stdout
+        return sum(int(n) for n in re.findall(r"counter packets (\d+)", out))
 
     def shape(self, name: str, rate_kbit: int) -> None:
         """Limit the host's link to rate_kbit both ways (tbf on the host's end and the bridge's)."""

@@ -98,9 +98,14 @@ def test_cut_links_and_a_killed_router(hosts: Hosts, tmp_path: Path) -> None:
     c.start_router()
     wait_for(lambda: c.master_alive() and c.count("accepted", after=t_restart) >= 3, 120,
              "results after the router's restart", tmp_path)
+    for w in ("w1", "w2"):  # the workers waited through both outages and came back by themselves
+        assert c.workers[w].poll() is None, f"{w} is still running"
     c.finish(300)
 
     events = c.ev()
+    for w in ("w1", "w2"):
+        assert c.count("accepted", c.tag(w), after=t_back) > 0, f"{w} served after the master's link came back"
+        assert c.count("worker-joined", c.tag(w), after=t_restart) > 0, f"{w} rejoined through the new router"
     # The cut worker's jobs were re-issued at the lease (its token could not go: its zenoh session
     # outlived the cut), each was accepted once, from the other worker, and never from w1 after the cut.
     for job in held:
@@ -135,6 +140,7 @@ def test_a_lossy_link_and_a_slow_one(hosts: Hosts, tmp_path: Path) -> None:
     c.start_worker("w1")
     c.start_worker("w2", connect=f"tcp/{relay}")
     c.finish(300)
-    for w in ("w1", "w2"):
+    assert hosts.lost("w1") > 0, "packets were lost on w1's link"
+    for w in ("w1", "w2"):  # w2 can only have come through the relay: it knows no other way to the router
         assert c.count("accepted", c.tag(w)) > 0, f"{w} served the run"
     assert_every_table(c.db, _reference(tmp_path, generations))
