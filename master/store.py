@@ -20,6 +20,7 @@ a resumed run recomputes identically.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import json
 import math
@@ -27,6 +28,7 @@ import os
 import sqlite3
 import struct
 import sys
+import threading
 import time
 import warnings
 from collections.abc import Callable, Iterator
@@ -69,6 +71,11 @@ from master.lifecycle import Advance, Population
 SCHEMA_VERSION: Final = 2
 _SQLITE_MAGIC: Final = b"SQLite format 3\x00"
 RETENTIONS: Final = ("population_and_best", "all")
+
+
+#: How many Stores of this process have each file (real path) open; guarded by _OPEN_LOCK.
+_OPEN_HERE: collections.Counter[str] = collections.Counter()
+_OPEN_LOCK = threading.Lock()
 
 
 class StoreError(RuntimeError):
@@ -414,19 +421,38 @@ class Store:
 
     def __init__(self, path: str | Path, *, create: bool = True) -> None:
         self.path = Path(path)
-        if self.path.exists():
-            self._check_header()
-        elif not create:
-            raise StoreError(f"store {str(self.path)!r} does not exist")
-        self._engine: SAEngine = create_engine(f"sqlite:///{self.path}")
-        event.listen(self._engine, "connect", _on_connect)
-        self._session = sessionmaker(self._engine, expire_on_commit=False)
+        self._key = os.path.realpath(self.path)
+        with _OPEN_LOCK:
+            # A file this process already has open through SQLite is never opened by other means:
+            # closing that descriptor would drop every POSIX lock SQLite holds on it, and other
+            # processes would stop seeing this one's commits (a second Store in a live master did).
+            checked = _OPEN_HERE[self._key] > 0
+            _OPEN_HERE[self._key] += 1
         try:
-            with self._guard():
-                self._open_schema(create)
+            if self.path.exists():
+                if not checked:
+                    self._check_header()
+            elif not create:
+                raise StoreError(f"store {str(self.path)!r} does not exist")
+            self._engine: SAEngine = create_engine(f"sqlite:///{self.path}")
+            event.listen(self._engine, "connect", _on_connect)
+            self._session = sessionmaker(self._engine, expire_on_commit=False)
+            try:
+                with self._guard():
+                    self._open_schema(create)
+            except BaseException:
+                self._engine.dispose()
+                raise
         except BaseException:
-            self._engine.dispose()
+            self._forget()
             raise
+        self._closed = False
+
+    def _forget(self) -> None:
+        with _OPEN_LOCK:
+            _OPEN_HERE[self._key] -= 1
+            if _OPEN_HERE[self._key] <= 0:
+                del _OPEN_HERE[self._key]
 
     def _check_header(self) -> None:
         try:
@@ -577,6 +603,9 @@ class Store:
     def close(self) -> None:
         """Release the file."""
         self._engine.dispose()
+        if not self._closed:
+            self._closed = True
+            self._forget()
 
     def __enter__(self) -> Store:
         return self

@@ -134,3 +134,30 @@ def test_damaged_pages_anywhere_fail_the_integrity_check(stored_run: Path, tmp_p
     _damage(db, int(db.stat().st_size * where) // 4096 * 4096, 2 * 4096, seed=int(where * 10))
     with pytest.raises(StoreError, match="damaged"), Store(db, create=False) as s:
         s.check_integrity()
+
+
+def test_a_second_store_on_an_open_file_leaves_its_commits_visible_to_other_processes(tmp_path: Path) -> None:
+    """Opening and closing a Store on a file this process already writes must not drop SQLite's locks.
+
+    (Its header was read and closed by Python: POSIX then released every lock of the process on the
+    file, and another process read the file without the writer's log, as if nothing had been committed.)
+    """
+    from common.genome import GenomeLayout
+    from master.engine import start_run
+
+    db = tmp_path / "two.db"
+    cfg = cheap_config()
+    layout = GenomeLayout.from_config(cfg.trajectory, cfg.network)
+    count = [sys.executable, "-c", f"import sqlite3; print(sqlite3.connect({str(db)!r}).execute("
+             "'SELECT count(*) FROM runs').fetchone()[0])"]
+    def seen() -> str:
+        return subprocess.run(count, capture_output=True, text=True, check=True).stdout.strip()
+
+    with Store(db) as writer:
+        start_run(writer, cfg, layout, "a")
+        with Store(db, create=False) as reader:  # as a live master's best-genome queryable opens one
+            start_run(writer, cfg, layout, "b")
+            assert seen() == "2", "another process sees the commit made while the second Store is open"
+            assert len(reader.runs()) == 2
+        start_run(writer, cfg, layout, "c")
+        assert seen() == "3", "another process sees the commit made after the second Store closed"
