@@ -221,7 +221,7 @@ def _drive(
         board.update(rep)
         printer(rep)
 
-    # The queryable reads through a Store of its own, opened once: one per query cost ~10 ms.
+    # The queryable reads through a Store of its own, opened once rather than once per query.
     with Store(store.path, create=False) as reader, Dispatcher(
             session, name, cfg, lease_s, status_fn=board.status, best_fn=_best_fn(reader, run_id, name)
     ) as dispatcher, workers:
