@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import re
 import socket
 import sys
 import time
@@ -25,7 +26,7 @@ import zenoh
 
 from common.config import ConfigError, RunConfig
 from common.genome import GenomeLayout
-from common.keys import check_run_id
+from common.keys import KeyExprError, check_run_id
 from common.messages import EvalJob, EvalResult
 from common.protocol import BestGenome
 from common.zconf import (
@@ -105,6 +106,8 @@ def open_or_start(
         seeds = [_seed_genome(p, cfg, layout) for p in seed_from]
         run_id = start_run(store, cfg, layout, name, seeds=seeds)
         return run_id, cfg
+    # A resume trusts the file: one damaged on disk must stop here, not carry on with wrong state.
+    store.check_integrity()
     if seed_from:
         # The same command resumes the run it started; the seeds only ever found a new run.
         print(f"run {name!r} exists: resuming it, --seed-from is not used", file=sys.stderr)
@@ -138,12 +141,11 @@ def _seed_genome(path: Path, cfg: RunConfig, layout: GenomeLayout) -> tuple[npt.
     return genome, int(ctrl.provenance.get("deme", 0))
 
 
-def _best_fn(db: Path, run_id: int, name: str) -> Callable[[int], BestGenome | None]:
-    """The best-genome queryable's source: reads the store in the calling (dispatcher) thread."""
+def _best_fn(reader: Store, run_id: int, name: str) -> Callable[[int], BestGenome | None]:
+    """The best-genome queryable's source: reads `reader` (a Store of its own) in the calling thread."""
 
     def best(deme: int) -> BestGenome | None:
-        with Store(db, create=False) as store:
-            found = store.best(run_id, deme)
+        found = reader.best(run_id, deme)
         if found is None:
             return None
         ind, ev = found
@@ -152,6 +154,24 @@ def _best_fn(db: Path, run_id: int, name: str) -> Callable[[int], BestGenome | N
                           individual=str(ind.id), trial_seeds=tuple(t.seed for t in ev.trials))
 
     return best
+
+
+def _check_name(name: str) -> None:
+    """ConfigError (one line, exit 2) for a run name that cannot be a key chunk."""
+    try:
+        check_run_id(name)
+    except KeyExprError as err:
+        raise ConfigError(f"--run: {err}") from None
+
+
+def _session_config(listen: list[str], connect: list[str], zenoh_config: str | None) -> zenoh.Config:
+    """The master's zenoh config; ConfigError naming the bad endpoint or file instead of zenoh's error."""
+    try:
+        return master_config(listen, connect, zenoh_config)
+    except zenoh.ZError as err:
+        found = re.search(r'msg: "(.*?)(?: at /|")', str(err))
+        text = found.group(1) if found else str(err).split(" at /")[0]
+        raise ConfigError(f"--listen/--connect/--zenoh-config: {text}") from None
 
 
 def _with_ticker(evaluate_batch: EvaluateBatch, out: TextIO) -> EvaluateBatch:
@@ -211,10 +231,11 @@ def _drive(
         board.update(rep)
         printer(rep)
 
-    with Dispatcher(session, name, cfg, lease_s, status_fn=board.status,
-                    best_fn=_best_fn(store.path, run_id, name),
-                    history_fn=HistorySource(Path(store.path), run_id, name)) as dispatcher, workers, \
-            _dashboard(session, dashboard, name, out):
+    # The queryable reads through a Store of its own, opened once rather than once per query.
+    with Store(store.path, create=False) as reader, Dispatcher(
+            session, name, cfg, lease_s, status_fn=board.status, best_fn=_best_fn(reader, run_id, name),
+            history_fn=HistorySource(Path(store.path), run_id, name),
+    ) as dispatcher, workers, _dashboard(session, dashboard, name, out):
         engine = Engine(store, run_id, cfg, layout, _with_ticker(dispatcher.evaluate_batch, out),
                         allow_config_change=allow_change, on_generation=on_generation)
         # A Ctrl-C in a terminal reaches the local workers too; the engine must not wait for them.
@@ -261,7 +282,7 @@ def run_local(
     Jobs go through the Zenoh protocol either way: to local worker processes over loopback (no port
     beyond 127.0.0.1), or, with single_process, to a worker thread over an in-process session.
     """
-    check_run_id(name)
+    _check_name(name)
     with contextlib.ExitStack() as stack:
         sock = None
         if dashboard_port is not None:
@@ -321,13 +342,14 @@ def run_master(
     out: TextIO = sys.stdout,
 ) -> RunOutcome:
     """`demewalk master`: the same run loop, its jobs served to whatever workers reach the session."""
+    _check_name(name)
+    session_cfg = _session_config(listen, connect, zenoh_config)  # before the file is made
     db.parent.mkdir(parents=True, exist_ok=True)
-    check_run_id(name)
     with Store(db) as store:
         run_id, run_cfg = open_or_start(store, cfg, name, allow_change)
         print(f"master for run {name!r} (id {run_id}) in {db}: generation {store.run(run_id).generation}, "
               f"target {generations}, listen {listen or '-'}, connect {connect or '-'}", file=out, flush=True)
-        with open_session(master_config(listen, connect, zenoh_config), retry_s=None) as session:
+        with open_session(session_cfg, retry_s=None) as session:
             return _drive(store, run_id, name, run_cfg, session, generations, lease_s, allow_change, out,
                           contextlib.nullcontext(), evaluations)
 

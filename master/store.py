@@ -20,12 +20,15 @@ a resumed run recomputes identically.
 
 from __future__ import annotations
 
+import collections
 import contextlib
+import json
 import math
 import os
 import sqlite3
 import struct
 import sys
+import threading
 import time
 import warnings
 from collections.abc import Callable, Iterator
@@ -68,6 +71,11 @@ from master.lifecycle import Advance, Population
 SCHEMA_VERSION: Final = 2
 _SQLITE_MAGIC: Final = b"SQLite format 3\x00"
 RETENTIONS: Final = ("population_and_best", "all")
+
+
+#: How many Stores of this process have each file (real path) open; guarded by _OPEN_LOCK.
+_OPEN_HERE: collections.Counter[str] = collections.Counter()
+_OPEN_LOCK = threading.Lock()
 
 
 class StoreError(RuntimeError):
@@ -413,19 +421,38 @@ class Store:
 
     def __init__(self, path: str | Path, *, create: bool = True) -> None:
         self.path = Path(path)
-        if self.path.exists():
-            self._check_header()
-        elif not create:
-            raise StoreError(f"store {str(self.path)!r} does not exist")
-        self._engine: SAEngine = create_engine(f"sqlite:///{self.path}")
-        event.listen(self._engine, "connect", _on_connect)
-        self._session = sessionmaker(self._engine, expire_on_commit=False)
+        self._key = os.path.realpath(self.path)
+        with _OPEN_LOCK:
+            # A file this process already has open through SQLite is never opened by other means:
+            # closing that descriptor would drop every POSIX lock SQLite holds on it, and other
+            # processes would stop seeing this one's commits (a second Store in a live master did).
+            checked = _OPEN_HERE[self._key] > 0
+            _OPEN_HERE[self._key] += 1
         try:
-            with self._guard():
-                self._open_schema(create)
+            if self.path.exists():
+                if not checked:
+                    self._check_header()
+            elif not create:
+                raise StoreError(f"store {str(self.path)!r} does not exist")
+            self._engine: SAEngine = create_engine(f"sqlite:///{self.path}")
+            event.listen(self._engine, "connect", _on_connect)
+            self._session = sessionmaker(self._engine, expire_on_commit=False)
+            try:
+                with self._guard():
+                    self._open_schema(create)
+            except BaseException:
+                self._engine.dispose()
+                raise
         except BaseException:
-            self._engine.dispose()
+            self._forget()
             raise
+        self._closed = False
+
+    def _forget(self) -> None:
+        with _OPEN_LOCK:
+            _OPEN_HERE[self._key] -= 1
+            if _OPEN_HERE[self._key] <= 0:
+                del _OPEN_HERE[self._key]
 
     def _check_header(self) -> None:
         try:
@@ -527,7 +554,37 @@ class Store:
             yield
         except (sa_exc.DBAPIError, sqlite3.Error) as err:
             orig = getattr(err, "orig", err)
+            code = getattr(orig, "sqlite_errorcode", None)
+            code = code & 0xFF if isinstance(code, int) else None  # the primary code of an extended one
+            if code == sqlite3.SQLITE_FULL:
+                # The failed transaction is rolled back whole; everything before it is in the file.
+                raise StoreError(
+                    f"store {str(self.path)!r}: the disk is full ({_free_space(self.path)} left on its "
+                    "filesystem); what was committed is kept: free space and run the same command to resume"
+                ) from None
+            if code in (sqlite3.SQLITE_CORRUPT, sqlite3.SQLITE_NOTADB):
+                raise StoreError(f"store {str(self.path)!r} is damaged ({orig}); restore it from a copy") from None
             raise StoreError(f"store {str(self.path)!r}: {type(orig).__name__}: {orig}") from None
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:  # a stored text damaged in place
+            raise StoreError(f"store {str(self.path)!r} is damaged (a stored value: {err}); restore it from a "
+                             "copy") from None
+
+    def check_integrity(self) -> None:
+        """Read every page of the file (SQLite's quick_check); StoreError naming the damage if any.
+
+        It finds damaged page structure (headers, cell pointers, overflow chains, the free list),
+        which is what bytes overwritten on disk almost always break; bytes changed inside one row's
+        value, with the structure intact, would need checksums the file does not keep.
+        """
+        with self._guard(), self._engine.connect() as con:
+            rows = [str(r[0]) for r in con.exec_driver_sql("PRAGMA quick_check(3)")]
+        if rows != ["ok"]:
+            # One line: SQLite's report has a line per problem under a "*** in database" heading.
+            found = [p.strip() for r in rows for p in r.splitlines() if p.strip() and not p.startswith("***")]
+            raise StoreError(
+                f"store {str(self.path)!r} is damaged ({'; '.join(found[:3])}); a run in it cannot be resumed "
+                "safely: restore the file from a copy"
+            )
 
     @contextlib.contextmanager
     def _tx(self) -> Iterator[Session]:
@@ -546,6 +603,9 @@ class Store:
     def close(self) -> None:
         """Release the file."""
         self._engine.dispose()
+        if not self._closed:
+            self._closed = True
+            self._forget()
 
     def __enter__(self) -> Store:
         return self
@@ -896,6 +956,15 @@ def _other_process_on(path: Path) -> int | None:
     finally:
         os.close(fd)
     return None if kind == fcntl.F_UNLCK else pid  # this process's own locks never show
+
+
+def _free_space(path: Path) -> str:
+    """The space left on the filesystem that holds path, for a message."""
+    try:
+        st = os.statvfs(path.parent)
+    except OSError:
+        return "unknown space"
+    return f"{st.f_bavail * st.f_frsize / 1e6:.1f} MB"
 
 
 def _on_connect(dbapi_conn: Any, _record: Any) -> None:
