@@ -76,17 +76,20 @@ class LiveMaster:
         self.board = StatusBoard(0, 0)
         self.session: zenoh.Session | None = None
         self.dispatcher: Dispatcher | None = None
+        self.reader: Store | None = None
 
     def up(self) -> None:
         self.session = zenoh.open(loopback_master_config(self.port))
+        self.reader = Store(self.db, create=False)  # the best queryable's own Store, as the master's is
         self.dispatcher = Dispatcher(self.session, RUN, self.cfg, 60.0, status_fn=self.board.status,
-                                     best_fn=_best_fn(self.db, self.run_id, RUN),
+                                     best_fn=_best_fn(self.reader, self.run_id, RUN),
                                      history_fn=HistorySource(self.db, self.run_id, RUN))
 
     def down(self) -> None:
         assert self.dispatcher is not None and self.session is not None
         self.dispatcher.close()
         self.session.close()
+        self.reader.close()
         self.dispatcher = self.session = None
 
     def step(self, generations: int = 1) -> int:
