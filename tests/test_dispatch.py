@@ -134,13 +134,16 @@ def test_killed_worker_jobs_are_reissued_when_its_token_goes(master, procs) -> N
         ev.wait(kind("worker-joined", pid_tag(slow)))
         jobs = make_jobs(RUN, 3)
         col = Collector(d, jobs)
-        (held,) = ev.wait(kind("leased", pid_tag(slow)))
+        # the job it evaluates and the one it holds next (its prefetch)
+        held = ev.wait(kind("leased", pid_tag(slow)), count=2)
         os.kill(slow.pid, signal.SIGKILL)
-        ev.wait(kind("reissued", job_id=held.job_id, detail="worker-lost"), timeout_s=30)
+        for e in held:
+            ev.wait(kind("reissued", job_id=e.job_id, detail="worker-lost"), timeout_s=30)
         fast = procs.start(ep, 0.0)
         results = col.join()
         check_results(jobs, results)
         assert all(pid_tag(fast) in r.worker for r in results)
+        assert len(ev.matching(kind("leased", pid_tag(slow)))) == 2
 
 
 def test_stopped_worker_jobs_are_reissued_when_the_lease_expires_and_its_late_result_is_ignored(

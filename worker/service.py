@@ -5,15 +5,19 @@ is then an independent worker with its own liveliness token (demewalk/workers/<i
 process costs only its own job, re-issued the moment its token goes, and a hung one only its own
 lease. Behind a shared session a dead child would leave the token standing (only leases would
 catch it) and a dead parent would take every child's job at once; the pool's local queue would
-also hold jobs no other worker can take. A pull asks for that process's one free slot (plus
-`prefetch`), so work spreads over processes and machines by itself. With `processes > 1` a
+also hold jobs no other worker can take. A process holds its next job while it evaluates one (a
+prefetch sized to its measured speed, at least one; see prefetch_for), so it never waits for work
+while the master has some, and it takes no more than that, so work spreads over processes and
+machines by itself. With `processes > 1` a
 supervisor (no session of its own) starts the processes, restarts any that die, and stops them
 on SIGTERM/Ctrl-C; they also get SIGTERM from the kernel if the supervisor is killed.
 
 Per process: discover runs (get demewalk/runs/*, or the runs given), long-poll a run's jobs
 queryable, fetch each config once by its digest (kept in a small cache with the evaluator built
 from it), evaluate, deliver results keyed by job id and retry until the master acks them. The
-worker keeps nothing the master cannot lose: a job it dies with is issued again. SIGTERM/SIGINT
+worker keeps nothing the master cannot lose: a job it dies with, held or under evaluation, is
+leased to it and issued again; a held job past its lease is issued again like any other, and the
+copy this worker may still deliver is acked as a duplicate and dropped. SIGTERM/SIGINT
 unwind the main thread to the session's `with` block, which closes it, so no process hangs.
 """
 
@@ -24,6 +28,7 @@ import collections
 import ctypes
 import importlib
 import logging
+import math
 import multiprocessing
 import multiprocessing.connection
 import os
@@ -177,6 +182,62 @@ class _Evaluators:
         self._cache.clear()
 
 
+# -- how many jobs to hold ------------------------------------------------------------------------
+#: A pull for the next jobs goes out when an evaluation starts; the held jobs must last at least this
+#: long (s) so that its reply is in before they run out. Loopback and LAN round trips, Python at both
+#: ends included, measure 0.1-3 ms here: 50 ms is a wide margin that costs a slow evaluation nothing
+#: (it holds one job) and lets a fast one hold enough to keep the pull rate down.
+COVER_S = 0.05
+#: The most jobs a process holds beyond the one it evaluates (the master grants up to its max_batch).
+MAX_PREFETCH = 255
+#: Weight of the newest evaluation's wall time in the running mean that sizes the prefetch.
+SPEED_WEIGHT = 0.2
+
+
+def prefetch_for(eval_s: float | None, cover_s: float = COVER_S, most: int = MAX_PREFETCH) -> int:
+    """Jobs to hold beyond the one being evaluated, for evaluations of eval_s seconds each.
+
+    Enough that the held jobs last cover_s (the time a pull needs to come back), and never fewer
+    than one, so the next job is at hand when the current one ends; one before any evaluation is
+    timed. Holding no more than that keeps a job's wait behind others short against its lease, and
+    leaves the jobs still queued to whichever worker is free.
+    """
+    if eval_s is None or not math.isfinite(eval_s):
+        return 1
+    return max(1, min(most, math.ceil(cover_s / max(eval_s, 1e-6))))
+
+
+class _Speed:
+    """Running mean (s) of this process's evaluation wall times (the evaluator's call only)."""
+
+    def __init__(self) -> None:
+        self.eval_s: float | None = None
+
+    def note(self, seconds: float) -> None:
+        self.eval_s = seconds if self.eval_s is None else self.eval_s + SPEED_WEIGHT * (seconds - self.eval_s)
+
+
+def _drain(handler: Any, block: bool) -> tuple[list[zenoh.Reply], bool]:
+    """The replies a get has received so far, and whether it is over (its channel closed).
+
+    With block, waits until it is over: the master answers once and then ends the query, so this
+    returns as soon as its answer is in (or the get's timeout has passed).
+    """
+    out: list[zenoh.Reply] = []
+    while True:
+        try:
+            r = handler.recv() if block else handler.try_recv()
+        except zenoh.ZError:  # empty and closed: every reply is in
+            return out, True
+        if r is None:
+            return out, False
+        out.append(r)
+
+
+def _err_text(r: zenoh.Reply) -> str:
+    return r.err.payload.to_bytes().decode(errors="replace")
+
+
 # -- one evaluating process's loop ----------------------------------------------------------------
 @dataclass(frozen=True)
 class WorkerOptions:
@@ -187,13 +248,18 @@ class WorkerOptions:
     mode: Mode = "client"
     listen: tuple[str, ...] = ()
     runs: tuple[str, ...] = ()  # serve only these runs; empty: any run discovered
-    prefetch: int = 0  # jobs asked for beyond the one free slot
+    #: jobs held beyond the one being evaluated; None: sized to the measured speed (prefetch_for)
+    prefetch: int | None = None
     wait_s: float = 5.0  # long poll at the master when no job is waiting
     lease_s: float | None = None  # zenoh link lease this process announces; None: zenoh's 10 s
     result_retry_s: float = 300.0  # how long undelivered results are retried
     flush_s: float = 0.05  # results are delivered once this much time has passed since the last delivery
     config_file: str | None = None
     max_configs: int = 2  # evaluators kept (one per config digest)
+
+    def __post_init__(self) -> None:
+        if self.prefetch is not None and not 0 <= self.prefetch <= MAX_PREFETCH:
+            raise ValueError(f"prefetch={self.prefetch} must be between 0 and {MAX_PREFETCH}")
 
     def zenoh_config(self) -> zenoh.Config:
         return make_config(self.mode, connect=self.connect, listen=self.listen, lease_s=self.lease_s,
@@ -207,8 +273,46 @@ class _RunState:
 
 
 @dataclass
+class _Pull:
+    """A job request on its way: the master leases the jobs when it answers."""
+
+    run: str
+    handler: Any
+    capacity: int
+    prefetching: bool  # sent while an evaluation runs (no long poll)
+    jobs: list[EvalJob] = field(default_factory=list)
+    answered: bool = False
+    refused: bool = False
+
+
+@dataclass
+class _Delivery:
+    """One ResultBatch, sent until the master answers it (any ack) or result_retry_s has passed."""
+
+    run: str
+    payload: bytes
+    n: int
+    deadline: float
+    handler: Any = None  # the get in flight; None while waiting to send again
+    retry_at: float = 0.0
+    delay: float = 0.2
+    replies: list[zenoh.Reply] = field(default_factory=list)
+
+
+Outcome = EvalResult | JobFailure
+
+
+@dataclass
 class WorkerLoop:
-    """Pull, evaluate, deliver, on one session, until `stop` is set."""
+    """Pull, evaluate, deliver, on one session, until `stop` is set.
+
+    The process holds its next job(s) while it evaluates the current one: a pull goes out as an
+    evaluation starts, its reply waits in zenoh's channel, and results go out without waiting for
+    their acks, which are read between evaluations. It waits only when it holds no job: then it
+    first collects the acks (the master may need these results to end its generation), then
+    long-polls for work. Every held job is leased to this worker at the master like any other, so
+    a held job comes back to the queue when the worker's token goes or its lease runs out.
+    """
 
     session: zenoh.Session
     opts: WorkerOptions
@@ -223,23 +327,66 @@ class WorkerLoop:
         self._next_discovery = 0.0
         self._turn = 0
         self._empty_pulls = 0
+        self._speed = _Speed()
+        self._held: collections.deque[EvalJob] = collections.deque()
+        self._pull: _Pull | None = None
+        self._dry = False  # a prefetch found the queue empty: no more until this worker is idle
+        self._pending: list[Outcome] = []  # outcomes not yet sent
+        self._deliveries: list[_Delivery] = []
+        self._last_delivery = 0.0
+
+    def prefetch(self) -> int:
+        """Jobs this process holds beyond the one it evaluates (fixed by the options, or by its speed)."""
+        return self.opts.prefetch if self.opts.prefetch is not None else prefetch_for(self._speed.eval_s)
 
     def run(self) -> None:
         token = self.session.liveliness().declare_token(keys.worker_token(self.worker_id))
         log.info("worker %s serving", self.worker_id)
         try:
             while not self.stop.is_set():
-                run = self._next_run()
-                if run is None:
-                    self.stop.wait(0.5)  # nothing to ask: look again shortly
-                    continue
-                jobs = self._pull(run)
-                if jobs:
-                    self._work(jobs)
+                if self._held:
+                    self._work_one()
+                else:
+                    self._idle()
+            self._flush()
         finally:
             with suppress(Exception):  # the session may be closing under us
                 token.undeclare()
             self._evaluators.close()
+
+    # -- the two states: holding work, and not ------------------------------------------------------
+    def _work_one(self) -> None:
+        job = self._held.popleft()
+        self._top_up(evaluating=True)  # the next job comes while this one runs
+        out = self._evaluate(job)
+        if out is not None:
+            self._pending.append(out)
+        self._poll_pull(block=False)
+        self._send_pending(force=not self._held)
+        self._poll_deliveries(block=False)
+
+    def _idle(self) -> None:
+        self._dry = False
+        self._send_pending(force=True)
+        # Acks first: the master may be waiting for these results to close its generation, and the
+        # jobs of the next one come only then.
+        self._poll_deliveries(block=True)
+        if self._pull is None:
+            self._top_up(evaluating=False)
+        retrying = any(d.handler is None for d in self._deliveries)
+        if self._pull is not None and not retrying:
+            self._poll_pull(block=True)
+        elif self._pull is not None:  # results wait to be sent again: look at both now and then
+            self._poll_pull(block=False)
+            self.stop.wait(0.05)
+        else:
+            self.stop.wait(0.05 if retrying else 0.5)  # nothing to ask: look again shortly
+
+    def _flush(self) -> None:
+        """On stop: send what is computed once and wait for those acks (no retries)."""
+        with suppress(Exception):  # the session may be closing
+            self._send_pending(force=True)
+            self._poll_deliveries(block=True)
 
     # -- which run to ask -----------------------------------------------------------------------
     def _discover(self, now: float) -> None:
@@ -273,41 +420,70 @@ class WorkerLoop:
         return ready[self._turn]
 
     # -- pull -----------------------------------------------------------------------------------
-    def _pull(self, run: str) -> list[EvalJob]:
-        n_ready = sum(1 for st in self._runs.values() if st.cooldown_until <= time.monotonic())
-        # With several runs, ask each without waiting; long-poll only after a round found nothing.
-        wait = self.opts.wait_s if n_ready <= 1 else (0.0 if self._empty_pulls < n_ready else 1.0)
-        req = wire.encode(JobRequest(worker_id=self.worker_id, capacity=1 + self.opts.prefetch,
-                                     wait_s=min(wait, self.opts.wait_s)))
-        answered, refused = False, False
-        jobs: list[EvalJob] = []
-        for r in self.session.get(keys.jobs(run), payload=req, timeout=wait + REPLY_MARGIN_S):
+    def _top_up(self, evaluating: bool) -> None:
+        """Send a pull if the jobs held (with the one being evaluated) have fallen to half the target."""
+        if self._pull is not None or (evaluating and self._dry):
+            return
+        target = 1 + self.prefetch()
+        have = len(self._held) + int(evaluating)
+        if have >= target or have > target - max(1, target // 2):
+            return  # half full or more: one larger pull later, not one per job
+        run = self._next_run()
+        if run is not None:
+            self._start_pull(run, target - have, prefetching=evaluating)
+
+    def _start_pull(self, run: str, capacity: int, prefetching: bool) -> None:
+        if prefetching:
+            wait = 0.0  # only an idle worker waits at the master: a free one gets the next job
+        else:
+            n_ready = sum(1 for st in self._runs.values() if st.cooldown_until <= time.monotonic())
+            # With several runs, ask each without waiting; long-poll only after a round found nothing.
+            wait = self.opts.wait_s if n_ready <= 1 else (0.0 if self._empty_pulls < n_ready else 1.0)
+            wait = min(wait, self.opts.wait_s)
+        req = wire.encode(JobRequest(worker_id=self.worker_id, capacity=capacity, wait_s=wait))
+        handler = self.session.get(keys.jobs(run), payload=req, timeout=wait + REPLY_MARGIN_S)
+        self._pull = _Pull(run, handler, capacity, prefetching)
+
+    def _poll_pull(self, block: bool) -> None:
+        p = self._pull
+        if p is None:
+            return
+        replies, done = _drain(p.handler, block)
+        for r in replies:
             if r.ok is None:
-                text = r.err.payload.to_bytes().decode(errors="replace")
+                text = _err_text(r)
                 if text != "Timeout":
-                    answered, refused = True, True
-                    log.warning("run %s refused a job request: %s", run, text)
+                    p.answered, p.refused = True, True
+                    log.warning("run %s refused a job request: %s", p.run, text)
                 continue
-            answered = True
+            p.answered = True
             try:
-                jobs.extend(wire.decode(r.ok.payload, JobBatch).jobs)
+                p.jobs.extend(wire.decode(r.ok.payload, JobBatch).jobs)
             except WireError as err:
-                log.warning("dropped a job batch from run %s: %s", run, err)
-        st = self._runs.get(run)
+                log.warning("dropped a job batch from run %s: %s", p.run, err)
+        if done:
+            self._pull = None
+            self._end_pull(p)
+
+    def _end_pull(self, p: _Pull) -> None:
+        st = self._runs.get(p.run)
         if st is not None:
-            if not answered or refused:
+            if not p.answered or p.refused:
                 # No master (yet, or the router is down): back off this run, up to 2 s.
                 st.misses += 1
                 st.cooldown_until = time.monotonic() + min(2.0, 0.1 * 2**st.misses)
-                if not answered:
+                if not p.answered:
                     self._next_discovery = min(self._next_discovery, time.monotonic() + 1.0)
             else:
                 st.misses = 0
-        self._empty_pulls = 0 if jobs else self._empty_pulls + 1
-        return jobs
+        self._held.extend(p.jobs)
+        if p.prefetching:
+            self._dry = not p.jobs
+        else:
+            self._empty_pulls = 0 if p.jobs else self._empty_pulls + 1
 
     # -- evaluate and deliver -------------------------------------------------------------------
-    def _evaluate(self, job: EvalJob) -> EvalResult | JobFailure | None:
+    def _evaluate(self, job: EvalJob) -> Outcome | None:
         try:
             fn = self._evaluators.get(job.run_id, job.config_digest)
         except _Unavailable as err:
@@ -319,71 +495,85 @@ class WorkerLoop:
             if st is not None:  # don't keep taking this run's jobs only to fail them
                 st.cooldown_until = time.monotonic() + 60.0
             return JobFailure(run_id=job.run_id, job_id=job.job_id, error=str(err)[:4000])
+        t0 = time.perf_counter()
         try:
             res = fn(job, self.worker_id)
         except Exception as err:
             log.exception("job %s failed", job.job_id)
             error = f"{type(err).__name__}: {err}"[:4000]
             return JobFailure(run_id=job.run_id, job_id=job.job_id, error=error)
+        self._speed.note(time.perf_counter() - t0)
         if res.job_id != job.job_id or res.run_id != job.run_id:
             return JobFailure(run_id=job.run_id, job_id=job.job_id,
                               error=f"evaluator returned the result of job {res.run_id}/{res.job_id}")
         return res
 
-    def _work(self, jobs: list[EvalJob]) -> None:
-        pending: list[EvalResult | JobFailure] = []
-        last = time.monotonic()
-        for job in jobs:
-            if self.stop.is_set():
-                break  # the rest are re-issued when our token goes
-            out = self._evaluate(job)
-            if out is not None:
-                pending.append(out)
-            if pending and time.monotonic() - last >= self.opts.flush_s:
-                self._deliver(pending)
-                pending, last = [], time.monotonic()
-        if pending:
-            self._deliver(pending)
-
-    def _deliver(self, items: list[EvalResult | JobFailure]) -> None:
-        by_run: dict[str, list[EvalResult | JobFailure]] = collections.defaultdict(list)
-        for it in items:
+    def _send_pending(self, force: bool) -> None:
+        """Send the outcomes not yet sent, one ResultBatch per run, once flush_s has passed (or now)."""
+        now = time.monotonic()
+        if not self._pending or (not force and now - self._last_delivery < self.opts.flush_s):
+            return
+        by_run: dict[str, list[Outcome]] = collections.defaultdict(list)
+        for it in self._pending:
             by_run[it.run_id].append(it)
+        self._pending = []
+        self._last_delivery = now
         for run, its in by_run.items():
             batch = ResultBatch(
                 worker_id=self.worker_id,
                 results=tuple(i for i in its if isinstance(i, EvalResult)),
                 failures=tuple(i for i in its if isinstance(i, JobFailure)),
             )
-            self._send(run, wire.encode(batch), len(its))
+            d = _Delivery(run, wire.encode(batch), len(its), now + self.opts.result_retry_s)
+            self._send(d)
+            self._deliveries.append(d)
 
-    def _send(self, run: str, payload: bytes, n: int) -> bool:
-        """Send one ResultBatch until the master answers it; False if given up."""
-        deadline = time.monotonic() + self.opts.result_retry_s
-        delay = 0.2
-        while True:
-            for r in self.session.get(keys.results(run), payload=payload, timeout=ACK_TIMEOUT_S):
-                if r.ok is None:
-                    text = r.err.payload.to_bytes().decode(errors="replace")
-                    if text != "Timeout":
-                        log.warning("run %s refused %d results: %s", run, n, text)
-                        return True  # an answer: sending the same bytes again cannot help
+    def _send(self, d: _Delivery) -> None:
+        d.replies = []
+        d.handler = self.session.get(keys.results(d.run), payload=d.payload, timeout=ACK_TIMEOUT_S)
+
+    def _poll_deliveries(self, block: bool) -> None:
+        """Read the acks that are in (all of them, with block); schedule or make the retries due."""
+        keep: list[_Delivery] = []
+        for d in self._deliveries:
+            if d.handler is None:
+                if time.monotonic() < d.retry_at:
+                    keep.append(d)
                     continue
-                try:
-                    ack = wire.decode(r.ok.payload, ResultAck)
-                except WireError as err:
-                    log.warning("ignored an ack from run %s: %s", run, err)
+                self._send(d)
+            replies, done = _drain(d.handler, block)
+            d.replies.extend(replies)
+            if not done:
+                keep.append(d)
+            elif not self._answered(d):
+                now = time.monotonic()
+                if self.stop.is_set() or now + d.delay > d.deadline:
+                    log.warning("gave up delivering %d results to run %s", d.n, d.run)
                     continue
-                for job_id, status in ack.acks.items():
-                    if status != "accepted":
-                        log.info("result of job %s: %s", job_id, status)
-                return True
-            if self.stop.is_set() or time.monotonic() + delay > deadline:
-                log.warning("gave up delivering %d results to run %s", n, run)
-                return False
-            log.info("results for run %s not acked; sending again in %.1f s", run, delay)
-            self.stop.wait(delay)
-            delay = min(delay * 2, 5.0)
+                log.info("results for run %s not acked; sending again in %.1f s", d.run, d.delay)
+                d.handler, d.retry_at, d.delay = None, now + d.delay, min(d.delay * 2, 5.0)
+                keep.append(d)
+        self._deliveries = keep
+
+    def _answered(self, d: _Delivery) -> bool:
+        """Whether the master answered this delivery (an ack, or a refusal that resending cannot help)."""
+        for r in d.replies:
+            if r.ok is None:
+                text = _err_text(r)
+                if text != "Timeout":
+                    log.warning("run %s refused %d results: %s", d.run, d.n, text)
+                    return True
+                continue
+            try:
+                ack = wire.decode(r.ok.payload, ResultAck)
+            except WireError as err:
+                log.warning("ignored an ack from run %s: %s", d.run, err)
+                continue
+            for job_id, status in ack.acks.items():
+                if status != "accepted":
+                    log.info("result of job %s: %s", job_id, status)
+            return True
+        return False
 
 
 # -- processes -----------------------------------------------------------------------------------
@@ -557,7 +747,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=["client", "peer"], default="client")
     p.add_argument("--processes", type=int, default=1, help="evaluating processes")
     p.add_argument("--factory", default=DEFAULT_FACTORY, help="evaluator factory 'module:function'")
-    p.add_argument("--prefetch", type=int, default=0, help="jobs asked for beyond the free slot")
+    p.add_argument("--prefetch", type=int, default=None,
+                   help="jobs held beyond the one being evaluated (default: sized to the measured speed, at least 1)")
     p.add_argument("--run", dest="runs", action="append", default=[], help="serve only this run")
     p.add_argument("--wait", type=float, default=5.0, help="long-poll wait at the master (s)")
     p.add_argument("--lease", type=float, default=None, help="zenoh link lease to announce (s)")
@@ -567,7 +758,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.prefetch is not None and not 0 <= args.prefetch <= MAX_PREFETCH:
+        parser.error(f"--prefetch {args.prefetch}: give 0 to {MAX_PREFETCH}")
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(asctime)s worker %(levelname)s %(message)s")
     return run_worker(
