@@ -78,7 +78,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "cluster":
         from master.bench_cluster import bench_cluster
 
-        benchmarks.print_report(bench_cluster(cfg, args.workers, n_jobs=args.jobs), args.json)
+        benchmarks.print_report(bench_cluster(cfg, args.workers, n_jobs=args.jobs, deme=args.deme), args.json)
         return 0
     if args.what == "master":
         from common.genome import GenomeLayout
@@ -385,7 +385,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="benchmarks that print their figures")
     p.add_argument("what", choices=["sim", "eval", "master", "cluster"], help="which benchmark")
     p.add_argument("--workers", type=positive_int, default=2, help="cluster: worker processes")
-    p.add_argument("--jobs", type=positive_int, default=60, help="cluster: evaluations to time")
+    p.add_argument("--jobs", type=positive_int, default=200, help="cluster: evaluations to time on each side")
+    p.add_argument("--deme", type=nonnegative_int, default=8, help="cluster: the deme whose test the jobs run")
     p.add_argument("--json", action="store_true", help="end with one JSON line")
     p.add_argument("--seconds", type=positive_float, default=20.0,
                    help="simulated seconds to time (default 20; shorter runs vary more)")

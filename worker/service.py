@@ -184,9 +184,9 @@ class _Evaluators:
 
 # -- how many jobs to hold ------------------------------------------------------------------------
 #: A pull for the next jobs goes out when an evaluation starts; the held jobs must last at least this
-#: long (s) so that its reply is in before they run out. Loopback and LAN round trips, Python at both
-#: ends included, measure 0.1-3 ms here: 50 ms is a wide margin that costs a slow evaluation nothing
-#: (it holds one job) and lets a fast one hold enough to keep the pull rate down.
+#: long (s) so that its reply is in before they run out. A get over loopback, Python at both ends,
+#: took 0.09-2.7 ms on the project's machine under load: 50 ms leaves room for a LAN, costs a slow
+#: evaluation nothing (it holds one job) and lets a fast one hold enough to keep the pull rate down.
 COVER_S = 0.05
 #: The most jobs a process holds beyond the one it evaluates (the master grants up to its max_batch).
 MAX_PREFETCH = 255
