@@ -91,7 +91,7 @@ def test_a_worker_is_leased_its_next_job_while_it_evaluates_one(master, procs) -
         if e.kind == "leased":
             held_at_lease.append(seen.held_by(e.worker))
         seen.apply(e)
-    # Its first pull takes two jobs: the one to evaluate and the next. Every later job was leased
+    # Its first pull takes the job to evaluate, the second the next one. Every later job was leased
     # while it still held one it had not delivered (without prefetch: while it held none).
     assert held_at_lease[:2] == [0, 1]
     assert len(held_at_lease) == 6 and all(n >= 1 for n in held_at_lease[2:])

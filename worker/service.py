@@ -429,7 +429,15 @@ class WorkerLoop:
         if have >= target or have > target - max(1, target // 2):
             return  # half full or more: one larger pull later, not one per job
         run = self._next_run()
-        if run is not None:
+        if run is None:
+            return
+        if have == 0:
+            # Idle: half the target, so that when a batch arrives, every parked worker takes its
+            # share of the first jobs (asking for the whole target, the first to ask would take two
+            # slow jobs and leave the last to ask none of a small batch). The rest follows as the
+            # first evaluation starts.
+            self._start_pull(run, max(1, target // 2), prefetching=False)
+        else:
             self._start_pull(run, target - have, prefetching=evaluating)
 
     def _start_pull(self, run: str, capacity: int, prefetching: bool) -> None:
