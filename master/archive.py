@@ -34,6 +34,7 @@ before anything is written; a bad archive creates nothing.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import lzma
 import math
@@ -97,6 +98,7 @@ class ArchiveSummary:
     n_evaluations: int
     highest_invaded: int
     size_bytes: int
+    sha256: str = ""  # of the whole file, where it was read from one
 
 
 # --------------------------------------------------------------------------------------------
@@ -368,7 +370,8 @@ def describe_archive(path: str | Path) -> ArchiveSummary:
     path = Path(path)
     payload = read_archive(path)
     _check_fits(payload, f"archive {str(path)!r}")
-    return _summary(path, payload, path.stat().st_size)
+    digest = hashlib.sha256(path.read_bytes()).hexdigest()
+    return dataclasses.replace(_summary(path, payload, path.stat().st_size), sha256=digest)
 
 
 def _rows(payload: dict[str, Any], table: str, run_id: int) -> Iterator[dict[str, Any]]:

@@ -234,15 +234,22 @@ def controller_document(best: Best, balancer: npt.ArrayLike) -> dict[str, Any]:
     }
 
 
-def export_controller(best: Best, path: str | Path, balancer: npt.ArrayLike | None = None) -> Path:
-    """Write best's controller file; the balancer defaults to the one this demewalk loads."""
+def export_controller(
+    best: Best, path: str | Path, balancer: npt.ArrayLike | None = None, provenance: dict[str, Any] | None = None
+) -> Path:
+    """Write best's controller file; the balancer defaults to the one this demewalk loads.
+
+    provenance: more facts of where the individual came from (say, the run's archive), added to the file's.
+    """
     if balancer is None:
         from worker.controller import load_balancer
 
         balancer = load_balancer(best.config)
+    doc = controller_document(best, balancer)
+    doc["provenance"].update(provenance or {})
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    p.write_text(json.dumps(controller_document(best, balancer), indent=1) + "\n")
+    p.write_text(json.dumps(doc, indent=1) + "\n")
     return p
 
 

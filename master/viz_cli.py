@@ -266,7 +266,18 @@ def cmd_export(args: argparse.Namespace) -> int:
     store, run = _open(args)
     with store:
         best = pick_best(store, run, args.deme, args.generation)
-    out = export_controller(best, args.out)
+    extra: dict[str, object] = {}
+    if args.archive:
+        from master.archive import describe_archive
+        from master.export import VizError
+
+        # The archive the run was continued from: the file then says where its genome can be found again.
+        info = describe_archive(args.archive)
+        if info.run_name != run.name:
+            raise VizError(f"{args.archive!r} holds run {info.run_name!r}, not {run.name!r}")
+        extra = {"archive": Path(args.archive).name, "archive_sha256": info.sha256,
+                 "archive_generation": info.generation}
+    out = export_controller(best, args.out, provenance=extra)
     print(f"wrote {out}: {best.label}, individual {best.individual.id} of run {run.name!r}")
     return 0
 
@@ -413,6 +424,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     _common(p)
     _deme_generation(p)
     p.add_argument("--out", required=True, metavar="FILE", help="the controller file to write (JSON)")
+    p.add_argument("--archive", metavar="FILE",
+                   help="the run's archive (demewalk archive), named with its SHA-256 in the file's provenance")
     p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("report", help="an HTML report of the run: index.html and its images in DIR")

@@ -214,7 +214,8 @@ def test_commands_move_a_real_run_and_every_viewer_reads_it(tmp_path: Path) -> N
     moved = str(there / "moved.db")
     out = tmp_path / "views"
     for argv in (["plot", moved, "--out", str(out / "fig6.png")],
-                 ["export", moved, "--deme", "0", "--out", str(out / "best.json")],
+                 ["export", moved, "--deme", "0", "--out", str(out / "best.json"), "--archive",
+                  str(there / "main.dwa")],
                  ["filmstrip", moved, "--deme", "0", "--frames", "2", "--width", "64", "--height", "48",
                   "--out", str(out / "strip.png")],
                  ["animate", moved, "--deme", "0", "--frame-ms", "400", "--width", "64", "--height", "48",
@@ -225,7 +226,9 @@ def test_commands_move_a_real_run_and_every_viewer_reads_it(tmp_path: Path) -> N
         assert viz_cli.main(argv) == 0, argv
     for f in ("fig6.png", "strip.png", "walk.gif", "best.json", "report/index.html"):
         assert (out / f).stat().st_size > 100, f
-    assert json.loads((out / "best.json").read_text())["provenance"]["run"] == "main"
+    prov = json.loads((out / "best.json").read_text())["provenance"]
+    assert prov["run"] == "main" and prov["archive"] == "main.dwa" and prov["archive_generation"] == 2
+    assert prov["archive_sha256"] == hashlib.sha256((there / "main.dwa").read_bytes()).hexdigest()
 
 
 def test_bad_archives_get_one_line_and_exit_2(tmp_path: Path, archived: Path) -> None:
