@@ -161,10 +161,16 @@ class WorkerProcs:
     def __init__(self) -> None:
         self.procs: list[subprocess.Popen[bytes]] = []
 
-    def start(self, endpoint: str, delay_s: float = 0.0, processes: int = 1, *args: str) -> subprocess.Popen[bytes]:
+    def start(self, endpoint: str, delay_s: float = 0.0, processes: int = 1, *args: str,
+              stderr: Path | None = None) -> subprocess.Popen[bytes]:
+        """A worker on endpoint; its stderr (the log) goes to the file `stderr` when given."""
         cmd = [sys.executable, "-m", "worker.service", "--connect", endpoint, "--processes", str(processes),
                "--factory", FACTORY, *args]
-        p = subprocess.Popen(cmd, cwd=ROOT, env=worker_env(delay_s))
+        if stderr is None:
+            p = subprocess.Popen(cmd, cwd=ROOT, env=worker_env(delay_s))
+        else:
+            with open(stderr, "wb") as fh:
+                p = subprocess.Popen(cmd, cwd=ROOT, env=worker_env(delay_s), stderr=fh)
         self.procs.append(p)
         return p
 

@@ -30,7 +30,9 @@ from master.dispatch import Dispatcher
 from worker.service import InProcessWorker
 
 RUN = "svc-run"
-EXIT_OK = (0, -signal.SIGTERM, 128 + signal.SIGTERM)
+#: What worker.service and master.router return after SIGTERM or SIGINT (their handlers close the session
+#: and return); death by the signal's default action (-15, 143, 130) is not a clean exit.
+EXIT_CLEAN = 0
 
 
 @pytest.fixture
@@ -50,16 +52,19 @@ def _exit_code(p: subprocess.Popen[bytes], timeout_s: float = 15.0) -> int:
     return p.wait(timeout=timeout_s)  # raises TimeoutExpired if the process hangs at exit
 
 
-def test_sigterm_stops_a_multi_process_worker_cleanly(master, procs) -> None:
+def test_sigterm_stops_a_multi_process_worker_cleanly(master, procs, tmp_path) -> None:
     s, ep, _ = master
     ev = Events()
     with Dispatcher(s, RUN, CFG, lease_s=600, observer=ev):
-        w = procs.start(ep, 0.0, 2)
+        log = tmp_path / "w.log"
+        w = procs.start(ep, 0.0, 2, "-v", stderr=log)
         joined = ev.wait(kind("worker-joined"), count=2)
         assert len({e.worker for e in joined}) == 2  # one token per evaluating process
         w.send_signal(signal.SIGTERM)
-        assert _exit_code(w) in EXIT_OK
-        ev.wait(kind("worker-left"), count=2)
+        assert _exit_code(w) == EXIT_CLEAN
+        assert {e.worker for e in ev.wait(kind("worker-left"), count=2)} == {e.worker for e in joined}
+        # each evaluating process left its session's block (logged after the session is closed)
+        assert log.read_text().count("stopped") == 2, log.read_text()[-2000:]
 
 
 def test_evaluating_processes_die_with_a_killed_supervisor(master, procs) -> None:
@@ -82,7 +87,8 @@ def test_ctrl_c_mid_job_exits_and_the_job_is_issued_again(master, procs) -> None
         col = Collector(d, jobs)
         ev.wait(kind("leased", pid_tag(w)))
         w.send_signal(signal.SIGINT)
-        assert _exit_code(w) in EXIT_OK
+        assert _exit_code(w) == EXIT_CLEAN
+        ev.wait(kind("worker-left", pid_tag(w)))
         ev.wait(kind("reissued", job_id=jobs[0].job_id, detail="worker-lost"))
         procs.start(ep, 0.0)
         check_results(jobs, col.join())
@@ -111,7 +117,7 @@ class Router:
     def stop(self) -> None:
         if self.proc is not None and self.proc.poll() is None:
             self.proc.terminate()
-            assert _exit_code(self.proc) in EXIT_OK  # type: ignore[arg-type]
+            assert _exit_code(self.proc) == EXIT_CLEAN  # type: ignore[arg-type]
 
 
 def test_router_down_at_start_and_restarted_mid_run_loses_nothing(procs) -> None:
