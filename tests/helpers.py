@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import os
 from typing import Any
+
+import pytest
 
 
 def small_ladder(n_demes: int, walk_s: float = 3.4, first_s: float = 0.4) -> dict[str, Any]:
@@ -14,3 +17,14 @@ def small_ladder(n_demes: int, walk_s: float = 3.4, first_s: float = 0.4) -> dic
     if n_demes < 2:
         raise ValueError("a derived ladder has at least two demes")
     return {"control_step_s": (walk_s - first_s) / (n_demes - 1), "balance_extensions": 0}
+
+
+def require(ok: bool, what: str, ci_provides: bool = True) -> None:
+    """Skip the calling test when `ok` is false, naming `what` is missing; but fail it where the CI
+    environment variable is set and `ci_provides` (CI's image is meant to have it), so that a piece
+    missing in CI is a failure, never a silent skip."""
+    if ok:
+        return
+    if ci_provides and os.environ.get("CI"):
+        pytest.fail(f"{what} is missing, and CI is set: the CI image must provide it", pytrace=False)
+    pytest.skip(f"{what} is missing")

@@ -39,7 +39,7 @@ from master.run_cmd import RunOutcome, _best_fn, _with_ticker, write_demo_pictur
 from master.status_client import fetch_history
 from master.store import Store
 from tests import viz_fixtures as vf
-from tests.cdp import CHROMIUM, Browser
+from tests.cdp import Browser
 
 tiny_db = vf.tiny_db
 ROOT = Path(__file__).resolve().parents[1]
@@ -151,8 +151,8 @@ def _occupancy(b: Browser) -> dict[int, int]:
     return {d: n for d, n in rows if n > 0}
 
 
-@pytest.mark.skipif(not CHROMIUM.exists(), reason=f"{CHROMIUM} is not installed (apt-get install -y chromium)")
 def test_the_page_follows_a_live_master(master: LiveMaster, tmp_path: Path) -> None:
+    vf.need_chromium()
     sock = bind(free_port())
     with zenoh.open(make_config("peer", connect=[loopback_endpoint(master.port)])) as s, \
             Dashboard(s, sock, default_run=RUN, poll_s=0.3, animate_every=1, renderer=default_renderer()) as dash, \

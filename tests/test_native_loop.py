@@ -14,6 +14,7 @@ from common.config import RunConfig
 from common.genome import GenomeLayout
 from common.robot import N_JOINTS, joints_to_actuators
 from common.trajectories import standing_pose
+from tests.helpers import require
 from worker import native_loop as nl
 from worker.actuators import ActuatorBank
 from worker.trial import TrialRunner
@@ -22,7 +23,23 @@ from worker.world import World
 CFG = RunConfig()
 Q0 = standing_pose(CFG.trajectory)
 
-pytestmark = pytest.mark.skipif(nl.find_c_api() is None, reason="this pybullet build hides its client table")
+def _pinned_pybullet() -> bool:
+    """The installed pybullet is one pyproject.toml pins (>=3.2.6,<3.3), whose client table the C API reads."""
+    from importlib.metadata import version
+
+    v = tuple(int(x) for x in version("pybullet").split(".")[:3])
+    return (3, 2, 6) <= v < (3, 3)
+
+
+@pytest.fixture(scope="module")
+def c_api() -> None:
+    """For the compiled-versus-Python tests: skip where the C API is not found (this pybullet build hides
+    its client table, or DEMEWALK_NO_NATIVE_LOOP=1); in CI with the pinned pybullet, fail instead."""
+    require(nl.find_c_api() is not None, "pybullet's C API (client table) for the compiled loop", _pinned_pybullet())
+
+
+#: Every test but the fallback ones, which need no C API, compares or drives the compiled path.
+needs_c_api = pytest.mark.usefixtures("c_api")
 
 
 def _record(world: World, seconds: float, wobble: float = 0.05, push_at: int | None = None) -> list[tuple]:
@@ -51,6 +68,7 @@ def _assert_identical(a: list[tuple], b: list[tuple]) -> None:
             assert np.array_equal(u, v, equal_nan=True), f"tick {tick}, field {k}: {u} != {v}"
 
 
+@needs_c_api
 def test_standing_and_a_push_are_bit_identical_with_and_without_the_native_loop():
     with World(CFG.world, CFG.pneumatics, native_loop=False) as py, World(CFG.world, CFG.pneumatics) as nat:
         assert not py.native_loop
@@ -61,6 +79,7 @@ def test_standing_and_a_push_are_bit_identical_with_and_without_the_native_loop(
     _assert_identical(a, b)
 
 
+@needs_c_api
 def test_a_walk_trial_gives_the_same_result_with_the_native_loop_forced_off_and_on():
     layout = GenomeLayout.from_config(CFG.trajectory, CFG.network)
     genome = np.random.default_rng(7).normal(0.0, 0.3, layout.n_weights).astype(np.float32)
@@ -74,6 +93,7 @@ def test_a_walk_trial_gives_the_same_result_with_the_native_loop_forced_off_and_
     assert any(tr.time_survived_s > 0.5 for tr in results[0]), "the walk ran long enough to compare"
 
 
+@needs_c_api
 def test_two_worlds_at_once_each_drive_their_own_client():
     # Interleaved stepping with different commands: a handle mixed up between the clients would
     # send one robot's torques to the other, or read the other's joints.
@@ -124,6 +144,7 @@ def test_the_disable_variable_and_a_file_without_the_symbols_give_no_c_api(monke
     assert nl.find_c_api(str(not_elf)) is None
 
 
+@needs_c_api
 def test_the_client_table_is_found_in_the_symbol_table():
     syms = nl.elf_symbols(Path(pb.__file__), {"sPhysicsClients1", "b3GetStatusType", "no_such_symbol"})
     assert set(syms) == {"sPhysicsClients1", "b3GetStatusType"}
@@ -137,6 +158,7 @@ def test_the_client_table_is_found_in_the_symbol_table():
     assert nl.client_handle(api, cid) == 0, "pybullet clears the slot of a closed client"
 
 
+@needs_c_api
 def test_a_closed_world_raises_instead_of_touching_a_freed_client():
     w = World(CFG.world, CFG.pneumatics)
     assert w.native_loop
@@ -150,6 +172,7 @@ def test_a_closed_world_raises_instead_of_touching_a_freed_client():
         loop.steps(q, q, (0.0, 0.0, 0.0), 1)
 
 
+@needs_c_api
 def test_a_client_table_in_the_wrong_place_is_never_trusted_nor_driven(monkeypatch):
     api = nl.find_c_api()
     assert api is not None
@@ -169,6 +192,7 @@ def test_a_client_table_in_the_wrong_place_is_never_trusted_nor_driven(monkeypat
         assert not w.native_loop
 
 
+@needs_c_api
 def test_bench_sim_reports_which_path_it_timed():
     from worker.benchmarks import bench_sim
 
@@ -178,6 +202,7 @@ def test_bench_sim_reports_which_path_it_timed():
     assert out["bare_steps_per_s"] > 0 and out["loop_steps_per_s"] > 0
 
 
+@needs_c_api
 def test_a_rebuild_keeps_the_loop_and_a_trial_runner_uses_it():
     with TrialRunner(CFG) as runner:
         loop = runner.world.native_timer()
@@ -188,6 +213,7 @@ def test_a_rebuild_keeps_the_loop_and_a_trial_runner_uses_it():
         assert loop.step_time_s > 0.0, "the walk ran through the native loop"
 
 
+@needs_c_api
 def test_collapse_and_divergence_read_the_same_with_and_without_the_native_loop():
     # Vented actuators topple the robot (fallen, contacts off the feet); a NaN command then makes
     # the simulation diverge: the cheap finiteness check must give way to the full one identically.
@@ -213,6 +239,7 @@ def test_collapse_and_divergence_read_the_same_with_and_without_the_native_loop(
     assert a[-1][-1][1], "it diverged"
 
 
+@needs_c_api
 def test_a_swapped_actuator_bank_is_stepped_not_the_one_the_loop_was_bound_to():
     def run(native: bool) -> list[tuple]:
         with World(CFG.world, CFG.pneumatics, native_loop=native) as w:

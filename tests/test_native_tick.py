@@ -18,6 +18,7 @@ import pytest
 
 from common.networks import _forward as reference_forward
 from common.networks import make_topologies
+from tests.helpers import require
 from tests.tick_cases import CFG, CONFIGS, SCALES, as_record, genome
 from worker import native_loop as nl
 from worker.trial import TrialRunner
@@ -25,8 +26,24 @@ from worker.trial import TrialRunner
 ROOT = Path(__file__).resolve().parents[1]
 SEEDS = (11, 22)
 
-pytestmark = pytest.mark.skipif(nl.find_c_api() is None or nl.blas_api() is None,
-                                reason="this build hides pybullet's client table or numpy's BLAS")
+def _pinned_pybullet() -> bool:
+    """The installed pybullet is one pyproject.toml pins (>=3.2.6,<3.3), whose client table the C API reads."""
+    from importlib.metadata import version
+
+    v = tuple(int(x) for x in version("pybullet").split(".")[:3])
+    return (3, 2, 6) <= v < (3, 3)
+
+
+@pytest.fixture(scope="module")
+def c_api() -> None:
+    """For the compiled-versus-Python tests: skip where pybullet's client table or numpy's BLAS is not
+    found (or DEMEWALK_NO_NATIVE_LOOP=1); in CI with the pinned pybullet, fail instead."""
+    require(nl.find_c_api() is not None, "pybullet's C API (client table) for the compiled tick", _pinned_pybullet())
+    require(nl.blas_api() is not None, "numpy's OpenBLAS dgemv/ddot for the compiled tick", _pinned_pybullet())
+
+
+#: The tests that compare or drive the compiled tick; the pure pieces and the disable variable need neither.
+needs_c_api = pytest.mark.usefixtures("c_api")
 
 
 def _both_paths(runner: TrialRunner, g: np.ndarray, deme: int, seed: int) -> tuple[dict, dict]:
@@ -39,6 +56,7 @@ def _both_paths(runner: TrialRunner, g: np.ndarray, deme: int, seed: int) -> tup
     return out[0], out[1]
 
 
+@needs_c_api
 @pytest.mark.parametrize("name", sorted(CONFIGS))
 def test_every_deme_gives_identical_trials_on_the_compiled_and_the_python_tick(name):
     random_scales = SCALES[1:]
@@ -55,6 +73,7 @@ def test_every_deme_gives_identical_trials_on_the_compiled_and_the_python_tick(n
     assert max(t for _, t in survived) > 2.0
 
 
+@needs_c_api
 def test_every_weight_size_at_the_longest_deme():
     with TrialRunner(CFG) as runner:
         for scale in SCALES:
@@ -62,6 +81,7 @@ def test_every_weight_size_at_the_longest_deme():
             assert native == py, f"weights of size {scale}"
 
 
+@needs_c_api
 @pytest.mark.parametrize("name", sorted(CONFIGS))
 def test_a_hand_over_to_python_mid_walk_changes_nothing(name):
     with TrialRunner(CONFIGS[name]) as runner:
@@ -81,6 +101,7 @@ def test_a_hand_over_to_python_mid_walk_changes_nothing(name):
     assert float.fromhex(ref["time_survived_s"]) > 1.5, "the hand-overs fell inside the walk"
 
 
+@needs_c_api
 def test_a_tick_hook_takes_the_python_tick_and_sees_the_same_trial():
     with TrialRunner(CFG) as runner:
         g = genome(runner.layout, 0.1, seed=8)
@@ -93,6 +114,7 @@ def test_a_tick_hook_takes_the_python_tick_and_sees_the_same_trial():
     assert len(seen) > 100
 
 
+@needs_c_api
 def test_a_diverging_simulation_is_the_same_fall_on_both_ticks_and_in_python_physics():
     results = []
     for native_physics, native_tick in ((False, False), (True, False), (True, True)):
@@ -123,6 +145,7 @@ def test_the_disable_variable_keeps_the_tick_in_python():
 
 
 # -- the pieces that reproduce numpy ---------------------------------------------------------------
+@needs_c_api
 def test_the_blas_calls_and_the_pairwise_sum_are_numpys():
     fns = nl.blas_api()
     rng = np.random.default_rng(99)

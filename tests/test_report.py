@@ -14,7 +14,7 @@ from PIL import Image
 from master.export import demes_with_best, pick_run
 from master.report import ANIMATION_FILE, FIGURE_FILE, FILMSTRIP_FILE, build_report
 from tests import viz_fixtures as vf
-from tests.viz_fixtures import CHROMIUM, assert_clean_failure, pixel_std, run_cli
+from tests.viz_fixtures import CHROMIUM, assert_clean_failure, need_chromium, pixel_std, run_cli
 from worker.render import Camera, filmstrip_size
 
 tiny_db, tiny_store, empty_db = vf.tiny_db, vf.tiny_store, vf.empty_db
@@ -104,8 +104,7 @@ def test_the_tables_come_from_the_store(report, tiny_store):
 
 
 def test_a_browser_loads_every_image(report, tmp_path: Path):
-    if not CHROMIUM.exists():
-        pytest.skip(f"{CHROMIUM} is not installed (apt-get install -y chromium) so the page cannot be loaded")
+    need_chromium()
     index, _, _ = report
     cmd = [str(CHROMIUM), "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
            "--disable-component-update", "--disable-sync", "--no-first-run", f"--user-data-dir={tmp_path}",
@@ -118,8 +117,7 @@ def test_a_browser_loads_every_image(report, tmp_path: Path):
 
 def test_a_broken_page_would_be_seen(report, tmp_path: Path):
     """The browser check can fail: a copy of the page without its GIF reports it broken."""
-    if not CHROMIUM.exists():
-        pytest.skip(f"{CHROMIUM} is not installed")
+    need_chromium()
     index, _, _ = report
     copy = tmp_path / "page"
     copy.mkdir()

@@ -32,6 +32,13 @@ TINY_RUN = "tiny"
 TINY_GENERATIONS = 3
 CHROMIUM = Path("/usr/bin/chromium")
 
+
+def need_chromium() -> None:
+    """Skip a browser test where Chromium is not installed; fail it in CI, whose run installs it (.ci/run)."""
+    from tests.helpers import require
+
+    require(CHROMIUM.exists(), f"{CHROMIUM} (apt-get install -y chromium)")
+
 _made: dict[str, Path] = {}
 
 
