@@ -151,10 +151,22 @@ def test_only_the_master_role_can_serve_the_status_key(site: Site, role: str, al
         with q:
             q.reply(key, b"served by " + role.encode())
 
-    with zenoh.open(site.client(role)) as server, zenoh.open(site.client("status")) as st:
+    control = keys.status(f"acl-serve-control-{role}")
+
+    def answer_control(q: zenoh.Query) -> None:
+        with q:
+            q.reply(control, b"served by master")
+
+    with zenoh.open(site.client(role)) as server, zenoh.open(site.client("master")) as master, \
+            zenoh.open(site.client("status")) as st:
+        assert server.info.routers_zid(), f"the {role} session is connected to the router"
         server.declare_queryable(key, answer)
+        master.declare_queryable(control, answer_control)
         _barrier(server, key)  # the router has the declaration (or has dropped it)
+        _barrier(master, control)
         got = _replies(st, key)
+        # the positive control, same router and client, same moment: a master-role queryable is reached
+        assert _replies(st, control) == [b"served by master"]
     assert got == ([b"served by " + role.encode()] if allowed else []), got
 
 
@@ -205,19 +217,32 @@ def test_worker_role_pulls_jobs_and_config_but_cannot_read_status(site: Site) ->
 
         assert _replies(w, keys.status(run)) == []
         assert _replies(w, keys.best(run, 0)) == []
+        # the positive control: the same master answers both keys to the status role, now
+        with zenoh.open(site.client("status")) as st:
+            assert fetch_status(st, run).run_id == run
+            assert fetch_best(st, run, 0).genome == GENOME
 
 
 def test_status_role_cannot_pull_jobs_fetch_config_or_announce_a_worker(site: Site) -> None:
-    run, sid = "acl-nojobs", "acl-s1"
-    with served(site, run) as (d, _), zenoh.open(site.client("status")) as st:
+    run, sid, wid = "acl-nojobs", "acl-s1", "acl-w2"
+    with served(site, run) as (d, _), zenoh.open(site.client("status")) as st, \
+            zenoh.open(site.client("worker")) as w:
         assert _replies(st, keys.jobs(run), _job_request(sid)) == []
         assert _replies(st, keys.results(run), wire.encode(ResultBatch(worker_id=sid))) == []
         assert _replies(st, keys.config(run, d.digest)) == []
-        with st.liveliness().declare_token(keys.worker_token(sid)):
+        # the positive control: the same master answers the same three gets to the worker role, now
+        assert wire.decode(_one(w, keys.jobs(run), _job_request(wid)), JobBatch) == JobBatch(run_id=run)
+        ack = wire.decode(_one(w, keys.results(run), wire.encode(ResultBatch(worker_id=wid))), ResultAck)
+        assert ack == ResultAck(run_id=run)
+        assert wire.decode(_one(w, keys.config(run, d.digest)), ConfigReply).config().digest() == CFG.digest()
+        with st.liveliness().declare_token(keys.worker_token(sid)), \
+                w.liveliness().declare_token(keys.worker_token(wid)):
             fetch_status(st, run)  # a round trip after the declaration on the same link: the router has seen it
+            _barrier(w, keys.run_info(run))
             alive = [str(r.ok.key_expr) for r in d.session.liveliness().get(keys.workers_all(), timeout=ABSENT_S)
                      if r.ok is not None]
         assert keys.worker_token(sid) not in alive, alive
+        assert keys.worker_token(wid) in alive, f"the worker role's token is seen: {alive}"
         assert d.stats().jobs_total == 0
 
 
