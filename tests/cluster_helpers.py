@@ -18,16 +18,18 @@ def cheap_config(retention: str = "all") -> RunConfig:
 
 
 def history(db: Path, name: str = "main") -> dict[str, object]:
-    """Everything of a run that must not depend on how it was evaluated: scores, trials, genomes."""
+    """Everything of a run that must not depend on how it was evaluated: every table of the file as
+    tables() reads it (individuals of all generations with parents and positions, genomes, evaluations
+    with their trials, deme statistics, migrations, invasions, counters), and, for readable failures
+    and counts, the run's generation and its evaluations by job id (score and trials)."""
     with Store(db, create=False) as s:
         run = s.run_by_name(name)
         evals = {
             e.job_id: (e.score, [(t.seed, t.time_survived_s, t.total, dict(t.terms)) for t in e.trials])
             for e in s.evaluations(run.id)
         }
-        pop = [(r.id, r.deme, r.position, r.genome) for r in s.population(run.id, run.generation)]
-        stats = [(d.generation, d.deme, d.occupancy, d.mean, d.max) for d in s.deme_stats(run.id)]
-    return {"generation": run.generation, "evaluations": evals, "population": pop, "stats": stats}
+    return {"generation": run.generation, "evaluations": evals,
+            **{f"table {t}": rows for t, rows in tables(db).items()}}
 
 
 #: Columns that say when or where, not what: wall-clock times and the evaluating worker's name.
