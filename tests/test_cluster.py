@@ -168,7 +168,8 @@ def test_worker_exits_cleanly_on_signals(tmp_path, sig):
         # its handler closes the session and returns 0; the signal's default action would give -sig
         assert rc == 0, (tmp_path / "w.log").read_text()[-2000:]
         with zenoh.open(make_config("client", connect=[ep])) as s:
-            assert list(s.liveliness().get(keys.workers_all(), timeout=2.0)) == [], "its token is gone"
+            _wait_for(lambda: list(s.liveliness().get(keys.workers_all(), timeout=2.0)) == [], 10,
+                      "its liveliness token to go with its closed session")
         router.terminate()
         assert router.wait(timeout=20) == 0, "the router, too, exits cleanly on SIGTERM"
     finally:
