@@ -225,7 +225,7 @@ def test_worker_role_pulls_jobs_and_config_but_cannot_read_status(site: Site) ->
 
 def test_status_role_cannot_pull_jobs_fetch_config_or_announce_a_worker(site: Site) -> None:
     run, sid, wid = "acl-nojobs", "acl-s1", "acl-w2"
-    with served(site, run) as (d, _), zenoh.open(site.client("status")) as st, \
+    with served(site, run) as (d, ev), zenoh.open(site.client("status")) as st, \
             zenoh.open(site.client("worker")) as w:
         assert _replies(st, keys.jobs(run), _job_request(sid)) == []
         assert _replies(st, keys.results(run), wire.encode(ResultBatch(worker_id=sid))) == []
@@ -238,11 +238,13 @@ def test_status_role_cannot_pull_jobs_fetch_config_or_announce_a_worker(site: Si
         with st.liveliness().declare_token(keys.worker_token(sid)), \
                 w.liveliness().declare_token(keys.worker_token(wid)):
             fetch_status(st, run)  # a round trip after the declaration on the same link: the router has seen it
-            _barrier(w, keys.run_info(run))
-            alive = [str(r.ok.key_expr) for r in d.session.liveliness().get(keys.workers_all(), timeout=ABSENT_S)
+            ev.wait(kind("worker-joined", worker=wid), timeout_s=15)  # the master has seen the worker role's
+            # a get ends when every route has answered, so this timeout only bounds a failure
+            alive = [str(r.ok.key_expr) for r in d.session.liveliness().get(keys.workers_all(), timeout=10.0)
                      if r.ok is not None]
         assert keys.worker_token(sid) not in alive, alive
         assert keys.worker_token(wid) in alive, f"the worker role's token is seen: {alive}"
+        assert ev.matching(kind("worker-joined", worker=sid)) == []
         assert d.stats().jobs_total == 0
 
 

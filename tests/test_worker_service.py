@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import select
 import signal
 import subprocess
@@ -64,7 +65,7 @@ def test_sigterm_stops_a_multi_process_worker_cleanly(master, procs, tmp_path) -
         assert _exit_code(w) == EXIT_CLEAN
         assert {e.worker for e in ev.wait(kind("worker-left"), count=2)} == {e.worker for e in joined}
         # each evaluating process left its session's block (logged after the session is closed)
-        assert log.read_text().count("stopped") == 2, log.read_text()[-2000:]
+        assert len(re.findall(r"worker process \d+ stopped", log.read_text())) == 2, log.read_text()[-2000:]
 
 
 def test_evaluating_processes_die_with_a_killed_supervisor(master, procs) -> None:
