@@ -169,8 +169,11 @@ def _snapshot(s: Session, run: RunRow, keep_every: int) -> dict[str, Any]:
     keep |= {v.individual_id for v in invs}
     keep |= {st.best_individual for st in stats if st.best_individual is not None
              and (st.generation % keep_every == 0 or st.generation == last_done)}
-    stored = dict(s.execute(select(GenomeRow.individual_id, GenomeRow.genome).where(GenomeRow.run_id == rid)).all())
-    kept_ids = sorted(i for i in keep if i in stored)
+    # Ids first: a run that keeps every genome must not be read whole to archive a few hundred.
+    have = set(s.scalars(select(GenomeRow.individual_id).where(GenomeRow.run_id == rid)))
+    kept_ids = sorted(keep & have)
+    stored = dict(s.execute(select(GenomeRow.individual_id, GenomeRow.genome)
+                            .where(GenomeRow.run_id == rid, GenomeRow.individual_id.in_(kept_ids))).all())
     kept_set = set(kept_ids)
     evals = [e for e in s.scalars(select(EvaluationRow).where(EvaluationRow.run_id == rid)
                                   .order_by(EvaluationRow.individual_id, EvaluationRow.deme))
@@ -436,8 +439,11 @@ def restore_archive(archive: str | Path, db: str | Path, *, run_name: str | None
     the target and renamed into place, so a failure leaves no file and no partial run behind.
     """
     archive, db = Path(archive), Path(db)
+    return _restore(archive, read_archive(archive), db, run_name)
+
+
+def _restore(archive: Path, payload: dict[str, Any], db: Path, run_name: str | None) -> Restored:
     where = f"archive {str(archive)!r}"
-    payload = read_archive(archive)
     _cfg, n_weights = _check_fits(payload, where)
     summary = _summary(archive, payload, archive.stat().st_size)
     name = run_name or summary.run_name
@@ -486,5 +492,5 @@ def restore_for_run(archive: str | Path, db: str | Path, run_name: str | None) -
                 raise ArchiveError(f"{str(db)!r} holds a run named {name!r} that is not the one archived in "
                                    f"{str(archive)!r}; restore into another file or pick another name with --run")
             return name, False
-    restore_archive(archive, db, run_name=name)
+    _restore(Path(archive), payload, db, name)
     return name, True
