@@ -13,12 +13,11 @@ Exchanges (keys in common/keys.py; all payloads msgpack via common/wire.py excep
 from __future__ import annotations
 
 import hashlib
-import json
 from typing import Literal
 
 from pydantic import Field
 
-from common.config import RunConfig, validate_config
+from common.config import RunConfig
 from common.messages import EvalJob, EvalResult, Message
 
 _ID = Field(min_length=1, max_length=200)
@@ -84,7 +83,7 @@ class ConfigReply(Message):
         got = hashlib.sha256(self.config_json.encode()).hexdigest()
         if got != self.digest:
             raise ValueError(f"config text has digest {got[:12]}, announced {self.digest[:12]}")
-        cfg = validate_config(json.loads(self.config_json), f"config {self.digest[:12]} of run {self.run_id}")
+        cfg = RunConfig.from_stored(self.config_json, f"config {self.digest[:12]} of run {self.run_id}")
         if cfg.digest() != self.digest:
             # The same text re-validated on this side must give the same canonical form.
             raise ValueError(f"config {self.digest[:12]} re-digests to {cfg.digest()[:12]} on this worker")

@@ -9,6 +9,7 @@ workers there are, in what order results arrive, and whether the master was rest
 
 from __future__ import annotations
 
+from functools import lru_cache
 from typing import Final
 
 import numpy as np
@@ -21,6 +22,8 @@ _LIFECYCLE: Final = 2
 _TRIALS_BY_DEME: Final = 3
 _TRIALS_BY_INDIVIDUAL: Final = 4
 _HELD_OUT: Final = 5
+_CONDITION_POOL: Final = 6
+_POOL_DRAWS: Final = 7
 
 _UINT63_SHIFT: Final = np.uint64(1)
 
@@ -58,22 +61,47 @@ def trial_seeds(
     *,
     common_random_numbers: bool,
     n: int = N_TRIALS,
+    condition_pool_size: int = 0,
 ) -> tuple[int, ...]:
     """The n trial seeds (uint63) of one job.
 
     With common random numbers they depend on (root, generation, deme) only, so every individual
-    of a deme in a generation is tried under the same conditions; otherwise on (root, generation,
-    individual id).
+    of a deme in a generation is tried under the same conditions. With a condition pool they are n
+    distinct members of the run's pool (condition_pool), chosen by (root, generation, individual
+    id). Otherwise they are fresh seeds of (root, generation, individual id).
     """
     if n < 1:
         raise ValueError(f"n must be >= 1, got {n}")
     root = _check("root_seed", root_seed)
     g = _check("generation", generation)
+    if condition_pool_size > 0:
+        if common_random_numbers:
+            raise ValueError("common random numbers and a condition pool exclude each other")
+        if condition_pool_size < n:
+            raise ValueError(f"a pool of {condition_pool_size} conditions cannot give {n} distinct trials")
+        pool = condition_pool(root, condition_pool_size)
+        key = (_POOL_DRAWS, g, _check("individual_id", individual_id))
+        picks = np.random.default_rng(np.random.SeedSequence(root, spawn_key=key)).choice(
+            condition_pool_size, size=n, replace=False
+        )
+        return tuple(pool[int(i)] for i in picks)
     if common_random_numbers:
         key = (_TRIALS_BY_DEME, g, _check("deme", deme))
     else:
         key = (_TRIALS_BY_INDIVIDUAL, g, _check("individual_id", individual_id))
     return _uint63(np.random.SeedSequence(root, spawn_key=key), n)
+
+
+@lru_cache(maxsize=8)
+def condition_pool(root_seed: int, size: int) -> tuple[int, ...]:
+    """The run's fixed pool of trial seeds (uint63): the conditions its jobs draw from.
+
+    A prefix of a larger pool is the smaller pool, so a pool can grow without changing its members.
+    """
+    if size < 1:
+        raise ValueError(f"size must be >= 1, got {size}")
+    seq = np.random.SeedSequence(_check("root_seed", root_seed), spawn_key=(_CONDITION_POOL,))
+    return _uint63(seq, size)
 
 
 def held_out_seeds(seed: int, n: int = N_TRIALS) -> tuple[int, ...]:

@@ -50,12 +50,11 @@ from typing import Any, Final
 import msgpack
 import numpy as np
 import numpy.typing as npt
-from pydantic import ValidationError
 from sqlalchemy import select
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session
 
-from common.config import RunConfig
+from common.config import ConfigError, RunConfig
 from common.config.world import DEFAULT_URDF, urdf_sha256
 from common.genome import GenomeLayout
 from master.store import (
@@ -178,7 +177,7 @@ def _snapshot(s: Session, run: RunRow, keep_every: int) -> dict[str, Any]:
     evals = [e for e in s.scalars(select(EvaluationRow).where(EvaluationRow.run_id == rid)
                                   .order_by(EvaluationRow.individual_id, EvaluationRow.deme))
              if e.individual_id in kept_set or e.generation == run.generation]
-    cfg = RunConfig.model_validate_json(run.config_json)
+    cfg = RunConfig.from_stored(run.config_json)
     n_weights = GenomeLayout.from_config(cfg.trajectory, cfg.network).n_weights
     blob = b"".join(stored[i] for i in kept_ids)
     if len(blob) != 4 * n_weights * len(kept_ids):
@@ -329,13 +328,11 @@ def _check_fits(payload: dict[str, Any], where: str) -> tuple[RunConfig, int]:
     """The archived config, validated against this code: its robot file and its genome layout."""
     try:
         run = payload["run"]
-        cfg = RunConfig.model_validate_json(run["config_json"])
+        cfg = RunConfig.from_stored(run["config_json"], f"{where} run config")
     except (KeyError, TypeError) as err:
         raise ArchiveError(f"{where} has no run config ({err})") from None
-    except ValidationError as err:
-        first = err.errors()[0]
-        loc = ".".join(str(x) for x in first["loc"])
-        raise ArchiveError(f"{where} holds a config this demewalk does not accept ({loc}: {first['msg']})") from None
+    except ConfigError as err:
+        raise ArchiveError(f"{where} holds a config this demewalk does not accept: {err}") from None
     if cfg.digest() != run.get("config_digest"):
         raise ArchiveError(f"{where} holds config {str(run.get('config_digest'))[:12]}, which this demewalk reads as "
                            f"{cfg.digest()[:12]} (a config field changed meaning); continue it with the demewalk "

@@ -166,6 +166,7 @@ class Engine:
         seeds = trial_seeds(
             self.root_seed, generation, rec.deme, rec.id,
             common_random_numbers=self.cfg.evolution.common_random_numbers, n=_n_trials(self.cfg),
+            condition_pool_size=self.cfg.evolution.condition_pool_size,
         )
         return EvalJob(
             run_id=self.name, job_id=self.job_id(generation, rec.id), generation=generation,

@@ -42,7 +42,7 @@ from typing import Any, Final
 import numpy as np
 import numpy.typing as npt
 
-from common.config import ConfigError, RunConfig, validate_config
+from common.config import ConfigError, RunConfig
 from common.genome import GenomeLayout
 from common.networks import TOPO_BALANCE, make_topologies
 from common.schedule import Schedule
@@ -112,7 +112,7 @@ def config_at(store: Store, run: RunRecord, generation: int) -> RunConfig:
     changes = store.config_changes(run.id)
     applied = [c for c in changes if c.generation <= generation]
     if applied:
-        return RunConfig.model_validate_json(applied[-1].config_json)
+        return RunConfig.from_stored(applied[-1].config_json)
     if changes:
         raise VizError(f"generation {generation} of run {run.name!r} was evaluated under config "
                        f"{changes[0].old_digest[:12]}, which the store no longer holds")
@@ -280,7 +280,7 @@ def read_controller(path: str | Path) -> ControllerFile:
         raise ControllerFileError(f"{where} is {FORMAT} version {doc.get('version')!r}; "
                                   f"this demewalk reads version {VERSION}")
     try:
-        cfg = validate_config(doc["config"], f"{p} config")
+        cfg = RunConfig.from_stored(doc["config"], f"{p} config")
         networks, schedule_doc = doc["networks"], doc["schedule"]
         genome_doc, balancer_doc = doc["genome"], doc["balancer"]
         provenance = dict(doc.get("provenance") or {})

@@ -21,7 +21,7 @@ def _init_worker(cfg_json: str) -> None:
     global _RUNNER, _WORKER_NAME
     from worker.trial import TrialRunner
 
-    _RUNNER = TrialRunner(RunConfig.model_validate_json(cfg_json))
+    _RUNNER = TrialRunner(RunConfig.from_stored(cfg_json))
     _WORKER_NAME = f"local-{os.getpid()}"
 
 

@@ -245,7 +245,7 @@ class RunRecord:
 
     def config(self) -> RunConfig:
         """The stored config, validated."""
-        return RunConfig.model_validate_json(self.config_json)
+        return RunConfig.from_stored(self.config_json)
 
 
 @dataclass(frozen=True, slots=True)

@@ -23,6 +23,7 @@ import pytest
 from common.config import RunConfig
 from common.genome import GenomeLayout
 from common.messages import EvalJob, EvalResult, TrialResult
+from common.seeding import condition_pool
 from master.engine import Engine, EngineError, measure_lifecycle_ms, start_run, stop_on_sigint
 from master.store import Store
 from tests.helpers import small_ladder
@@ -204,9 +205,10 @@ def test_a_restart_dispatches_only_the_missing_jobs(tmp_path: Path) -> None:
 
 
 def test_jobs_carry_deterministic_ids_seeds_and_the_digest(tmp_path: Path) -> None:
-    for crn in (True, False):
-        cfg = RunConfig.model_validate({"evolution": {**EVO, "common_random_numbers": crn}, "trial": TRIAL})
-        path = tmp_path / f"j{crn}.sqlite"
+    for crn, pool in ((True, 0), (False, 0), (False, 12)):
+        evo = {**EVO, "common_random_numbers": crn, "condition_pool_size": pool}
+        cfg = RunConfig.model_validate({"evolution": evo, "trial": TRIAL})
+        path = tmp_path / f"j{crn}{pool}.sqlite"
         rid = fresh_run(path, cfg)
         with Store(path) as store:
             jobs = Engine(store, rid, cfg, LAYOUT, in_order).pending_jobs()
@@ -216,6 +218,9 @@ def test_jobs_carry_deterministic_ids_seeds_and_the_digest(tmp_path: Path) -> No
         assert all(LAYOUT.from_bytes(j.genome).shape == (LAYOUT.n_weights,) for j in jobs)
         distinct = {j.trial_seeds for j in jobs}
         assert len(distinct) == (1 if crn else 8)
+        if pool:
+            members = set(condition_pool(cfg.seed, pool))
+            assert all(set(j.trial_seeds) <= members for j in jobs)
 
 
 def test_the_ladder_advances_under_a_score_that_rewards_the_norm(tmp_path: Path, reference: dict) -> None:

@@ -90,7 +90,7 @@ _WORLD: World | None = None
 def _eval_worker(args: tuple[str, Vec | None, tuple[int, ...], float]) -> list[BalanceTrial]:
     global _WORLD
     cfg_json, weights, seeds, duration = args
-    cfg = RunConfig.model_validate_json(cfg_json)
+    cfg = RunConfig.from_stored(cfg_json)
     if _WORLD is None:
         _WORLD = World(cfg.world, cfg.pneumatics)
     return [balance_trial(_WORLD, cfg, weights, s, duration) for s in seeds]

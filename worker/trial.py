@@ -61,7 +61,8 @@ TickHook = Callable[[float, Measurement, Controller], None]
 #: the seed's next one (genome-independent, so deterministic); after this many, the trial counts 0.
 PREWALK_ATTEMPTS = 8
 
-#: Pre-walk snapshots kept per runner: enough for every deme alive in a generation (about 4 x 5).
+#: Pre-walk snapshots kept per runner beyond the run's condition pool: enough for every deme alive
+#: in a generation (about 4 x 5) under common random numbers.
 PREWALK_CACHE_SIZE = 64
 
 #: The snapshot is taken this long (s) before the walk starts, ahead of the first cross-fade.
@@ -126,9 +127,10 @@ class TrialRunner:
         self._tmp = tempfile.TemporaryDirectory(prefix="demewalk-prewalk-")
         self.cache_dir = Path(cache_dir) if cache_dir else Path(self._tmp.name)
         self.cache_dir.mkdir(parents=True, exist_ok=True)
-        # Conditions change every generation (common random numbers per deme and generation), so the
-        # cache keeps the most recent ones only and deletes the files of those it forgets.
+        # Without a pool, conditions change every generation, so the cache keeps the most recent ones
+        # only and deletes the files of those it forgets; with one, it keeps the whole pool.
         self._cache: OrderedDict[int, Prewalk] = OrderedDict()
+        self.cache_size = PREWALK_CACHE_SIZE + cfg.evolution.condition_pool_size
         self._walks: dict[float, SuggestedWalk] = {}
         self.schedule = Schedule(cfg.trajectory)
         self.prewalk_sims = 0
@@ -158,7 +160,7 @@ class TrialRunner:
         """A controller for this genome, reusing the walk of this stance width."""
         walk = self._walks.get(width_offset_m)
         if walk is None:
-            if len(self._walks) > 64:  # conditions change every generation; keep the cache small
+            if len(self._walks) > self.cache_size:  # conditions may change every generation
                 self._walks.clear()
             walk = self._walks[width_offset_m] = SuggestedWalk(self.cfg.trajectory, width_offset_m=width_offset_m)
         return Controller(self.cfg, genome, self.layout, self.balancer, width_offset_m, walk=walk,
@@ -184,7 +186,7 @@ class TrialRunner:
         pre = Prewalk(path, fell, self.cfg.trial.walk_start_s, cond)
         if use_cache:
             self._cache[seed] = pre
-            while len(self._cache) > PREWALK_CACHE_SIZE:
+            while len(self._cache) > self.cache_size:
                 _, old = self._cache.popitem(last=False)
                 old.snapshot.unlink(missing_ok=True)
                 old.snapshot.with_suffix(".npy").unlink(missing_ok=True)

@@ -35,6 +35,14 @@ __all__ = [
 ]
 
 
+#: (section, field) -> the value that reproduces runs stored before the field existed. Such a field
+#: is left out of the canonical JSON at that value, and filled in with it when a stored config
+#: lacks it. Append only: stored digests depend on it.
+LEGACY_VALUES: dict[tuple[str, str], Any] = {
+    ("evolution", "condition_pool_size"): 0,
+}
+
+
 class ConfigError(ValueError):
     """A config that fails validation; the message names each bad field."""
 
@@ -64,9 +72,42 @@ class RunConfig(Section):
             )
         return self
 
+    @model_validator(mode="after")
+    def _pool_holds_a_job(self) -> RunConfig:
+        pool, n = self.evolution.condition_pool_size, self.trial.n_trials
+        if 0 < pool < n:
+            raise ValueError(
+                f"evolution.condition_pool_size={pool} is smaller than trial.n_trials={n}: a job draws "
+                f"its trials distinct from the pool"
+            )
+        return self
+
     def canonical_json(self) -> str:
-        """The config as sorted, compact JSON: the form that is stored and digested."""
-        return json.dumps(self.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+        """The config as sorted, compact JSON: the form that is stored and digested.
+
+        Fields added after runs were stored are left out while they hold the value that reproduces
+        the code before them (LEGACY_VALUES), so a stored run keeps its digest.
+        """
+        data = self.model_dump(mode="json")
+        for (section, name), value in LEGACY_VALUES.items():
+            if data[section][name] == value:
+                del data[section][name]
+        return json.dumps(data, sort_keys=True, separators=(",", ":"))
+
+    @classmethod
+    def from_stored(cls, stored: str | dict[str, Any], source: str = "stored config") -> RunConfig:
+        """The config of a canonical (complete) form read back from a store, an archive or the wire.
+
+        A field missing there predates it and takes its legacy value, not today's default.
+        """
+        data = json.loads(stored) if isinstance(stored, str) else json.loads(json.dumps(stored))
+        if not isinstance(data, dict):
+            raise ConfigError(f"invalid config ({source}): not a JSON object")
+        for (section, name), value in LEGACY_VALUES.items():
+            part = data.get(section)
+            if isinstance(part, dict) and name not in part:
+                part[name] = value
+        return validate_config(data, source)
 
     def digest(self) -> str:
         """SHA-256 hex digest of the canonical JSON: the config's identity on the wire."""

@@ -110,10 +110,21 @@ class EvolutionConfig(Section):
 
     # --- evaluation and storage ---------------------------------------------------------------
     common_random_numbers: bool = Field(
-        default=True,
+        default=False,
         description=(
             "all individuals of one deme in one generation share the same trial seeds, so they are "
-            "compared under the same pushes; off: each individual gets its own seeds"
+            "compared under the same pushes; off: each individual gets its own seeds (from the "
+            "condition pool when condition_pool_size > 0)"
+        ),
+    )
+    condition_pool_size: int = Field(
+        default=200,
+        ge=0,
+        le=100_000,
+        description=(
+            "trial conditions in the run's fixed pool: each individual draws its five trials, distinct, "
+            "from the pool afresh in every generation, so luck is its own and not its deme's, while "
+            "workers simulate each condition's pre-walk phase once (0: no pool, fresh seeds per trial)"
         ),
     )
     genome_retention: Literal["population_and_best", "all"] = Field(
@@ -152,6 +163,11 @@ class EvolutionConfig(Section):
     def _ordered(self) -> EvolutionConfig:
         if self.r_high < self.r_low:
             raise ValueError(f"r_high={self.r_high} must be at least r_low={self.r_low}")
+        if self.common_random_numbers and self.condition_pool_size > 0:
+            raise ValueError(
+                "common_random_numbers=true and condition_pool_size>0 are two ways to draw trial seeds; "
+                "set condition_pool_size=0 for common random numbers"
+            )
         return self
 
     @property

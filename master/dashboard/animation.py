@@ -7,7 +7,6 @@ the first trial it was scored on, with the run's config as the master serves it.
 
 from __future__ import annotations
 
-import json
 import tempfile
 from pathlib import Path
 from typing import Final
@@ -22,11 +21,11 @@ ANIMATION_HEIGHT_PX: Final = 240
 def render_walk_gif(config_json: str, genome: bytes, deme: int, seed: int, title: str,
                     width_px: int = ANIMATION_WIDTH_PX, height_px: int = ANIMATION_HEIGHT_PX) -> bytes:
     """The GIF (bytes) of genome (raw little-endian float32) walking deme's test on trial `seed`."""
-    from common.config import validate_config
+    from common.config import RunConfig
     from worker.render import Camera, animation_frames, record_walk, write_animation
     from worker.trial import TrialRunner
 
-    cfg = validate_config(json.loads(config_json), "the run's config")
+    cfg = RunConfig.from_stored(config_json, "the run's config")
     with TrialRunner(cfg) as runner:
         record = record_walk(runner, np.frombuffer(genome, dtype="<f4").copy(), deme, seed)
     frames, frame_ms = animation_frames(record, Camera(width_px, height_px), title=title)
