@@ -54,7 +54,7 @@ def test_the_pool_is_pinned_and_grows_by_its_end() -> None:
 def test_impossible_pools_are_one_clear_error() -> None:
     with pytest.raises(ConfigError, match="condition_pool_size=0 for common random numbers"):
         validate_config({"evolution": {"common_random_numbers": True}})
-    with pytest.raises(ConfigError, match="condition_pool_size=3 is smaller than trial.n_trials=5"):
+    with pytest.raises(ConfigError, match=r"condition_pool_size=3 is smaller than trial\.n_trials=5"):
         validate_config({"evolution": {"condition_pool_size": 3}})
     with pytest.raises(ValueError, match="cannot give 5 distinct"):
         trial_seeds(ROOT, 0, 0, 0, common_random_numbers=False, condition_pool_size=4)
@@ -108,4 +108,4 @@ def test_a_worker_simulates_each_pool_condition_once() -> None:
         assert len(runner._cache) == 6
         # The same genome under the same pool condition scores the same, whoever drew it.
         assert all(len(v) == 1 for v in scores.values())
-        assert np.isfinite(list(next(iter(scores.values())))[0])
+        assert all(np.isfinite(t) for v in scores.values() for t in v)
