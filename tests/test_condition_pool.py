@@ -4,6 +4,7 @@ stored before the pool existed."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,6 +12,7 @@ import pytest
 from common.config import LEGACY_VALUES, ConfigError, RunConfig, apply_overrides, validate_config
 from common.messages import EvalJob
 from common.seeding import condition_pool, trial_seeds
+from master.archive import read_archive
 from worker.trial import TrialRunner
 
 ROOT = 20070214
@@ -80,10 +82,14 @@ def test_a_config_stored_before_the_pool_keeps_its_digest_and_meaning() -> None:
     assert RunConfig().digest() != old.digest()
 
 
-def test_the_default_ladder_run_of_the_recover_4_era_keeps_its_digest() -> None:
-    # The config of run ladder-r4 (runs/ladder.dwa) as stored: its digest is what the archive names.
-    cfg = apply_overrides(RunConfig(), ["evolution.condition_pool_size=0", "evolution.common_random_numbers=true"])
-    assert cfg.digest()[:12] == "000e65856995"
+def test_the_committed_run_of_the_common_random_numbers_era_keeps_its_digest_and_meaning() -> None:
+    # Run ladder-r4 was stored before the pool: its archived config reads back under its own digest,
+    # with common random numbers and no pool, so it continues as it ran.
+    run = read_archive(Path(__file__).resolve().parents[1] / "runs" / "ladder-r4.dwa")["run"]
+    cfg = RunConfig.from_stored(run["config_json"])
+    assert cfg.digest() == run["config_digest"] and cfg.digest()[:12] == "000e65856995"
+    assert cfg.evolution.common_random_numbers and cfg.evolution.condition_pool_size == 0
+    assert cfg.canonical_json() == run["config_json"]
 
 
 def test_a_worker_simulates_each_pool_condition_once() -> None:
