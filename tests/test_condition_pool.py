@@ -55,9 +55,9 @@ def test_the_pool_is_pinned_and_grows_by_its_end() -> None:
 
 def test_impossible_pools_are_one_clear_error() -> None:
     with pytest.raises(ConfigError, match="condition_pool_size=0 for common random numbers"):
-        validate_config({"evolution": {"common_random_numbers": True}})
+        validate_config({"evolution": {"common_random_numbers": True, "condition_pool_size": 200}})
     with pytest.raises(ConfigError, match=r"condition_pool_size=3 is smaller than trial\.n_trials=5"):
-        validate_config({"evolution": {"condition_pool_size": 3}})
+        validate_config({"evolution": {"common_random_numbers": False, "condition_pool_size": 3}})
     with pytest.raises(ValueError, match="cannot give 5 distinct"):
         trial_seeds(ROOT, 0, 0, 0, common_random_numbers=False, condition_pool_size=4)
     old = validate_config({"evolution": {"common_random_numbers": True, "condition_pool_size": 0}})
@@ -73,13 +73,14 @@ def test_a_config_stored_before_the_pool_keeps_its_digest_and_meaning() -> None:
     back = RunConfig.from_stored(stored)
     assert back == old and back.digest() == old.digest()
     assert back.evolution.condition_pool_size == 0
-    # Read as a user's partial config instead, the missing field would take today's default.
-    data = json.loads(stored)
-    data["evolution"]["common_random_numbers"] = False
-    assert validate_config(data).evolution.condition_pool_size == 200
-    # Today's default stores the field, so its digest differs from the legacy one.
-    assert '"condition_pool_size":200' in RunConfig().canonical_json()
-    assert RunConfig().digest() != old.digest()
+    # A pool stores the field, so its digest differs from the legacy one.
+    pool = apply_overrides(RunConfig(), ["evolution.common_random_numbers=false", "evolution.condition_pool_size=200"])
+    assert '"condition_pool_size":200' in pool.canonical_json()
+    assert pool.digest() != old.digest()
+    assert RunConfig.from_stored(pool.canonical_json()) == pool
+    # A stored config is complete: its pool field, when there, wins over the legacy value.
+    data = json.loads(pool.canonical_json())
+    assert RunConfig.from_stored(data).evolution.condition_pool_size == 200
 
 
 def test_the_committed_run_of_the_common_random_numbers_era_keeps_its_digest_and_meaning() -> None:
@@ -90,10 +91,11 @@ def test_the_committed_run_of_the_common_random_numbers_era_keeps_its_digest_and
     assert cfg.digest() == run["config_digest"] and cfg.digest()[:12] == "000e65856995"
     assert cfg.evolution.common_random_numbers and cfg.evolution.condition_pool_size == 0
     assert cfg.canonical_json() == run["config_json"]
+    assert RunConfig().digest() == run["config_digest"]  # and it is the default config
 
 
 def test_a_worker_simulates_each_pool_condition_once() -> None:
-    cfg = RunConfig.model_validate({"evolution": {"condition_pool_size": 6}})
+    cfg = RunConfig.model_validate({"evolution": {"common_random_numbers": False, "condition_pool_size": 6}})
     with TrialRunner(cfg) as runner:
         genome = runner.layout.to_bytes(runner.layout.zeros())
         for seed in condition_pool(cfg.seed, 6):

@@ -110,7 +110,7 @@ class EvolutionConfig(Section):
 
     # --- evaluation and storage ---------------------------------------------------------------
     common_random_numbers: bool = Field(
-        default=False,
+        default=True,
         description=(
             "all individuals of one deme in one generation share the same trial seeds, so they are "
             "compared under the same pushes; off: each individual gets its own seeds (from the "
@@ -118,13 +118,15 @@ class EvolutionConfig(Section):
         ),
     )
     condition_pool_size: int = Field(
-        default=200,
+        default=0,
         ge=0,
         le=100_000,
         description=(
-            "trial conditions in the run's fixed pool: each individual draws its five trials, distinct, "
-            "from the pool afresh in every generation, so luck is its own and not its deme's, while "
-            "workers simulate each condition's pre-walk phase once (0: no pool, fresh seeds per trial)"
+            "with common_random_numbers off: trial conditions in the run's fixed pool, from which each "
+            "individual draws its five trials, distinct, afresh in every generation, while workers "
+            "simulate each condition's pre-walk phase once (0: no pool, fresh seeds per trial). Its "
+            "luck is then its own, not its deme's, but selection within a deme is much weaker: see "
+            "docs/results.md"
         ),
     )
     genome_retention: Literal["population_and_best", "all"] = Field(
