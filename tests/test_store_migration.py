@@ -15,8 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import master.store as store_mod
-from master.store import SCHEMA_VERSION, EvaluationRecord, IndividualRecord, Store, StoreError, TrialRecord
+from master.store import SCHEMA_VERSION, EvaluationRecord, IndividualRecord, Store, StoreError, TrialRecord, migrations
 from tests.test_store import CFG, founders, one_generation
 
 V1_DDL = """
@@ -186,13 +185,13 @@ def test_a_failed_upgrade_leaves_the_version_1_file_as_it_was(tmp_path: Path, mo
     p = tmp_path / "v1.sqlite"
     write_v1(p)
     before = _dump(p)
-    upgrade = store_mod._UPGRADES[1]
+    upgrade = migrations.UPGRADES[1]
 
     def upgrade_then_fail(con: sqlite3.Connection) -> None:
         upgrade(con)  # every step done, none committed
         raise OSError("disk full")
 
-    monkeypatch.setitem(store_mod._UPGRADES, 1, upgrade_then_fail)
+    monkeypatch.setitem(migrations.UPGRADES, 1, upgrade_then_fail)
     with pytest.raises(OSError, match="disk full"):
         Store(p, create=False)
     assert schema_of(p) == ("1", _v1_tables(), _v1_individual_columns())
