@@ -1,0 +1,358 @@
+"""The job book: one run's evaluation jobs, their leases and their outcomes, as plain code.
+
+Everything the dispatcher decides about jobs is decided here, with no network, no thread and no
+clock of its own: every time is passed in as `now` (monotonic s), so each rule is tested by
+calling methods (tests/test_job_book.py). The rules:
+
+* a batch replaces the one before; its jobs queue in the order given;
+* a worker asking for jobs takes at most min(capacity, max_batch) from the front of the queue,
+  each leased to it until now + lease_s; what it already holds does not count against it, so a
+  worker may hold its next job while it evaluates one (prefetch);
+* a job goes back to the queue, at the front (re-issued jobs hold up the generation), when its
+  lease runs out, when its worker leaves, when the reply that carried it failed, or when its
+  worker reports a failure; after max_failures failures it is given up, and the batch's reader
+  gets a JobFailedError instead of a result;
+* the first valid result of a job wins, whoever sends it (evaluation is deterministic, so the late
+  copy of a worker whose lease ran out is as good as the re-issued one's); every later copy, and
+  a result for the batch before, is acked "duplicate" and dropped. A result whose trial seeds are
+  not its job's is "rejected", one of another run "unknown-run", one of a job never issued
+  "unknown-job"; only the worker holding a job can fail it.
+
+The book never changes a job or a result, so the run's outcome does not depend on it. It is not
+thread-safe: one thread (the dispatcher's) owns it. What it does is told to `notify` as a
+DispatchEvent, on that thread; `notify` must not raise.
+"""
+
+from __future__ import annotations
+
+import collections
+import heapq
+import itertools
+import logging
+import queue
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+from common.messages import EvalJob, EvalResult
+from common.protocol import AckStatus, JobFailure
+
+log = logging.getLogger(__name__)
+
+
+class JobFailedError(RuntimeError):
+    """A job that failed on workers max_failures times; raised from the evaluate_batch iterator."""
+
+    def __init__(self, job_id: str, errors: Sequence[str]) -> None:
+        super().__init__(f"job {job_id} failed {len(errors)} times: " + " | ".join(errors))
+        self.job_id = job_id
+        self.errors = tuple(errors)
+
+
+@dataclass(frozen=True, slots=True)
+class DispatchEvent:
+    """What the dispatcher did, for observers (tests, logs): kind and its subject.
+
+    kinds: leased, reissued (detail: worker-lost, lease-expired, failed, reply-failed), accepted,
+    duplicate, dropped (detail: the reason), held (results before the first batch), worker-joined,
+    worker-left, config-served, submitted, cancelled.
+    """
+
+    kind: str
+    job_id: str = ""
+    worker: str = ""
+    detail: str = ""
+
+
+Notify = Callable[[DispatchEvent], None]
+
+
+@dataclass(frozen=True, slots=True)
+class DispatchStats:
+    """A snapshot of the dispatcher's state; evals_per_s over the last rate window."""
+
+    workers: tuple[str, ...] = ()
+    jobs_total: int = 0
+    jobs_done: int = 0
+    jobs_queued: int = 0
+    jobs_in_flight: int = 0
+    reissued_total: int = 0
+    accepted_total: int = 0
+    evals_per_s: float = 0.0
+
+
+_QUEUED, _LEASED, _DONE = "queued", "leased", "done"
+
+
+@dataclass(slots=True)
+class _Entry:
+    job: EvalJob
+    state: str = _QUEUED
+    worker: str = ""
+    seq: int = 0  # lease number: a stale heap entry has an older one
+    errors: list[str] = field(default_factory=list)
+
+
+@dataclass(slots=True)
+class Batch:
+    """One submitted batch: its jobs by id, the outcomes its reader waits on, how many are still open."""
+
+    entries: dict[str, _Entry]
+    out: queue.Queue[EvalResult | JobFailedError]
+    remaining: int
+
+    @classmethod
+    def of(cls, jobs: Sequence[EvalJob], run_id: str, digest: str) -> Batch:
+        """A batch of these jobs; ValueError for a job of another run or config, or a job id given twice."""
+        entries: dict[str, _Entry] = {}
+        for job in jobs:
+            if job.run_id != run_id or job.config_digest != digest:
+                raise ValueError(
+                    f"job {job.job_id} is for run {job.run_id!r} config {job.config_digest[:12]}; "
+                    f"this dispatcher serves {run_id!r} config {digest[:12]}"
+                )
+            if job.job_id in entries:
+                raise ValueError(f"job id {job.job_id} appears twice in one batch")
+            entries[job.job_id] = _Entry(job)
+        return cls(entries, queue.Queue(), len(entries))
+
+
+class JobBook:
+    """One run's queue, leases, re-issues and acknowledgements (the rules: this module's docstring).
+
+    lease_s: how long a worker may hold a job (s); max_batch: the most jobs one request takes;
+    max_failures: failures of one job before it is given up; rate_window_s: the window of
+    evals_per_s (s).
+    """
+
+    def __init__(
+        self,
+        run_id: str,
+        lease_s: float,
+        *,
+        max_batch: int = 256,
+        max_failures: int = 3,
+        rate_window_s: float = 30.0,
+        notify: Notify | None = None,
+    ) -> None:
+        if lease_s <= 0:
+            raise ValueError(f"lease_s={lease_s} must be positive")
+        self.run_id = run_id
+        self.lease_s = float(lease_s)
+        self.max_batch = max_batch
+        self.max_failures = max_failures
+        self.rate_window_s = rate_window_s
+        self._notify = notify
+        self._batch: Batch | None = None
+        self._previous: frozenset[str] = frozenset()  # ids of the batch before, for "duplicate"
+        self._queue: collections.deque[str] = collections.deque()  # may hold stale ids: see take
+        self._n_queued = 0
+        self._leases: list[tuple[float, int, str]] = []  # heap of (deadline, seq, job id)
+        self._by_worker: dict[str, set[str]] = collections.defaultdict(set)
+        self._alive: set[str] = set()
+        self._seq = itertools.count(1)
+        self._accept_times: collections.deque[float] = collections.deque()
+        self._reissued = 0
+        self._accepted = 0
+        self._ever_submitted = False
+
+    def _emit(self, kind: str, job_id: str = "", worker: str = "", detail: str = "") -> None:
+        if self._notify is not None:
+            self._notify(DispatchEvent(kind, job_id, worker, detail))
+
+    # -- what there is --------------------------------------------------------------------------
+    @property
+    def batch(self) -> Batch | None:
+        """The current batch, if any."""
+        return self._batch
+
+    @property
+    def ever_submitted(self) -> bool:
+        """Whether any batch was ever submitted (results before the first are held by the dispatcher)."""
+        return self._ever_submitted
+
+    @property
+    def n_queued(self) -> int:
+        """Jobs of the current batch waiting to be leased."""
+        return self._n_queued
+
+    def next_expiry(self) -> float | None:
+        """When the soonest lease may run out (monotonic s; it may since have ended), None with none."""
+        return self._leases[0][0] if self._leases else None
+
+    def stats(self, now: float, elapsed_s: float) -> DispatchStats:
+        """A snapshot at `now`; elapsed_s: how long the dispatcher has run (s), for the rate's span."""
+        while self._accept_times and self._accept_times[0] < now - self.rate_window_s:
+            self._accept_times.popleft()
+        span = min(self.rate_window_s, max(1e-3, elapsed_s))
+        b = self._batch
+        return DispatchStats(
+            workers=tuple(sorted(self._alive)),
+            jobs_total=len(b.entries) if b else 0,
+            jobs_done=len(b.entries) - b.remaining if b else 0,
+            jobs_queued=self._n_queued,
+            jobs_in_flight=sum(len(v) for v in self._by_worker.values()),
+            reissued_total=self._reissued,
+            accepted_total=self._accepted,
+            evals_per_s=len(self._accept_times) / span,
+        )
+
+    # -- batches ------------------------------------------------------------------------------
+    def submit(self, batch: Batch) -> None:
+        """Make `batch` the current one, its jobs queued in order; the batch before is retired."""
+        self._retire()
+        self._batch = batch
+        self._queue.extend(batch.entries)
+        self._n_queued = len(batch.entries)
+        self._emit("submitted", detail=str(len(batch.entries)))
+        self._ever_submitted = True
+
+    def cancel(self, batch: Batch) -> bool:
+        """Retire `batch` if it is still the current one (its reader stopped waiting); True if it was."""
+        if self._batch is not batch:
+            return False
+        self._retire()
+        self._emit("cancelled")
+        return True
+
+    def _retire(self) -> None:
+        if self._batch is not None:
+            self._previous = frozenset(self._batch.entries)
+        self._batch = None
+        self._queue.clear()
+        self._n_queued = 0
+        self._leases.clear()
+        self._by_worker.clear()
+
+    # -- leases -------------------------------------------------------------------------------
+    def take(self, worker: str, capacity: int, now: float) -> list[EvalJob]:
+        """Lease up to min(capacity, max_batch) queued jobs to `worker` until now + lease_s, front first."""
+        batch = self._batch
+        taken: list[EvalJob] = []
+        if batch is None:
+            return taken
+        n = min(capacity, self.max_batch)
+        while self._queue and len(taken) < n:
+            e = batch.entries.get(self._queue.popleft())
+            if e is None or e.state != _QUEUED:
+                continue  # stale: this id was leased or done since it was queued
+            e.state, e.worker, e.seq = _LEASED, worker, next(self._seq)
+            self._n_queued -= 1
+            heapq.heappush(self._leases, (now + self.lease_s, e.seq, e.job.job_id))
+            self._by_worker[worker].add(e.job.job_id)
+            taken.append(e.job)
+            self._emit("leased", e.job.job_id, worker)
+        return taken
+
+    def put_back(self, worker: str, jobs: Sequence[EvalJob]) -> None:
+        """Queue again the jobs leased to `worker` by a reply that never reached it."""
+        for job in jobs:
+            e = self._batch.entries.get(job.job_id) if self._batch else None
+            if e is not None and e.state == _LEASED and e.worker == worker:
+                self._requeue(e, "reply-failed")
+
+    def expire(self, now: float) -> None:
+        """Issue again every job whose lease has run out by `now`."""
+        batch = self._batch
+        while self._leases and self._leases[0][0] <= now:
+            _, seq, job_id = heapq.heappop(self._leases)
+            e = batch.entries.get(job_id) if batch else None
+            if e is not None and e.state == _LEASED and e.seq == seq:
+                log.warning("lease of job %s on worker %s expired; issuing it again", job_id, e.worker)
+                self._requeue(e, "lease-expired")
+
+    def _requeue(self, e: _Entry, reason: str) -> None:
+        if e.state == _LEASED:
+            self._by_worker[e.worker].discard(e.job.job_id)
+        e.state, e.worker = _QUEUED, ""
+        self._queue.appendleft(e.job.job_id)  # re-issued jobs hold up the generation: first out
+        self._n_queued += 1
+        self._reissued += 1
+        self._emit("reissued", e.job.job_id, detail=reason)
+
+    # -- workers ------------------------------------------------------------------------------
+    def worker_joined(self, worker: str) -> None:
+        """A worker's token appeared."""
+        if worker not in self._alive:
+            self._alive.add(worker)
+            log.info("worker %s joined", worker)
+            self._emit("worker-joined", worker=worker)
+
+    def worker_left(self, worker: str) -> None:
+        """A worker's token went: every job it holds is issued again."""
+        self._alive.discard(worker)
+        log.info("worker %s left", worker)
+        self._emit("worker-left", worker=worker)
+        batch = self._batch
+        for job_id in sorted(self._by_worker.pop(worker, set())):
+            e = batch.entries.get(job_id) if batch else None
+            if e is not None and e.state == _LEASED and e.worker == worker:
+                log.warning("worker %s left holding job %s; issuing it again", worker, job_id)
+                self._requeue(e, "worker-lost")
+
+    # -- outcomes -----------------------------------------------------------------------------
+    def accept(self, res: EvalResult, worker: str, now: float) -> AckStatus:
+        """A result from `worker` at `now`: "accepted" (and given to the batch's reader) if it is the first."""
+        e = self._lookup(res.run_id, res.job_id, worker, "a result")
+        if isinstance(e, str):
+            return e
+        seeds = tuple(t.seed for t in res.trials)
+        if seeds != e.job.trial_seeds:
+            log.warning("rejected result of job %s from %s: trial seeds %s, job has %s",
+                        res.job_id, worker, seeds, e.job.trial_seeds)
+            self._emit("dropped", res.job_id, worker, "rejected")
+            return "rejected"
+        self._settle(e)
+        assert self._batch is not None
+        self._batch.remaining -= 1
+        self._accepted += 1
+        self._accept_times.append(now)
+        self._batch.out.put(res)
+        self._emit("accepted", res.job_id, worker)
+        return "accepted"
+
+    def fail(self, fail: JobFailure, worker: str) -> AckStatus:
+        """A failure report from `worker`: the job is issued again, or given up after max_failures."""
+        e = self._lookup(fail.run_id, fail.job_id, worker, "a failure")
+        if isinstance(e, str):
+            return e
+        if e.state != _LEASED or e.worker != worker:
+            # Only the worker holding a job can fail it: a failure from anyone else (a copy whose
+            # lease ran out, or forged bytes naming a guessable job id) must not stop the run.
+            log.warning("ignored a failure of job %s from %s, which does not hold it", fail.job_id, worker)
+            self._emit("dropped", fail.job_id, worker, "not-holder")
+            return "rejected"
+        log.warning("job %s failed on worker %s: %s", fail.job_id, worker, fail.error)
+        e.errors.append(f"{worker}: {fail.error}")
+        if len(e.errors) >= self.max_failures:
+            self._settle(e)
+            assert self._batch is not None
+            self._batch.out.put(JobFailedError(fail.job_id, e.errors))
+        else:
+            self._requeue(e, "failed")
+        return "accepted"
+
+    def _lookup(self, run_id: str, job_id: str, worker: str, what: str) -> _Entry | AckStatus:
+        if run_id != self.run_id:
+            log.warning("dropped %s for unknown run %r (job %s, worker %s)", what, run_id, job_id, worker)
+            self._emit("dropped", job_id, worker, "unknown-run")
+            return "unknown-run"
+        e = self._batch.entries.get(job_id) if self._batch else None
+        if e is None:
+            if job_id in self._previous:
+                self._emit("duplicate", job_id, worker)
+                return "duplicate"
+            log.warning("dropped %s for unknown job %s (worker %s)", what, job_id, worker)
+            self._emit("dropped", job_id, worker, "unknown-job")
+            return "unknown-job"
+        if e.state == _DONE:
+            self._emit("duplicate", job_id, worker)
+            return "duplicate"
+        return e
+
+    def _settle(self, e: _Entry) -> None:
+        """Take a job out of the queue and its lease: it has an outcome."""
+        if e.state == _LEASED:
+            self._by_worker[e.worker].discard(e.job.job_id)
+        elif e.state == _QUEUED:
+            self._n_queued -= 1  # its id stays in the deque, stale
+        e.state = _DONE

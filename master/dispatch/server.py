@@ -1,0 +1,388 @@
+"""The Dispatcher: the job book (book.py) served over one Zenoh session, with the run's other queryables.
+
+Two threads: the dispatcher thread owns the book and every query about jobs (zenoh callbacks only
+enqueue: a blocking callback stalls other keys, zenoh.md (g)); RunQueries' thread (queries.py)
+answers status, best and history, which call the master's callbacks. What this module adds to the
+book is the network's side: long polls parked until jobs come, results held until the first
+batch, replies that fail, the workers' liveliness tokens, and queries always dropped so that
+their gets end. Bad input (malformed bytes, another protocol version, unknown job or run) is
+logged and dropped with an error reply; it never stops the dispatcher. The keys and their
+replies are listed in the package's docstring.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import zenoh
+
+from common import keys, wire
+from common.config import RunConfig
+from common.messages import EvalJob, EvalResult
+from common.protocol import (
+    AckStatus,
+    ConfigReply,
+    JobBatch,
+    JobRequest,
+    ResultAck,
+    ResultBatch,
+    RunInfo,
+    StatusReport,
+)
+from common.wire import MSGPACK, WireError
+from master.dispatch.book import Batch, DispatchEvent, DispatchStats, JobBook, JobFailedError
+from master.dispatch.queries import BestFn, HistoryFn, RunQueries, StatusFn
+from master.dispatch.replies import drop, reply_err
+
+log = logging.getLogger(__name__)
+
+Observer = Callable[[DispatchEvent], None]
+
+
+@dataclass(slots=True)
+class _Parked:
+    query: zenoh.Query
+    worker: str
+    capacity: int
+    deadline: float
+
+
+class Dispatcher:
+    """Owns one run's job queue and serves it over a Zenoh session (the caller owns the session).
+
+    One batch at a time: evaluate_batch replaces an unfinished batch. `observer` is called on the
+    dispatcher's threads (and zenoh's, for config-served): it must be quick and thread-safe.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        run_id: str,
+        cfg: RunConfig,
+        lease_s: float,
+        *,
+        status_fn: StatusFn | None = None,
+        best_fn: BestFn | None = None,
+        history_fn: HistoryFn | None = None,
+        observer: Observer | None = None,
+        max_batch: int = 256,
+        max_wait_s: float = 10.0,
+        max_failures: int = 3,
+        rate_window_s: float = 30.0,
+        early_hold_s: float = 30.0,
+    ) -> None:
+        if lease_s <= 0:
+            raise ValueError(f"lease_s={lease_s} must be positive")
+        self.session = session
+        self.run_id = keys.check_run_id(run_id)
+        self.cfg = cfg
+        self.digest = cfg.digest()
+        self.lease_s = float(lease_s)
+        self.max_batch = max_batch
+        self.max_wait_s = max_wait_s
+        self.max_failures = max_failures
+        self.rate_window_s = rate_window_s
+        self.early_hold_s = early_hold_s
+        #: When set (e.g. to the engine's stop event), a waiting result iterator ends early.
+        self.stop: threading.Event | None = None
+        self._observer = observer
+        self.started_at = time.time()
+
+        # Dispatcher-thread state: touched by _loop only.
+        self._inbox: queue.Queue[tuple[Any, ...]] = queue.Queue()
+        self._book = JobBook(self.run_id, self.lease_s, max_batch=max_batch, max_failures=max_failures,
+                             rate_window_s=rate_window_s, notify=self._notify)
+        self._parked: collections.deque[_Parked] = collections.deque()
+        self._stats = DispatchStats()
+        self._closed = threading.Event()
+        # Results that arrive before the first batch (a restarted master whose engine is still
+        # loading) are held, so the retries of workers that finished before the restart count.
+        self._early: collections.deque[tuple[float, zenoh.Query, ResultBatch]] = collections.deque()
+
+        self._config_reply = wire.encode(ConfigReply.of(self.run_id, cfg))
+        self._info_reply = wire.encode(
+            RunInfo(run_id=self.run_id, config_digest=self.digest, started_at=self.started_at)
+        )
+        self._queries = RunQueries(self.run_id, cfg, self.stats, status_fn=status_fn, best_fn=best_fn,
+                                   history_fn=history_fn)
+        self._threads = [threading.Thread(target=self._loop, name=f"dispatch-{run_id}", daemon=True)]
+        self._threads[0].start()
+        self._threads.append(self._queries.thread)
+        self._declared: list[Any] = []
+        try:
+            self._declare()
+        except BaseException:
+            self.close()
+            raise
+
+    # -- declarations (callbacks only enqueue or send a precomputed reply) ----------------------
+    def _declare(self) -> None:
+        s, run, inbox = self.session, self.run_id, self._inbox
+        # One at a time, so that close() undeclares whatever was declared before a failure: a
+        # callback left declared keeps the process from exiting (zenoh.md (g)).
+        add = self._declared.append
+        add(s.declare_queryable(keys.jobs(run), lambda q: inbox.put(("jobs", q))))
+        add(s.declare_queryable(keys.results(run), lambda q: inbox.put(("results", q))))
+        add(s.declare_queryable(keys.config(run, self.digest), self._on_config))
+        add(s.declare_queryable(keys.run_info(run), self._on_info))
+        self._queries.declare(s, add)
+        add(s.liveliness().declare_subscriber(
+            keys.workers_all(),
+            lambda smp: inbox.put(("live", str(smp.key_expr), smp.kind == zenoh.SampleKind.PUT)),
+            history=True,
+        ))
+
+    def _on_config(self, q: zenoh.Query) -> None:
+        with q:
+            q.reply(keys.config(self.run_id, self.digest), self._config_reply, encoding=MSGPACK)
+        self._emit("config-served")
+
+    def _on_info(self, q: zenoh.Query) -> None:
+        with q:
+            q.reply(keys.run_info(self.run_id), self._info_reply, encoding=MSGPACK)
+
+    # -- the engine's side ------------------------------------------------------------------------
+    def evaluate_batch(self, jobs: Sequence[EvalJob]) -> Iterator[EvalResult]:
+        """Queue these jobs (replacing any unfinished batch) and yield each job's first result.
+
+        Raises ValueError at once for jobs of another run or config, or duplicate job ids; the
+        iterator raises JobFailedError when a job failed on workers max_failures times.
+        """
+        if self._closed.is_set():
+            raise RuntimeError("dispatcher is closed")
+        batch = Batch.of(jobs, self.run_id, self.digest)
+        self._inbox.put(("submit", batch))
+        return self._results(batch)
+
+    def _results(self, batch: Batch) -> Iterator[EvalResult]:
+        n = 0
+        try:
+            while n < len(batch.entries):
+                try:
+                    item = batch.out.get(timeout=0.5)  # a timeout keeps Ctrl-C responsive
+                except queue.Empty:
+                    if self._closed.is_set():
+                        raise RuntimeError("dispatcher closed before the batch finished") from None
+                    if self.stop is not None and self.stop.is_set():
+                        return  # the engine was asked to stop: it keeps what it has, a restart does the rest
+                    continue
+                if isinstance(item, JobFailedError):
+                    raise item
+                n += 1
+                yield item
+        finally:
+            if n < len(batch.entries):
+                self._inbox.put(("cancel", batch))
+
+    def stats(self) -> DispatchStats:
+        """The latest snapshot of the dispatcher's state."""
+        return self._stats
+
+    def close(self) -> None:
+        """Undeclare everything and stop the threads; parked workers get empty batches."""
+        if self._closed.is_set():
+            return
+        for d in self._declared:
+            try:
+                d.undeclare()
+            except Exception as err:  # the session may already be closed
+                log.debug("undeclare failed: %s", err)
+        self._declared.clear()
+        self._closed.set()
+        self._inbox.put(("stop",))
+        self._queries.stop()
+        for t in self._threads:
+            if t is not threading.current_thread():
+                t.join(timeout=10)
+
+    def __enter__(self) -> Dispatcher:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- the dispatcher thread ----------------------------------------------------------------
+    def _notify(self, event: DispatchEvent) -> None:
+        if self._observer is not None:
+            try:
+                self._observer(event)
+            except Exception:
+                log.exception("dispatch observer failed")
+
+    def _emit(self, kind: str, job_id: str = "", worker: str = "", detail: str = "") -> None:
+        self._notify(DispatchEvent(kind, job_id, worker, detail))
+
+    def _loop(self) -> None:
+        while True:
+            now = time.monotonic()
+            expiry = self._book.next_expiry()
+            wake = min(
+                [0.5]
+                + ([expiry - now] if expiry is not None else [])
+                + ([min(p.deadline for p in self._parked) - now] if self._parked else [])
+                + ([self._early[0][0] - now] if self._early else [])
+            )
+            events: list[tuple[Any, ...]] = []
+            try:
+                events.append(self._inbox.get(timeout=max(0.0, wake)))
+                # Drain what else is waiting, so a burst costs one round of expiry and snapshot.
+                while len(events) < 256:
+                    events.append(self._inbox.get_nowait())
+            except queue.Empty:
+                pass
+            for i, ev in enumerate(events):
+                if ev[0] == "stop":
+                    for later in events[i + 1:]:
+                        if later[0] in ("jobs", "results"):
+                            drop(later[1])
+                    self._shutdown()
+                    return
+                try:
+                    self._handle(ev)
+                except Exception:
+                    log.exception("dispatcher: error handling %s; continuing", ev[0])
+            try:
+                now = time.monotonic()
+                self._expire(now)
+                self._serve_parked(now)
+                self._stats = self._book.stats(now, time.time() - self.started_at)
+            except Exception:
+                log.exception("dispatcher: error in housekeeping; continuing")
+
+    def _handle(self, ev: tuple[Any, ...]) -> None:
+        kind = ev[0]
+        if kind == "jobs":
+            self._on_job_request(ev[1])
+        elif kind == "results":
+            self._on_results(ev[1])
+        elif kind == "live":
+            self._on_liveliness(ev[1], ev[2])
+        elif kind == "submit":
+            self._submit(ev[1])
+        elif kind == "cancel":
+            self._book.cancel(ev[1])
+
+    def _shutdown(self) -> None:
+        for p in self._parked:
+            self._reply_batch(p.query, p.worker, [])
+        self._parked.clear()
+        for _, q, _ in self._early:
+            drop(q)  # unanswered: the worker sends again to whichever master comes next
+        self._early.clear()
+        while True:  # queries still waiting in the inbox: end their gets now
+            try:
+                ev = self._inbox.get_nowait()
+            except queue.Empty:
+                break
+            if ev[0] in ("jobs", "results"):
+                drop(ev[1])
+
+    def _submit(self, batch: Batch) -> None:
+        self._book.submit(batch)
+        while self._early:
+            _, q, rb = self._early.popleft()
+            self._answer_results(q, rb)
+
+    def _expire(self, now: float) -> None:
+        while self._early and self._early[0][0] <= now:
+            _, q, rb = self._early.popleft()
+            self._answer_results(q, rb)
+        self._book.expire(now)
+        if any(p.deadline <= now for p in self._parked):
+            keep: collections.deque[_Parked] = collections.deque()
+            for p in self._parked:
+                if p.deadline <= now:
+                    self._reply_batch(p.query, p.worker, [])
+                else:
+                    keep.append(p)
+            self._parked = keep
+
+    def _serve_parked(self, now: float) -> None:
+        while self._parked and self._book.n_queued > 0:
+            p = self._parked.popleft()
+            self._reply_batch(p.query, p.worker, self._book.take(p.worker, p.capacity, now))
+
+    def _reply_batch(self, query: zenoh.Query, worker: str, jobs: list[EvalJob]) -> None:
+        try:
+            query.reply(keys.jobs(self.run_id), wire.encode(JobBatch(run_id=self.run_id, jobs=jobs)),
+                        encoding=MSGPACK)
+        except Exception as err:
+            # The worker never got these jobs: put them back rather than wait for the lease.
+            log.warning("job reply to %s failed (%s); re-queueing %d jobs", worker, err, len(jobs))
+            self._book.put_back(worker, jobs)
+        finally:
+            drop(query)
+
+    # -- requests from workers ----------------------------------------------------------------
+    def _on_job_request(self, query: zenoh.Query) -> None:
+        try:
+            req = wire.decode(query.payload, JobRequest)
+        except WireError as err:
+            log.warning("dropped a job request: %s", err)
+            self._emit("dropped", detail=f"job request: {err}")
+            reply_err(query, f"bad job request: {err}")
+            return
+        now = time.monotonic()
+        jobs = self._book.take(req.worker_id, req.capacity, now)
+        if jobs or req.wait_s <= 0 or req.capacity == 0:
+            self._reply_batch(query, req.worker_id, jobs)
+        else:
+            self._parked.append(
+                _Parked(query, req.worker_id, req.capacity, now + min(req.wait_s, self.max_wait_s))
+            )
+
+    def _on_results(self, query: zenoh.Query) -> None:
+        try:
+            rb = wire.decode(query.payload, ResultBatch)
+        except WireError as err:
+            log.warning("dropped a result batch: %s", err)
+            self._emit("dropped", detail=f"results: {err}")
+            reply_err(query, f"bad result batch: {err}")
+            return
+        if not self._book.ever_submitted and self.early_hold_s > 0:
+            self._early.append((time.monotonic() + self.early_hold_s, query, rb))
+            self._emit("held", worker=rb.worker_id, detail=str(len(rb.results) + len(rb.failures)))
+            return
+        self._answer_results(query, rb)
+
+    def _answer_results(self, query: zenoh.Query, rb: ResultBatch) -> None:
+        acks: dict[str, AckStatus] = {}
+        now = time.monotonic()
+        for res in rb.results:
+            acks[res.job_id] = self._book.accept(res, rb.worker_id, now)
+        for fail in rb.failures:
+            acks[fail.job_id] = self._book.fail(fail, rb.worker_id)
+        try:
+            query.reply(keys.results(self.run_id), wire.encode(ResultAck(run_id=self.run_id, acks=acks)),
+                        encoding=MSGPACK)
+        except Exception as err:
+            log.warning("ack to %s failed: %s", rb.worker_id, err)  # the worker will send again
+        finally:
+            drop(query)
+
+    def _on_liveliness(self, key: str, alive: bool) -> None:
+        worker = keys.worker_of(key)
+        if worker is None:
+            return
+        if alive:
+            self._book.worker_joined(worker)
+            return
+        self._book.worker_left(worker)
+        keep: collections.deque[_Parked] = collections.deque()
+        for p in self._parked:
+            if p.worker == worker:
+                drop(p.query)  # its get is gone with it; leasing to it would only wait out the lease
+            else:
+                keep.append(p)
+        self._parked = keep
+
+    def status_report(self) -> StatusReport:
+        """The current StatusReport: the engine's callback plus the dispatcher's snapshot."""
+        return self._queries.status_report()
