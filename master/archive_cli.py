@@ -1,20 +1,17 @@
 """The commands that move a run between machines: `demewalk archive` and `demewalk restore`.
 
 `register(subparsers)` adds them to the `demewalk` parser. A bad archive, a foreign file or a name
-already taken prints one line on stderr and exits with 2; nothing is created.
+already taken prints one line on stderr and exits with 2 (cli_support); nothing is created.
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
-from collections.abc import Callable
 from pathlib import Path
 
 from common.argtypes import positive_int
 from master.archive import DEFAULT_KEEP_EVERY, ArchiveError, ArchiveSummary
-
-Handler = Callable[[argparse.Namespace], int]
+from master.cli_support import guarded
 
 
 def _show(verb: str, s: ArchiveSummary) -> None:
@@ -49,20 +46,6 @@ def cmd_restore(args: argparse.Namespace) -> int:
     return 0
 
 
-def _guarded(handler: Handler) -> Handler:
-    """Turn the expected errors into one line on stderr and exit code 2."""
-    def run(args: argparse.Namespace) -> int:
-        from master.export import VizError
-        from master.store import StoreError
-
-        try:
-            return handler(args)
-        except (ArchiveError, StoreError, VizError) as err:
-            print(f"demewalk {args.command}: {err}", file=sys.stderr)
-            return 2
-    return run
-
-
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add `archive` and `restore` to the demewalk parser."""
     p = sub.add_parser("archive", help="write a run to one compact, versioned file that another machine continues")
@@ -71,10 +54,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--out", required=True, metavar="FILE", help="archive to write (replaced atomically)")
     p.add_argument("--keep-every", type=positive_int, default=DEFAULT_KEEP_EVERY, metavar="N",
                    help=f"keep each deme's best genome every N generations (default {DEFAULT_KEEP_EVERY})")
-    p.set_defaults(func=_guarded(cmd_archive))
+    p.set_defaults(func=guarded(cmd_archive))
     p = sub.add_parser("restore", help="put an archived run into a SQLite file, ready to continue")
     p.add_argument("archive", help="archive written by `demewalk archive`")
     p.add_argument("--db", metavar="PATH", help="SQLite file to restore into (new, or without a run of that name)")
     p.add_argument("--run", metavar="NAME", help="name of the restored run (default: the archived name)")
     p.add_argument("--check", action="store_true", help="only check the archive and say what it holds")
-    p.set_defaults(func=_guarded(cmd_restore))
+    p.set_defaults(func=guarded(cmd_restore))
