@@ -29,6 +29,10 @@ File layout, little-endian:
 
 Reading checks all of it, and that the config fits this code (its robot file and genome layout),
 before anything is written; a bad archive creates nothing.
+
+One module, though near 500 lines: it holds one concept, the format, whose writer (`_snapshot`)
+and reader (`_insert`, `_summary`) must agree table by table and column by column; side by side,
+a change to one shows what the other needs.
 """
 
 from __future__ import annotations
