@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import socket
 import threading
 import time
@@ -32,14 +33,24 @@ DEFAULT_MASTER_LISTEN = (f"tcp/0.0.0.0:{DEFAULT_PORT}",)
 DEFAULT_CONNECT = (f"tcp/127.0.0.1:{DEFAULT_PORT}",)
 
 
+def zenoh_reason(err: Exception) -> str:
+    """The part of a Zenoh error a user can act on, for a one-line message.
+
+    Zenoh's messages carry the Rust source location of the failure (" at /path/file.rs:86."), and a
+    config error wraps its message in a parser's debug form (`Message { msg: "...", location: ... }`):
+    this is the message alone, or the text before the first source location.
+    """
+    text = str(err)
+    found = re.search(r'msg: "(.*?)(?: at /|", location|" \})', text, re.DOTALL)
+    return found.group(1) if found else text.split(" at /", 1)[0]
+
+
 def _set(conf: zenoh.Config, key: str, value: Any) -> None:
     # insert_json5 takes JSON5 text, not a Python value (zenoh.md (e)).
     try:
         conf.insert_json5(key, json.dumps(value))
     except zenoh.ZError as err:
-        # Zenoh's message carries its source location; the first clause is the part that helps.
-        why = str(err).split(' at /', 1)[0].split('msg: "', 1)[-1]
-        raise ConfigError(f"bad Zenoh setting {key}={json.dumps(value)}: {why}") from None
+        raise ConfigError(f"bad Zenoh setting {key}={json.dumps(value)}: {zenoh_reason(err)}") from None
 
 
 def make_config(
@@ -128,7 +139,7 @@ def open_session(
         except zenoh.ZError as err:
             if (deadline is not None and time.monotonic() + delay > deadline) or (stop and stop.is_set()):
                 raise
-            log.warning("zenoh open failed (%s); retrying in %.1f s", str(err).split(" at ")[0], delay)
+            log.warning("zenoh open failed (%s); retrying in %.1f s", zenoh_reason(err), delay)
         if stop is not None:
             if stop.wait(delay):
                 raise InterruptedError("stopped while waiting to open the zenoh session")

@@ -11,7 +11,6 @@ from __future__ import annotations
 import contextlib
 import math
 import os
-import re
 import socket
 import sys
 import time
@@ -36,6 +35,7 @@ from common.zconf import (
     loopback_master_config,
     master_config,
     open_session,
+    zenoh_reason,
 )
 from master.dispatch import Dispatcher, StatusBoard
 from master.engine import Engine, EvaluateBatch, GenerationReport, start_run, stop_on_sigint
@@ -169,9 +169,7 @@ def _session_config(listen: list[str], connect: list[str], zenoh_config: str | N
     try:
         return master_config(listen, connect, zenoh_config)
     except zenoh.ZError as err:
-        found = re.search(r'msg: "(.*?)(?: at /|")', str(err))
-        text = found.group(1) if found else str(err).split(" at /")[0]
-        raise ConfigError(f"--listen/--connect/--zenoh-config: {text}") from None
+        raise ConfigError(f"--listen/--connect/--zenoh-config: {zenoh_reason(err)}") from None
 
 
 def _with_ticker(evaluate_batch: EvaluateBatch, out: TextIO) -> EvaluateBatch:
