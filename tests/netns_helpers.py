@@ -239,7 +239,7 @@ class _EventLog:
 
 def _master_main(events: Path, argv: Sequence[str]) -> int:
     import master.run_cmd as run_cmd
-    from common.cli import main
+    from master.cli import main
 
     # The real command; only its dispatcher gets an observer.
     run_cmd.Dispatcher = functools.partial(run_cmd.Dispatcher, observer=_EventLog(events))  # type: ignore[misc]

@@ -184,7 +184,7 @@ def test_restore_into_a_store_that_has_the_name_changes_nothing(tmp_path: Path, 
 # -- the commands, with real physics ------------------------------------------------------------------
 
 def _demewalk(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "common.cli", *args], cwd=cwd, capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "master.cli", *args], cwd=cwd, capture_output=True, text=True,
                           timeout=600, env={**os.environ, "PYTHONPATH": str(ROOT)})
 
 

@@ -23,7 +23,7 @@ from master.store import Store
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = Path(sys.executable).parent / "demewalk"
-ENTRY = [str(SCRIPT)] if SCRIPT.is_file() else [sys.executable, "-m", "common.cli"]
+ENTRY = [str(SCRIPT)] if SCRIPT.is_file() else [sys.executable, "-m", "master.cli"]
 
 
 @pytest.fixture(scope="module")

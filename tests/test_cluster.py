@@ -34,7 +34,7 @@ ROOT = Path(__file__).resolve().parents[1]
 GENERATIONS = 2
 
 
-def _spawn(*args: str, log: Path, module: Sequence[str] = ("common.cli",)) -> subprocess.Popen[bytes]:
+def _spawn(*args: str, log: Path, module: Sequence[str] = ("master.cli",)) -> subprocess.Popen[bytes]:
     """`python -m <module> args` (the demewalk command by default), its output to log."""
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     with open(log, "wb") as fh:

@@ -24,13 +24,13 @@ import zenoh
 from PIL import Image
 
 from common import keys
-from common.cli import main
 from common.config import RunConfig, apply_overrides
 from common.genome import GenomeLayout
 from common.messages import EvalJob, EvalResult, TrialResult
 from common.protocol import HistoryReport
 from common.zconf import free_port, loopback_endpoint, loopback_master_config, make_config
 from master import history as history_mod
+from master.cli import main
 from master.dashboard.server import Dashboard, bind, default_renderer
 from master.dispatch import Dispatcher, StatusBoard
 from master.engine import Engine, start_run
@@ -257,7 +257,7 @@ def test_the_progress_bar_passes_every_result_through() -> None:
 
 def test_no_pybullet_banner_on_the_screen(tmp_path: Path) -> None:
     """Both streams of a command that imports PyBullet and connects clients (a world and a render scene)."""
-    res = subprocess.run([sys.executable, "-m", "common.cli", "evaluate", "--genome", "zero", "--deme", "0",
+    res = subprocess.run([sys.executable, "-m", "master.cli", "evaluate", "--genome", "zero", "--deme", "0",
                           "--set", "trial.n_trials=1"], capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert res.returncode == 0, res.stderr
     assert "score (mean of 1 totals)" in res.stdout

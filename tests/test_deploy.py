@@ -18,9 +18,9 @@ from typing import Any
 import pytest
 import zenoh
 
-from common.cli import build_parser
 from common.config.world import DEFAULT_URDF
 from common.zconf import DEFAULT_PORT
+from master.cli import build_parser
 
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"

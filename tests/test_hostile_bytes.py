@@ -168,7 +168,7 @@ def master(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Master]:
     db, log = tmp / "run.db", tmp / "master.log"
     # Lease 2 s: jobs that hostile but valid requests take are issued again soon.
     with open(log, "wb") as fh:
-        proc = subprocess.Popen([sys.executable, "-m", "common.cli", "master", "--db", str(db), "--config",
+        proc = subprocess.Popen([sys.executable, "-m", "master.cli", "master", "--db", str(db), "--config",
                                  str(cfg_file), "--listen", ep, "--generations", "1000", "--lease", "2"],
                                 cwd=ROOT, stdout=fh, stderr=subprocess.STDOUT)
     try:
@@ -463,7 +463,7 @@ BAD_ARGUMENTS = (
 
 def test_a_bad_run_name_gets_one_line_and_exit_2_from_the_command(tmp_path: Path) -> None:
     db = tmp_path / "never.db"
-    out = subprocess.run([sys.executable, "-m", "common.cli", *BAD_ARGUMENTS[0], "--db", str(db)], cwd=ROOT,
+    out = subprocess.run([sys.executable, "-m", "master.cli", *BAD_ARGUMENTS[0], "--db", str(db)], cwd=ROOT,
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 2, out.stderr
     assert out.stderr.strip().splitlines() == [out.stderr.strip()] and "Traceback" not in out.stderr, out.stderr
@@ -474,7 +474,7 @@ def test_a_bad_run_name_gets_one_line_and_exit_2_from_the_command(tmp_path: Path
 @pytest.mark.parametrize("args", BAD_ARGUMENTS[1:], ids=lambda a: "-".join(a[:3]))
 def test_bad_arguments_of_run_and_master_get_one_line_and_exit_2(tmp_path: Path, args: list[str],
                                                                  capsys: pytest.CaptureFixture[str]) -> None:
-    from common.cli import main
+    from master.cli import main
 
     db = tmp_path / "never.db"
     # Listening on loopback only: should a check give way, nothing listens beyond this machine.

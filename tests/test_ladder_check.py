@@ -60,13 +60,13 @@ def test_bad_input_is_refused_with_a_clear_message() -> None:
         check_ladder(RunConfig(), demes=[19], n_conditions=5)
     with pytest.raises(ValueError, match="--conditions"):
         check_ladder(RunConfig(), demes=[0], n_conditions=2)
-    res = subprocess.run([sys.executable, "-m", "common.cli", "ladder-check", "--demes", "zero-3"],
+    res = subprocess.run([sys.executable, "-m", "master.cli", "ladder-check", "--demes", "zero-3"],
                          capture_output=True, text=True, timeout=120)
     assert res.returncode == 2 and "deme list" in res.stderr and "Traceback" not in res.stderr
 
 
 def test_set_applies_to_an_exported_controllers_config(tmp_path, capsys) -> None:
-    from common.cli import main
+    from master.cli import main
     from tests.viz_fixtures import run_cli, tiny_db_path
 
     class _Factory:  # tiny_db_path wants a TempPathFactory; one directory is all it uses

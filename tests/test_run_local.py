@@ -99,7 +99,7 @@ def test_a_real_run_process_stopped_mid_generation_resumes_identically(
     cfg_file = tmp_path / "cfg.json"
     cfg_file.write_text(cheap_config(retention).canonical_json())
     db = tmp_path / "run.db"
-    cmd = [sys.executable, "-m", "common.cli", "run", "--db", str(db), "--config", str(cfg_file),
+    cmd = [sys.executable, "-m", "master.cli", "run", "--db", str(db), "--config", str(cfg_file),
            "--generations", str(GENERATIONS), *(["--single-process"] if mode == "--single-process" else [])]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             start_new_session=True)

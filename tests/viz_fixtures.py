@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from common.cli import OneLineParser
+from common.cli_args import OneLineParser
 from common.config import RunConfig, apply_overrides
 from common.genome import GenomeLayout
 from master import viz_cli

@@ -1,0 +1,299 @@
+"""The `demewalk` command: one entry point, a subcommand per job.
+
+build_parser() mounts every package's commands in the order the help lists them: config, run,
+master, router, status, dashboard, best and the master's benchmarks are here; bench, worker and
+balance are the worker's (worker/cli.py); evaluate and ladder-check evaluate one genome
+(master/genome_cli.py); the commands that show a run are in master/viz_cli.py, the run archives
+in master/archive_cli.py. Each subcommand's work lives in the module that owns it; the handlers
+only parse arguments. main() turns the expected failures (bad config, missing files) into one
+clear line on stderr and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
+
+from common.argtypes import nonnegative_int, positive_float, positive_int
+from common.cli_args import OneLineParser, config_args, config_from_args, endpoints_arg, zenoh_config_arg
+from common.config import ConfigError, RunConfig
+from common.genome import GenomeError
+from master import archive_cli, genome_cli, viz_cli
+from master.archive import ArchiveError
+from master.dispatch import JobFailedError
+from master.store import StoreError
+from worker import cli as worker_cli
+
+if TYPE_CHECKING:
+    from common.cli_args import Subparsers
+
+
+def _client_args(p: argparse.ArgumentParser) -> None:
+    """Where a status client finds the master, and which run it asks about."""
+    endpoints_arg(p, "--connect", "Zenoh endpoint of a router or master (default tcp/127.0.0.1:7447)")
+    p.add_argument("--run", metavar="ID", help="run name (default: the only run on the network)")
+
+
+def _evaluations_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--evaluations", type=nonnegative_int, metavar="N",
+                   help="also stop at the first generation boundary with N evaluations done in total "
+                        "(an evaluation budget)")
+
+
+def _cmd_config(args: argparse.Namespace) -> int:
+    cfg = config_from_args(args)
+    print(json.dumps(cfg.model_dump(mode="json"), indent=2, sort_keys=True))
+    print(f"# digest {cfg.digest()}", file=sys.stderr)
+    return 0
+
+
+# -- the master's benchmarks, run by `demewalk bench` (worker/cli.py) ---------------------------------
+def _bench_master(cfg: RunConfig, args: argparse.Namespace) -> dict[str, Any]:
+    from common.genome import GenomeLayout
+    from master.engine import measure_lifecycle_ms
+
+    return measure_lifecycle_ms(GenomeLayout.from_config(cfg.trajectory, cfg.network))
+
+
+def _bench_cluster(cfg: RunConfig, args: argparse.Namespace) -> dict[str, Any]:
+    from master.bench_cluster import bench_cluster
+
+    return bench_cluster(cfg, args.workers, n_jobs=args.jobs, deme=args.deme)
+
+
+def _bench_cluster_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--workers", type=positive_int, default=2, help="cluster: worker processes")
+    p.add_argument("--jobs", type=positive_int, default=200, help="cluster: evaluations to time on each side")
+    p.add_argument("--deme", type=nonnegative_int, default=8, help="cluster: the deme whose test the jobs run")
+
+
+# -- runs ------------------------------------------------------------------------------------------
+def _cmd_run(args: argparse.Namespace) -> int:
+    import os
+    from pathlib import Path
+
+    from master.dashboard.server import DashboardError
+    from master.run_cmd import DEMO_GENERATIONS, run_local, write_demo_pictures
+
+    cfg = config_from_args(args) if (args.config or args.overrides) else None
+    generations = args.generations if args.generations is not None else (DEMO_GENERATIONS if args.demo else 50)
+    db = Path(args.db or ("runs/demo.db" if args.demo else "runs/demewalk.db"))
+    name = args.run or "main"
+    if args.from_archive:
+        from master.archive import restore_for_run
+
+        name, restored = restore_for_run(args.from_archive, db, args.run)
+        print(f"run {name!r} restored from {args.from_archive} into {db}" if restored else
+              f"run {name!r} is already in {db}: resuming it, --from-archive is not used")
+    try:
+        outcome = run_local(db, cfg, name=name, generations=generations, processes=args.processes,
+                            single_process=args.single_process, lease_s=args.lease,
+                            allow_change=args.allow_config_change, seed_from=[Path(p) for p in args.seed_from],
+                            evaluations=args.evaluations, dashboard_port=args.dashboard)
+    except DashboardError as err:
+        print(f"demewalk run: {err}", file=sys.stderr)
+        return 2
+    prog = os.path.relpath(sys.argv[0]) if os.sep in sys.argv[0] else "demewalk"
+    if args.demo and not outcome.stopped:
+        fig, index = write_demo_pictures(outcome)
+        print(f"Figure 6:    {fig.resolve()}")
+        print(f"the report:  {index.resolve()}  (open it in a browser)")
+    print(f"database: {outcome.db.resolve()} (run {outcome.run_name!r}, generation {outcome.generation})")
+    print(f"  look at it:  {prog} plot {outcome.db} --out deme-scores.png   (Figure 6)")
+    print(f"               {prog} report {outcome.db} --out report/   (an HTML page with a filmstrip and an animation)")
+    target = generations if outcome.stopped else outcome.generation + generations
+    budget = f" --evaluations {args.evaluations}" if outcome.stopped and args.evaluations is not None else ""
+    print(f"  {'resume' if outcome.stopped else 'continue'}:    {prog} run --db {outcome.db} --run {outcome.run_name} "
+          f"--generations {target}{budget}")
+    print(f"  watch it:    {prog} run --db {outcome.db} --run {outcome.run_name} --generations {target}{budget} "
+          "--dashboard 8080   (then open http://127.0.0.1:8080/)")
+    return 130 if outcome.stopped else 0
+
+
+def _cmd_master(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from master.run_cmd import run_master
+
+    cfg = config_from_args(args) if (args.config or args.overrides) else None
+    outcome = run_master(Path(args.db), cfg, name=args.run, generations=args.generations, listen=args.listen,
+                         connect=args.connect, lease_s=args.lease, allow_change=args.allow_config_change,
+                         zenoh_config=args.zenoh_config, evaluations=args.evaluations)
+    print(f"run {outcome.run_name!r} at generation {outcome.generation} in {outcome.db}")
+    return 130 if outcome.stopped else 0
+
+
+def _cmd_router(args: argparse.Namespace) -> int:
+    from master.router import run_router
+
+    return int(run_router(args.listen, config_file=args.zenoh_config) or 0)
+
+
+# -- asking a running master -----------------------------------------------------------------------
+def _unreachable(args: argparse.Namespace, err: Exception) -> int:
+    from common.zconf import zenoh_reason
+
+    where = ", ".join(args.connect) or "tcp/127.0.0.1:7447"
+    print(f"demewalk {args.command}: cannot reach {where} ({zenoh_reason(err)}); is a master or router "
+          "running there? (`demewalk run` prints its own endpoint)", file=sys.stderr)
+    return 2
+
+
+def _cmd_status(args: argparse.Namespace) -> int:
+    import zenoh
+
+    from master.status_client import status_main
+
+    try:
+        return status_main(args.connect, args.run, args.json, args.watch or 0.0, config_file=args.zenoh_config)
+    except zenoh.ZError as err:
+        return _unreachable(args, err)
+
+
+def _cmd_best(args: argparse.Namespace) -> int:
+    import zenoh
+
+    from master.status_client import best_main
+
+    try:
+        return best_main(args.connect, args.deme, args.out, args.run, config_file=args.zenoh_config)
+    except zenoh.ZError as err:
+        return _unreachable(args, err)
+
+
+def _cmd_dashboard(args: argparse.Namespace) -> int:
+    import zenoh
+
+    from master.dashboard.server import DashboardError, dashboard_main
+
+    try:
+        return dashboard_main(args.connect, args.run, args.port, args.host, config_file=args.zenoh_config)
+    except DashboardError as err:
+        print(f"demewalk dashboard: {err}", file=sys.stderr)
+        return 2
+    except zenoh.ZError as err:
+        return _unreachable(args, err)
+
+
+# -- the parser ------------------------------------------------------------------------------------
+def _add_run_commands(sub: Subparsers) -> None:
+    """`demewalk run` (a run on this machine) and `demewalk master` (a run served over Zenoh)."""
+    from master.run_cmd import DEFAULT_LEASE_S
+
+    p = sub.add_parser("run", help="start or resume a run and evolve it on this machine")
+    p.add_argument("--db", metavar="PATH", help="SQLite file (default runs/demewalk.db; runs/demo.db with --demo)")
+    p.add_argument("--run", metavar="NAME", help="run name inside the file (default main, or the archived name)")
+    p.add_argument("--generations", type=nonnegative_int, help="run until this many generations are done in total")
+    _evaluations_arg(p)
+    p.add_argument("--processes", type=nonnegative_int, default=0, help="local worker processes (0: one per core)")
+    p.add_argument("--single-process", action="store_true", help="evaluate in this process")
+    p.add_argument("--demo", action="store_true", help="a short demonstration run (make run)")
+    p.add_argument("--from-archive", metavar="FILE",
+                   help="continue the run of an archive (`demewalk archive`): restored into --db unless it is there")
+    p.add_argument("--dashboard", type=positive_int, nargs="?", const=8080, default=None, metavar="PORT",
+                   help="serve the live dashboard on this machine's PORT (default 8080) while the run goes")
+    p.add_argument("--allow-config-change", action="store_true",
+                   help="resume an existing run with a different config (recorded)")
+    p.add_argument("--lease", type=positive_float, default=DEFAULT_LEASE_S, metavar="S",
+                   help=f"seconds before a silent worker's job is re-issued (default {DEFAULT_LEASE_S:g})")
+    p.add_argument("--seed-from", action="append", default=[], metavar="FILE",
+                   help="start a new run from an exported controller (demewalk export), in its deme (repeatable)")
+    config_args(p)
+    p.set_defaults(func=_cmd_run)
+
+    p = sub.add_parser("master", help="run (or resume) the evolution, dispatching jobs over Zenoh")
+    p.add_argument("--db", required=True, metavar="PATH", help="SQLite file of the run")
+    p.add_argument("--run", default="main", metavar="NAME", help="run name inside the file (default main)")
+    p.add_argument("--generations", type=nonnegative_int, default=5000, help="run until this many generations in total")
+    _evaluations_arg(p)
+    endpoints_arg(p, "--listen", "Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
+    endpoints_arg(p, "--connect", "Zenoh router to connect to, e.g. tcp/router:7447 (repeatable)")
+    p.add_argument("--lease", type=positive_float, default=DEFAULT_LEASE_S, metavar="S",
+                   help=f"seconds before a silent worker's job is re-issued (default {DEFAULT_LEASE_S:g})")
+    p.add_argument("--allow-config-change", action="store_true",
+                   help="resume an existing run with a different config (recorded)")
+    config_args(p)
+    zenoh_config_arg(p)
+    p.set_defaults(func=_cmd_master)
+
+
+def _add_router_and_clients(sub: Subparsers) -> None:
+    """`demewalk router`, and the commands that ask a running master: status, dashboard, best."""
+    p = sub.add_parser("router", help="a Zenoh router, for sites without zenohd")
+    endpoints_arg(p, "--listen", "endpoint to listen on (default tcp/0.0.0.0:7447; repeatable)")
+    zenoh_config_arg(p)
+    p.set_defaults(func=_cmd_router)
+
+    p = sub.add_parser("status", help="ask a running master for its run's status")
+    _client_args(p)
+    p.add_argument("--json", action="store_true", help="print the status as JSON")
+    p.add_argument("--watch", type=positive_float, nargs="?", const=2.0, default=None, metavar="S",
+                   help="repeat every S seconds (default 2) until Ctrl-C")
+    zenoh_config_arg(p)
+    p.set_defaults(func=_cmd_status)
+
+    p = sub.add_parser("dashboard", help="a local web page that follows live runs over Zenoh")
+    _client_args(p)
+    p.add_argument("--port", type=positive_int, default=8080, help="TCP port of the page (default 8080)")
+    p.add_argument("--host", default="127.0.0.1", help="address to serve on (default 127.0.0.1: this machine only)")
+    zenoh_config_arg(p)
+    p.set_defaults(func=_cmd_dashboard)
+
+    p = sub.add_parser("best", help="fetch a deme's best genome from a running master")
+    _client_args(p)
+    p.add_argument("--deme", type=int, required=True)
+    p.add_argument("--out", required=True, metavar="FILE", help=".npy, or raw float32 for any other name")
+    zenoh_config_arg(p)
+    p.set_defaults(func=_cmd_best)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The `demewalk` parser with every package's commands."""
+    parser = OneLineParser(
+        prog="demewalk",
+        description="Evolve neural walking controllers for a pneumatic biped over a ladder of demes.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    p = sub.add_parser("config", help="print the effective config as JSON")
+    config_args(p)
+    p.set_defaults(func=_cmd_config)
+    worker_cli.add_bench(sub, {"master": _bench_master, "cluster": _bench_cluster}, _bench_cluster_args)
+    _add_run_commands(sub)
+    worker_cli.add_worker(sub)
+    _add_router_and_clients(sub)
+    worker_cli.add_balance(sub)
+    genome_cli.register(sub)
+    viz_cli.register(sub)
+    archive_cli.register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run one `demewalk` command; its exit code (2 for bad input, 130 when interrupted)."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args))
+    except ConfigError as err:
+        print(f"demewalk: {err}", file=sys.stderr)
+        return 2
+    except (StoreError, GenomeError, ArchiveError) as err:
+        print(f"demewalk: {err}", file=sys.stderr)
+        return 2
+    except JobFailedError as err:
+        print(f"demewalk: {err}; the run stopped, its committed results are kept (fix the cause and run the "
+              "same command to resume)", file=sys.stderr)
+        return 2
+    except FileNotFoundError as err:
+        print(f"demewalk: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("demewalk: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,163 @@
+"""The commands that evaluate one genome on deme tests: `demewalk evaluate` and `demewalk ladder-check`.
+
+`register(subparsers)` adds them to the `demewalk` parser (master/cli.py). --genome names an
+exported controller (`demewalk export`, read by master/export.py: it carries its own config), a
+raw float32 genome file, or 'zero' (the suggested walk alone). A deme outside the ladder, a file
+that does not exist or does not fit the config is a ConfigError or FileNotFoundError, which the
+`demewalk` entry point prints as one line with exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import TYPE_CHECKING
+
+from common.argtypes import positive_int
+from common.cli_args import config_args, config_from_args
+from common.config import ConfigError, RunConfig
+
+if TYPE_CHECKING:
+    from common.cli_args import Subparsers
+
+
+def _genome_arg(args: argparse.Namespace) -> tuple[RunConfig, object | None, bytes | None]:
+    """The config, and the genome named by --genome: an exported controller (which carries its own
+    config), a raw float32 file (its bytes), or 'zero' (None for both)."""
+    cfg = config_from_args(args)
+    if args.genome == "zero":
+        return cfg, None, None
+    if args.genome.endswith(".json"):
+        from common.config import apply_overrides
+        from common.genome import GenomeLayout
+        from master.export import load_controller
+
+        # An exported controller carries its own config: the walk is evaluated as it was evolved,
+        # with --set changing fields of that config (never silently ignored).
+        file_cfg, controller = load_controller(args.genome)
+        if getattr(args, "config", None):
+            raise ConfigError(f"{args.genome!r} carries its own config; change fields of it with --set, "
+                              "not --config")
+        overrides = getattr(args, "overrides", None) or []
+        cfg = apply_overrides(file_cfg, overrides)
+        if GenomeLayout.from_config(cfg.trajectory, cfg.network).sizes != \
+                GenomeLayout.from_config(file_cfg.trajectory, file_cfg.network).sizes:
+            raise ConfigError(f"the --set overrides change the genome layout of {args.genome!r}; its weights "
+                              "would not fit")
+        if overrides:
+            print(f"config: {args.genome}'s own ({file_cfg.digest()[:12]}) with {' '.join(overrides)} "
+                  f"-> {cfg.digest()[:12]}", file=sys.stderr)
+        return cfg, controller, None
+    return cfg, None, _read_file(args.genome)
+
+
+def _read_file(path: str) -> bytes:
+    from pathlib import Path
+
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"file {path!r} does not exist")
+    return p.read_bytes()
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from common.messages import EvalJob
+    from common.seeding import trial_seeds
+    from worker.trial import TrialRunner
+
+    cfg, controller, raw = _genome_arg(args)
+    with TrialRunner(cfg) as runner:
+        if controller is not None:
+            genome = controller
+        elif raw is None:
+            genome = runner.layout.zeros()
+        else:
+            genome = runner.layout.from_bytes(raw)
+        if not 0 <= args.deme < len(runner.tests):
+            raise ConfigError(f"deme {args.deme} outside the ladder 0..{len(runner.tests) - 1}")
+        seeds = tuple(args.seed) if args.seed else trial_seeds(
+            cfg.seed, 0, args.deme, 0, common_random_numbers=True, n=cfg.trial.n_trials
+        )
+        job = EvalJob(run_id="cli", job_id="cli", generation=0, deme=args.deme,
+                      genome=runner.layout.to_bytes(genome), trial_seeds=seeds,
+                      config_digest=cfg.digest())
+        result = runner.evaluate(job, worker="cli")
+    test = runner.tests[args.deme]
+    print(f"deme {args.deme}: test {test.end_s:.1f} s, networks inhibited after {test.control_end_s:.1f} s "
+          f"({test.after})")
+    names = list(result.trials[0].terms)
+    header = " ".join(f"{n:>8}" for n in names)
+    print(f"{'seed':>20} {'survived':>8} {'fell':>5} {header} {'total':>9}")
+    for tr in result.trials:
+        print(f"{tr.seed:>20} {tr.time_survived_s:>8.2f} {tr.fell!s:>5} "
+              + " ".join(f"{tr.terms[n]:>8.3f}" for n in names) + f" {tr.total:>9.3f}")
+    print(f"score (mean of {len(result.trials)} totals): {result.score:.4f}   "
+          f"wall {result.wall_time_s:.2f} s")
+    if args.json:
+        print(json.dumps(result.model_dump(mode="json")))
+    return 0
+
+
+def _deme_list(text: str) -> list[int]:
+    """'0-7' or '0,3,5' (or a mix) as a list of deme indices."""
+    out: list[int] = []
+    try:
+        for part in text.split(","):
+            lo, _, hi = part.strip().partition("-")
+            out += list(range(int(lo), int(hi) + 1)) if hi else [int(lo)]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a deme list like 0-7 or 0,3,5") from None
+    return out
+
+
+def _cmd_ladder_check(args: argparse.Namespace) -> int:
+    from master.ladder_check import DemeCheck, check_ladder
+
+    cfg, controller, raw = _genome_arg(args)
+    genome = controller
+    if raw is not None:
+        from common.genome import GenomeLayout
+
+        genome = GenomeLayout.from_config(cfg.trajectory, cfg.network).from_bytes(raw)
+    print(f"genome {args.genome}, {args.conditions} held-out conditions (seed {args.seed}), config "
+          f"{cfg.digest()[:12]}; reach = chance that the mean of {cfg.trial.n_trials} trials meets the threshold")
+    print(f"{'deme':>4} {'test s':>6} {'whole':>6} {'mean s':>6} {'errors':>7} {'total':>7} {'thresh':>7} {'reach':>6}")
+
+    def show(r: DemeCheck) -> None:
+        thr = "-" if r.threshold is None else f"{r.threshold:.2f}"
+        print(f"{r.deme:>4} {r.test_length_s:>6.1f} {r.survived_whole:>6.0%} {r.mean_time_s:>6.2f} "
+              f"{r.error_share:>7.1%} {r.mean_total:>7.2f} {thr:>7} {r.p_reach:>6.0%}", flush=True)
+
+    try:
+        rows = check_ladder(cfg, genome, args.demes, args.conditions, args.seed, on_deme=show)  # type: ignore[arg-type]
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
+    if args.json:
+        import dataclasses
+
+        print(json.dumps([dataclasses.asdict(r) for r in rows]))
+    return 0
+
+
+def register(sub: Subparsers) -> None:
+    """Add `demewalk evaluate` and `demewalk ladder-check`."""
+    p = sub.add_parser("evaluate", help="evaluate one genome on one deme's test and print the trials")
+    p.add_argument("--genome", required=True,
+                   help="exported controller (.json from `demewalk export`), raw float32 genome, or 'zero'")
+    p.add_argument("--deme", type=int, required=True)
+    p.add_argument("--seed", type=int, action="append", help="trial seed (repeatable); default: derived")
+    p.add_argument("--json", action="store_true", help="end with the result as one JSON line")
+    config_args(p)
+    p.set_defaults(func=_cmd_evaluate)
+
+    p = sub.add_parser("ladder-check", help="how a genome's trial scores sit against each deme's threshold")
+    p.add_argument("--genome", default="zero",
+                   help="exported controller (.json), raw float32 genome, or 'zero' (default: the suggested walk)")
+    p.add_argument("--demes", type=_deme_list, metavar="LIST", help="deme tests to check, e.g. 0-7 (default all)")
+    p.add_argument("--conditions", type=positive_int, default=60, metavar="N",
+                   help="held-out trial conditions (default 60)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the held-out conditions (default 0)")
+    p.add_argument("--json", action="store_true", help="end with the table as one JSON line")
+    config_args(p)
+    p.set_defaults(func=_cmd_ladder_check)
