@@ -12,9 +12,12 @@ trajectories go on, so the robot's fate in that tail shows how well the networks
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
-from common.config import RunConfig, TrialConfig
+if TYPE_CHECKING:
+    # Annotations only: RunConfig checks at validation that evolution.n_demes matches this ladder,
+    # so common.config imports this module, which therefore imports nothing of it at run time.
+    from common.config import RunConfig, TrialConfig
 
 _EPS = 1e-9
 
@@ -52,7 +55,5 @@ def deme_tests(trial: TrialConfig, walk_duration_s: float) -> tuple[DemeTest, ..
 
 
 def ladder(cfg: RunConfig) -> tuple[DemeTest, ...]:
-    """The run's ladder of deme tests, derived from its walk."""
-    from common.schedule import Schedule
-
-    return deme_tests(cfg.trial, Schedule(cfg.trajectory).walk_duration_s)
+    """The run's ladder of deme tests, derived from its walk (the schedule's walk_duration_s)."""
+    return deme_tests(cfg.trial, cfg.trajectory.duration_s)

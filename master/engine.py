@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from common.config import RunConfig
+from common.deme_tests import ladder
 from common.messages import N_TRIALS, EvalJob, EvalResult
 from common.seeding import founders_rng, lifecycle_rng, trial_seeds
 from master import demes
@@ -48,10 +49,6 @@ def resolve_thresholds(cfg: RunConfig) -> tuple[float, ...]:
         return (demes.NO_THRESHOLD,) * evo.n_demes  # the control experiment has no thresholds
     if evo.thresholds is not None:
         return demes.thresholds(evo, (), 1.0)
-    try:
-        from common.deme_tests import ladder
-    except ImportError as err:  # the ladder's modules are not installed in this process
-        raise EngineError(f"cannot derive thresholds: {err}; give evolution.thresholds explicitly") from None
     lengths = [t.length_s for t in ladder(cfg)]
     try:
         return demes.thresholds(evo, lengths, cfg.score.time_weight_per_s)

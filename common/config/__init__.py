@@ -19,6 +19,7 @@ from common.config.evaluation import ScoreConfig, TrialConfig
 from common.config.evolution import EvolutionConfig
 from common.config.pneumatics import PneumaticConfig
 from common.config.world import WorldConfig
+from common.deme_tests import deme_tests
 
 __all__ = [
     "ConfigError",
@@ -62,8 +63,6 @@ class RunConfig(Section):
     @model_validator(mode="after")
     def _ladder_fits(self) -> RunConfig:
         # The ladder of deme tests is derived from the walk; the evolution must have as many demes.
-        from common.deme_tests import deme_tests
-
         n = len(deme_tests(self.trial, self.trajectory.duration_s))
         if self.evolution.n_demes != n:
             raise ValueError(
