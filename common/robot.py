@@ -1,4 +1,4 @@
-"""The robot's names, once: joints, links, actuators, legs, and the left-right mirror.
+"""The robot's names, once: joints, links, actuators, legs, the left-right mirror, and its description file.
 
 Nothing else in the project spells a joint or actuator name; it imports them from here.
 
@@ -17,10 +17,15 @@ difference is roll, and the mirror image of a left-leg command is the same comma
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Final
 
 import numpy as np
 import numpy.typing as npt
+
+#: The shipped robot description (urdf/make_dexter.py writes it): the one the suggested walk is
+#: checked against, and the world's robot unless world.urdf_path names another.
+DEFAULT_URDF: Final = Path(__file__).resolve().parents[1] / "urdf" / "dexter.urdf"
 
 LEGS: Final = ("left", "right")
 LEG_SIDE: Final = {"left": 1.0, "right": -1.0}

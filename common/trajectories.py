@@ -29,20 +29,19 @@ no width offset; SuggestedWalk checks its own width offset).
 
 from __future__ import annotations
 
-import xml.etree.ElementTree as ET
 from dataclasses import dataclass
-from functools import lru_cache
 from pathlib import Path
 from typing import TYPE_CHECKING, Final
 
 import numpy as np
 import numpy.typing as npt
 
+from common.kinematics import KinematicsError, kinematics, leg_ik, leg_length_m
 from common.robot import JOINT_KINDS, JOINTS, LEG_SIDE, LEGS, N_JOINTS, joints_to_actuators
 
 if TYPE_CHECKING:
-    # Only for annotations: common.config imports this module from a validator, so importing
-    # common.config here at run time would be circular.
+    # Annotations only: TrajectoryConfig checks its walk with check_walk() as it is validated, so
+    # common.config imports this module, which therefore imports nothing of it at run time.
     from common.config.controller import TrajectoryConfig
 
 FloatArray = npt.NDArray[np.float64]
@@ -59,119 +58,8 @@ MIN_FOOT_GAP_M: Final = 0.01
 _CHECK_DT_S: Final = 0.001
 
 
-class TrajectoryError(ValueError):
+class TrajectoryError(KinematicsError):
     """A walk that cannot be produced: out of reach or outside a joint limit."""
-
-
-@dataclass(frozen=True)
-class Kinematics:
-    """What the inverse kinematics needs from the URDF (lengths in m, limits in rad)."""
-
-    thigh_m: float
-    shank_m: float
-    hip_half_spacing_m: float
-    foot_width_m: float
-    limits_rad: FloatArray  # (12, 2) lower, upper in JOINTS order
-
-
-def _default_urdf() -> Path:
-    from common.config.world import DEFAULT_URDF  # lazily: see the TYPE_CHECKING note above
-
-    return DEFAULT_URDF
-
-
-def _floats(text: str | None, what: str) -> tuple[float, ...]:
-    if text is None:
-        raise TrajectoryError(f"URDF: {what} is missing")
-    return tuple(float(v) for v in text.split())
-
-
-@lru_cache(maxsize=8)
-def _parse_urdf(path: str) -> Kinematics:
-    root = ET.parse(path).getroot()
-    joints = {j.get("name"): j for j in root.iter("joint")}
-    limits = np.empty((N_JOINTS, 2))
-    for i, name in enumerate(JOINTS):
-        j = joints.get(name)
-        if j is None or j.find("limit") is None:
-            raise TrajectoryError(f"URDF {path}: joint {name!r} or its <limit> is missing")
-        lim = j.find("limit")
-        assert lim is not None
-        limits[i] = float(lim.get("lower", "nan")), float(lim.get("upper", "nan"))
-    limits.setflags(write=False)
-
-    def origin(name: str) -> tuple[float, ...]:
-        o = joints[name].find("origin")
-        return _floats(None if o is None else o.get("xyz"), f"origin of {name}")
-
-    # The IK below assumes hip roll and pitch axes meet, as do ankle pitch and roll.
-    for name in ("left_hip_pitch", "left_ankle_roll"):
-        if any(abs(c) > 1e-9 for c in origin(name)):
-            raise TrajectoryError(f"URDF {path}: {name} is offset from its parent joint")
-    foot = root.find("./link[@name='left_foot']/collision/geometry/box")
-    return Kinematics(
-        thigh_m=-origin("left_knee")[2],
-        shank_m=-origin("left_ankle_pitch")[2],
-        hip_half_spacing_m=abs(origin("left_hip_yaw")[1]),
-        foot_width_m=_floats(None if foot is None else foot.get("size"), "left_foot box")[1],
-        limits_rad=limits,
-    )
-
-
-def kinematics(urdf_path: str | Path | None = None) -> Kinematics:
-    """Leg lengths, hip spacing, foot width and joint limits read from the URDF (cached)."""
-    return _parse_urdf(str(Path(urdf_path) if urdf_path else _default_urdf()))
-
-
-def joint_limits_rad(urdf_path: str | Path | None = None) -> FloatArray:
-    """(12, 2) lower and upper joint limits (rad) in JOINTS order, parsed from the URDF."""
-    return kinematics(urdf_path).limits_rad
-
-
-def _stand_leg_length_m(cfg: TrajectoryConfig, kin: Kinematics) -> float:
-    """Hip-to-ankle distance (m) of the standing pose's knee bend."""
-    a, b = kin.thigh_m, kin.shank_m
-    return float(np.sqrt(a * a + b * b + 2 * a * b * np.cos(cfg.stand_knee_rad)))
-
-
-def _leg_ik(
-    d: tuple[FloatArray, FloatArray, FloatArray],
-    rate: tuple[FloatArray, FloatArray, FloatArray],
-    kin: Kinematics,
-) -> tuple[list[FloatArray], list[FloatArray]]:
-    """Joint angles (rad) and rates (rad/s) of one leg, ankle at d (m) from the hip moving at rate.
-
-    Roll first tilts the leg plane so it contains the ankle; in that plane a two-link chain
-    (thigh, shank) reaches it; ankle pitch and roll undo the leg's pitch and roll so the sole
-    stays parallel to the (upright) torso's horizontal plane. The rates are the exact time
-    derivatives of these formulas. NaN where out of reach. Returns JOINT_KINDS order.
-    """
-    dx, dy, dz = d
-    vx, vy, vz = rate
-    a, b = kin.thigh_m, kin.shank_m
-    roll = np.arctan2(dy, -dz)  # positive roll moves the foot towards +y
-    down = np.hypot(dy, dz)  # ankle's distance below the hip within the leg plane
-    reach = np.hypot(dx, down)
-    roll_rate = (dy * vz - dz * vy) / (down * down)
-    down_rate = (dy * vy + dz * vz) / down
-    reach_rate = (dx * vx + down * down_rate) / reach
-    with np.errstate(invalid="ignore", divide="ignore"):
-        c_knee = (reach * reach - a * a - b * b) / (2 * a * b)
-        knee = np.arccos(c_knee)
-        knee_rate = -(reach * reach_rate / (a * b)) / np.sqrt(1.0 - c_knee * c_knee)
-        # Angle between the hip-ankle line and the thigh (law of cosines).
-        c_beta = (a * a + reach * reach - b * b) / (2 * a * reach)
-        beta = np.arccos(c_beta)
-        c_beta_rate = reach_rate * (1.0 - (a * a - b * b) / (reach * reach)) / (2 * a)
-        beta_rate = -c_beta_rate / np.sqrt(1.0 - c_beta * c_beta)
-    line = np.arctan2(-dx, down)  # positive: ankle behind the hip, as positive hip pitch swings it
-    line_rate = (dx * down_rate - down * vx) / (reach * reach)
-    hip_pitch = line - beta  # the thigh leans forward of the line so the knee points forward
-    hip_rate = line_rate - beta_rate
-    zero = np.zeros_like(dx)
-    angles = [zero, roll, hip_pitch, knee, -(hip_pitch + knee), -roll]
-    rates = [zero, roll_rate, hip_rate, knee_rate, -(hip_rate + knee_rate), -roll_rate]
-    return angles, rates
 
 
 def _smooth_step(tau: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -250,7 +138,7 @@ class SuggestedWalk:
             previous = target
         self._sway = tuple(sway)
 
-        stand = _stand_leg_length_m(traj_cfg, kin)
+        stand = leg_length_m(kin, traj_cfg.stand_knee_rad)
         # The pelvis is lowered so that the wider stance keeps the standing knee bend exactly.
         self._pelvis_height_m = float(np.sqrt(stand * stand - (self.width_offset_m / 2) ** 2))
         self._foot_y_m = {
@@ -324,7 +212,7 @@ class SuggestedWalk:
             ax, az, avx, avz = self._ankle(leg, t)
             hip_y = py + LEG_SIDE[leg] * self.kin.hip_half_spacing_m
             d = (ax - px, self._foot_y_m[leg] - hip_y, az - self._pelvis_height_m)
-            angles, rates = _leg_ik(d, (avx - pvx, -pvy, avz), self.kin)
+            angles, rates = leg_ik(d, (avx - pvx, -pvy, avz), self.kin)
             for kind, value, rate in zip(JOINT_KINDS, angles, rates, strict=True):
                 q[:, JOINTS.index(f"{leg}_{kind}")] = value
                 qd[:, JOINTS.index(f"{leg}_{kind}")] = rate
@@ -434,13 +322,13 @@ def check_walk(
 def standing_pose(traj_cfg: TrajectoryConfig, width_offset_m: float = 0.0) -> FloatArray:
     """(12,) joint angles (rad) of the standing pose: knees bent, torso upright, feet flat."""
     kin = kinematics()
-    stand = _stand_leg_length_m(traj_cfg, kin)
+    stand = leg_length_m(kin, traj_cfg.stand_knee_rad)
     half = width_offset_m / 2
     q = np.empty(N_JOINTS)
     one = np.ones(1)
     for leg in LEGS:
         d = (0.0 * one, LEG_SIDE[leg] * half * one, -np.sqrt(stand * stand - half * half) * one)
-        angles, _ = _leg_ik(d, (0.0 * one, 0.0 * one, 0.0 * one), kin)
+        angles, _ = leg_ik(d, (0.0 * one, 0.0 * one, 0.0 * one), kin)
         for kind, value in zip(JOINT_KINDS, angles, strict=True):
             q[JOINTS.index(f"{leg}_{kind}")] = value[0]
     return q

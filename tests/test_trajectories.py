@@ -7,15 +7,9 @@ import pytest
 from pydantic import ValidationError
 
 from common.config.controller import TrajectoryConfig
+from common.kinematics import joint_limits_rad, kinematics
 from common.robot import JOINTS, LEGS, joint_index, joints_to_actuators, mirror_joints
-from common.trajectories import (
-    TORSO_TARGET_RPY,
-    SuggestedWalk,
-    TrajectoryError,
-    joint_limits_rad,
-    kinematics,
-    standing_pose,
-)
+from common.trajectories import TORSO_TARGET_RPY, SuggestedWalk, TrajectoryError, standing_pose
 
 CFG = TrajectoryConfig()
 WALK = SuggestedWalk(CFG)

@@ -14,6 +14,8 @@ from pathlib import Path
 from pydantic import Field, model_validator
 
 from common.config.base import Section
+from common.kinematics import KinematicsError
+from common.trajectories import check_walk
 
 # Durations must be whole numbers of slices; this absorbs float noise such as 0.6 / 0.1.
 _SLICE_TOLERANCE = 1e-9
@@ -71,13 +73,10 @@ class TrajectoryConfig(Section):
                 f"crossfade_s={self.crossfade_s} is longer than slice_s={self.slice_s}: "
                 "neighbouring fades would overlap"
             )
-        # The kinematic check (reach, joint limits) needs the URDF; imported here, not at module
-        # level, because common.trajectories must stay importable before common.config.
-        from common.trajectories import TrajectoryError, check_walk
-
+        # The kinematic check: reach and joint limits of the shipped robot (common.robot.DEFAULT_URDF).
         try:
             check_walk(self)
-        except TrajectoryError as err:
+        except KinematicsError as err:  # a TrajectoryError, or a robot description it cannot use
             raise ValueError(str(err)) from None
         return self
 

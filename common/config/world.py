@@ -8,8 +8,7 @@ from pathlib import Path
 from pydantic import Field, field_validator, model_validator
 
 from common.config.base import Section
-
-DEFAULT_URDF = Path(__file__).resolve().parents[2] / "urdf" / "dexter.urdf"
+from common.robot import DEFAULT_URDF
 
 
 def urdf_sha256(path: str | Path) -> str:
