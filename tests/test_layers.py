@@ -1,4 +1,5 @@
-"""The ground floor stays the ground floor: nothing in common/ imports master/ or worker/.
+"""The ground floor stays the ground floor: nothing in common/ imports master/ or worker/, and no
+module of common/ needs another to be imported before it (no import circle inside common/).
 
 Every module of common/ is read as source (ast), so an import inside a function or under
 TYPE_CHECKING counts as much as one at the top.
@@ -7,6 +8,8 @@ TYPE_CHECKING counts as much as one at the top.
 from __future__ import annotations
 
 import ast
+import subprocess
+import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -43,3 +46,49 @@ def test_nothing_in_common_imports_master_or_worker() -> None:
     bad = [f"{path.relative_to(ROOT)}:{line} imports {name}"
            for path in modules for line, name in upward_imports(path.read_text(), str(path))]
     assert not bad, "\n".join(bad)
+
+
+# Imports each module of common/ first, with every other module of common/ forgotten: a circle
+# (A imports B at module level, B imports A) fails for whichever of the two comes first.
+_IMPORT_EACH_FIRST = """
+import importlib, sys
+failed = []
+for name in sys.argv[1:]:
+    for loaded in [m for m in sys.modules if m == "common" or m.startswith("common.")]:
+        del sys.modules[loaded]
+    try:
+        importlib.import_module(name)
+    except ImportError as err:
+        failed.append(f"{name}: {err}")
+print("\\n".join(failed))
+"""
+
+
+def _common_modules() -> list[str]:
+    names = []
+    for path in sorted((ROOT / "common").rglob("*.py")):
+        parts = path.relative_to(ROOT).with_suffix("").parts
+        names.append(".".join(parts[:-1] if parts[-1] == "__init__" else parts))
+    return names
+
+
+def test_every_module_of_common_can_be_imported_first() -> None:
+    names = _common_modules()
+    assert {"common.config", "common.deme_tests", "common.trajectories", "common.config.controller"} <= set(names)
+    res = subprocess.run([sys.executable, "-c", _IMPORT_EACH_FIRST, *names], cwd=ROOT, capture_output=True,
+                         text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == "", res.stdout
+
+
+def test_the_import_check_sees_a_circle(tmp_path: Path) -> None:
+    # A positive control: two modules of a package that import each other at module level.
+    pkg = tmp_path / "common"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "a.py").write_text("from common.b import B\nA = 1\n")
+    (pkg / "b.py").write_text("from common.a import A\nB = 2\n")
+    res = subprocess.run([sys.executable, "-c", _IMPORT_EACH_FIRST, "common.a", "common.b"], cwd=tmp_path,
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert sorted(line.split(":")[0] for line in res.stdout.splitlines()) == ["common.a", "common.b"], res.stdout
