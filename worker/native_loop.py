@@ -206,42 +206,30 @@ def _c_function(restype: types.Type, *argtypes: types.Type) -> Any:
     return call
 
 
-@intrinsic
-def _load_i64(typingctx: Any, addr: types.Type) -> Any:
-    """The int64 stored at an address."""
-    if not isinstance(addr, types.Integer):
-        return None
+def _loader(stored: ir.Type, result: types.Type) -> Any:
+    """An intrinsic load(address) -> the value of LLVM type `stored` at an int64 address, as `result`.
 
-    def codegen(context: Any, builder: Any, sig: Any, llargs: Any) -> Any:
-        return builder.load(builder.inttoptr(llargs[0], ir.IntType(64).as_pointer()))
+    An integer narrower than 64 bits is sign-extended (the C int fields the loop reads).
+    """
+    @intrinsic
+    def load(typingctx: Any, addr: types.Type) -> Any:
+        if not isinstance(addr, types.Integer):
+            return None
 
-    return types.int64(addr), codegen
+        def codegen(context: Any, builder: Any, sig: Any, llargs: Any) -> Any:
+            value = builder.load(builder.inttoptr(llargs[0], stored.as_pointer()))
+            if isinstance(stored, ir.IntType) and stored.width < 64:
+                value = builder.sext(value, ir.IntType(64))
+            return value
 
+        return result(addr), codegen
 
-@intrinsic
-def _load_i32(typingctx: Any, addr: types.Type) -> Any:
-    """The int32 stored at an address, as an int64."""
-    if not isinstance(addr, types.Integer):
-        return None
-
-    def codegen(context: Any, builder: Any, sig: Any, llargs: Any) -> Any:
-        value = builder.load(builder.inttoptr(llargs[0], ir.IntType(32).as_pointer()))
-        return builder.sext(value, ir.IntType(64))
-
-    return types.int64(addr), codegen
+    return load
 
 
-@intrinsic
-def _load_f64(typingctx: Any, addr: types.Type) -> Any:
-    """The double stored at an address."""
-    if not isinstance(addr, types.Integer):
-        return None
-
-    def codegen(context: Any, builder: Any, sig: Any, llargs: Any) -> Any:
-        return builder.load(builder.inttoptr(llargs[0], ir.DoubleType().as_pointer()))
-
-    return types.float64(addr), codegen
-
+_load_i64 = _loader(ir.IntType(64), types.int64)  # the int64 stored at an address
+_load_i32 = _loader(ir.IntType(32), types.int64)  # the int32 stored at an address, as an int64
+_load_f64 = _loader(ir.DoubleType(), types.float64)  # the double stored at an address
 
 _i64, _i32, _f64 = types.int64, types.int32, types.float64
 _call_p = _c_function(_i64, _i64)  # handle f(handle)
