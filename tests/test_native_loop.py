@@ -15,7 +15,7 @@ from common.genome import GenomeLayout
 from common.robot import N_JOINTS, joints_to_actuators
 from common.trajectories import standing_pose
 from tests.helpers import require
-from worker import native_loop as nl
+from worker import c_symbols, native_binding
 from worker.actuators import ActuatorBank
 from worker.trial import TrialRunner
 from worker.world import World
@@ -35,7 +35,8 @@ def _pinned_pybullet() -> bool:
 def c_api() -> None:
     """For the compiled-versus-Python tests: skip where the C API is not found (this pybullet build hides
     its client table, or DEMEWALK_NO_NATIVE_LOOP=1); in CI with the pinned pybullet, fail instead."""
-    require(nl.find_c_api() is not None, "pybullet's C API (client table) for the compiled loop", _pinned_pybullet())
+    require(c_symbols.find_c_api() is not None, "pybullet's C API (client table) for the compiled loop",
+            _pinned_pybullet())
 
 
 #: Every test but the fallback ones, which need no C API, compares or drives the compiled path.
@@ -124,8 +125,8 @@ def test_two_worlds_at_once_each_drive_their_own_client():
 
 
 def test_without_the_client_table_the_world_falls_back_to_the_python_path(monkeypatch):
-    monkeypatch.setattr(nl, "_validated", {})
-    monkeypatch.setattr(nl, "find_c_api", lambda so_path=None: None)
+    monkeypatch.setattr(native_binding, "_validated", {})
+    monkeypatch.setattr(native_binding, "find_c_api", lambda so_path=None: None)
     with World(CFG.world, CFG.pneumatics) as w:
         assert not w.native_loop and w.native_timer() is None
         a = _record(w, 0.6)
@@ -135,27 +136,27 @@ def test_without_the_client_table_the_world_falls_back_to_the_python_path(monkey
 
 
 def test_the_disable_variable_and_a_file_without_the_symbols_give_no_c_api(monkeypatch, tmp_path):
-    monkeypatch.setenv(nl.DISABLE_ENV, "1")
-    assert nl.find_c_api() is None
-    monkeypatch.delenv(nl.DISABLE_ENV)
+    monkeypatch.setenv(c_symbols.DISABLE_ENV, "1")
+    assert c_symbols.find_c_api() is None
+    monkeypatch.delenv(c_symbols.DISABLE_ENV)
     not_elf = tmp_path / "x.so"
     not_elf.write_bytes(b"not an ELF file at all" * 10)
-    assert nl.elf_symbols(not_elf, {"sPhysicsClients1"}) == {}
-    assert nl.find_c_api(str(not_elf)) is None
+    assert c_symbols.elf_symbols(not_elf, {"sPhysicsClients1"}) == {}
+    assert c_symbols.find_c_api(str(not_elf)) is None
 
 
 @needs_c_api
 def test_the_client_table_is_found_in_the_symbol_table():
-    syms = nl.elf_symbols(Path(pb.__file__), {"sPhysicsClients1", "b3GetStatusType", "no_such_symbol"})
+    syms = c_symbols.elf_symbols(Path(pb.__file__), {"sPhysicsClients1", "b3GetStatusType", "no_such_symbol"})
     assert set(syms) == {"sPhysicsClients1", "b3GetStatusType"}
-    api = nl.find_c_api()
+    api = c_symbols.find_c_api()
     assert api is not None and api.table_len == syms["sPhysicsClients1"][1] // 8
     cid = pb.connect(pb.DIRECT)
     try:
-        assert nl.client_handle(api, cid) != 0
+        assert c_symbols.client_handle(api, cid) != 0
     finally:
         pb.disconnect(physicsClientId=cid)
-    assert nl.client_handle(api, cid) == 0, "pybullet clears the slot of a closed client"
+    assert c_symbols.client_handle(api, cid) == 0, "pybullet clears the slot of a closed client"
 
 
 @needs_c_api
@@ -168,26 +169,26 @@ def test_a_closed_world_raises_instead_of_touching_a_freed_client():
     assert loop is not None
     w.close()
     q = np.zeros(N_JOINTS)
-    with pytest.raises(nl.NativeLoopError):
+    with pytest.raises(native_binding.NativeLoopError):
         loop.steps(q, q, (0.0, 0.0, 0.0), 1)
 
 
 @needs_c_api
 def test_a_client_table_in_the_wrong_place_is_never_trusted_nor_driven(monkeypatch):
-    api = nl.find_c_api()
+    api = c_symbols.find_c_api()
     assert api is not None
     stepped = []
-    real_probe = nl._probe
-    monkeypatch.setattr(nl, "_probe", lambda *a: stepped.append(1) or real_probe(*a))
+    real_probe = native_binding.probe
+    monkeypatch.setattr(native_binding, "probe", lambda *a: stepped.append(1) or real_probe(*a))
     for offset in (-8, 8):
         # One slot off, the handle found is another client's: the read-only check must refuse it
         # before any torque or step reaches that client.
-        shifted = nl.CApi(api.table_addr + offset, api.table_len, api.functions)
-        assert nl._validate(shifted, str(CFG.world.urdf), N_JOINTS) is None
+        shifted = c_symbols.CApi(api.table_addr + offset, api.table_len, api.functions)
+        assert native_binding._validate(shifted, str(CFG.world.urdf), N_JOINTS) is None
     assert not stepped
-    monkeypatch.setattr(nl, "_validated", {})
-    monkeypatch.setattr(nl, "find_c_api", lambda so_path=None: nl.CApi(api.table_addr + 8, api.table_len,
-                                                                       api.functions))
+    monkeypatch.setattr(native_binding, "_validated", {})
+    shifted = c_symbols.CApi(api.table_addr + 8, api.table_len, api.functions)
+    monkeypatch.setattr(native_binding, "find_c_api", lambda so_path=None: shifted)
     with World(CFG.world, CFG.pneumatics) as w:
         assert not w.native_loop
 

@@ -1,4 +1,4 @@
-"""The compiled control tick (worker/native_loop.NativeTick) against the Python tick, bit for bit.
+"""The compiled control tick (worker/native_binding.NativeTick) against the Python tick, bit for bit.
 
 Every trial result (time survived, each score term, the total) must be identical on both paths:
 over all 19 deme tests, with sensor noise on and off, for the zero genome and random genomes with
@@ -20,6 +20,7 @@ from common.networks import _forward as reference_forward
 from common.networks import make_topologies
 from tests.helpers import require
 from tests.tick_cases import CFG, CONFIGS, SCALES, as_record, genome
+from worker import c_symbols, native_binding
 from worker import native_loop as nl
 from worker.trial import TrialRunner
 
@@ -38,8 +39,10 @@ def _pinned_pybullet() -> bool:
 def c_api() -> None:
     """For the compiled-versus-Python tests: skip where pybullet's client table or numpy's BLAS is not
     found (or DEMEWALK_NO_NATIVE_LOOP=1); in CI with the pinned pybullet, fail instead."""
-    require(nl.find_c_api() is not None, "pybullet's C API (client table) for the compiled tick", _pinned_pybullet())
-    require(nl.blas_api() is not None, "numpy's OpenBLAS dgemv/ddot for the compiled tick", _pinned_pybullet())
+    require(c_symbols.find_c_api() is not None, "pybullet's C API (client table) for the compiled tick",
+            _pinned_pybullet())
+    require(native_binding.blas_api() is not None, "numpy's OpenBLAS dgemv/ddot for the compiled tick",
+            _pinned_pybullet())
 
 
 #: The tests that compare or drive the compiled tick; the pure pieces and the disable variable need neither.
@@ -133,12 +136,12 @@ def test_a_diverging_simulation_is_the_same_fall_on_both_ticks_and_in_python_phy
 
 
 def test_the_disable_variable_keeps_the_tick_in_python():
-    code = ("from worker import native_loop as nl; from common.config import RunConfig; "
+    code = ("from worker import native_binding; from common.config import RunConfig; "
             "from worker.trial import TrialRunner\n"
             "with TrialRunner(RunConfig()) as r:\n"
             "    r.run_trial(r.layout.zeros(), r.tests[0], 11)\n"
-            "    print(nl.blas_api() is None, r.native_walks, r.world.native_loop)")
-    env = {**os.environ, nl.DISABLE_ENV: "1"}
+            "    print(native_binding.blas_api() is None, r.native_walks, r.world.native_loop)")
+    env = {**os.environ, c_symbols.DISABLE_ENV: "1"}
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, env=env,
                        timeout=300, check=True)
     assert p.stdout.split()[-3:] == ["True", "0", "False"]
@@ -147,20 +150,20 @@ def test_the_disable_variable_keeps_the_tick_in_python():
 # -- the pieces that reproduce numpy ---------------------------------------------------------------
 @needs_c_api
 def test_the_blas_calls_and_the_pairwise_sum_are_numpys():
-    fns = nl.blas_api()
+    fns = native_binding.blas_api()
     rng = np.random.default_rng(99)
     y = np.empty(3)
     for _ in range(300):
         scale = 10.0 ** rng.uniform(-4.0, 4.0)
         masses = rng.uniform(0.1, 30.0, 13)
         buf = rng.normal(0.0, scale, 5 + 36)
-        nl._com_blas(fns, masses, buf.ctypes.data + 40, y)
+        nl.com_blas(fns, masses, buf.ctypes.data + 40, y)
         assert np.array_equal(y, masses[1:] @ buf[5:].reshape(12, 3))
         for n in (3, 12):
             v = rng.normal(0.0, scale, n)
-            assert nl._dot_blas(fns, v) == float(np.dot(v, v))
+            assert nl.dot_blas(fns, v) == float(np.dot(v, v))
         v = rng.normal(0.0, scale, 3)
-        assert math.sqrt(nl._dot_blas(fns, v)) == float(np.linalg.norm(v))
+        assert math.sqrt(nl.dot_blas(fns, v)) == float(np.linalg.norm(v))
         for n in range(1, 30):
             a = rng.normal(0.0, scale, n) * rng.choice([1.0, 1e8, 1e-8], n)
             assert nl._pairwise_sum(a) == float(a.sum()), n

@@ -12,59 +12,45 @@ between, so these read-only requests return the same numbers. The actuator kerne
 its C entry point (pneumatics.bank_step_c), so the loop runs whole blocks of physics steps in one call
 from Python and saves the wrappers' argument parsing and tuple building.
 
-The C functions are exported by pybullet's extension module, but the table that maps a
-physicsClientId to its client handle (`sPhysicsClients1` in pybullet.c) is a static variable: it is
-found through the ELF symbol table (.symtab) of the extension file, read here without nm or any ELF
-library. Once per process, two scratch DIRECT clients run the same torques, one through these calls
-and one through pybullet's Python functions; only if joints, base, links and contacts agree bit for
-bit is the C API used. Where anything fails (another build or platform, a stripped file, a changed
-struct layout, the DEMEWALK_NO_NATIVE_LOOP=1 environment variable), `native_loop_for()` returns None
-and World keeps its Python path. The compiled functions take every address at run time, so numba
-caches them across processes.
+The C functions' addresses are found by worker/c_symbols.py and trusted only after the check in
+worker/native_binding.py, whose NativeLoop and NativeTick are the Python side of this module. The
+compiled functions take every address at run time, so numba caches them across processes.
 
-On top of the physics block, NativeTick runs a trial's whole walk in one call: per 10 ms tick what
-World.measure(), the score, the controller's blend of networks and World.set_command() do, then the
-block, with the same floating-point operations in the same order as the Python tick (numpy's BLAS
-and pairwise sums included, see _com_blas), so that every trial result is bit-identical. It hands
-over to the Python tick at any tick it cannot do itself (more contact points than it reads).
+On top of the physics block, walk_ticks() (through NativeTick) runs a trial's whole walk in one
+call: per 10 ms tick what World.measure(), the score, the controller's blend of networks and
+World.set_command() do, then the block, with the same floating-point operations in the same order
+as the Python tick (numpy's BLAS and pairwise sums included, see com_blas), so that every trial
+result is bit-identical. It hands over to the Python tick at any tick it cannot do itself (more
+contact points than it reads).
+
+Why one long file: numba's cache notices an edit only to a cached function's own file, and bakes
+in the module constants a function reads. Every compiled function here calls others of this file
+(and the intrinsics made here), and reads the layouts defined here, so they stay together: a
+caller cached in another file would keep running a stale copy of what it calls. What is not
+compiled (finding and checking the C API, the classes that pack the arguments) lives elsewhere.
 """
 
 from __future__ import annotations
 
-import ctypes
 import math
-import os
-import struct
-from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-import pybullet as pb
-import pybullet_data
 from llvmlite import ir
 from numba import njit, types
 from numba.extending import intrinsic
 
-from common.robot import FOOT_LINK_INDICES, N_JOINTS
-from worker import pneumatics as pn
-from worker.actuators import ActuatorBank
-
 Vec = npt.NDArray[np.float64]
 
-#: Setting this environment variable to 1 keeps every World on the Python path.
-DISABLE_ENV = "DEMEWALK_NO_NATIVE_LOOP"
+SENSOR_DOUBLES = 9  # struct b3JointSensorState: position, velocity, force/torque[6], motor torque
 
-_TABLE_SYMBOL = "sPhysicsClients1"  # b3PhysicsClientHandle sPhysicsClients1[MAX_PHYSICS_CLIENTS]
-_ANCHOR_SYMBOL = "b3GetStatusType"  # any exported function: its address gives the load base
-_SENSOR_DOUBLES = 9  # struct b3JointSensorState: position, velocity, force/torque[6], motor torque
-
-# Indices into the function address vector handed to the compiled loop.
+# Indices into the function address vector handed to the compiled loop: pybullet's C functions in
+# C_FUNCTIONS order (worker/c_symbols.find_c_api looks them up), then clock_gettime.
 (F_CAN_SUBMIT, F_CONTROL_INIT, F_SET_TORQUE, F_SUBMIT, F_STEP_INIT, F_STATUS_TYPE, F_STATE_INIT,
  F_JOINT_STATE, F_ACTUAL_STATE, F_LINK_STATE, F_CONTACT_INIT, F_CONTACT_BODY_A, F_CONTACT_BODY_B,
  F_CONTACT_INFO, F_CLOCK) = range(15)
-_C_FUNCTIONS = (
+C_FUNCTIONS = (
     "b3CanSubmitCommand", "b3JointControlCommandInit2", "b3JointControlSetDesiredForceTorque",
     "b3SubmitClientCommandAndWaitStatus", "b3InitStepSimulationCommand", "b3GetStatusType",
     "b3RequestActualStateCommandInit", "b3GetJointState", "b3GetStatusActualState", "b3GetLinkState",
@@ -87,94 +73,6 @@ SENSE_POS, SENSE_ORN, SENSE_VEL, SENSE_LINKS = 0, 3, 7, 13
 
 # Failures of the compiled loop (returned negated).
 ERR_NOT_CONNECTED, ERR_STEP, ERR_STATE, ERR_CONTACTS = 1, 2, 3, 4
-
-
-class NativeLoopError(RuntimeError):
-    """The compiled loop met a client state that pybullet's wrappers would have raised on."""
-
-
-# -- reading the ELF symbol table ------------------------------------------------------------------
-def elf_symbols(path: str | Path, names: set[str]) -> dict[str, tuple[int, int]]:
-    """(st_value, st_size) of the named symbols in the .symtab of a 64-bit little-endian ELF file.
-
-    Returns only the names found; an empty dict if the file is not such an ELF or has no .symtab.
-    """
-    with open(path, "rb") as f:
-        head = f.read(64)
-        if len(head) < 64 or head[:4] != b"\x7fELF" or head[4] != 2 or head[5] != 1:
-            return {}
-        shoff, = struct.unpack_from("<Q", head, 0x28)
-        shentsize, shnum = struct.unpack_from("<HH", head, 0x3A)
-        if shentsize != 64 or shnum == 0:
-            return {}
-        f.seek(shoff)
-        table = f.read(shentsize * shnum)
-        sections = [struct.unpack_from("<IIQQQQIIQQ", table, i * shentsize) for i in range(shnum)]
-        symtabs = [s for s in sections if s[1] == 2]  # SHT_SYMTAB
-        if not symtabs:
-            return {}
-        _, _, _, _, sym_off, sym_size, strtab_index, _, _, sym_entsize = symtabs[0]
-        if sym_entsize != 24 or not 0 <= strtab_index < shnum:
-            return {}
-        str_off, str_size = sections[strtab_index][4], sections[strtab_index][5]
-        f.seek(str_off)
-        strtab = f.read(str_size)
-        f.seek(sym_off)
-        symbols = f.read(sym_size)
-    wanted = {n.encode(): n for n in names}
-    found: dict[str, tuple[int, int]] = {}
-    for off in range(0, len(symbols) - 23, 24):
-        st_name, _info, _other, _shndx, st_value, st_size = struct.unpack_from("<IBBHQQ", symbols, off)
-        end = strtab.find(b"\0", st_name)
-        name = wanted.get(strtab[st_name:end])
-        if name is not None and st_value:
-            found[name] = (st_value, st_size)
-    return found
-
-
-@dataclass(frozen=True, slots=True)
-class CApi:
-    """Run-time addresses of pybullet's client table and of the C functions the loop calls."""
-
-    table_addr: int  # address of sPhysicsClients1[0]
-    table_len: int  # MAX_PHYSICS_CLIENTS
-    functions: npt.NDArray[np.int64]  # indexed by the F_* constants
-
-
-def find_c_api(so_path: str | None = None) -> CApi | None:
-    """Locate the client table and the C functions in the loaded pybullet extension, or None."""
-    if os.environ.get(DISABLE_ENV, "") == "1":
-        return None
-    so_path = so_path or pb.__file__
-    if not so_path or not os.path.isfile(so_path):
-        return None
-    syms = elf_symbols(so_path, {_TABLE_SYMBOL, _ANCHOR_SYMBOL})
-    if _TABLE_SYMBOL not in syms or _ANCHOR_SYMBOL not in syms:
-        return None
-    table_value, table_size = syms[_TABLE_SYMBOL]
-    if table_size == 0 or table_size % 8:
-        return None
-    try:
-        # RTLD_NOLOAD: the module pybullet already loaded, never a second copy of it.
-        lib = ctypes.CDLL(so_path, mode=os.RTLD_NOLOAD | os.RTLD_NOW)
-        addrs = [ctypes.cast(getattr(lib, n), ctypes.c_void_p).value for n in _C_FUNCTIONS]
-        anchor = ctypes.cast(getattr(lib, _ANCHOR_SYMBOL), ctypes.c_void_p).value
-        libc = ctypes.CDLL(None)
-        clock = ctypes.cast(libc.clock_gettime, ctypes.c_void_p).value
-    except (OSError, AttributeError):
-        return None
-    if anchor is None or clock is None or any(a is None for a in addrs):
-        return None
-    base = anchor - syms[_ANCHOR_SYMBOL][0]
-    functions = np.array([*addrs, clock], dtype=np.int64)
-    return CApi(base + table_value, table_size // 8, functions)
-
-
-def client_handle(api: CApi, client_id: int) -> int:
-    """The b3PhysicsClientHandle of a physicsClientId (0 if none), read from pybullet's table."""
-    if not 0 <= client_id < api.table_len:
-        return 0
-    return ctypes.c_int64.from_address(api.table_addr + 8 * client_id).value
 
 
 # -- calling C from numba --------------------------------------------------------------------------
@@ -397,10 +295,10 @@ def _physics_block(
 # The loop's arguments packed into one int64 and one float64 vector, so that a call from Python
 # types two arrays rather than thirty arguments (numba's dispatch costs about 70 ns per argument).
 # Compiled code must not bake in constants from other modules (numba's cache would not notice them
-# change), so the parts whose length is the number of joints come last, at offsets from _layout().
-_N_FNS = F_CLOCK + 1
-(I_SLOT, I_BODY, I_PLANE, I_MODE, I_KERNEL, I_NACT, I_NSUB, I_NJ, I_FOOT_A, I_FOOT_B) = range(_N_FNS, _N_FNS + 10)
-I_OK = _N_FNS + 10  # 3 completion codes
+# change), so the parts whose length is the number of joints come last, at offsets from layout().
+N_FNS = F_CLOCK + 1
+(I_SLOT, I_BODY, I_PLANE, I_MODE, I_KERNEL, I_NACT, I_NSUB, I_NJ, I_FOOT_A, I_FOOT_B) = range(N_FNS, N_FNS + 10)
+I_OK = N_FNS + 10  # 3 completion codes
 I_ARRAYS = I_OK + 3  # 7 kernel array addresses
 I_PTR = I_ARRAYS + 7  # 2 pointer slots for b3GetStatusActualState
 I_CINFO = I_PTR + 2  # struct b3ContactInformation (16 bytes)
@@ -411,18 +309,18 @@ D_DT = 0
 D_FEET = 1  # mean of the two foot COMs (3, m)
 D_ACCEL = 4  # base acceleration over the block (3, m/s^2)
 D_SCRATCH = 7
-D_LINK_BUF = D_SCRATCH + _SENSOR_DOUBLES
+D_LINK_BUF = D_SCRATCH + SENSOR_DOUBLES
 D_CDIST = D_LINK_BUF + _LINK_STATE_DOUBLES
 D_VAR = D_CDIST + MAX_CONTACTS  # then q, qdot, tau (n each) and the summary, sense last
 #: The summary after a block, read from Python with one tolist(): the largest |q|, |qdot|, |base
 #: position| (inf if any is NaN or infinite), the largest |qdot| (rad/s), whether foot A, foot B,
 #: any other link touches the plane (1.0 or 0.0; all 0.0 with more than MAX_CONTACTS points, see
-#: NativeLoop.steps), then the sensing vector (SENSE_* layout).
+#: native_binding.NativeLoop.steps), then the sensing vector (SENSE_* layout).
 SUM_BOUND, SUM_QDOT_MAX, SUM_TOUCH, SUM_SENSE = 0, 1, 2, 5
 
 
 @njit(cache=True)
-def _layout(n: int) -> tuple[int, int, int, int, int, int]:
+def layout(n: int) -> tuple[int, int, int, int, int, int]:
     """Sizes and offsets that depend on the number of joints n: (len(ints), offset of q, of qdot,
     of tau, of the summary, len(flt)); sense is the summary from SUM_SENSE on."""
     d_q = D_VAR
@@ -431,16 +329,16 @@ def _layout(n: int) -> tuple[int, int, int, int, int, int]:
 
 
 @njit(cache=True)
-def _packed_block(n_steps: int, q_in: Vec, qdot_in: Vec, vx: float, vy: float, vz: float,
+def packed_block(n_steps: int, q_in: Vec, qdot_in: Vec, vx: float, vy: float, vz: float,
                   ints: npt.NDArray[np.int64], flt: Vec) -> int:
     """_physics_block() with its arguments unpacked from the I_* and D_* layouts of ints and flt,
     then the extras measure() uses (the summary's first entries, D_FEET)."""
     n = ints[I_NJ]
-    _, d_q, d_qdot, d_tau, d_summary, d_end = _layout(n)
+    _, d_q, d_qdot, d_tau, d_summary, d_end = layout(n)
     q, qdot, summary = flt[d_q:d_q + n], flt[d_qdot:d_qdot + n], flt[d_summary:d_end]
     sense = summary[SUM_SENSE:]
     rc = _physics_block(
-        n_steps, q_in, qdot_in, vx, vy, vz, ints[:_N_FNS], ints[I_SLOT], ints[I_BODY], ints[I_PLANE],
+        n_steps, q_in, qdot_in, vx, vy, vz, ints[:N_FNS], ints[I_SLOT], ints[I_BODY], ints[I_PLANE],
         ints[I_MODE], ints[I_UIDX:I_UIDX + n], ints[I_OK:I_OK + 3], ints[I_KERNEL], ints[I_ARRAYS:I_ARRAYS + 7],
         ints[I_NACT], flt[D_DT], ints[I_NSUB], q, qdot, flt[d_tau:d_tau + n], sense,
         flt[D_SCRATCH:D_LINK_BUF], flt[D_LINK_BUF:D_CDIST], ints[I_PTR:I_PTR + 2], ints[I_CINFO:I_CINFO + 2],
@@ -482,7 +380,7 @@ def _packed_block(n_steps: int, q_in: Vec, qdot_in: Vec, vx: float, vy: float, v
 
 
 @njit(cache=True)
-def _read_probe(fns: npt.NDArray[np.int64], slot_addr: int, body: int, q: Vec, qdot: Vec, scratch: Vec) -> int:
+def read_probe(fns: npt.NDArray[np.int64], slot_addr: int, body: int, q: Vec, qdot: Vec, scratch: Vec) -> int:
     """Validation, read-only: the joints of `body` through the handle at slot_addr; returns the
     state request's status type, or -1 if there is no handle or the read failed."""
     sm = _load_i64(slot_addr)
@@ -494,7 +392,7 @@ def _read_probe(fns: npt.NDArray[np.int64], slot_addr: int, body: int, q: Vec, q
 
 
 @njit(cache=True)
-def _probe(
+def probe(
     fns: npt.NDArray[np.int64], slot_addr: int, body: int, plane: int, torque_mode: int,
     uidx: npt.NDArray[np.int64], torques: Vec, q: Vec, qdot: Vec, status_types: npt.NDArray[np.int64],
     scratch: Vec, sense: Vec, contact_links: npt.NDArray[np.int64], contact_dist: Vec,
@@ -531,222 +429,23 @@ def _probe(
                           contact_dist)
 
 
-# -- validation and the per-World loop -------------------------------------------------------------
-@dataclass(frozen=True, slots=True)
-class _Validated:
-    api: CApi
-    status_ok: npt.NDArray[np.int64]  # completion codes: step, actual-state request, contact request
-
-
-_validated: dict[str, _Validated | None] = {}
-
-
-def _scratch_world(urdf: str, n_joints: int, seed: int) -> tuple[int, int, int]:
-    """A DIRECT client with a plane and a robot dropped into it, velocity motors off: (client, robot,
-    plane). The legs start inside the plane, so that the first step makes contacts."""
-    cid = pb.connect(pb.DIRECT)
-    pb.setGravity(0.0, 0.0, -9.81, physicsClientId=cid)
-    pb.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=cid)
-    plane = pb.loadURDF("plane.urdf", flags=pb.URDF_IGNORE_VISUAL_SHAPES, physicsClientId=cid)
-    body = pb.loadURDF(urdf, [0.0, 0.0, 0.8], flags=pb.URDF_IGNORE_VISUAL_SHAPES, physicsClientId=cid)
-    joints = list(range(n_joints))
-    pb.setJointMotorControlArray(body, joints, pb.VELOCITY_CONTROL, forces=[0.0] * n_joints, physicsClientId=cid)
-    # Joint angles and rates no World would have: the read-only check in _validate() recognises them.
-    rng = np.random.default_rng(seed)
-    for j in joints:
-        pb.resetJointState(body, j, float(rng.uniform(-0.3, 0.3)), float(rng.uniform(-1.0, 1.0)), physicsClientId=cid)
-    return cid, body, plane
-
-
-def _validate(api: CApi, urdf: str, n_joints: int) -> _Validated | None:
-    """Run a few torque-driven steps on two scratch clients, one through the compiled helpers and
-    one through pybullet's Python functions; trust the C API only if both agree bit for bit."""
-    rng = np.random.default_rng(12345)
-    torques = rng.uniform(-20.0, 20.0, (4, n_joints))
-    a, body_a, plane_a = _scratch_world(urdf, n_joints, 271828)
-    b, body_b, plane_b = _scratch_world(urdf, n_joints, 314159)
-    try:
-        if client_handle(api, a) == 0 or client_handle(api, a) == client_handle(api, b):
-            return None
-        joints = list(range(n_joints))
-        q = np.zeros((len(torques) + 1, n_joints))
-        qdot = np.zeros_like(q)
-        # Read-only first: were the table in the wrong place, the handle found could belong to another
-        # client of this process (a World, or the other scratch client), which must never receive the
-        # probe's torques and steps. Each scratch robot has joints of its own until this passes.
-        for cid, body in ((a, body_a), (b, body_b)):
-            if _read_probe(api.functions, api.table_addr + 8 * cid, body, q[0], qdot[0],
-                           np.zeros(_SENSOR_DOUBLES)) < 0:
-                return None
-            states = pb.getJointStates(body, joints, physicsClientId=cid)
-            if q[0].tolist() != [s[0] for s in states] or qdot[0].tolist() != [s[1] for s in states]:
-                return None
-        # Now make b the twin of a.
-        for j, (pos, vel, *_) in enumerate(pb.getJointStates(body_a, joints, physicsClientId=a)):
-            pb.resetJointState(body_b, j, pos, vel, physicsClientId=b)
-        uidx = np.array([pb.getJointInfo(body_a, j, physicsClientId=a)[4] for j in range(n_joints)], dtype=np.int64)
-        codes = np.full(3, -1, dtype=np.int64)
-        sense = np.zeros(SENSE_LINKS + 3 * n_joints)
-        links = np.zeros(MAX_CONTACTS, dtype=np.int64)
-        dist = np.zeros(MAX_CONTACTS)
-        n_contacts = _probe(api.functions, api.table_addr + 8 * a, body_a, plane_a, pb.TORQUE_CONTROL, uidx, torques,
-                            q, qdot, codes, np.zeros(_SENSOR_DOUBLES), sense, links, dist)
-        if n_contacts < 2 or n_contacts > MAX_CONTACTS or len(set(codes.tolist())) != 3:
-            return None
-        ref = [pb.getJointStates(body_b, joints, physicsClientId=b)]
-        for row in torques:
-            pb.setJointMotorControlArray(body_b, joints, pb.TORQUE_CONTROL, forces=row.tolist(), physicsClientId=b)
-            pb.stepSimulation(physicsClientId=b)
-            ref.append(pb.getJointStates(body_b, joints, physicsClientId=b))
-        q_ref = np.array([[s[0] for s in states] for states in ref])
-        qdot_ref = np.array([[s[1] for s in states] for states in ref])
-        pos, orn = pb.getBasePositionAndOrientation(body_b, physicsClientId=b)
-        lin, ang = pb.getBaseVelocity(body_b, physicsClientId=b)
-        link_states = pb.getLinkStates(body_b, joints, physicsClientId=b)
-        sense_ref = np.array([*pos, *orn, *lin, *ang, *(x for ls in link_states for x in ls[0])])
-        contacts = pb.getContactPoints(bodyA=body_b, bodyB=plane_b, physicsClientId=b)
-        moved = not np.array_equal(q_ref[0], q_ref[-1])
-        # The completion codes are read from the helpers' own calls, so a wrong code cannot pass
-        # unnoticed: the scratch robot must also have moved, sensed and touched identically.
-        same = (np.array_equal(q, q_ref) and np.array_equal(qdot, qdot_ref) and np.array_equal(sense, sense_ref)
-                and len(contacts) == n_contacts
-                and links[:n_contacts].tolist() == [c[3] for c in contacts]
-                and dist[:n_contacts].tolist() == [c[8] for c in contacts])
-        return _Validated(api, codes) if moved and same else None
-    finally:
-        pb.disconnect(physicsClientId=a)
-        pb.disconnect(physicsClientId=b)
-
-
-def validated_api(urdf: str, n_joints: int) -> _Validated | None:
-    """The C API, checked once per process (and robot description) against pybullet's Python
-    functions; None if it cannot be used."""
-    key = str(urdf)
-    if key not in _validated:
-        api = find_c_api()
-        _validated[key] = _validate(api, key, n_joints) if api is not None else None
-    return _validated[key]
-
-
-class NativeLoop:
-    """The compiled physics loop bound to one client, robot, plane and actuator bank.
-
-    After steps(), the views q, qdot (rad, rad/s), tau (N·m), accel, feet_centre, summary (SUM_*
-    layout) with sense (SENSE_* layout) in it, link_com ((n_links, 3) m) and contact_links hold the
-    results until the next call; callers copy what they keep.
-    """
-
-    def __init__(self, checked: _Validated, client_id: int, body: int, plane: int, bank: ActuatorBank) -> None:
-        n = N_JOINTS
-        self.client_id, self.body, self.plane, self.bank = client_id, body, plane, bank
-        arrays = bank.kernel_arrays
-        for arr, dtype in zip(arrays, (np.float64,) * 4 + (np.int64,) + (np.float64,) * 2, strict=True):
-            # pn.bank_step_c reads them through raw pointers.
-            if arr.dtype != dtype or not arr.flags.c_contiguous:
-                raise ValueError("actuator kernel arrays must be C-contiguous float64 (idx: int64)")
-        # The loop holds their addresses; keeping the arrays here keeps that memory alive.
-        self._arrays = arrays
-        n_ints, d_q, d_qdot, d_tau, d_summary, d_end = _layout(n)
-        ints = np.zeros(n_ints, dtype=np.int64)
-        ints[:_N_FNS] = checked.api.functions
-        ints[I_SLOT] = checked.api.table_addr + 8 * client_id
-        ints[I_BODY], ints[I_PLANE], ints[I_MODE] = body, plane, pb.TORQUE_CONTROL
-        ints[I_KERNEL], ints[I_NACT], ints[I_NSUB] = pn.bank_step_c.address, arrays[0].shape[0], bank.n_substeps
-        ints[I_NJ], (ints[I_FOOT_A], ints[I_FOOT_B]) = n, FOOT_LINK_INDICES
-        ints[I_OK:I_OK + 3] = checked.status_ok
-        ints[I_ARRAYS:I_ARRAYS + 7] = [a.ctypes.data for a in arrays]
-        ints[I_TIMING] = -1
-        ints[I_UIDX:I_UIDX + n] = [pb.getJointInfo(body, j, physicsClientId=client_id)[4] for j in range(n)]
-        flt = np.zeros(d_end)
-        flt[D_DT] = bank.physics_dt_s
-        self._ints, self._flt = ints, flt
-        # Views of the two vectors, overwritten by each steps() call.
-        self.q, self.qdot, self.tau = flt[d_q:d_q + n], flt[d_qdot:d_qdot + n], flt[d_tau:d_tau + n]
-        #: Base acceleration (m/s^2, world frame) over the last steps() call.
-        self.accel = flt[D_ACCEL:D_ACCEL + 3]
-        #: The mean of the two foot COMs (m, world frame), as World.measure() computes it.
-        self.feet_centre = flt[D_FEET:D_FEET + 3]
-        #: The summary after the last steps() call (SUM_* layout), and the sensing vector in it.
-        self.summary = flt[d_summary:d_end]
-        self.sense = self.summary[SUM_SENSE:]
-        #: Each link's COM (m, world frame), as getLinkStates()[i][0]; a view of sense.
-        self.link_com = self.sense[SENSE_LINKS:].reshape(n, 3)
-        self.contact_links = ints[I_CLINKS:I_CLINKS + MAX_CONTACTS]
-        #: [-1 or 0 (time the steps), ns spent in stepSimulation, timespec seconds, nanoseconds, ns spent
-        #: in whole physics steps].
-        self._timing = ints[I_TIMING:I_TIMING + 5]
-
-    def time_steps(self, on: bool = True) -> None:
-        """Start (and zero) or stop timing the stepSimulation calls alone, for benchmarks."""
-        self._timing[:] = (0 if on else -1, 0, 0, 0, 0)
-
-    @property
-    def step_time_s(self) -> float:
-        """Seconds spent inside stepSimulation since time_steps(True)."""
-        return float(self._timing[1]) * 1e-9
-
-    @property
-    def physics_time_s(self) -> float:
-        """Seconds spent in whole physics steps (actuator kernel, torques, stepSimulation, joint read)
-        since time_steps(True)."""
-        return float(self._timing[4]) * 1e-9
-
-    def steps(self, q: Vec, qdot: Vec, vel_before: tuple[float, ...], n_steps: int) -> int:
-        """n_steps physics steps from joint angles q (rad) and rates qdot (rad/s), both float64 (12,),
-        and the base's linear velocity vel_before (m/s); returns the number of contact points between
-        robot and plane after them (their link indices are contact_links[:n] if n <= MAX_CONTACTS)."""
-        if self.bank.kernel_arrays is not self._arrays:
-            raise NativeLoopError("the actuator bank's arrays changed under the native loop")
-        vx, vy, vz = vel_before
-        rc = _packed_block(n_steps, q, qdot, vx, vy, vz, self._ints, self._flt)
-        if rc < 0:
-            what = {ERR_NOT_CONNECTED: "Not connected to physics server.", ERR_STEP: "stepSimulation failed.",
-                    ERR_STATE: "getJointStates failed.", ERR_CONTACTS: "getContactPoints failed."}
-            raise NativeLoopError(what.get(-rc, f"native loop error {-rc}"))
-        return int(rc)
-
-
-def native_loop_for(client_id: int, body: int, plane: int, urdf: str, bank: ActuatorBank) -> NativeLoop | None:
-    """The compiled loop for this client's robot and plane, or None where pybullet's C API cannot be
-    trusted (see the module docstring)."""
-    checked = validated_api(urdf, N_JOINTS)
-    if checked is None:
-        return None
-    if client_handle(checked.api, client_id) == 0 or pb.getNumJoints(body, physicsClientId=client_id) != N_JOINTS:
-        return None
-    return NativeLoop(checked, client_id, body, plane, bank)
-
-
 # -- the whole control tick in compiled code -------------------------------------------------------
 # World.measure(), the controller and the score make a few numpy calls whose results depend on how
 # numpy computes them: `masses[1:] @ link_com` and the dot product inside np.linalg.norm go to its
 # BLAS (OpenBLAS, whose kernels sum in their own order and fuse multiplies and adds), and np.sum uses
 # pairwise summation. The compiled tick calls the very BLAS functions numpy loaded, with the arguments
 # numpy passes, and sums as numpy's pairwise code does for these sizes; the BLAS calls are checked
-# against numpy once per process (blas_api()) and tests hold every piece to numpy bit for bit.
-_BLAS_DGEMV, _BLAS_DDOT = "scipy_cblas_dgemv64_", "scipy_cblas_ddot64_"
+# against numpy once per process (native_binding.blas_api()) and tests hold every piece to numpy bit for bit.
 _CBLAS_ROW_MAJOR, _CBLAS_TRANS = 101, 112
 _call_dgemv = _c_function(types.void, _i32, _i32, _i64, _i64, _f64, _i64, _i64, _i64, _i64, _f64, _i64, _i64)
 _call_ddot = _c_function(_f64, _i64, _i64, _i64, _i64, _i64)
-#: Function addresses of blas_api(): dgemv, ddot.
+#: Indices into the BLAS address vector (worker/native_binding.blas_api): BLAS_FUNCTIONS' order.
 B_DGEMV, B_DDOT = 0, 1
-
-
-def _loaded_openblas() -> str | None:
-    """The path of the OpenBLAS numpy loaded (its scipy-openblas build with 64-bit ints), if any."""
-    try:
-        maps = Path("/proc/self/maps").read_text()
-    except OSError:
-        return None
-    for line in maps.splitlines():
-        path = line.split(maxsplit=5)[-1] if line.count(" ") >= 5 else ""
-        if "scipy_openblas64_" in Path(path).name and path.endswith(".so"):
-            return path
-    return None
+BLAS_FUNCTIONS = ("scipy_cblas_dgemv64_", "scipy_cblas_ddot64_")
 
 
 @njit(cache=True)
-def _com_blas(fns: npt.NDArray[np.int64], masses: Vec, link_com_addr: int, y: Vec) -> None:
+def com_blas(fns: npt.NDArray[np.int64], masses: Vec, link_com_addr: int, y: Vec) -> None:
     """y = masses[1:] @ link_com as numpy's matmul computes it: one dgemv of the (n, 3) row-major
     link COMs at link_com_addr, transposed, against the link masses (masses[0] is the torso's)."""
     y[:] = 0.0
@@ -755,7 +454,7 @@ def _com_blas(fns: npt.NDArray[np.int64], masses: Vec, link_com_addr: int, y: Ve
 
 
 @njit(cache=True)
-def _dot_blas(fns: npt.NDArray[np.int64], x: Vec) -> float:
+def dot_blas(fns: npt.NDArray[np.int64], x: Vec) -> float:
     """np.dot(x, x) of a contiguous float64 vector: numpy's ddot."""
     return _call_ddot(fns[B_DDOT], (x.shape[0], x.ctypes.data, 1, x.ctypes.data, 1))
 
@@ -864,7 +563,7 @@ _SAFE_BOUND_C = 1e300  # World._SAFE_BOUND
 
 
 @njit(cache=True)
-def _walk(
+def walk_ticks(
     first_tick: int, n_ticks: int, ints: npt.NDArray[np.int64], flt: Vec, state: Vec,
     plan_i: npt.NDArray[np.int64], plan_f: Vec, genome: npt.NDArray[np.float32], balancer: Vec,
     offsets: npt.NDArray[np.int64], topo_dims: npt.NDArray[np.int64], topo_in: npt.NDArray[np.int64],
@@ -878,10 +577,10 @@ def _walk(
     World.step_control() do, with the same operations in the same order. Returns 0 or a negative
     ERR_* code; the outcome is in res_i and res_f (R_*, RF_* layouts)."""
     n = ints[I_NJ]
-    _, d_q, d_qdot, _, d_summary, d_end = _layout(n)
+    _, d_q, d_qdot, _, d_summary, d_end = layout(n)
     q, qdot, summary = flt[d_q:d_q + n], flt[d_qdot:d_qdot + n], flt[d_summary:d_end]
     sense = summary[SUM_SENSE:]
-    fns = ints[:_N_FNS]
+    fns = ints[:N_FNS]
     foot_a, foot_b = settings[Q_FOOT_A], settings[Q_FOOT_B]
     n_steps, noisy, nominal = settings[Q_STEPS], settings[Q_NOISY] != 0, settings[Q_NOMINAL]
     link_com_addr = sense.ctypes.data + 8 * SENSE_LINKS
@@ -922,7 +621,7 @@ def _walk(
             if link != foot_a and link != foot_b:
                 other = True
         # -- World.measure()
-        _com_blas(blas, masses, link_com_addr, mv)
+        com_blas(blas, masses, link_com_addr, mv)
         m0 = masses[0]
         for j in range(3):
             com[j] = (m0 * sense[SENSE_POS + j] + mv[j]) * inv_mass
@@ -985,7 +684,7 @@ def _walk(
                 break
             for j in range(3):
                 diff3[j] = com[j] - (com0[j] + walk_com[row, j])
-            com_err = math.sqrt(_dot_blas(blas, diff3))
+            com_err = math.sqrt(dot_blas(blas, diff3))
             support = math.hypot(sense[SENSE_POS] - feet[0], sense[SENSE_POS + 1] - feet[1])
             for j in range(n):
                 err[j] = qm[j] - walk_q[row, j]
@@ -995,7 +694,7 @@ def _walk(
             sums[2] += yaw * yaw if settings[Q_FORMS + 2] else abs(yaw)
             sums[3] += com_err * com_err if settings[Q_FORMS + 3] else abs(com_err)
             if settings[Q_FORMS + 4]:
-                sums[4] += _dot_blas(blas, err)
+                sums[4] += dot_blas(blas, err)
             else:
                 for j in range(n):
                     err[j] = abs(err[j])
@@ -1021,7 +720,7 @@ def _walk(
             cmd[j] = walk_a[row, j] + total[j]
             state[j, nominal] = cmd[j] * orientation[j]
         # -- World.step_control() through the physics block.
-        rc = _packed_block(n_steps, q, qdot, sense[SENSE_VEL], sense[SENSE_VEL + 1], sense[SENSE_VEL + 2], ints, flt)
+        rc = packed_block(n_steps, q, qdot, sense[SENSE_VEL], sense[SENSE_VEL + 1], sense[SENSE_VEL + 2], ints, flt)
         if rc < 0:
             return rc
         time_s += n_steps * params[P_DT]
@@ -1033,130 +732,3 @@ def _walk(
     return 0
 
 
-_blas_checked: list[npt.NDArray[np.int64] | None] = []
-
-
-def _check_blas(fns: npt.NDArray[np.int64]) -> bool:
-    """Whether the compiled BLAS calls give numpy's results bit for bit, on random link COMs, COM
-    errors and joint errors of every size from 1e-3 to 1e3 (the sizes the tick uses: 12 x 3, 3, 12)."""
-    rng = np.random.default_rng(20261215)
-    y = np.empty(3)
-    for _ in range(200):
-        scale = 10.0 ** rng.uniform(-3.0, 3.0)
-        masses = rng.uniform(0.5, 25.0, 13)
-        buf = rng.normal(0.0, scale, 3 + 36)  # the links at an offset, as in the summary vector
-        links = buf[3:].reshape(12, 3)
-        _com_blas(fns, masses, buf.ctypes.data + 24, y)
-        v3, v12 = rng.normal(0.0, scale, 3), rng.normal(0.0, scale, 12)
-        if (not np.array_equal(y, masses[1:] @ links) or _dot_blas(fns, v3) != float(np.dot(v3, v3))
-                or math.sqrt(_dot_blas(fns, v3)) != float(np.linalg.norm(v3))
-                or _dot_blas(fns, v12) != float(np.dot(v12, v12))):
-            return False
-    return True
-
-
-def blas_api() -> npt.NDArray[np.int64] | None:
-    """Addresses of the dgemv and ddot of the BLAS numpy loaded (B_* order), checked once per process
-    against numpy; None where numpy uses another BLAS or the check fails (the tick stays in Python)."""
-    if not _blas_checked:
-        fns: npt.NDArray[np.int64] | None = None
-        path = _loaded_openblas() if os.environ.get(DISABLE_ENV, "") != "1" else None
-        if path is not None:
-            try:
-                lib = ctypes.CDLL(path, mode=os.RTLD_NOLOAD | os.RTLD_NOW)
-                addrs = [ctypes.cast(getattr(lib, n), ctypes.c_void_p).value for n in (_BLAS_DGEMV, _BLAS_DDOT)]
-            except (OSError, AttributeError):
-                addrs = []
-            if addrs and all(a is not None for a in addrs):
-                fns = np.array(addrs, dtype=np.int64)
-                if not _check_blas(fns):
-                    fns = None
-        _blas_checked.append(fns)
-    return _blas_checked[0]
-
-
-@dataclass(frozen=True)
-class WalkOutcome:
-    """How a compiled walk ended: the tick reached (the fall's tick, n_ticks, or the tick the Python
-    path takes over at), W_* status, diverged (the fall's), whether com0 was set, com0 (m), the six
-    error sums in scoring.ERROR_TERMS order, contacts after the last block, physics blocks run, world
-    time (s), and whether any tick's reading diverged."""
-
-    tick: int
-    status: int
-    diverged: bool
-    have_com0: bool
-    com0: Vec
-    sums: tuple[float, ...]
-    contacts: int
-    blocks: int
-    time_s: float
-    saw_divergence: bool
-
-
-class NativeTick:
-    """The compiled control tick of one controller layout: networks, score forms, fall checks.
-
-    Built once per TrialRunner; walk() runs one trial's walk from a freshly restored world.
-    """
-
-    def __init__(self, blas: npt.NDArray[np.int64], topologies: list[Any], chromosome_offsets: list[int],
-                 balancer: Vec, masses: Vec, inv_mass: float, orientation: Vec, nominal_column: int,
-                 error_square: tuple[bool, ...], params: Vec, steps_per_control: int, noisy: bool) -> None:
-        """topologies: common.networks.Topology in the order plan topology indices refer to;
-        chromosome_offsets: the genome offset of each chromosome and, last, the genome length;
-        params: the P_* vector (its P_TIME entry is set per walk)."""
-        nt = len(topologies)
-        self.blas = blas
-        self.topo_dims = np.zeros((nt, 4), dtype=np.int64)
-        self.topo_in = np.zeros((nt, 5), dtype=np.int64)
-        self.topo_sign = np.zeros((nt, 5))
-        self.topo_conn = np.zeros((nt, 12, 2), dtype=np.int64)
-        self.topo_conn_sign = np.zeros((nt, 12))
-        self.topo_scale = np.zeros(nt)
-        for k, topo in enumerate(topologies):
-            n_in, n_conn = topo._in_idx.shape[0], topo._conn_out.shape[0]
-            self.topo_dims[k] = (n_in, topo.n_hidden, topo.n_outputs, n_conn)
-            self.topo_in[k, :n_in], self.topo_sign[k, :n_in] = topo._in_idx, topo._in_sign
-            self.topo_conn[k, :n_conn, 0], self.topo_conn[k, :n_conn, 1] = topo._conn_out, topo._conn_act
-            self.topo_conn_sign[k, :n_conn] = topo._conn_sign
-            self.topo_scale[k] = topo.output_scale_rad
-        self.offsets = np.array(chromosome_offsets, dtype=np.int64)
-        self.balancer = np.ascontiguousarray(balancer, dtype=np.float64)
-        self.masses = np.ascontiguousarray(masses, dtype=np.float64)
-        self.inv_mass = float(inv_mass)
-        self.orientation = np.ascontiguousarray(orientation, dtype=np.float64)
-        self.params = np.array(params, dtype=np.float64)
-        settings = np.zeros(N_SETTINGS, dtype=np.int64)
-        settings[Q_STEPS], settings[Q_NOISY], settings[Q_NOMINAL] = steps_per_control, noisy, nominal_column
-        settings[Q_FORMS:Q_FORMS + 6] = error_square
-        settings[Q_FOOT_A], settings[Q_FOOT_B] = FOOT_LINK_INDICES
-        settings[Q_MAX_CONTACTS], settings[Q_HANDOFF_TICK] = MAX_CONTACTS, -1
-        #: The Q_* settings; tests may set Q_HANDOFF_TICK or lower Q_MAX_CONTACTS to force hand-overs.
-        self.settings = settings
-
-    def walk(self, native: NativeLoop, noise: np.random.Generator, genome: npt.NDArray[np.float32],
-             tables: tuple[Vec, Vec, Vec], plan_i: npt.NDArray[np.int64], plan_f: Vec, first_tick: int,
-             n_ticks: int, time_s: float) -> WalkOutcome:
-        """Ticks first_tick..n_ticks of a walk from the world native is bound to, just restored (no
-        reading kept), at world time time_s (s); tables are the walk's joint, actuator and COM rows."""
-        if native.bank.kernel_arrays is not native._arrays:
-            raise NativeLoopError("the actuator bank's arrays changed under the native loop")
-        params = self.params.copy()
-        params[P_TIME] = time_s
-        res_i = np.zeros(N_RESULTS_I, dtype=np.int64)
-        res_f = np.zeros(N_RESULTS_F)
-        walk_q, walk_a, walk_com = tables
-        rc = _walk(first_tick, n_ticks, native._ints, native._flt, native.bank.kernel_arrays[0], plan_i, plan_f,
-                   genome, self.balancer, self.offsets, self.topo_dims, self.topo_in, self.topo_sign,
-                   self.topo_conn, self.topo_conn_sign, self.topo_scale, self.masses, self.inv_mass,
-                   walk_q, walk_a, walk_com, self.orientation, self.blas, params, self.settings, noise,
-                   res_i, res_f)
-        if rc < 0:
-            what = {ERR_NOT_CONNECTED: "Not connected to physics server.", ERR_STEP: "stepSimulation failed.",
-                    ERR_STATE: "getJointStates failed.", ERR_CONTACTS: "getContactPoints failed."}
-            raise NativeLoopError(what.get(-rc, f"native loop error {-rc}"))
-        r, f = res_i.tolist(), res_f.tolist()
-        return WalkOutcome(r[R_TICK], r[R_STATUS], bool(r[R_DIVERGED]), bool(r[R_HAVE_COM0]),
-                           res_f[RF_COM0:RF_COM0 + 3].copy(), tuple(f[RF_SUMS:RF_SUMS + 6]), r[R_CONTACTS],
-                           r[R_BLOCKS], f[RF_TIME], bool(r[R_SAW_DIVERGED]))

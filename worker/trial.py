@@ -10,7 +10,7 @@ bit for bit a world rebuilt from nothing); the cache keeps the file per trial co
 cached and uncached paths are the same computation (and a test holds them to identical scores).
 
 The walk's control tick runs in compiled code when nothing needs Python between ticks
-(worker/native_loop.NativeTick: a whole trial in one call); the loop in run_trial() is the reference
+(worker/native_binding.NativeTick: a whole trial in one call); the loop in run_trial() is the reference
 it reproduces bit for bit, and runs with an on_tick hook, in a GUI, or without a trusted C API.
 """
 
@@ -37,6 +37,7 @@ from common.robot import joints_to_actuators
 from common.schedule import BALANCE, Schedule
 from common.trajectories import SuggestedWalk
 from worker.controller import Controller, load_balancer
+from worker.native_binding import NativeTick, WalkOutcome
 from worker.native_loop import (
     MAX_PARTS,
     PF_T,
@@ -46,8 +47,6 @@ from worker.native_loop import (
     PI_ROW,
     W_FELL,
     W_HANDOFF,
-    NativeTick,
-    WalkOutcome,
 )
 from worker.scoring import ScoreAccumulator
 from worker.world import Measurement, World

@@ -25,6 +25,7 @@ from common.networks import Topology
 from common.robot import FOOT_LINK_INDICES, LINKS, N_JOINTS, joints_to_actuators
 from worker import pneumatics as pn
 from worker.actuators import ActuatorBank
+from worker.native_binding import NativeLoop, NativeTick, WalkOutcome, blas_api, native_loop_for
 from worker.native_loop import (
     MAX_CONTACTS,
     N_PARAMS,
@@ -37,11 +38,6 @@ from worker.native_loop import (
     SUM_QDOT_MAX,
     SUM_SENSE,
     SUM_TOUCH,
-    NativeLoop,
-    NativeTick,
-    WalkOutcome,
-    blas_api,
-    native_loop_for,
 )
 from worker.sensors import Imu, Rows, controller_inputs, euler_zyx, imu_reading, quat_to_rows, tilt_rad
 
@@ -320,7 +316,7 @@ class World:
 
     def native_walk_loop(self) -> NativeLoop | None:
         """The compiled loop, if World.step() would run its next steps through it and a compiled
-        walk (worker/native_loop.NativeTick) may drive it: else None."""
+        walk (worker/native_binding.NativeTick) may drive it: else None."""
         native = self._native if self.native_enabled else None
         # Nothing may happen between the physics steps on the Python side for the compiled loop to
         # run them. It calls the kernel on the arrays of the bank it was bound to, so a bank swapped
