@@ -28,7 +28,7 @@ from master.engine import Engine
 from master.run_cmd import open_or_start, run_local
 from master.store import Store
 from tests.cluster_helpers import cheap_config, history
-from worker.service import MAX_PREFETCH, prefetch_for
+from worker.prefetch import MAX_PREFETCH, prefetch_for
 
 RUN = "pf-run"
 

@@ -1,0 +1,125 @@
+"""A worker's evaluators: one per run config, built from the config its master serves, fetched once.
+
+A job names its run and its config's digest; the cache asks that run's master for the config
+(demewalk/<run>/config/<digest>), checks the digest, builds an evaluator from it with the
+process's factory, and keeps the few most recently used. A config that cannot be fetched is
+ConfigUnavailableError (the job is left to be issued again); one that fails to decode or to build
+an evaluator is BadConfigError (the job fails, and the config is not tried again for a minute).
+"""
+
+from __future__ import annotations
+
+import collections
+import importlib
+import logging
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import zenoh
+
+from common import keys, wire
+from common.config import RunConfig
+from common.messages import EvalJob, EvalResult
+from common.protocol import ConfigReply
+from common.wire import WireError
+
+log = logging.getLogger(__name__)
+
+EvaluateFn = Callable[[EvalJob, str], EvalResult]
+#: cfg -> an object with evaluate(job, worker) (and maybe close()), or a callable (job, worker).
+EvaluatorFactory = Callable[[RunConfig], Any]
+
+#: Config fetch: attempts and per-attempt timeout (s).
+CONFIG_ATTEMPTS = 4
+CONFIG_TIMEOUT_S = 5.0
+
+
+def resolve_factory(spec: str | EvaluatorFactory) -> EvaluatorFactory:
+    """A factory from "package.module:function" (importable by a fresh process), or itself."""
+    if not isinstance(spec, str):
+        return spec
+    mod, sep, attr = spec.partition(":")
+    if not sep or not mod or not attr:
+        raise ValueError(f"evaluator factory {spec!r} is not of the form 'package.module:function'")
+    fn = getattr(importlib.import_module(mod), attr)
+    if not callable(fn):
+        raise ValueError(f"evaluator factory {spec!r} is not callable")
+    return fn
+
+
+class BadConfigError(Exception):
+    """A config (or evaluator) this worker cannot build: the jobs that need it fail."""
+
+
+class ConfigUnavailableError(Exception):
+    """The config could not be fetched (no master answered)."""
+
+
+class EvaluatorCache:
+    """digest -> evaluator built from that run's config, fetched once; least recently used evicted."""
+
+    def __init__(self, session: zenoh.Session, factory: EvaluatorFactory, size: int, stop: threading.Event):
+        self.session, self.factory, self.size, self.stop = session, factory, max(1, size), stop
+        self._cache: collections.OrderedDict[str, tuple[EvaluateFn, Callable[[], Any] | None]] = (
+            collections.OrderedDict()
+        )
+        self._bad: dict[str, tuple[float, str]] = {}  # digest -> (retry after, error)
+
+    def get(self, run_id: str, digest: str) -> EvaluateFn:
+        hit = self._cache.get(digest)
+        if hit is not None:
+            self._cache.move_to_end(digest)
+            return hit[0]
+        bad = self._bad.get(digest)
+        if bad is not None and time.monotonic() < bad[0]:
+            raise BadConfigError(bad[1])
+        try:
+            cfg = self._fetch(run_id, digest)
+            obj = self.factory(cfg)
+        except BadConfigError as err:
+            self._bad[digest] = (time.monotonic() + 60.0, str(err))
+            raise
+        except ConfigUnavailableError:
+            raise
+        except Exception as err:
+            msg = f"evaluator for config {digest[:12]} failed to build: {type(err).__name__}: {err}"
+            self._bad[digest] = (time.monotonic() + 60.0, msg)
+            raise BadConfigError(msg) from err
+        fn = obj.evaluate if hasattr(obj, "evaluate") else obj
+        closer = getattr(obj, "close", None)
+        self._cache[digest] = (fn, closer if callable(closer) else None)
+        while len(self._cache) > self.size:
+            _, (_, old_close) = self._cache.popitem(last=False)
+            if old_close is not None:
+                old_close()
+        log.info("built an evaluator for config %s of run %s", digest[:12], run_id)
+        return fn
+
+    def _fetch(self, run_id: str, digest: str) -> RunConfig:
+        delay = 0.5
+        for attempt in range(CONFIG_ATTEMPTS):
+            for r in self.session.get(keys.config(run_id, digest), timeout=CONFIG_TIMEOUT_S):
+                if r.ok is None:
+                    continue
+                try:
+                    reply = wire.decode(r.ok.payload, ConfigReply)
+                    if reply.digest != digest:
+                        raise ValueError(f"asked for config {digest[:12]}, got {reply.digest[:12]}")
+                    return reply.config()
+                except (WireError, ValueError) as err:
+                    raise BadConfigError(f"config {digest[:12]} of run {run_id}: {err}") from err
+            if attempt + 1 < CONFIG_ATTEMPTS and self.stop.wait(delay):
+                break
+            delay *= 2
+        raise ConfigUnavailableError(f"no master answered for config {digest[:12]} of run {run_id}")
+
+    def close(self) -> None:
+        for _, closer in self._cache.values():
+            if closer is not None:
+                try:
+                    closer()
+                except Exception:
+                    log.exception("closing an evaluator failed")
+        self._cache.clear()
