@@ -16,6 +16,11 @@ rod force over the step (N), so the generalised force is r * F.
 
 Arrays: `state` (n, N_STATE), `cyl` (n, N_CYL) rows built by `cylinder_row`, `gas` (N_GAS,) built
 by `gas_params`. Everything is float64; the kernel never raises on non-finite input.
+
+Why one long file: it is one compiled kernel. numba's cache notices an edit only to a cached
+function's own file and bakes in the column constants (S_*, C_*, GEO_*, G_*) a function reads, so
+the cylinder model, the bank kernels that wrap joint geometry around it (see the note above
+length_arm) and the builders of the arrays it indexes (gas_params, cylinder_row) stay together.
 """
 
 from __future__ import annotations

@@ -7,6 +7,9 @@ render-only scene (its own DIRECT BulletClient, never stepped) with PyBullet's T
 drawing cannot disturb the scored simulation and any frame can be drawn in any order. The camera
 looks along +y from the robot's right side (so the walk goes left to right), at a fixed height
 and distance, its target following the torso's x.
+
+Recording and drawing stay in one module: they share one data model (Pose, WalkRecord), and what
+is recorded at a tick is exactly what a frame of it draws and labels.
 """
 
 from __future__ import annotations

@@ -3,6 +3,11 @@
 Each World owns its own BulletClient (DIRECT unless a GUI is asked for); there is no global client.
 Physics runs at world.physics_hz; the actuator kernel runs every physics step and the controller
 command is held for control_dt_s (paper 2.2: a new command every 10 ms).
+
+One class, at some length: everything in World reads or writes its one BulletClient and the
+readings kept between step() and measure(), along two paths that must give the same numbers bit
+for bit: the Python one here, and the compiled one it hands whole blocks and walks to
+(worker/native_binding.py), whose results it keeps where the Python path would have put them.
 """
 
 from __future__ import annotations
