@@ -68,6 +68,11 @@ class EvaluatorCache:
         self._bad: dict[str, tuple[float, str]] = {}  # digest -> (retry after, error)
 
     def get(self, run_id: str, digest: str) -> EvaluateFn:
+        """The evaluate function for run_id's config of this digest, built on first use.
+
+        BadConfigError if the config or its evaluator cannot be built (remembered for a minute),
+        ConfigUnavailableError if no master served the config.
+        """
         hit = self._cache.get(digest)
         if hit is not None:
             self._cache.move_to_end(digest)
