@@ -129,6 +129,11 @@ class StatusReport(EngineStatus):
     jobs_queued: int = 0
     jobs_in_flight: int = 0
     reissued_total: int = 0
+    spot_fraction: float = Field(default=0.0, description="fraction of jobs evaluated twice and compared")
+    spot_checked: int = Field(default=0, description="jobs whose two results were compared")
+    spot_mismatches: int = Field(default=0, description="compared jobs whose two results differed")
+    spot_unchecked: int = Field(default=0, description="jobs chosen for a check, used unchecked: no second worker")
+    spot_mismatch_workers: tuple[str, ...] = Field(default=(), description="workers on either side of a mismatch")
     time: float = Field(default=0.0, description="unix time (s) of the report")
 
 

@@ -10,12 +10,19 @@
   a job wins; later copies are acked "duplicate" and dropped. The worker retries until acked.
 * leases: a leased job is issued again (at the front of the queue) when its worker's liveliness
   token goes (a kill: seen within milliseconds) or when lease_s passes (a hung worker).
+* spot checks (`spot_fraction` > 0, `on_mismatch` "warn" or "stop"): a fixed share of the jobs,
+  chosen by run and job id alone, is evaluated by a second worker and the two results compared
+  bit for bit before either reaches the engine; the rules are in book.py.
 * config/<digest>, runs/<run>: the run's canonical config (ConfigReply) and its RunInfo.
 * status: a plain `get demewalk/<run>/status` answers JSON (application/json), the StatusReport of
   common/protocol.py: {"protocol", "generation", "demes": [{"deme", "occupancy", "threshold",
   "best", "mean"}], "highest_deme", "run_id", "config_digest", "workers_alive", "workers": [ids],
   "evals_per_s", "jobs_total", "jobs_done", "jobs_queued", "jobs_in_flight", "reissued_total",
-  "time"}; the engine's part comes from `status_fn`.
+  "spot_fraction", "spot_checked", "spot_mismatches", "spot_unchecked", "spot_mismatch_workers",
+  "time"}; the engine's part comes from `status_fn`. The spot fields: the fraction of jobs
+  spot-checked (0: off), how many jobs had their two results compared, how many of those differed,
+  how many chosen jobs went unchecked for want of a second worker, and the ids of the workers on
+  either side of any mismatch (sorted; with two workers the odd one cannot be told, so both).
 * best/<deme>: BestGenome (msgpack) from `best_fn(deme)`.
 * history: a plain `get demewalk/<run>/history?since=G` answers JSON, the HistoryReport of
   common/protocol.py from `history_fn(G)`: {"protocol", "run_id", "since", "generations":
@@ -31,24 +38,31 @@ job or run) is logged and dropped with an error reply; it never stops the dispat
 
 The package (callers import from `master.dispatch` alone):
 
-    book.py    JobBook: the queue, leases, re-issue, acknowledgements, first result wins; plain code
+    book.py    JobBook: the queue, leases, re-issue, acknowledgements, first result wins, spot checks;
+               plain code
+    spot.py    which jobs are spot-checked, and where two results of a job differ (pure functions)
     server.py  Dispatcher: the book and the queryables above over one Zenoh session, its two threads
     status.py  StatusBoard: the engine's latest status, for the status queryable
     bench.py   measure_dispatch_jobs_per_s: dispatch capacity with no-op workers (benchmarks only)
 """
 
 from master.dispatch.bench import measure_dispatch_jobs_per_s
-from master.dispatch.book import Batch, DispatchEvent, DispatchStats, JobBook, JobFailedError
+from master.dispatch.book import Batch, DispatchEvent, DispatchStats, JobBook, JobFailedError, SpotCheckMismatch
 from master.dispatch.server import Dispatcher
+from master.dispatch.spot import POLICIES, MismatchPolicy, check_fraction
 from master.dispatch.status import StatusBoard
 
 __all__ = [
+    "POLICIES",
     "Batch",
     "DispatchEvent",
     "DispatchStats",
     "Dispatcher",
     "JobBook",
     "JobFailedError",
+    "MismatchPolicy",
+    "SpotCheckMismatch",
     "StatusBoard",
+    "check_fraction",
     "measure_dispatch_jobs_per_s",
 ]

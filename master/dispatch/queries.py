@@ -94,7 +94,9 @@ class RunQueries:
             run_id=self.run_id, config_digest=self.digest, workers_alive=len(st.workers),
             workers=st.workers, evals_per_s=st.evals_per_s, jobs_total=st.jobs_total,
             jobs_done=st.jobs_done, jobs_queued=st.jobs_queued, jobs_in_flight=st.jobs_in_flight,
-            reissued_total=st.reissued_total, time=time.time(),
+            reissued_total=st.reissued_total, spot_fraction=st.spot_fraction, spot_checked=st.spot_checked,
+            spot_mismatches=st.spot_mismatches, spot_unchecked=st.spot_unchecked,
+            spot_mismatch_workers=st.spot_mismatch_workers, time=time.time(),
         )
 
     def _answer_status(self, q: zenoh.Query) -> None:
