@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import time
 from collections.abc import Iterator
 
 import msgpack
@@ -27,6 +28,7 @@ from fake_eval import (
 )
 
 from common import keys, wire
+from common.messages import EvalJob
 from common.protocol import (
     BestGenome,
     DemeStatus,
@@ -221,6 +223,76 @@ def test_failure_report_requeues_the_job(master) -> None:
         ok = ResultBatch(worker_id="flaky", results=(FakeEvaluator(CFG, 0).evaluate(job, "flaky"),))
         _get(c, keys.results(RUN), wire.encode(ok))
         check_results(jobs, col.join())
+
+
+def test_spot_checks_over_two_workers_go_to_the_other_one_and_deliver_each_job_once(master, procs) -> None:
+    s, ep, _ = master
+    ev = Events()
+    with Dispatcher(s, RUN, CFG, lease_s=120, observer=ev, spot_fraction=1.0) as d:
+        procs.start(ep, 0.01)
+        procs.start(ep, 0.01)
+        ev.wait(kind("worker-joined"), count=2)
+        jobs = make_jobs(RUN, 30)
+        check_results(jobs, Collector(d, jobs).join())
+        queued = {e.job_id: e.worker for e in ev.matching(kind("spot-check-queued"))}
+        assert sorted(queued) == sorted(j.job_id for j in jobs)
+        ok = {e.job_id: (e.worker, e.detail) for e in ev.matching(kind("spot-check-ok"))}
+        assert sorted(ok) == sorted(queued)
+        assert all(b != a and a == queued[j] for j, (b, a) in ok.items()), "each check by the other worker"
+        leases: dict[str, list[str]] = {}
+        for e in ev.matching(kind("leased")):
+            leases.setdefault(e.job_id, []).append(e.worker)
+        assert all(len(ws) == 2 and ws[0] != ws[1] for ws in leases.values()), leases
+        deadline = time.monotonic() + 10.0  # the snapshot follows the dispatcher's loop (at most 0.5 s behind)
+        while (st := d.status_report()).spot_checked < 30 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert (st.spot_fraction, st.spot_checked, st.spot_mismatches, st.spot_unchecked) == (1.0, 30, 0, 0)
+
+
+def test_a_parked_worker_is_not_answered_while_only_checks_of_its_own_results_wait(master) -> None:
+    """Answering it with nothing would bring its request straight back, over and over; it stays
+    parked, and gets the next batch's jobs the moment they come."""
+    s, _, port = master
+    ev = Events()
+    with Dispatcher(s, RUN, CFG, lease_s=600, observer=ev, spot_fraction=1.0) as d, \
+            zenoh.open(loopback_worker_config(port)) as c:
+        tokens = [c.liveliness().declare_token(keys.worker_token(w)) for w in ("wA", "wB")]
+        ev.wait(kind("worker-joined"), count=2)
+        jobs = make_jobs(RUN, 1)
+        col = Collector(d, jobs)
+        ev.wait(kind("submitted"))
+
+        def ask(worker: str, capacity: int, wait_s: float = 0.0) -> tuple[EvalJob, ...]:
+            (r,) = _get(c, keys.jobs(RUN), wire.encode(JobRequest(worker_id=worker, capacity=capacity,
+                                                                    wait_s=wait_s)))
+            return wire.decode(r.ok.payload, JobBatch).jobs
+
+        def deliver(worker: str, job: EvalJob) -> None:
+            rb = ResultBatch(worker_id=worker, results=(FakeEvaluator(CFG, 0).evaluate(job, worker),))
+            (r,) = _get(c, keys.results(RUN), wire.encode(rb))
+            assert wire.decode(r.ok.payload, ResultAck).acks == {job.job_id: "accepted"}
+
+        assert ask("wB", 0) == ()  # wB asks for jobs too: it can take a check
+        (job,) = ask("wA", 1)
+        deliver("wA", job)
+        ev.wait(kind("spot-check-queued", "wA"))
+        parked = c.get(keys.jobs(RUN), payload=wire.encode(JobRequest(worker_id="wA", capacity=5, wait_s=10.0)),
+                       timeout=20)
+        ev.wait(kind("parked", "wA"))
+        assert ask("wB", 1) == (job,)  # the check, to the other worker
+        deliver("wB", job)
+        check_results(jobs, col.join())
+        nxt = make_jobs(RUN, 2, generation=1)
+        col = Collector(d, nxt)
+        (r,) = list(parked)
+        assert wire.decode(r.ok.payload, JobBatch).jobs == tuple(nxt)  # still parked when they came
+        for j in nxt:
+            deliver("wA", j)
+        for t in tokens:
+            t.undeclare()
+        ev.wait(kind("worker-left", "wB"))
+        ev.wait(kind("spot-unchecked"), count=2)  # wA alone: the checks are given up
+        check_results(nxt, col.join())
 
 
 def test_status_best_and_discovery_answer_any_client(master) -> None:

@@ -40,6 +40,7 @@ from common.wire import MSGPACK, WireError
 from master.dispatch.book import Batch, DispatchEvent, DispatchStats, JobBook, JobFailedError
 from master.dispatch.queries import BestFn, HistoryFn, RunQueries, StatusFn
 from master.dispatch.replies import drop, reply_err
+from master.dispatch.spot import MismatchPolicy
 
 log = logging.getLogger(__name__)
 
@@ -59,6 +60,7 @@ class Dispatcher:
 
     One batch at a time: evaluate_batch replaces an unfinished batch. `observer` is called on the
     dispatcher's threads (and zenoh's, for config-served): it must be quick and thread-safe.
+    spot_fraction and on_mismatch: the book's spot checks (book.py), off at 0.
     """
 
     def __init__(
@@ -77,6 +79,8 @@ class Dispatcher:
         max_failures: int = 3,
         rate_window_s: float = 30.0,
         early_hold_s: float = 30.0,
+        spot_fraction: float = 0.0,
+        on_mismatch: MismatchPolicy = "warn",
     ) -> None:
         if lease_s <= 0:
             raise ValueError(f"lease_s={lease_s} must be positive")
@@ -98,7 +102,8 @@ class Dispatcher:
         # Dispatcher-thread state: touched by _loop only.
         self._inbox: queue.Queue[tuple[Any, ...]] = queue.Queue()
         self._book = JobBook(self.run_id, self.lease_s, max_batch=max_batch, max_failures=max_failures,
-                             rate_window_s=rate_window_s, notify=self._notify)
+                             rate_window_s=rate_window_s, spot_fraction=spot_fraction, on_mismatch=on_mismatch,
+                             notify=self._notify)
         self._parked: collections.deque[_Parked] = collections.deque()
         self._stats = DispatchStats()
         self._closed = threading.Event()
@@ -153,7 +158,8 @@ class Dispatcher:
         """Queue these jobs (replacing any unfinished batch) and yield each job's first result.
 
         Raises ValueError at once for jobs of another run or config, or duplicate job ids; the
-        iterator raises JobFailedError when a job failed on workers max_failures times.
+        iterator raises JobFailedError when a job failed on workers max_failures times, and its
+        subclass SpotCheckMismatch when a spot check found two results differ under policy "stop".
         """
         if self._closed.is_set():
             raise RuntimeError("dispatcher is closed")
@@ -305,9 +311,17 @@ class Dispatcher:
             self._parked = keep
 
     def _serve_parked(self, now: float) -> None:
-        while self._parked and self._book.n_queued > 0:
-            p = self._parked.popleft()
-            self._reply_batch(p.query, p.worker, self._book.take(p.worker, p.capacity, now))
+        if not self._parked or self._book.n_queued == 0:
+            return
+        # A worker for whom the queue holds only spot checks of its own results stays parked:
+        # answering it with nothing would only bring its request straight back.
+        keep: collections.deque[_Parked] = collections.deque()
+        for p in self._parked:
+            if self._book.n_queued > 0 and self._book.available_to(p.worker):
+                self._reply_batch(p.query, p.worker, self._book.take(p.worker, p.capacity, now))
+            else:
+                keep.append(p)
+        self._parked = keep
 
     def _reply_batch(self, query: zenoh.Query, worker: str, jobs: list[EvalJob]) -> None:
         try:
@@ -337,6 +351,7 @@ class Dispatcher:
             self._parked.append(
                 _Parked(query, req.worker_id, req.capacity, now + min(req.wait_s, self.max_wait_s))
             )
+            self._emit("parked", worker=req.worker_id)
 
     def _on_results(self, query: zenoh.Query) -> None:
         try:
