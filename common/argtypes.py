@@ -38,3 +38,11 @@ def positive_float(text: str) -> float:
     if value <= 0:
         raise argparse.ArgumentTypeError(f"{value:g} is not above zero")
     return value
+
+
+def fraction(text: str) -> float:
+    """A share of something, from 0 (none) to 1 (all)."""
+    value = float(_number(text, float))
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"{value:g} is not a fraction in [0, 1]")
+    return value

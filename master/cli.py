@@ -17,13 +17,13 @@ import sys
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
-from common.argtypes import nonnegative_int, positive_float, positive_int
+from common.argtypes import fraction, nonnegative_int, positive_float, positive_int
 from common.cli_args import OneLineParser, config_args, config_from_args, endpoints_arg, zenoh_config_arg
 from common.config import ConfigError, RunConfig
 from common.genome import GenomeError
 from master import archive_cli, genome_cli, viz_cli
 from master.archive import ArchiveError
-from master.dispatch import JobFailedError
+from master.dispatch import POLICIES, JobFailedError, SpotCheckMismatch
 from master.store import StoreError
 from worker import cli as worker_cli
 
@@ -41,6 +41,16 @@ def _evaluations_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--evaluations", type=nonnegative_int, metavar="N",
                    help="also stop at the first generation boundary with N evaluations done in total "
                         "(an evaluation budget)")
+
+
+def _spot_args(p: argparse.ArgumentParser) -> None:
+    """--spot-check and --on-mismatch: process options (like --lease), not part of the run's config."""
+    p.add_argument("--spot-check", type=fraction, default=0.0, metavar="FRACTION",
+                   help="evaluate this fraction of the jobs (chosen by job id) on a second worker and compare "
+                        "the two results bit for bit (default 0: off)")
+    p.add_argument("--on-mismatch", choices=POLICIES, default="warn",
+                   help="when a spot check's two results differ: warn (log it, keep the first result, go on) "
+                        "or stop the run (default warn)")
 
 
 def _cmd_config(args: argparse.Namespace) -> int:
@@ -92,7 +102,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         outcome = run_local(db, cfg, name=name, generations=generations, processes=args.processes,
                             single_process=args.single_process, lease_s=args.lease,
                             allow_change=args.allow_config_change, seed_from=[Path(p) for p in args.seed_from],
-                            evaluations=args.evaluations, dashboard_port=args.dashboard)
+                            evaluations=args.evaluations, dashboard_port=args.dashboard,
+                            spot_check=args.spot_check, on_mismatch=args.on_mismatch)
     except DashboardError as err:
         print(f"demewalk run: {err}", file=sys.stderr)
         return 2
@@ -121,7 +132,8 @@ def _cmd_master(args: argparse.Namespace) -> int:
     cfg = config_from_args(args) if (args.config or args.overrides) else None
     outcome = run_master(Path(args.db), cfg, name=args.run, generations=args.generations, listen=args.listen,
                          connect=args.connect, lease_s=args.lease, allow_change=args.allow_config_change,
-                         zenoh_config=args.zenoh_config, evaluations=args.evaluations)
+                         zenoh_config=args.zenoh_config, evaluations=args.evaluations,
+                         spot_check=args.spot_check, on_mismatch=args.on_mismatch)
     print(f"run {outcome.run_name!r} at generation {outcome.generation} in {outcome.db}")
     return 130 if outcome.stopped else 0
 
@@ -201,6 +213,7 @@ def _add_run_commands(sub: Subparsers) -> None:
                    help=f"seconds before a silent worker's job is re-issued (default {DEFAULT_LEASE_S:g})")
     p.add_argument("--seed-from", action="append", default=[], metavar="FILE",
                    help="start a new run from an exported controller (demewalk export), in its deme (repeatable)")
+    _spot_args(p)
     config_args(p)
     p.set_defaults(func=_cmd_run)
 
@@ -215,6 +228,7 @@ def _add_run_commands(sub: Subparsers) -> None:
                    help=f"seconds before a silent worker's job is re-issued (default {DEFAULT_LEASE_S:g})")
     p.add_argument("--allow-config-change", action="store_true",
                    help="resume an existing run with a different config (recorded)")
+    _spot_args(p)
     config_args(p)
     zenoh_config_arg(p)
     p.set_defaults(func=_cmd_master)
@@ -282,6 +296,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     except (StoreError, GenomeError, ArchiveError) as err:
         print(f"demewalk: {err}", file=sys.stderr)
+        return 2
+    except SpotCheckMismatch as err:
+        print(f"demewalk: {err}; the run stopped (--on-mismatch stop), its committed results are kept (take "
+              "the odd worker out and run the same command to resume)", file=sys.stderr)
         return 2
     except JobFailedError as err:
         print(f"demewalk: {err}; the run stopped, its committed results are kept (fix the cause and run the "

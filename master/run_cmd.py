@@ -37,7 +37,7 @@ from common.zconf import (
     open_session,
     zenoh_reason,
 )
-from master.dispatch import Dispatcher, StatusBoard
+from master.dispatch import POLICIES, Dispatcher, MismatchPolicy, StatusBoard, check_fraction
 from master.engine import Engine, EvaluateBatch, GenerationReport, start_run, stop_on_sigint
 from master.history import HistorySource
 from master.store import Store, StoreError
@@ -164,6 +164,26 @@ def _check_name(name: str) -> None:
         raise ConfigError(f"--run: {err}") from None
 
 
+def _check_spot(spot_check: float, on_mismatch: str) -> tuple[float, MismatchPolicy]:
+    """The spot-check options, or ConfigError (one line, exit 2) for a fraction outside [0, 1] or an unknown policy."""
+    try:
+        fraction = check_fraction(spot_check)
+    except ValueError as err:
+        raise ConfigError(f"--spot-check: {err}") from None
+    if on_mismatch not in POLICIES:
+        raise ConfigError(f"--on-mismatch: {on_mismatch!r} is not one of {', '.join(POLICIES)}")
+    return fraction, on_mismatch  # type: ignore[return-value]
+
+
+def _print_spot(spot: tuple[float, MismatchPolicy], out: TextIO, alone: bool = False) -> None:
+    """The line that says spot checks are on (nothing when they are off)."""
+    if spot[0] <= 0:
+        return
+    note = "; one worker only, so every chosen job goes unchecked" if alone else ""
+    print(f"  spot checks: {spot[0]:g} of the jobs evaluated again by another worker and compared, "
+          f"on a mismatch {spot[1]}{note}", file=out, flush=True)
+
+
 def _session_config(listen: list[str], connect: list[str], zenoh_config: str | None) -> zenoh.Config:
     """The master's zenoh config; ConfigError naming the bad endpoint or file instead of zenoh's error."""
     try:
@@ -216,8 +236,10 @@ def _drive(
     workers: contextlib.AbstractContextManager[object],
     evaluations: int | None = None,
     dashboard: socket.socket | None = None,
+    spot: tuple[float, MismatchPolicy] = (0.0, "warn"),
 ) -> RunOutcome:
-    """Run the engine with its jobs dispatched over `session` while `workers` serve them."""
+    """Run the engine with its jobs dispatched over `session` while `workers` serve them; spot: the
+    dispatcher's spot-check fraction and mismatch policy."""
     layout = GenomeLayout.from_config(cfg.trajectory, cfg.network)
     run = store.run(run_id)
     home = run.config().evolution.n_demes - 1 if run.config().evolution.single_deme else 0
@@ -232,7 +254,7 @@ def _drive(
     # The queryable reads through a Store of its own, opened once rather than once per query.
     with Store(store.path, create=False) as reader, Dispatcher(
             session, name, cfg, lease_s, status_fn=board.status, best_fn=_best_fn(reader, run_id, name),
-            history_fn=HistorySource(Path(store.path), run_id, name),
+            history_fn=HistorySource(Path(store.path), run_id, name), spot_fraction=spot[0], on_mismatch=spot[1],
     ) as dispatcher, workers, _dashboard(session, dashboard, name, out):
         engine = Engine(store, run_id, cfg, layout, _with_ticker(dispatcher.evaluate_batch, out),
                         allow_config_change=allow_change, on_generation=on_generation)
@@ -271,16 +293,21 @@ def run_local(
     seed_from: Sequence[Path] = (),
     evaluations: int | None = None,
     dashboard_port: int | None = None,
+    spot_check: float = 0.0,
+    on_mismatch: MismatchPolicy = "warn",
     out: TextIO = sys.stdout,
 ) -> RunOutcome:
     """Start or resume run `name` in db and advance it until `generations` life cycles are done
     (or, with `evaluations`, that many evaluations in total); with dashboard_port, serve the
     dashboard on 127.0.0.1:dashboard_port meanwhile (a port in use is a DashboardError, at once).
+    spot_check: the fraction of jobs evaluated by a second worker process and compared (0: none),
+    on_mismatch what a difference does (master/dispatch/book.py); neither changes any result.
 
     Jobs go through the Zenoh protocol either way: to local worker processes over loopback (no port
     beyond 127.0.0.1), or, with single_process, to a worker thread over an in-process session.
     """
     _check_name(name)
+    spot = _check_spot(spot_check, on_mismatch)
     with contextlib.ExitStack() as stack:
         sock = None
         if dashboard_port is not None:
@@ -289,7 +316,7 @@ def run_local(
             sock = stack.enter_context(bind(dashboard_port))  # before anything starts: a taken port stops here
         return _run_local(db, cfg, name=name, generations=generations, processes=processes,
                           single_process=single_process, lease_s=lease_s, allow_change=allow_change,
-                          seed_from=seed_from, evaluations=evaluations, dashboard=sock, out=out)
+                          seed_from=seed_from, evaluations=evaluations, dashboard=sock, spot=spot, out=out)
 
 
 def _run_local(
@@ -305,6 +332,7 @@ def _run_local(
     seed_from: Sequence[Path],
     evaluations: int | None,
     dashboard: socket.socket | None,
+    spot: tuple[float, MismatchPolicy],
     out: TextIO,
 ) -> RunOutcome:
     db.parent.mkdir(parents=True, exist_ok=True)
@@ -314,15 +342,16 @@ def _run_local(
         mode = "in this process" if single_process else f"{n} local worker process(es) over loopback"
         print(f"run {name!r} (id {run_id}) in {db}: generation {store.run(run_id).generation}, target "
               f"{generations}, config {run_cfg.digest()[:12]}, evaluating {mode}", file=out, flush=True)
+        _print_spot(spot, out, alone=single_process or n == 1)
         if single_process:
             with zenoh.open(embedded_config()) as session:
                 return _drive(store, run_id, name, run_cfg, session, generations, lease_s, allow_change, out,
-                              InProcessWorker(session, trial_runner_factory), evaluations, dashboard)
+                              InProcessWorker(session, trial_runner_factory), evaluations, dashboard, spot)
         port = free_port()
         print(f"  live status: demewalk status --connect {loopback_endpoint(port)} [--watch]", file=out, flush=True)
         with zenoh.open(loopback_master_config(port)) as session:
             return _drive(store, run_id, name, run_cfg, session, generations, lease_s, allow_change, out,
-                          local_workers([loopback_endpoint(port)], n), evaluations, dashboard)
+                          local_workers([loopback_endpoint(port)], n), evaluations, dashboard, spot)
 
 
 def run_master(
@@ -337,19 +366,24 @@ def run_master(
     allow_change: bool = False,
     zenoh_config: str | None = None,
     evaluations: int | None = None,
+    spot_check: float = 0.0,
+    on_mismatch: MismatchPolicy = "warn",
     out: TextIO = sys.stdout,
 ) -> RunOutcome:
-    """`demewalk master`: the same run loop, its jobs served to whatever workers reach the session."""
+    """`demewalk master`: the same run loop, its jobs served to whatever workers reach the session
+    (spot_check, on_mismatch: as for run_local, between any two of them)."""
     _check_name(name)
+    spot = _check_spot(spot_check, on_mismatch)
     session_cfg = _session_config(listen, connect, zenoh_config)  # before the file is made
     db.parent.mkdir(parents=True, exist_ok=True)
     with Store(db) as store:
         run_id, run_cfg = open_or_start(store, cfg, name, allow_change)
         print(f"master for run {name!r} (id {run_id}) in {db}: generation {store.run(run_id).generation}, "
               f"target {generations}, listen {listen or '-'}, connect {connect or '-'}", file=out, flush=True)
+        _print_spot(spot, out)
         with open_session(session_cfg, retry_s=None) as session:
             return _drive(store, run_id, name, run_cfg, session, generations, lease_s, allow_change, out,
-                          contextlib.nullcontext(), evaluations)
+                          contextlib.nullcontext(), evaluations, spot=spot)
 
 
 def write_demo_pictures(outcome: RunOutcome, out: TextIO = sys.stdout) -> tuple[Path, Path]:

@@ -77,6 +77,11 @@ def format_status(rep: StatusReport) -> str:
         f"workers {rep.workers_alive}  evals/s {rep.evals_per_s:.2f}  jobs {rep.jobs_done}/{rep.jobs_total} "
         f"done, {rep.jobs_in_flight} in flight, {rep.jobs_queued} queued, {rep.reissued_total} re-issued",
     ]
+    if rep.spot_fraction > 0:
+        lines.append(f"spot checks at {rep.spot_fraction:g}: {rep.spot_checked} compared, {rep.spot_mismatches} "
+                     f"mismatched, {rep.spot_unchecked} unchecked")
+        if rep.spot_mismatch_workers:
+            lines.append(f"  workers in mismatches: {', '.join(rep.spot_mismatch_workers)}")
     if rep.demes:
         lines.append(" deme  occupancy  threshold       best       mean")
         for d in rep.demes:
