@@ -180,7 +180,7 @@ def _print_spot(spot: tuple[float, MismatchPolicy], out: TextIO, alone: bool = F
     if spot[0] <= 0:
         return
     note = "; one worker only, so every chosen job goes unchecked" if alone else ""
-    print(f"  spot checks: {spot[0]:g} of the jobs evaluated again by another worker and compared, "
+    print(f"  spot checks: {100 * spot[0]:g} % of the jobs evaluated again by another worker and compared, "
           f"on a mismatch {spot[1]}{note}", file=out, flush=True)
 
 
@@ -262,6 +262,11 @@ def _drive(
         dispatcher.stop = engine.stop
         with stop_on_sigint(engine):
             progress = engine.run(generations, evaluations)
+    st = dispatcher.stats()
+    if st.spot_fraction > 0:
+        odd = f" (workers {', '.join(st.spot_mismatch_workers)})" if st.spot_mismatch_workers else ""
+        print(f"spot checks: {st.spot_checked} compared, {st.spot_mismatches} mismatched{odd}, "
+              f"{st.spot_unchecked} unchecked", file=out)
     if progress.stopped:
         print(f"stopped at generation {progress.generation}; run the same command again to resume", file=out)
     return RunOutcome(Path(store.path), name, run_id, progress.generation, progress.stopped)

@@ -67,6 +67,21 @@ def make(cfg: RunConfig) -> FakeEvaluator:
     return FakeEvaluator(cfg, float(os.environ.get(DELAY_ENV, "0")))
 
 
+class AlteringEvaluator(FakeEvaluator):
+    """A worker that computes other numbers (another CPU, a broken build, a liar): the fake's result
+    with 1e-9 added to the first trial's total."""
+
+    def evaluate(self, job: EvalJob, worker: str = "") -> EvalResult:
+        res = super().evaluate(job, worker)
+        first = res.trials[0].model_copy(update={"total": res.trials[0].total + 1e-9})
+        return res.model_copy(update={"trials": (first, *res.trials[1:])})
+
+
+def make_altered(cfg: RunConfig) -> AlteringEvaluator:
+    """The factory of a worker that alters its results ("fake_eval:make_altered")."""
+    return AlteringEvaluator(cfg, float(os.environ.get(DELAY_ENV, "0")))
+
+
 def make_jobs(run_id: str, n: int, generation: int = 0, cfg: RunConfig = CFG, tag: str = "") -> list[EvalJob]:
     """n distinct jobs of a run (genomes of 88 float32 bytes derived from the index)."""
     return [
@@ -162,10 +177,10 @@ class WorkerProcs:
         self.procs: list[subprocess.Popen[bytes]] = []
 
     def start(self, endpoint: str, delay_s: float = 0.0, processes: int = 1, *args: str,
-              stderr: Path | None = None) -> subprocess.Popen[bytes]:
-        """A worker on endpoint; its stderr (the log) goes to the file `stderr` when given."""
+              stderr: Path | None = None, factory: str = FACTORY) -> subprocess.Popen[bytes]:
+        """A worker on endpoint evaluating with `factory`; its stderr (the log) goes to the file `stderr` when given."""
         cmd = [sys.executable, "-m", "worker.service", "--connect", endpoint, "--processes", str(processes),
-               "--factory", FACTORY, *args]
+               "--factory", factory, *args]
         if stderr is None:
             p = subprocess.Popen(cmd, cwd=ROOT, env=worker_env(delay_s))
         else:

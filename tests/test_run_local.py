@@ -40,6 +40,32 @@ def test_worker_processes_do_not_change_the_run(tmp_path, reference, processes):
     assert "gen     2" in log.getvalue(), "progress is printed per generation"
 
 
+def test_two_worker_processes_checking_every_job_agree_bit_for_bit(tmp_path, reference):
+    """Every result of real physics computed by both local processes and compared: none differs
+    (policy stop would end the run), and the run is the single-process one."""
+    db = tmp_path / "spot.db"
+    log = io.StringIO()
+    out = run_local(db, cheap_config(), name="main", generations=GENERATIONS, processes=2, single_process=False,
+                    spot_check=1.0, on_mismatch="stop", out=log)
+    assert out.generation == GENERATIONS and not out.stopped
+    assert history(db) == reference
+    text = log.getvalue()
+    assert "spot checks: 100 % of the jobs" in text
+    summary = next(ln for ln in text.splitlines() if ln.startswith("spot checks:"))
+    compared, unchecked = int(summary.split()[2]), int(summary.split(", ")[-1].split()[0])
+    assert " 0 mismatched" in summary and compared + unchecked == 30 * GENERATIONS and compared > 0, summary
+
+
+def test_one_process_cannot_check_itself_and_does_not_wait_for_a_second(tmp_path, reference):
+    db = tmp_path / "alone.db"
+    log = io.StringIO()
+    run_local(db, cheap_config(), name="main", generations=GENERATIONS, processes=1, single_process=True,
+              spot_check=1.0, on_mismatch="stop", out=log)
+    assert history(db) == reference
+    assert "one worker only, so every chosen job goes unchecked" in log.getvalue()
+    assert f"spot checks: 0 compared, 0 mismatched, {30 * GENERATIONS} unchecked" in log.getvalue()
+
+
 def test_resume_continues_to_the_same_run(tmp_path, reference):
     db = tmp_path / "resume.db"
     run_local(db, cheap_config(), name="main", generations=1, processes=1, single_process=True, out=io.StringIO())

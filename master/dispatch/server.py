@@ -248,6 +248,8 @@ class Dispatcher:
                     for later in events[i + 1:]:
                         if later[0] in ("jobs", "results"):
                             drop(later[1])
+                    # the last snapshot, so that stats() after close counts everything handled
+                    self._stats = self._book.stats(time.monotonic(), time.time() - self.started_at)
                     self._shutdown()
                     return
                 try:
