@@ -17,15 +17,16 @@ difference is roll, and the mirror image of a left-leg command is the same comma
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Final
 
 import numpy as np
 import numpy.typing as npt
 
+from common.resources import ROBOT_FILE
+
 #: The shipped robot description (urdf/make_dexter.py writes it): the one the suggested walk is
 #: checked against, and the world's robot unless world.urdf_path names another.
-DEFAULT_URDF: Final = Path(__file__).resolve().parents[1] / "urdf" / "dexter.urdf"
+DEFAULT_URDF: Final = ROBOT_FILE
 
 LEGS: Final = ("left", "right")
 LEG_SIDE: Final = {"left": 1.0, "right": -1.0}

@@ -1,25 +1,31 @@
-import importlib.util
-import sys
+import hashlib
 from pathlib import Path
 from xml.etree import ElementTree
 
 import pytest
 
+from common.resources import ROBOT_FILE, ROBOT_SHA256_FILE
 from common.robot import JOINTS, LINKS, TORSO_LINK
+from urdf import make_dexter
 
 URDF_DIR = Path(__file__).resolve().parents[1] / "urdf"
 
 
 def _generator():
-    spec = importlib.util.spec_from_file_location("make_dexter", URDF_DIR / "make_dexter.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["make_dexter"] = mod  # dataclasses look their module up here
-    spec.loader.exec_module(mod)
-    return mod
+    return make_dexter
 
 
 def test_committed_urdf_is_what_the_generator_writes():
     assert (URDF_DIR / "dexter.urdf").read_text() == _generator().urdf_text()
+
+
+def test_the_shipped_robot_and_its_digest_are_what_the_generator_writes():
+    """The files the package ships (found as every reader finds them) are those make_dexter.py writes."""
+    text = make_dexter.urdf_text()
+    assert ROBOT_FILE.read_bytes() == text.encode()
+    assert ROBOT_FILE.samefile(make_dexter.OUT) and ROBOT_SHA256_FILE.samefile(make_dexter.OUT_SHA256)
+    assert ROBOT_SHA256_FILE.read_text() == make_dexter.sha256_text(text)
+    assert ROBOT_SHA256_FILE.read_text().split()[0] == hashlib.sha256(ROBOT_FILE.read_bytes()).hexdigest()
 
 
 def test_mass_height_and_names():

@@ -1,7 +1,9 @@
 """Write `dexter.urdf`: a 12-DOF pneumatic biped modelled on Anybots' Dexter.
 
-Run `python urdf/make_dexter.py` from the checkout to regenerate the file. Every link's inertia is
-computed from its primitive shape and mass (solid box or solid cylinder), never typed in.
+Run `python urdf/make_dexter.py` in the checkout (with the project installed, e.g. the Makefile's
+.venv) to regenerate the file and, beside it, its SHA-256 (`dexter.urdf.sha256`): both ship in the
+package (common/resources.py), and the digest is the robot the default config names. Every link's
+inertia is computed from its primitive shape and mass (solid box or solid cylinder), never typed in.
 
 The robot: 45.0 kg, 1.41 m tall standing straight (sole to top of torso), hips 0.18 m apart,
 thigh and shank 0.38 m each, ankle axis 0.08 m above the sole, 0.22 x 0.11 m box feet.
@@ -9,15 +11,14 @@ thigh and shank 0.38 m each, ankle axis 0.08 m above the sole, 0.22 x 0.11 m box
 
 from __future__ import annotations
 
-import sys
+import hashlib
 from dataclasses import dataclass
 from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from common.robot import JOINT_KINDS, LEGS, LINK_KINDS, TORSO_LINK
 
 OUT = Path(__file__).with_name("dexter.urdf")
+OUT_SHA256 = OUT.with_name(OUT.name + ".sha256")
 
 # Dimensions (m) and masses (kg).
 TORSO_SIZE_M = (0.22, 0.32, 0.50)
@@ -167,6 +168,13 @@ def urdf_text() -> str:
     return "".join(parts)
 
 
+def sha256_text(text: str) -> str:
+    """The digest file's line for a robot description: `sha256sum` format, so `sha256sum -c` checks it."""
+    return f"{hashlib.sha256(text.encode()).hexdigest()}  {OUT.name}\n"
+
+
 if __name__ == "__main__":
-    OUT.write_text(urdf_text())
-    print(f"wrote {OUT} ({total_mass_kg():.1f} kg, {standing_height_m():.2f} m)")
+    text = urdf_text()
+    OUT.write_bytes(text.encode())
+    OUT_SHA256.write_text(sha256_text(text))
+    print(f"wrote {OUT} ({total_mass_kg():.1f} kg, {standing_height_m():.2f} m) and {OUT_SHA256.name}")

@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import json
 import math
-from pathlib import Path
 
 from pydantic import Field, model_validator
 
 from common.config.base import Section
 from common.kinematics import KinematicsError
+from common.resources import BALANCER_FILE  # the shipped pre-evolved balance network
 from common.trajectories import check_walk
 
 # Durations must be whole numbers of slices; this absorbs float noise such as 0.6 / 0.1.
@@ -148,10 +148,6 @@ class NetworkConfig(Section):
         if not all(math.isfinite(w) for w in self.balancer_weights):
             raise ValueError("balancer_weights must be finite")
         return self
-
-
-#: The shipped pre-evolved balance network (written by `demewalk balance evolve`).
-BALANCER_FILE = Path(__file__).resolve().parents[1] / "data" / "balancer.json"
 
 
 def _shipped_balancer_weights() -> tuple[float, ...]:

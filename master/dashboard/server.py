@@ -22,7 +22,6 @@ import errno
 import socket
 import threading
 from collections.abc import Sequence
-from importlib import resources
 from pathlib import Path
 from typing import Final
 
@@ -30,6 +29,7 @@ import zenoh
 from aiohttp import web
 
 from common.messages import PROTOCOL_VERSION
+from common.resources import dashboard_file
 from master.dashboard.follower import Follower, Renderer
 
 DEFAULT_PORT: Final = 8080
@@ -62,7 +62,7 @@ def bind(port: int, host: str = DEFAULT_HOST) -> socket.socket:
 
 
 def _asset(name: str) -> bytes:
-    return resources.files("master.dashboard").joinpath("static", name).read_bytes()
+    return dashboard_file(name).read_bytes()
 
 
 def make_app(follower: Follower, default_run: str | None = None) -> web.Application:
