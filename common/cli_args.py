@@ -38,8 +38,10 @@ def config_args(p: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(args: argparse.Namespace) -> RunConfig:
-    """The RunConfig named by --config and --set."""
-    return load_config(getattr(args, "config", None), getattr(args, "overrides", None))
+    """The RunConfig named by --config and --set, with its robot file checked (the commands load it)."""
+    cfg = load_config(getattr(args, "config", None), getattr(args, "overrides", None))
+    cfg.world.robot_file()
+    return cfg
 
 
 def endpoints_arg(p: argparse.ArgumentParser, flag: str, help: str) -> None:

@@ -310,6 +310,7 @@ def _run_local(
     db.parent.mkdir(parents=True, exist_ok=True)
     with Store(db) as store:
         run_id, run_cfg = open_or_start(store, cfg, name, allow_change, seed_from)
+        run_cfg.world.robot_file()  # the robot its evaluations load: missing or altered stops here
         n = processes or os.cpu_count() or 1
         mode = "in this process" if single_process else f"{n} local worker process(es) over loopback"
         print(f"run {name!r} (id {run_id}) in {db}: generation {store.run(run_id).generation}, target "

@@ -7,6 +7,8 @@ file to write also check that nothing was created.
 
 from __future__ import annotations
 
+import json
+import shutil
 import sqlite3
 import subprocess
 import sys
@@ -16,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.config import RunConfig
+from common.config import RunConfig, apply_overrides
 from common.genome import GenomeLayout
 from master.engine import start_run
 from master.store import Store
@@ -45,8 +47,23 @@ def files(tmp_path_factory: pytest.TempPathFactory) -> Path:
     np.zeros(7, dtype="<f4").tofile(d / "short.f32")
     (d / "cfg.json").write_text('{"pneumatics": {"hip_pitch": {"bore_m": -0.01}}}')
     (d / "notes.dwa").write_text("an archive? no\n")
+    # Robot files: runs stored with a copy of the robot that is then altered or removed, and a
+    # config that names the shipped robot's digest for an altered copy.
+    for name in ("altered", "gone"):
+        shutil.copy(cfg.world.urdf, d / f"{name}.urdf")
+        robot_cfg = apply_overrides(cfg, [f"world.urdf_path={d / name}.urdf"])
+        with Store(d / f"{name}-robot.db") as store:
+            start_run(store, robot_cfg, GenomeLayout.from_config(cfg.trajectory, cfg.network), "main")
+    altered = d / "altered.urdf"
+    altered.write_text(altered.read_text().replace('value="21.0000"', 'value="22.0000"'))
+    (d / "gone.urdf").unlink()
+    (d / "robot.json").write_text(json.dumps({"world": {"urdf_path": "altered.urdf", "urdf_sha256": SHIPPED}}))
     return d
 
+
+#: The digest of the shipped robot, named by the default config.
+SHIPPED = RunConfig().world.urdf_sha256
+NOT_THE_ONE = "'altered.urdf' (world.urdf_path) is not the one this config was made with"
 
 # (argv, a fragment the one line must hold, a file that must not exist afterwards or None)
 CASES: list[tuple[tuple[str, ...], str, str | None]] = [
@@ -60,6 +77,19 @@ CASES: list[tuple[tuple[str, ...], str, str | None]] = [
     (("plot", "text.db"), "is not a SQLite database", None),
     (("plot", "birds.db"), "not a demewalk store", None),
     (("run", "--db", "text.db", "--generations", "1", "--single-process"), "is not a SQLite database", None),
+    # A robot file that is missing, or altered (not of the config's world.urdf_sha256), for every
+    # command that loads the robot; the worker's own robot is the shipped one (tests/test_wheel.py).
+    (("config", "--set", "world.urdf_path=missing.urdf"), "URDF file 'missing.urdf' does not exist", None),
+    (("config", "--config", "robot.json"), NOT_THE_ONE, None),
+    (("config", "--set", "world.urdf_path=altered.urdf", "--set", f"world.urdf_sha256={SHIPPED}"), NOT_THE_ONE, None),
+    (("evaluate", "--genome", "zero", "--deme", "0", "--set", "world.urdf_path=missing.urdf"), "missing.urdf", None),
+    (("evaluate", "--genome", "zero", "--deme", "0", "--config", "robot.json"), NOT_THE_ONE, None),
+    (("run", "--db", "new.db", "--single-process", "--set", "world.urdf_path=missing.urdf"), "missing.urdf",
+     "new.db"),
+    (("run", "--db", "new.db", "--single-process", "--config", "robot.json"), NOT_THE_ONE, "new.db"),
+    (("run", "--db", "altered-robot.db", "--generations", "1", "--single-process"), "altered.urdf' (world", None),
+    (("run", "--db", "altered-robot.db", "--generations", "1", "--processes", "1"), "altered.urdf' (world", None),
+    (("run", "--db", "gone-robot.db", "--generations", "1"), "gone.urdf' does not exist", None),
     # A bad argument of each command.
     (("nonsense",), "invalid choice", None),
     (("bench", "sim", "--seconds", "-1"), "not above zero", None),

@@ -55,6 +55,7 @@ def _cmd_worker(args: argparse.Namespace) -> int:
     from worker.service import run_worker
 
     make_config("client", connect=args.connect)  # a bad endpoint is one line here, not one per process
+    RunConfig().world.robot_file()  # this install's robot: a missing or altered file stops here, not each job
     return run_worker(args.connect, args.processes or os.cpu_count() or 1, config_file=args.zenoh_config)
 
 

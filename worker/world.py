@@ -24,7 +24,6 @@ import pybullet_data
 from pybullet_utils.bullet_client import BulletClient
 
 from common.config import PneumaticConfig, WorldConfig
-from common.config.world import urdf_sha256
 from common.cstdout import quiet_c_output
 from common.networks import Topology
 from common.robot import FOOT_LINK_INDICES, LINKS, N_JOINTS, joints_to_actuators
@@ -99,14 +98,7 @@ class World:
         seed: int = 0,
         native_loop: bool = True,
     ) -> None:
-        urdf = world_cfg.urdf
-        if not Path(urdf).is_file():
-            raise FileNotFoundError(f"robot URDF {str(urdf)!r} does not exist")
-        if world_cfg.urdf_sha256 and urdf_sha256(urdf) != world_cfg.urdf_sha256:
-            raise ValueError(
-                f"robot URDF {str(urdf)!r} is not the one this config was made with (SHA-256 "
-                f"{world_cfg.urdf_sha256[:12]}...); regenerate it or use the run's checkout"
-            )
+        world_cfg.robot_file()  # there, and the robot the config names
         self.cfg = world_cfg
         self._gui = gui
         with quiet_c_output():  # BulletClient's connect prints "argv[0]=" to the C stdout

@@ -13,6 +13,7 @@ import math
 from pydantic import Field, model_validator
 
 from common.config.base import Section
+from common.config.world import shipped_robot_intact
 from common.kinematics import KinematicsError
 from common.resources import BALANCER_FILE  # the shipped pre-evolved balance network
 from common.trajectories import check_walk
@@ -73,7 +74,10 @@ class TrajectoryConfig(Section):
                 f"crossfade_s={self.crossfade_s} is longer than slice_s={self.slice_s}: "
                 "neighbouring fades would overlap"
             )
-        # The kinematic check: reach and joint limits of the shipped robot (common.robot.DEFAULT_URDF).
+        # The kinematic check: reach and joint limits of the shipped robot (common.robot.DEFAULT_URDF),
+        # if it is there and is the robot recorded with it; if not, the command that loads it says so.
+        if not shipped_robot_intact():
+            return self
         try:
             check_walk(self)
         except KinematicsError as err:  # a TrajectoryError, or a robot description it cannot use

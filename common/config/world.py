@@ -8,12 +8,27 @@ from pathlib import Path
 from pydantic import Field, field_validator, model_validator
 
 from common.config.base import Section
+from common.resources import ROBOT_SHA256_FILE
 from common.robot import DEFAULT_URDF
 
 
 def urdf_sha256(path: str | Path) -> str:
     """SHA-256 hex digest of a robot description file."""
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def shipped_urdf_sha256() -> str:
+    """The digest recorded beside the shipped robot (dexter.urdf.sha256), the robot the default config
+    names; without that file, the digest of the shipped robot as it is ("" if it is missing too)."""
+    if ROBOT_SHA256_FILE.is_file():
+        return ROBOT_SHA256_FILE.read_text().split()[0]
+    return urdf_sha256(DEFAULT_URDF) if DEFAULT_URDF.is_file() else ""
+
+
+def shipped_robot_intact() -> bool:
+    """Whether the shipped robot is there and is the one recorded with it: only then can the config's
+    walk be checked against it (when it is not, WorldConfig.robot_file says so before any use)."""
+    return DEFAULT_URDF.is_file() and urdf_sha256(DEFAULT_URDF) == shipped_urdf_sha256()
 
 
 class WorldConfig(Section):
@@ -44,9 +59,10 @@ class WorldConfig(Section):
     @classmethod
     def _hash_urdf(cls, data: object) -> object:
         if isinstance(data, dict) and not data.get("urdf_sha256"):
-            path = Path(data.get("urdf_path") or DEFAULT_URDF)
-            if path.is_file():
-                data = {**data, "urdf_sha256": urdf_sha256(path)}
+            if not data.get("urdf_path"):  # the shipped robot: the one recorded with it, not whatever is there
+                data = {**data, "urdf_sha256": shipped_urdf_sha256()}
+            elif Path(data["urdf_path"]).is_file():
+                data = {**data, "urdf_sha256": urdf_sha256(data["urdf_path"])}
         return data
 
     @field_validator("urdf_path")
@@ -77,3 +93,23 @@ class WorldConfig(Section):
     @property
     def urdf(self) -> Path:
         return Path(self.urdf_path) if self.urdf_path else DEFAULT_URDF
+
+    def robot_file(self) -> Path:
+        """The robot file, checked: it exists and (when urdf_sha256 is set) has that SHA-256.
+
+        Every command that loads the robot checks it here before it starts; a missing or altered
+        file is a ConfigError of one line that names it.
+        """
+        from common.config import ConfigError  # lazily: that package imports this module
+
+        path = self.urdf
+        whose = "world.urdf_path" if self.urdf_path else "the robot shipped with demewalk"
+        if not path.is_file():
+            raise ConfigError(f"robot file {str(path)!r} ({whose}) does not exist")
+        if self.urdf_sha256 and (have := urdf_sha256(path)) != self.urdf_sha256:
+            raise ConfigError(
+                f"robot file {str(path)!r} ({whose}) is not the one this config was made with: its SHA-256 is "
+                f"{have[:12]}..., world.urdf_sha256 is {self.urdf_sha256[:12]}... (regenerate it with "
+                "urdf/make_dexter.py or reinstall demewalk, or name the run's robot with world.urdf_path)"
+            )
+        return path
