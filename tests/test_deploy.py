@@ -18,7 +18,6 @@ from typing import Any
 import pytest
 import zenoh
 
-from common.config.world import DEFAULT_URDF
 from common.zconf import DEFAULT_PORT
 from master.cli import build_parser
 
@@ -299,41 +298,51 @@ def test_systemd_units() -> None:
 
 
 # -- Dockerfile -----------------------------------------------------------------------------------
-def test_dockerfile_copies_what_the_project_needs() -> None:
-    instructions = [line.split(None, 1) for line in (DEPLOY / "Dockerfile").read_text().splitlines()
-                    if line.strip() and not line.lstrip().startswith("#")]
-    by_op: dict[str, list[str]] = {}
-    for op, arg in instructions:
-        by_op.setdefault(op.upper(), []).append(arg)
+def _dockerfile_stages() -> list[dict[str, list[str]]]:
+    """deploy/Dockerfile's build stages in order, each its instructions' arguments by instruction."""
+    stages: list[dict[str, list[str]]] = []
+    for line in (DEPLOY / "Dockerfile").read_text().splitlines():
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        op, arg = line.split(None, 1)
+        if op.upper() == "FROM":
+            stages.append({})
+        stages[-1].setdefault(op.upper(), []).append(arg)
+    return stages
 
-    (base,) = by_op["FROM"]
-    m = re.fullmatch(r"python:(3\.\d+)(-.*)?", base)
-    assert m, base
+
+def test_dockerfile_builds_the_wheel_and_installs_it() -> None:
+    """A build stage makes the wheel from what the package is built of; the image installs only it."""
+    build, image = _dockerfile_stages()
     low, high = re.findall(r"3\.(\d+)", PYPROJECT["project"]["requires-python"])[:2]
-    assert int(low) <= int(m.group(1).split(".")[1]) < int(high), base
+    for stage in (build, image):
+        (base,) = stage["FROM"]
+        m = re.fullmatch(r"python:(3\.\d+)(-\S*)?( AS \w+)?", base, flags=re.IGNORECASE)
+        assert m, base
+        assert int(low) <= int(m.group(1).split(".")[1]) < int(high), base
+        (workdir,) = stage["WORKDIR"]
+        assert workdir.startswith("/")
+    build_name = build["FROM"][0].split()[-1]
 
-    (workdir,) = by_op["WORKDIR"]
     copied: dict[str, str] = {}
-    for arg in by_op["COPY"]:
+    for arg in build["COPY"]:
         *srcs, dest = arg.split()
         for src in srcs:
             copied[src] = dest
             assert (ROOT / src).exists(), f"COPY {src}: not in the checkout"
-
     packages = [p.rstrip("*") for p in PYPROJECT["tool"]["setuptools"]["packages"]["find"]["include"]]
     for pkg in packages:
         assert (ROOT / pkg / "__init__.py").is_file()
         assert copied.get(pkg) == f"./{pkg}", f"Dockerfile does not COPY {pkg} ./{pkg}"
     assert "pyproject.toml" in copied and PYPROJECT["project"]["readme"] in copied
+    (wheel,) = [run for run in build["RUN"] if re.search(r"pip wheel .*--wheel-dir (\S+) \.$", run)]
+    dist = re.search(r"--wheel-dir (\S+)", wheel).group(1)
 
-    # The robot is found relative to the source tree (common/config/world.py): urdf/ must sit next
-    # to the packages, and they must run from WORKDIR, i.e. an editable install.
-    urdf_dir = DEFAULT_URDF.relative_to(ROOT).parts[0]
-    assert copied.get(urdf_dir) == f"./{urdf_dir}", f"Dockerfile does not COPY {urdf_dir} ./{urdf_dir}"
-    assert any(re.search(r"pip install .*(-e|--editable) \.$", run) for run in by_op["RUN"]), by_op["RUN"]
-    assert workdir.startswith("/")
-
-    (entry,) = by_op["ENTRYPOINT"]
+    # The image: the wheel from the build stage, installed (not editable), and no source tree.
+    assert [c.split() for c in image["COPY"]] == [[f"--from={build_name}", dist, dist]], image["COPY"]
+    assert any(re.search(rf"pip install .*{re.escape(dist)}/\*\.whl", run) for run in image["RUN"]), image["RUN"]
+    assert not any(re.search(r"(-e|--editable)\b", run) for run in image["RUN"]), image["RUN"]
+    (entry,) = image["ENTRYPOINT"]
     assert entry == '["demewalk"]' and "demewalk" in PYPROJECT["project"]["scripts"]
 
 
