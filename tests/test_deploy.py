@@ -330,7 +330,7 @@ def test_dockerfile_builds_the_wheel_and_installs_it() -> None:
         for src in srcs:
             copied[src] = dest
             assert (ROOT / src).exists(), f"COPY {src}: not in the checkout"
-    packages = [p.rstrip("*") for p in PYPROJECT["tool"]["setuptools"]["packages"]["find"]["include"]]
+    packages = list(PYPROJECT["tool"]["setuptools"]["package-dir"].values())
     for pkg in packages:
         assert (ROOT / pkg / "__init__.py").is_file()
         assert copied.get(pkg) == f"./{pkg}", f"Dockerfile does not COPY {pkg} ./{pkg}"
@@ -348,12 +348,12 @@ def test_dockerfile_builds_the_wheel_and_installs_it() -> None:
 
 # -- the README of deploy/zenoh ------------------------------------------------------------------
 def test_readme_commands_parse(monkeypatch: pytest.MonkeyPatch) -> None:
-    import master.router
-    import worker.service
+    from master import router
+    from worker import service
 
     calls: list[tuple[Any, ...]] = []
-    monkeypatch.setattr(master.router, "run_router", lambda *a, **k: calls.append((a, k)) or 0)
-    monkeypatch.setattr(master.router.logging, "basicConfig", lambda **k: None)
+    monkeypatch.setattr(router, "run_router", lambda *a, **k: calls.append((a, k)) or 0)
+    monkeypatch.setattr(router.logging, "basicConfig", lambda **k: None)
     seen: set[str] = set()
     for line in (ZENOH_DIR / "README.md").read_text().splitlines():
         if not line.startswith("    ") or not line.strip():
@@ -368,12 +368,12 @@ def test_readme_commands_parse(monkeypatch: pytest.MonkeyPatch) -> None:
             _parse(words[1:], where)
         elif words[:3] == ["python", "-m", "worker.service"]:
             try:
-                worker.service.build_parser().parse_args(words[3:])
+                service.build_parser().parse_args(words[3:])
             except SystemExit as exc:
                 pytest.fail(f"{where}: does not parse ({exc.code})")
         elif words[:3] == ["python", "-m", "master.router"]:
             try:
-                assert master.router.main(words[3:]) == 0, where
+                assert router.main(words[3:]) == 0, where
             except SystemExit as exc:
                 pytest.fail(f"{where}: does not parse ({exc.code})")
         elif words[0] in ("zenohd", "sh"):
