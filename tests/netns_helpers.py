@@ -271,8 +271,8 @@ class Cluster:
     def start_router(self) -> None:
         log = self.tmp / "router.log"
         start = log.stat().st_size if log.exists() else 0
-        self.router = self.hosts.spawn("router", [sys.executable, "-m", "master.router", "--listen", self.router_ep],
-                                       log)
+        self.router = self.hosts.spawn(
+            "router", [sys.executable, "-m", "master.router", "--listen", self.router_ep], log)
         wait_for(lambda: b'"ready"' in log.read_bytes()[start:], 60, "the router", self.tmp)
 
     def start_master(self) -> None:

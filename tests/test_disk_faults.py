@@ -27,8 +27,8 @@ MB = 1024 * 1024
 
 
 def _master(db: Path, cfg_file: Path, port: int, generations: int = GENERATIONS) -> list[str]:
-    return [sys.executable, "-m", "master.cli", "master", "--db", str(db), "--config", str(cfg_file), "--listen",
-            loopback_endpoint(port), "--generations", str(generations)]
+    return [sys.executable, "-m", "master.cli", "master", "--db", str(db), "--config", str(cfg_file),
+            "--listen", loopback_endpoint(port), "--generations", str(generations)]
 
 
 def _mount_reason() -> str | None:
