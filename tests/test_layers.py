@@ -14,6 +14,14 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 UPPER = ("master", "worker")
+#: The name the packages are installed (and imported) under.
+TOP = "demewalk"
+
+
+def _package(module: str) -> str:
+    """The repository folder a module name belongs to: 'demewalk.worker.trial' -> 'worker'."""
+    parts = module.split(".")
+    return parts[1] if parts[0] == TOP and len(parts) > 1 else parts[0]
 
 
 def upward_imports(source: str, filename: str = "<source>") -> list[tuple[int, str]]:
@@ -26,18 +34,19 @@ def upward_imports(source: str, filename: str = "<source>") -> list[tuple[int, s
             names = [node.module]
         else:
             continue
-        found += [(node.lineno, n) for n in names if n.split(".")[0] in UPPER]
+        found += [(node.lineno, n) for n in names if _package(n) in UPPER]
     return sorted(found)
 
 
 def test_the_check_sees_every_kind_of_import() -> None:
     source = (
-        "import json\nimport worker.trial\nfrom master import cli\n"
-        "def f():\n    from worker.render import Camera\n"
-        "if TYPE_CHECKING:\n    import master.store as s\n"
-        "from common.config import RunConfig\nfrom masterful import x\n"
+        "import json\nimport demewalk.worker.trial\nfrom demewalk.master import cli\n"
+        "def f():\n    from demewalk.worker.render import Camera\n"
+        "if TYPE_CHECKING:\n    import demewalk.master.store as s\n"
+        "from demewalk.common.config import RunConfig\nfrom masterful import x\nimport demewalk\n"
     )
-    assert upward_imports(source) == [(2, "worker.trial"), (3, "master"), (5, "worker.render"), (7, "master.store")]
+    assert upward_imports(source) == [(2, "demewalk.worker.trial"), (3, "demewalk.master"),
+                                      (5, "demewalk.worker.render"), (7, "demewalk.master.store")]
 
 
 def test_nothing_in_common_imports_master_or_worker() -> None:
@@ -48,13 +57,14 @@ def test_nothing_in_common_imports_master_or_worker() -> None:
     assert not bad, "\n".join(bad)
 
 
-# Imports each module of common/ first, with every other module of common/ forgotten: a circle
-# (A imports B at module level, B imports A) fails for whichever of the two comes first.
+# Imports each module of a package (argv[1]) first, with every other module of it forgotten: a
+# circle (A imports B at module level, B imports A) fails for whichever of the two comes first.
 _IMPORT_EACH_FIRST = """
 import importlib, sys
 failed = []
-for name in sys.argv[1:]:
-    for loaded in [m for m in sys.modules if m == "common" or m.startswith("common.")]:
+package = sys.argv[1]
+for name in sys.argv[2:]:
+    for loaded in [m for m in sys.modules if m == package or m.startswith(package + ".")]:
         del sys.modules[loaded]
     try:
         importlib.import_module(name)
@@ -68,27 +78,27 @@ def _common_modules() -> list[str]:
     names = []
     for path in sorted((ROOT / "common").rglob("*.py")):
         parts = path.relative_to(ROOT).with_suffix("").parts
-        names.append(".".join(parts[:-1] if parts[-1] == "__init__" else parts))
+        names.append(".".join([TOP, *(parts[:-1] if parts[-1] == "__init__" else parts)]))
     return names
 
 
 def test_every_module_of_common_can_be_imported_first() -> None:
     names = _common_modules()
-    assert {"common.config", "common.deme_tests", "common.trajectories", "common.config.controller"} <= set(names)
-    res = subprocess.run([sys.executable, "-c", _IMPORT_EACH_FIRST, *names], cwd=ROOT, capture_output=True,
-                         text=True, timeout=300)
+    assert {f"{TOP}.common.{m}" for m in ("config", "deme_tests", "trajectories", "config.controller")} <= set(names)
+    res = subprocess.run([sys.executable, "-c", _IMPORT_EACH_FIRST, f"{TOP}.common", *names], cwd=ROOT,
+                         capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
     assert res.stdout.strip() == "", res.stdout
 
 
 def test_the_import_check_sees_a_circle(tmp_path: Path) -> None:
     # A positive control: two modules of a package that import each other at module level.
-    pkg = tmp_path / "common"
+    pkg = tmp_path / "ground"
     pkg.mkdir()
     (pkg / "__init__.py").write_text("")
-    (pkg / "a.py").write_text("from common.b import B\nA = 1\n")
-    (pkg / "b.py").write_text("from common.a import A\nB = 2\n")
-    res = subprocess.run([sys.executable, "-c", _IMPORT_EACH_FIRST, "common.a", "common.b"], cwd=tmp_path,
+    (pkg / "a.py").write_text("from ground.b import B\nA = 1\n")
+    (pkg / "b.py").write_text("from ground.a import A\nB = 2\n")
+    res = subprocess.run([sys.executable, "-c", _IMPORT_EACH_FIRST, "ground", "ground.a", "ground.b"], cwd=tmp_path,
                          capture_output=True, text=True, timeout=60)
     assert res.returncode == 0, res.stderr
-    assert sorted(line.split(":")[0] for line in res.stdout.splitlines()) == ["common.a", "common.b"], res.stdout
+    assert sorted(line.split(":")[0] for line in res.stdout.splitlines()) == ["ground.a", "ground.b"], res.stdout
