@@ -26,10 +26,10 @@ import msgpack
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.db_growth import fake_evaluate, layout_of
-from common.config import RunConfig
-from master.archive import read_archive, write_archive
-from master.engine import Engine, start_run
-from master.store import Store
+from demewalk.common.config import RunConfig
+from demewalk.master.archive import read_archive, write_archive
+from demewalk.master.engine import Engine, start_run
+from demewalk.master.store import Store
 
 
 def _part_bytes(payload: dict[str, Any]) -> dict[str, int]:

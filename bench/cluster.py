@@ -2,7 +2,7 @@
 
 import sys
 
-from master.cli import main
+from demewalk.master.cli import main
 
 if __name__ == "__main__":
     sys.exit(main(["bench", "cluster", "--json", *sys.argv[1:]]))

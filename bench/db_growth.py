@@ -26,17 +26,17 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from common.config import RunConfig
-from common.messages import EvalJob, EvalResult, TrialResult
-from master.engine import Engine, GenerationReport, start_run
-from master.store import Store
+from demewalk.common.config import RunConfig
+from demewalk.common.messages import EvalJob, EvalResult, TrialResult
+from demewalk.master.engine import Engine, GenerationReport, start_run
+from demewalk.master.store import Store
 
 TERMS = ("time", "pitch", "roll", "yaw", "com", "joints", "support")
 
 
 def layout_of(cfg: RunConfig) -> tuple[Any, str]:
     """The run's genome layout, or a same-sized stand-in (2,452 weights); with a word saying which."""
-    from common.genome import GenomeLayout
+    from demewalk.common.genome import GenomeLayout
 
     try:
         return GenomeLayout.from_config(cfg.trajectory, cfg.network), "configured"

@@ -16,7 +16,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from master.dispatch import measure_dispatch_jobs_per_s
+from demewalk.master.dispatch import measure_dispatch_jobs_per_s
 
 TARGET = 2000.0
 
@@ -24,8 +24,8 @@ TARGET = 2000.0
 def genome_bytes() -> int:
     """Bytes of one genome of the default config (10 kB if the layout cannot be built)."""
     try:
-        from common.config import RunConfig
-        from common.genome import GenomeLayout
+        from demewalk.common.config import RunConfig
+        from demewalk.common.genome import GenomeLayout
 
         cfg = RunConfig()
         return GenomeLayout.from_config(cfg.trajectory, cfg.network).n_weights * 4

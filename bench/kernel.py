@@ -17,8 +17,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from common.config import PneumaticConfig
-from worker.actuators import ActuatorBank, measure_bank_step_us, measure_kernel_us_per_step
+from demewalk.common.config import PneumaticConfig
+from demewalk.worker.actuators import ActuatorBank, measure_bank_step_us, measure_kernel_us_per_step
 
 
 def main(dts: list[float], n_steps: int) -> dict[str, float]:

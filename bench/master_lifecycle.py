@@ -18,15 +18,15 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from common.config import RunConfig
-from master.engine import measure_lifecycle_ms
+from demewalk.common.config import RunConfig
+from demewalk.master.engine import measure_lifecycle_ms
 
 TARGET_MS = 50.0
 
 
 def full_layout() -> tuple[Any, str]:
     """The run's genome layout, or a same-sized stand-in; with a word saying which."""
-    from common.genome import GenomeLayout
+    from demewalk.common.genome import GenomeLayout
 
     cfg = RunConfig()
     try:

@@ -18,10 +18,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from common.config.controller import NetworkConfig, TrajectoryConfig
-from common.genome import GenomeLayout, blended_deviation
-from common.networks import TOPO_WALK_LEFT, TOPO_WALK_RIGHT, deviation, make_topologies
-from common.schedule import BlendPart
+from demewalk.common.config.controller import NetworkConfig, TrajectoryConfig
+from demewalk.common.genome import GenomeLayout, blended_deviation
+from demewalk.common.networks import TOPO_WALK_LEFT, TOPO_WALK_RIGHT, deviation, make_topologies
+from demewalk.common.schedule import BlendPart
 
 
 def _time_us(fn: object, n: int) -> float:

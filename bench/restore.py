@@ -20,9 +20,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from common.config import RunConfig
+from demewalk.common.config import RunConfig
+from demewalk.worker.world import World
 from tests.tick_cases import SCALES, as_record, genome
-from worker.world import World
 
 Restore = Callable[[World, Path], None]
 _STATES: dict[str, int] = {}  # snapshot path -> in-memory saveState id of the same moment
@@ -59,7 +59,7 @@ OPTIONS: dict[str, Restore] = {
 
 def _play(option: Restore, n_trials: int) -> tuple[list[dict[str, object]], float]:
     """The sequence's trial records and the mean wall time (s) of one restore under an option."""
-    from worker.trial import TrialRunner
+    from demewalk.worker.trial import TrialRunner
 
     rng = np.random.default_rng(7)
     seq = [(int(rng.choice([101, 202, 303])), float(rng.choice(SCALES)), int(rng.integers(0, 19)))

@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 from typing import TYPE_CHECKING, NoReturn
 
-from common.config import RunConfig, load_config
+from demewalk.common.config import RunConfig, load_config
 
 if TYPE_CHECKING:
     from typing import TypeAlias

@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Literal
 if TYPE_CHECKING:
     # Annotations only: RunConfig checks at validation that evolution.n_demes matches this ladder,
     # so common.config imports this module, which therefore imports nothing of it at run time.
-    from common.config import RunConfig, TrialConfig
+    from demewalk.common.config import RunConfig, TrialConfig
 
 _EPS = 1e-9
 

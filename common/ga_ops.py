@@ -16,7 +16,7 @@ from typing import Final
 
 import numpy as np
 
-from common.genome import GENOME_DTYPE, Genome, GenomeLayout
+from demewalk.common.genome import GENOME_DTYPE, Genome, GenomeLayout
 
 CHROMOSOME_RATE: Final = 0.1
 FLIP_RATE: Final = 0.1

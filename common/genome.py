@@ -14,12 +14,12 @@ from typing import TYPE_CHECKING, Final
 import numpy as np
 import numpy.typing as npt
 
-from common.networks import Topology, deviation, make_topologies
-from common.robot import N_ACTUATORS
-from common.schedule import BALANCE, BlendPart, Schedule
+from demewalk.common.networks import Topology, deviation, make_topologies
+from demewalk.common.robot import N_ACTUATORS
+from demewalk.common.schedule import BALANCE, BlendPart, Schedule
 
 if TYPE_CHECKING:
-    from common.config.controller import NetworkConfig, TrajectoryConfig
+    from demewalk.common.config.controller import NetworkConfig, TrajectoryConfig
 
 Genome = npt.NDArray[np.float32]
 GENOME_DTYPE: Final = np.dtype(np.float32)

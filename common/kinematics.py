@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from common.robot import DEFAULT_URDF, JOINTS, N_JOINTS
+from demewalk.common.robot import DEFAULT_URDF, JOINTS, N_JOINTS
 
 FloatArray = npt.NDArray[np.float64]
 

@@ -38,7 +38,7 @@ import numba
 import numpy as np
 import numpy.typing as npt
 
-from common.robot import (
+from demewalk.common.robot import (
     ACTUATOR_MIRROR_PERM,
     ACTUATOR_MIRROR_SIGN,
     ACTUATORS,
@@ -50,7 +50,7 @@ from common.robot import (
 )
 
 if TYPE_CHECKING:
-    from common.config.controller import NetworkConfig
+    from demewalk.common.config.controller import NetworkConfig
 
 FloatArray = npt.NDArray[np.float64]
 

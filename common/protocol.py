@@ -17,8 +17,8 @@ from typing import Literal
 
 from pydantic import Field
 
-from common.config import RunConfig
-from common.messages import EvalJob, EvalResult, Message
+from demewalk.common.config import RunConfig
+from demewalk.common.messages import EvalJob, EvalResult, Message
 
 _ID = Field(min_length=1, max_length=200)
 _DIGEST = Field(min_length=64, max_length=64)

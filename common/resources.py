@@ -18,7 +18,7 @@ from pathlib import Path
 
 # Imported under a name of its own, so that this module reads the same whatever the package is
 # installed as.
-import urdf as _robot_package
+import demewalk.urdf as _robot_package
 
 #: This module's own package (common), the owner of data/.
 _HERE = __name__.rpartition(".")[0]
@@ -46,4 +46,4 @@ BALANCER_FILE = data_file(_HERE, "data", "balancer.json")
 
 def dashboard_file(name: str) -> Path:
     """One of the dashboard's static files (index.html, dashboard.js, dashboard.css)."""
-    return data_file("master.dashboard", "static", name)
+    return data_file("demewalk.master.dashboard", "static", name)

@@ -22,7 +22,7 @@ from typing import Final
 import numpy as np
 import numpy.typing as npt
 
-from common.resources import ROBOT_FILE
+from demewalk.common.resources import ROBOT_FILE
 
 #: The shipped robot description (urdf/make_dexter.py writes it): the one the suggested walk is
 #: checked against, and the world's robot unless world.urdf_path names another.

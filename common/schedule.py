@@ -23,7 +23,7 @@ import math
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Final, NamedTuple
 
-from common.networks import (
+from demewalk.common.networks import (
     TOPO_BALANCE,
     TOPO_STEP_OFF,
     TOPO_WALK_LEFT,
@@ -32,7 +32,7 @@ from common.networks import (
 )
 
 if TYPE_CHECKING:
-    from common.config.controller import TrajectoryConfig
+    from demewalk.common.config.controller import TrajectoryConfig
 
 #: The chromosome index that stands for the pre-evolved balance network.
 BALANCE: Final = -1

@@ -14,7 +14,7 @@ from typing import Final
 
 import numpy as np
 
-from common.messages import N_TRIALS
+from demewalk.common.messages import N_TRIALS
 
 # First spawn-key element of each stream. Never renumber: stored runs depend on them.
 _FOUNDERS: Final = 1

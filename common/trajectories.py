@@ -36,13 +36,13 @@ from typing import TYPE_CHECKING, Final
 import numpy as np
 import numpy.typing as npt
 
-from common.kinematics import KinematicsError, kinematics, leg_ik, leg_length_m
-from common.robot import JOINT_KINDS, JOINTS, LEG_SIDE, LEGS, N_JOINTS, joints_to_actuators
+from demewalk.common.kinematics import KinematicsError, kinematics, leg_ik, leg_length_m
+from demewalk.common.robot import JOINT_KINDS, JOINTS, LEG_SIDE, LEGS, N_JOINTS, joints_to_actuators
 
 if TYPE_CHECKING:
     # Annotations only: TrajectoryConfig checks its walk with check_walk() as it is validated, so
     # common.config imports this module, which therefore imports nothing of it at run time.
-    from common.config.controller import TrajectoryConfig
+    from demewalk.common.config.controller import TrajectoryConfig
 
 FloatArray = npt.NDArray[np.float64]
 

@@ -12,7 +12,7 @@ from typing import Any, Protocol, TypeVar
 import msgpack
 from pydantic import ValidationError
 
-from common.messages import PROTOCOL_VERSION, Message
+from demewalk.common.messages import PROTOCOL_VERSION, Message
 
 M = TypeVar("M", bound=Message)
 

@@ -19,7 +19,7 @@ from typing import Any, Literal
 
 import zenoh
 
-from common.config import ConfigError
+from demewalk.common.config import ConfigError
 
 log = logging.getLogger(__name__)
 

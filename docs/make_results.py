@@ -20,8 +20,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from master.export import open_store, pick_run
-from worker.scoring import ScoreAccumulator
+from demewalk.master.export import open_store, pick_run
+from demewalk.worker.scoring import ScoreAccumulator
 
 
 def _run_tables(db: Path) -> str:

@@ -58,10 +58,10 @@ from sqlalchemy import select
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session
 
-from common.config import ConfigError, RunConfig
-from common.config.world import DEFAULT_URDF, urdf_sha256
-from common.genome import GenomeLayout
-from master.store import (
+from demewalk.common.config import ConfigError, RunConfig
+from demewalk.common.config.world import DEFAULT_URDF, urdf_sha256
+from demewalk.common.genome import GenomeLayout
+from demewalk.master.store import (
     ConfigChangeRow,
     DemeStatRow,
     EvaluationRow,

@@ -9,9 +9,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from common.argtypes import positive_int
-from master.archive import DEFAULT_KEEP_EVERY, ArchiveError, ArchiveSummary
-from master.cli_support import guarded
+from demewalk.common.argtypes import positive_int
+from demewalk.master.archive import DEFAULT_KEEP_EVERY, ArchiveError, ArchiveSummary
+from demewalk.master.cli_support import guarded
 
 
 def _show(verb: str, s: ArchiveSummary) -> None:
@@ -21,8 +21,8 @@ def _show(verb: str, s: ArchiveSummary) -> None:
 
 
 def cmd_archive(args: argparse.Namespace) -> int:
-    from master.archive import write_archive
-    from master.export import open_store
+    from demewalk.master.archive import write_archive
+    from demewalk.master.export import open_store
 
     with open_store(args.db) as store:
         summary = write_archive(store, args.run, Path(args.out), keep_every=args.keep_every)
@@ -33,7 +33,7 @@ def cmd_archive(args: argparse.Namespace) -> int:
 
 
 def cmd_restore(args: argparse.Namespace) -> int:
-    from master.archive import describe_archive, restore_archive
+    from demewalk.master.archive import describe_archive, restore_archive
 
     if args.check:
         _show(f"{args.archive} holds", describe_archive(args.archive))

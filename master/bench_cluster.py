@@ -21,14 +21,14 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from common.config import ConfigError, RunConfig
-from common.genome import GenomeLayout
-from common.messages import EvalJob, EvalResult
-from common.seeding import trial_seeds
-from common.zconf import free_port, loopback_endpoint, loopback_master_config
-from master.dispatch import Dispatcher, measure_dispatch_jobs_per_s
-from master.local import LocalEvaluator
-from worker.service import local_workers
+from demewalk.common.config import ConfigError, RunConfig
+from demewalk.common.genome import GenomeLayout
+from demewalk.common.messages import EvalJob, EvalResult
+from demewalk.common.seeding import trial_seeds
+from demewalk.common.zconf import free_port, loopback_endpoint, loopback_master_config
+from demewalk.master.dispatch import Dispatcher, measure_dispatch_jobs_per_s
+from demewalk.master.local import LocalEvaluator
+from demewalk.worker.service import local_workers
 
 Evaluate = Callable[[Sequence[EvalJob]], Iterable[EvalResult]]
 
@@ -94,7 +94,7 @@ def bench_cluster(
     rounds: list[float] = []
     with LocalEvaluator(cfg, workers) as plain, zenoh.open(loopback_master_config(port)) as session, \
             Dispatcher(session, "bench", cfg, 120.0) as disp, \
-            local_workers([loopback_endpoint(port)], workers, "worker.service:trial_runner_factory", *extra):
+            local_workers([loopback_endpoint(port)], workers, "demewalk.worker.service:trial_runner_factory", *extra):
         sides: dict[str, Evaluate] = {"plain": plain, "protocol": disp.evaluate_batch}
         for name, evaluate in sides.items():
             _warm(evaluate, cfg, workers, deme, name)

@@ -17,18 +17,18 @@ import sys
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
-from common.argtypes import fraction, nonnegative_int, positive_float, positive_int
-from common.cli_args import OneLineParser, config_args, config_from_args, endpoints_arg, zenoh_config_arg
-from common.config import ConfigError, RunConfig
-from common.genome import GenomeError
-from master import archive_cli, genome_cli, viz_cli
-from master.archive import ArchiveError
-from master.dispatch import POLICIES, JobFailedError, SpotCheckMismatch
-from master.store import StoreError
-from worker import cli as worker_cli
+from demewalk.common.argtypes import fraction, nonnegative_int, positive_float, positive_int
+from demewalk.common.cli_args import OneLineParser, config_args, config_from_args, endpoints_arg, zenoh_config_arg
+from demewalk.common.config import ConfigError, RunConfig
+from demewalk.common.genome import GenomeError
+from demewalk.master import archive_cli, genome_cli, viz_cli
+from demewalk.master.archive import ArchiveError
+from demewalk.master.dispatch import POLICIES, JobFailedError, SpotCheckMismatch
+from demewalk.master.store import StoreError
+from demewalk.worker import cli as worker_cli
 
 if TYPE_CHECKING:
-    from common.cli_args import Subparsers
+    from demewalk.common.cli_args import Subparsers
 
 
 def _client_args(p: argparse.ArgumentParser) -> None:
@@ -62,14 +62,14 @@ def _cmd_config(args: argparse.Namespace) -> int:
 
 # -- the master's benchmarks, run by `demewalk bench` (worker/cli.py) ---------------------------------
 def _bench_master(cfg: RunConfig, args: argparse.Namespace) -> dict[str, Any]:
-    from common.genome import GenomeLayout
-    from master.engine import measure_lifecycle_ms
+    from demewalk.common.genome import GenomeLayout
+    from demewalk.master.engine import measure_lifecycle_ms
 
     return measure_lifecycle_ms(GenomeLayout.from_config(cfg.trajectory, cfg.network))
 
 
 def _bench_cluster(cfg: RunConfig, args: argparse.Namespace) -> dict[str, Any]:
-    from master.bench_cluster import bench_cluster
+    from demewalk.master.bench_cluster import bench_cluster
 
     return bench_cluster(cfg, args.workers, n_jobs=args.jobs, deme=args.deme)
 
@@ -85,15 +85,15 @@ def _cmd_run(args: argparse.Namespace) -> int:
     import os
     from pathlib import Path
 
-    from master.dashboard.server import DashboardError
-    from master.run_cmd import DEMO_GENERATIONS, run_local, write_demo_pictures
+    from demewalk.master.dashboard.server import DashboardError
+    from demewalk.master.run_cmd import DEMO_GENERATIONS, run_local, write_demo_pictures
 
     cfg = config_from_args(args) if (args.config or args.overrides) else None
     generations = args.generations if args.generations is not None else (DEMO_GENERATIONS if args.demo else 50)
     db = Path(args.db or ("runs/demo.db" if args.demo else "runs/demewalk.db"))
     name = args.run or "main"
     if args.from_archive:
-        from master.archive import restore_for_run
+        from demewalk.master.archive import restore_for_run
 
         name, restored = restore_for_run(args.from_archive, db, args.run)
         print(f"run {name!r} restored from {args.from_archive} into {db}" if restored else
@@ -127,7 +127,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 def _cmd_master(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from master.run_cmd import run_master
+    from demewalk.master.run_cmd import run_master
 
     cfg = config_from_args(args) if (args.config or args.overrides) else None
     outcome = run_master(Path(args.db), cfg, name=args.run, generations=args.generations, listen=args.listen,
@@ -139,14 +139,14 @@ def _cmd_master(args: argparse.Namespace) -> int:
 
 
 def _cmd_router(args: argparse.Namespace) -> int:
-    from master.router import run_router
+    from demewalk.master.router import run_router
 
     return int(run_router(args.listen, config_file=args.zenoh_config) or 0)
 
 
 # -- asking a running master -----------------------------------------------------------------------
 def _unreachable(args: argparse.Namespace, err: Exception) -> int:
-    from common.zconf import zenoh_reason
+    from demewalk.common.zconf import zenoh_reason
 
     where = ", ".join(args.connect) or "tcp/127.0.0.1:7447"
     print(f"demewalk {args.command}: cannot reach {where} ({zenoh_reason(err)}); is a master or router "
@@ -157,7 +157,7 @@ def _unreachable(args: argparse.Namespace, err: Exception) -> int:
 def _cmd_status(args: argparse.Namespace) -> int:
     import zenoh
 
-    from master.status_client import status_main
+    from demewalk.master.status_client import status_main
 
     try:
         return status_main(args.connect, args.run, args.json, args.watch or 0.0, config_file=args.zenoh_config)
@@ -168,7 +168,7 @@ def _cmd_status(args: argparse.Namespace) -> int:
 def _cmd_best(args: argparse.Namespace) -> int:
     import zenoh
 
-    from master.status_client import best_main
+    from demewalk.master.status_client import best_main
 
     try:
         return best_main(args.connect, args.deme, args.out, args.run, config_file=args.zenoh_config)
@@ -179,7 +179,7 @@ def _cmd_best(args: argparse.Namespace) -> int:
 def _cmd_dashboard(args: argparse.Namespace) -> int:
     import zenoh
 
-    from master.dashboard.server import DashboardError, dashboard_main
+    from demewalk.master.dashboard.server import DashboardError, dashboard_main
 
     try:
         return dashboard_main(args.connect, args.run, args.port, args.host, config_file=args.zenoh_config)
@@ -193,7 +193,7 @@ def _cmd_dashboard(args: argparse.Namespace) -> int:
 # -- the parser ------------------------------------------------------------------------------------
 def _add_run_commands(sub: Subparsers) -> None:
     """`demewalk run` (a run on this machine) and `demewalk master` (a run served over Zenoh)."""
-    from master.run_cmd import DEFAULT_LEASE_S
+    from demewalk.master.run_cmd import DEFAULT_LEASE_S
 
     p = sub.add_parser("run", help="start or resume a run and evolve it on this machine")
     p.add_argument("--db", metavar="PATH", help="SQLite file (default runs/demewalk.db; runs/demo.db with --demo)")

@@ -15,7 +15,7 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, Final, TextIO
 
 if TYPE_CHECKING:
-    from master.store import RunRecord, Store
+    from demewalk.master.store import RunRecord, Store
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -23,11 +23,11 @@ Handler = Callable[[argparse.Namespace], int]
 #: module never imported cannot have been raised, and the guard must not import the renderer (a
 #: second of PyBullet) to find that out.
 _EXPECTED: Final = (
-    ("master.archive", "ArchiveError"),
-    ("common.config", "ConfigError"),
-    ("worker.render", "RenderError"),
-    ("master.store", "StoreError"),
-    ("master.export", "VizError"),
+    ("demewalk.master.archive", "ArchiveError"),
+    ("demewalk.common.config", "ConfigError"),
+    ("demewalk.worker.render", "RenderError"),
+    ("demewalk.master.store", "StoreError"),
+    ("demewalk.master.export", "VizError"),
 )
 
 
@@ -51,7 +51,7 @@ def guarded(handler: Handler) -> Handler:
 
 def open_run(args: argparse.Namespace) -> tuple[Store, RunRecord]:
     """The store named by args.db and its run args.run (default: the file's first); close the store."""
-    from master.export import open_store, pick_run
+    from demewalk.master.export import open_store, pick_run
 
     store = open_store(args.db)
     try:

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from common.config import EvolutionConfig
+from demewalk.common.config import EvolutionConfig
 
 #: The threshold of a deme that has none: every finite score reaches it.
 NO_THRESHOLD = -math.inf

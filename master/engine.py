@@ -26,14 +26,14 @@ from typing import Any
 
 import numpy as np
 
-from common.config import RunConfig
-from common.deme_tests import ladder
-from common.messages import N_TRIALS, EvalJob, EvalResult
-from common.seeding import founders_rng, lifecycle_rng, trial_seeds
-from master import demes
-from master.demes import Ladder
-from master.lifecycle import Advance, DemeStats, Individual, Invasion, Population, advance, found, found_from
-from master.store import IndividualRecord, Store
+from demewalk.common.config import RunConfig
+from demewalk.common.deme_tests import ladder
+from demewalk.common.messages import N_TRIALS, EvalJob, EvalResult
+from demewalk.common.seeding import founders_rng, lifecycle_rng, trial_seeds
+from demewalk.master import demes
+from demewalk.master.demes import Ladder
+from demewalk.master.lifecycle import Advance, DemeStats, Individual, Invasion, Population, advance, found, found_from
+from demewalk.master.store import IndividualRecord, Store
 
 EvaluateBatch = Callable[[list[EvalJob]], Iterator[EvalResult]]
 

@@ -42,11 +42,11 @@ from typing import Any, Final
 import numpy as np
 import numpy.typing as npt
 
-from common.config import ConfigError, RunConfig
-from common.genome import GenomeLayout
-from common.networks import TOPO_BALANCE, make_topologies
-from common.schedule import Schedule
-from master.store import EvaluationRecord, IndividualRecord, RunRecord, Store, StoreError
+from demewalk.common.config import ConfigError, RunConfig
+from demewalk.common.genome import GenomeLayout
+from demewalk.common.networks import TOPO_BALANCE, make_topologies
+from demewalk.common.schedule import Schedule
+from demewalk.master.store import EvaluationRecord, IndividualRecord, RunRecord, Store, StoreError
 
 FORMAT: Final = "demewalk.controller"
 VERSION: Final = 1
@@ -242,7 +242,7 @@ def export_controller(
     provenance: more facts of where the individual came from (say, the run's archive), added to the file's.
     """
     if balancer is None:
-        from worker.controller import load_balancer
+        from demewalk.worker.controller import load_balancer
 
         balancer = load_balancer(best.config)
     doc = controller_document(best, balancer)
@@ -341,7 +341,7 @@ def load_controller(path: str | Path) -> tuple[RunConfig, Genome]:
 
     Warns (BalancerMismatchWarning) if the file's balancer is not the one this demewalk loads.
     """
-    from worker.controller import load_balancer
+    from demewalk.worker.controller import load_balancer
 
     ctrl = read_controller(path)
     here = load_balancer(ctrl.config)

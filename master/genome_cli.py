@@ -14,12 +14,12 @@ import json
 import sys
 from typing import TYPE_CHECKING
 
-from common.argtypes import positive_int
-from common.cli_args import config_args, config_from_args
-from common.config import ConfigError, RunConfig
+from demewalk.common.argtypes import positive_int
+from demewalk.common.cli_args import config_args, config_from_args
+from demewalk.common.config import ConfigError, RunConfig
 
 if TYPE_CHECKING:
-    from common.cli_args import Subparsers
+    from demewalk.common.cli_args import Subparsers
 
 
 def _genome_arg(args: argparse.Namespace) -> tuple[RunConfig, object | None, bytes | None]:
@@ -29,9 +29,9 @@ def _genome_arg(args: argparse.Namespace) -> tuple[RunConfig, object | None, byt
     if args.genome == "zero":
         return cfg, None, None
     if args.genome.endswith(".json"):
-        from common.config import apply_overrides
-        from common.genome import GenomeLayout
-        from master.export import load_controller
+        from demewalk.common.config import apply_overrides
+        from demewalk.common.genome import GenomeLayout
+        from demewalk.master.export import load_controller
 
         # An exported controller carries its own config: the walk is evaluated as it was evolved,
         # with --set changing fields of that config (never silently ignored).
@@ -62,9 +62,9 @@ def _read_file(path: str) -> bytes:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from common.messages import EvalJob
-    from common.seeding import trial_seeds
-    from worker.trial import TrialRunner
+    from demewalk.common.messages import EvalJob
+    from demewalk.common.seeding import trial_seeds
+    from demewalk.worker.trial import TrialRunner
 
     cfg, controller, raw = _genome_arg(args)
     with TrialRunner(cfg) as runner:
@@ -112,12 +112,12 @@ def _deme_list(text: str) -> list[int]:
 
 
 def _cmd_ladder_check(args: argparse.Namespace) -> int:
-    from master.ladder_check import DemeCheck, check_ladder
+    from demewalk.master.ladder_check import DemeCheck, check_ladder
 
     cfg, controller, raw = _genome_arg(args)
     genome = controller
     if raw is not None:
-        from common.genome import GenomeLayout
+        from demewalk.common.genome import GenomeLayout
 
         genome = GenomeLayout.from_config(cfg.trajectory, cfg.network).from_bytes(raw)
     print(f"genome {args.genome}, {args.conditions} held-out conditions (seed {args.seed}), config "

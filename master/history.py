@@ -13,8 +13,8 @@ import threading
 from collections.abc import Callable
 from pathlib import Path
 
-from common.protocol import HISTORY_PAGE, DemeStatus, GenerationStats, HistoryReport, InvasionStats
-from master.store import Store
+from demewalk.common.protocol import HISTORY_PAGE, DemeStatus, GenerationStats, HistoryReport, InvasionStats
+from demewalk.master.store import Store
 
 #: What the dispatcher calls for the history queryable: history_fn(since) -> HistoryReport.
 HistoryFn = Callable[[int], HistoryReport]

@@ -17,9 +17,9 @@ from typing import Final
 import numpy as np
 import numpy.typing as npt
 
-from common.config import RunConfig
-from common.seeding import held_out_seeds
-from master.demes import thresholds
+from demewalk.common.config import RunConfig
+from demewalk.common.seeding import held_out_seeds
+from demewalk.master.demes import thresholds
 
 #: Draws of n_trials conditions used to estimate the chance of reaching a threshold.
 RESAMPLES: Final = 4000
@@ -60,7 +60,7 @@ def check_ladder(
     on_deme: Callable[[DemeCheck], None] | None = None,
 ) -> list[DemeCheck]:
     """The check of each deme test for genome (default zero) over n_conditions held-out conditions."""
-    from worker.trial import TrialRunner
+    from demewalk.worker.trial import TrialRunner
 
     if n_conditions < cfg.trial.n_trials:
         raise ValueError(f"--conditions must be at least trial.n_trials={cfg.trial.n_trials}, got {n_conditions}")

@@ -36,9 +36,9 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from common import ga_ops
-from common.config import EvolutionConfig
-from master.demes import Ladder, allot, deme_of, walk
+from demewalk.common import ga_ops
+from demewalk.common.config import EvolutionConfig
+from demewalk.master.demes import Ladder, allot, deme_of, walk
 
 Genome = npt.NDArray[np.float32]
 

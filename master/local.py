@@ -10,8 +10,8 @@ import multiprocessing as mp
 import os
 from collections.abc import Iterator
 
-from common.config import RunConfig
-from common.messages import EvalJob, EvalResult
+from demewalk.common.config import RunConfig
+from demewalk.common.messages import EvalJob, EvalResult
 
 _RUNNER = None  # the TrialRunner of a pool worker process
 _WORKER_NAME = ""
@@ -19,7 +19,7 @@ _WORKER_NAME = ""
 
 def _init_worker(cfg_json: str) -> None:
     global _RUNNER, _WORKER_NAME
-    from worker.trial import TrialRunner
+    from demewalk.worker.trial import TrialRunner
 
     _RUNNER = TrialRunner(RunConfig.from_stored(cfg_json))
     _WORKER_NAME = f"local-{os.getpid()}"
@@ -39,7 +39,7 @@ class LocalEvaluator:
         self._pool = None
         self._runner = None
         if in_process:
-            from worker.trial import TrialRunner
+            from demewalk.worker.trial import TrialRunner
 
             self._runner = TrialRunner(cfg)
         else:

@@ -19,8 +19,8 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.ticker import MaxNLocator
 
-from master.export import VizError
-from master.store import DemeStatRecord, InvasionRecord, RunRecord, Store
+from demewalk.master.export import VizError
+from demewalk.master.store import DemeStatRecord, InvasionRecord, RunRecord, Store
 
 FIGURE_SUFFIXES: Final = (".png", ".svg", ".pdf")
 #: Default figure size (inches) and resolution (dots per inch): 900 x 700 px as PNG.

@@ -21,15 +21,15 @@ from typing import TYPE_CHECKING, Final
 
 import numpy as np
 
-from common.genome import GenomeLayout
-from common.seeding import held_out_seeds
-from master.export import VizError, config_at
-from master.store import RunRecord, Store
+from demewalk.common.genome import GenomeLayout
+from demewalk.common.seeding import held_out_seeds
+from demewalk.master.export import VizError, config_at
+from demewalk.master.store import RunRecord, Store
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
-    from worker.trial import TrialRunner
+    from demewalk.worker.trial import TrialRunner
 
 #: Trials per try on the whole task: the paper's five.
 DEFAULT_TRIALS: Final = 5
@@ -70,7 +70,7 @@ def run_progress(
     on_point: Callable[[ProgressPoint], None] | None = None,
 ) -> list[ProgressPoint]:
     """The run's best time survived in the whole task at every `every`-th completed generation."""
-    from worker.trial import TrialRunner
+    from demewalk.worker.trial import TrialRunner
 
     if n_trials < 1:
         raise VizError(f"--trials must be at least 1, got {n_trials}")

@@ -20,10 +20,10 @@ from typing import Final
 
 import numpy as np
 
-from master.export import Best, VizError, demes_with_best, pick_best
-from master.plots import run_figure
-from master.store import RunRecord, Store
-from worker.render import (
+from demewalk.master.export import Best, VizError, demes_with_best, pick_best
+from demewalk.master.plots import run_figure
+from demewalk.master.store import RunRecord, Store
+from demewalk.worker.render import (
     Camera,
     FilmRow,
     WalkRecord,
@@ -32,8 +32,8 @@ from worker.render import (
     record_walk,
     write_animation,
 )
-from worker.scoring import TERMS, ScoreAccumulator
-from worker.trial import TrialRunner
+from demewalk.worker.scoring import TERMS, ScoreAccumulator
+from demewalk.worker.trial import TrialRunner
 
 #: Called as progress(what, done, total) while frames are drawn.
 StageProgress = Callable[[str, int, int], None]

@@ -1,6 +1,6 @@
 """`demewalk router`: a Zenoh router in Python, for sites without zenohd.
 
-    python -m master.router --listen tcp/0.0.0.0:7447
+    python -m demewalk.master.router --listen tcp/0.0.0.0:7447
 
 Masters and workers connect to it as clients; after a restart they reconnect by themselves. It
 prints one "ready" line with its id and endpoints once it listens, and stops on SIGTERM/Ctrl-C.
@@ -19,7 +19,7 @@ from pathlib import Path
 
 import zenoh
 
-from common.zconf import DEFAULT_ROUTER_LISTEN, make_config
+from demewalk.common.zconf import DEFAULT_ROUTER_LISTEN, make_config
 
 log = logging.getLogger(__name__)
 

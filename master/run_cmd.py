@@ -23,12 +23,12 @@ import numpy as np
 import numpy.typing as npt
 import zenoh
 
-from common.config import ConfigError, RunConfig
-from common.genome import GenomeLayout
-from common.keys import KeyExprError, check_run_id
-from common.messages import EvalJob, EvalResult
-from common.protocol import BestGenome
-from common.zconf import (
+from demewalk.common.config import ConfigError, RunConfig
+from demewalk.common.genome import GenomeLayout
+from demewalk.common.keys import KeyExprError, check_run_id
+from demewalk.common.messages import EvalJob, EvalResult
+from demewalk.common.protocol import BestGenome
+from demewalk.common.zconf import (
     embedded_config,
     free_port,
     loopback_endpoint,
@@ -37,11 +37,11 @@ from common.zconf import (
     open_session,
     zenoh_reason,
 )
-from master.dispatch import POLICIES, Dispatcher, MismatchPolicy, StatusBoard, check_fraction
-from master.engine import Engine, EvaluateBatch, GenerationReport, start_run, stop_on_sigint
-from master.history import HistorySource
-from master.store import Store, StoreError
-from worker.service import InProcessWorker, local_workers, trial_runner_factory
+from demewalk.master.dispatch import POLICIES, Dispatcher, MismatchPolicy, StatusBoard, check_fraction
+from demewalk.master.engine import Engine, EvaluateBatch, GenerationReport, start_run, stop_on_sigint
+from demewalk.master.history import HistorySource
+from demewalk.master.store import Store, StoreError
+from demewalk.worker.service import InProcessWorker, local_workers, trial_runner_factory
 
 #: The demonstration `make run` performs (README "The first run" has its measured length).
 DEMO_GENERATIONS = 6
@@ -132,7 +132,7 @@ def open_or_start(
 
 def _seed_genome(path: Path, cfg: RunConfig, layout: GenomeLayout) -> tuple[npt.NDArray[np.float32], int]:
     """A controller file's genome and source deme, checked against this run's genome layout."""
-    from master.export import read_controller
+    from demewalk.master.export import read_controller
 
     ctrl = read_controller(path)
     genome = ctrl.genome
@@ -278,7 +278,7 @@ def _dashboard(session: zenoh.Session, sock: socket.socket | None, name: str, ou
     if sock is None:
         yield
         return
-    from master.dashboard.server import Dashboard, default_renderer
+    from demewalk.master.dashboard.server import Dashboard, default_renderer
 
     with Dashboard(session, sock, default_run=name, renderer=default_renderer()) as dash:
         print(f"  dashboard: {dash.url}?run={name}", file=out, flush=True)
@@ -316,7 +316,7 @@ def run_local(
     with contextlib.ExitStack() as stack:
         sock = None
         if dashboard_port is not None:
-            from master.dashboard.server import bind
+            from demewalk.master.dashboard.server import bind
 
             sock = stack.enter_context(bind(dashboard_port))  # before anything starts: a taken port stops here
         return _run_local(db, cfg, name=name, generations=generations, processes=processes,
@@ -394,9 +394,9 @@ def run_master(
 
 def write_demo_pictures(outcome: RunOutcome, out: TextIO = sys.stdout) -> tuple[Path, Path]:
     """After the demo: Figure 6 as PNG and the HTML report, beside its database; their paths."""
-    from master.export import pick_run
-    from master.plots import plot_run
-    from master.report import build_report
+    from demewalk.master.export import pick_run
+    from demewalk.master.plots import plot_run
+    from demewalk.master.report import build_report
 
     fig = outcome.db.with_name(f"{outcome.db.stem}-fig6.png")
     report_dir = outcome.db.with_name(f"{outcome.db.stem}-report")

@@ -15,9 +15,9 @@ from pathlib import Path
 
 import zenoh
 
-from common import keys, wire
-from common.protocol import BestGenome, HistoryReport, RunInfo, StatusReport
-from common.wire import WireError
+from demewalk.common import keys, wire
+from demewalk.common.protocol import BestGenome, HistoryReport, RunInfo, StatusReport
+from demewalk.common.wire import WireError
 
 log = logging.getLogger(__name__)
 
@@ -104,7 +104,7 @@ def status_main(
     config_file: str | Path | None = None,
 ) -> int:
     """`demewalk status`: print one run's status (every watch_s seconds if > 0) until Ctrl-C."""
-    from common.zconf import DEFAULT_CONNECT, make_config
+    from demewalk.common.zconf import DEFAULT_CONNECT, make_config
 
     endpoints = list(connect) or ([] if config_file else list(DEFAULT_CONNECT))
     with zenoh.open(make_config("client", connect=endpoints, config_file=config_file)) as s:
@@ -126,7 +126,7 @@ def best_main(
     config_file: str | Path | None = None,
 ) -> int:
     """`demewalk best`: write a deme's best genome (raw float32 bytes; .npy if out ends so)."""
-    from common.zconf import DEFAULT_CONNECT, make_config
+    from demewalk.common.zconf import DEFAULT_CONNECT, make_config
 
     endpoints = list(connect) or ([] if config_file else list(DEFAULT_CONNECT))
     with zenoh.open(make_config("client", connect=endpoints, config_file=config_file)) as s:

@@ -11,10 +11,10 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from common.messages import EvalJob, EvalResult
-from master.export import VizError, config_at
-from master.progress import sample_generations
-from master.store import EvaluationRecord, RunRecord, Store
+from demewalk.common.messages import EvalJob, EvalResult
+from demewalk.master.export import VizError, config_at
+from demewalk.master.progress import sample_generations
+from demewalk.master.store import EvaluationRecord, RunRecord, Store
 
 
 @dataclass(frozen=True, slots=True)
@@ -50,7 +50,7 @@ def verify_run(
     on_check: Callable[[Check], None] | None = None,
 ) -> list[Check]:
     """Re-evaluate the stored evaluations (with a stored genome) of every `every`-th completed generation."""
-    from worker.trial import TrialRunner
+    from demewalk.worker.trial import TrialRunner
 
     done = [g.generation for g in store.generations(run.id) if g.completed_at is not None]
     if not done:

@@ -1,6 +1,6 @@
 """The commands that show a run: plot, filmstrip, animate, replay, export, report, progress, verify.
 
-`register(subparsers)` adds them to the `demewalk` parser; `python -m master.viz_cli ...` runs them
+`register(subparsers)` adds them to the `demewalk` parser; `python -m demewalk.master.viz_cli ...` runs them
 alone. Each reads a run's SQLite database (`--run NAME` picks a run, default the file's first).
 This module holds the commands that read the run's records (plot, export, report, progress,
 verify); the ones that walk a controller again (filmstrip, animate, replay) are walk_cli's. Expected
@@ -16,9 +16,9 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from common.argtypes import positive_int
-from master import walk_cli
-from master.cli_support import StderrProgress, add_deme_generation_args, add_run_args, guarded, open_run
+from demewalk.common.argtypes import positive_int
+from demewalk.master import walk_cli
+from demewalk.master.cli_support import StderrProgress, add_deme_generation_args, add_run_args, guarded, open_run
 
 # --------------------------------------------------------------------------------------------
 # Handlers
@@ -26,7 +26,7 @@ from master.cli_support import StderrProgress, add_deme_generation_args, add_run
 
 @guarded
 def cmd_plot(args: argparse.Namespace) -> int:
-    from master.plots import check_figure_path, plot_run
+    from demewalk.master.plots import check_figure_path, plot_run
 
     out = Path(args.out)
     check_figure_path(out)
@@ -39,15 +39,15 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
 @guarded
 def cmd_export(args: argparse.Namespace) -> int:
-    from master.export import export_controller, pick_best
+    from demewalk.master.export import export_controller, pick_best
 
     store, run = open_run(args)
     with store:
         best = pick_best(store, run, args.deme, args.generation)
     extra: dict[str, object] = {}
     if args.archive:
-        from master.archive import describe_archive
-        from master.export import VizError
+        from demewalk.master.archive import describe_archive
+        from demewalk.master.export import VizError
 
         # The archive the run was continued from: the file then says where its genome can be found again.
         info = describe_archive(args.archive)
@@ -62,7 +62,7 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 @guarded
 def cmd_report(args: argparse.Namespace) -> int:
-    from master.report import build_report
+    from demewalk.master.report import build_report
 
     out = Path(args.out)
     store, run = open_run(args)
@@ -76,9 +76,9 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 @guarded
 def cmd_progress(args: argparse.Namespace) -> int:
-    from master.export import open_store, pick_run
-    from master.plots import check_figure_path
-    from master.progress import ProgressPoint, progress_figure, run_progress, write_csv
+    from demewalk.master.export import open_store, pick_run
+    from demewalk.master.plots import check_figure_path
+    from demewalk.master.progress import ProgressPoint, progress_figure, run_progress, write_csv
 
     out = Path(args.out) if args.out else None
     if out is not None:
@@ -112,7 +112,7 @@ def cmd_progress(args: argparse.Namespace) -> int:
 
 @guarded
 def cmd_verify(args: argparse.Namespace) -> int:
-    from master.verify import Check, verify_run
+    from demewalk.master.verify import Check, verify_run
 
     store, run = open_run(args)
     with store:
@@ -177,7 +177,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run one of these commands alone: python -m master.viz_cli plot DB ..."""
+    """Run one of these commands alone: python -m demewalk.master.viz_cli plot DB ..."""
     parser = argparse.ArgumentParser(prog="demewalk", description="Show a demewalk run.")
     register(parser.add_subparsers(dest="command", required=True, metavar="COMMAND"))
     args = parser.parse_args(argv)

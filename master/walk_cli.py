@@ -16,33 +16,33 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Final
 
-from common.argtypes import positive_float, positive_int
-from master.cli_support import StderrProgress, add_deme_generation_args, guarded, open_run
+from demewalk.common.argtypes import positive_float, positive_int
+from demewalk.master.cli_support import StderrProgress, add_deme_generation_args, guarded, open_run
 
 if TYPE_CHECKING:
-    from master.export import Best
-    from master.store import RunRecord, Store
-    from worker.render import Camera, WalkRecord
+    from demewalk.master.export import Best
+    from demewalk.master.store import RunRecord, Store
+    from demewalk.worker.render import Camera, WalkRecord
 
 IMAGE_SUFFIXES: Final = (".png", ".jpg", ".jpeg", ".webp")
 
 
 def _check_image_path(path: Path) -> None:
-    from master.export import VizError
+    from demewalk.master.export import VizError
 
     if path.suffix.lower() not in IMAGE_SUFFIXES:
         raise VizError(f"cannot write a filmstrip as {path.name!r}: use one of {', '.join(IMAGE_SUFFIXES)}")
 
 
 def _camera(args: argparse.Namespace) -> Camera:
-    from worker.render import Camera
+    from demewalk.worker.render import Camera
 
     return Camera(args.width, args.height)
 
 
 def _default_demes(store: Store, run: RunRecord, n: int) -> list[int]:
     """The n highest demes that have a stored best, highest first."""
-    from master.export import VizError, demes_with_best
+    from demewalk.master.export import VizError, demes_with_best
 
     have = demes_with_best(store, run)
     if not have:
@@ -62,9 +62,9 @@ def _controller_walks(args: argparse.Namespace, demes: Sequence[int] | None) -> 
     demes None: the whole task (the last deme). The trial condition is --seed, or the file's first
     trial seed, so that the file's own deme replays the trial it was scored on.
     """
-    from master.export import VizError, read_controller
-    from worker.render import RenderError, record_walk
-    from worker.trial import TrialRunner
+    from demewalk.master.export import VizError, read_controller
+    from demewalk.worker.render import RenderError, record_walk
+    from demewalk.worker.trial import TrialRunner
 
     if args.db is not None:
         raise VizError("give a database or --controller FILE, not both")
@@ -89,7 +89,7 @@ def _controller_walks(args: argparse.Namespace, demes: Sequence[int] | None) -> 
 
 
 def _one_controller(args: argparse.Namespace) -> None:
-    from master.export import VizError
+    from demewalk.master.export import VizError
 
     if len(args.controller) != 1:
         raise VizError(f"{args.command} shows one controller; got {len(args.controller)} --controller files")
@@ -97,7 +97,7 @@ def _one_controller(args: argparse.Namespace) -> None:
 
 def _stored_best(args: argparse.Namespace) -> Best:
     """The deme's best from the database (--deme is required without --controller)."""
-    from master.export import VizError, pick_best
+    from demewalk.master.export import VizError, pick_best
 
     if args.db is None:
         raise VizError("give the run's database, or --controller FILE")
@@ -116,9 +116,9 @@ def _stored_best(args: argparse.Namespace) -> Best:
 
 @guarded
 def cmd_filmstrip(args: argparse.Namespace) -> int:
-    from master.export import pick_best
-    from master.report import differences, record_bests
-    from worker.render import FilmRow, filmstrip
+    from demewalk.master.export import pick_best
+    from demewalk.master.report import differences, record_bests
+    from demewalk.worker.render import FilmRow, filmstrip
 
     out = Path(args.out)
     _check_image_path(out)
@@ -149,8 +149,8 @@ def cmd_filmstrip(args: argparse.Namespace) -> int:
 
 @guarded
 def cmd_animate(args: argparse.Namespace) -> int:
-    from master.report import differences, record_bests
-    from worker.render import animation_frames, check_animation_path, write_animation
+    from demewalk.master.report import differences, record_bests
+    from demewalk.worker.render import animation_frames, check_animation_path, write_animation
 
     out = Path(args.out)
     check_animation_path(out)
@@ -178,8 +178,8 @@ def cmd_animate(args: argparse.Namespace) -> int:
 
 @guarded
 def cmd_replay(args: argparse.Namespace) -> int:
-    from master.report import differences, record_bests
-    from worker.render import replay_gui, require_display
+    from demewalk.master.report import differences, record_bests
+    from demewalk.worker.render import replay_gui, require_display
 
     # Checked before opening anything, so the advice is the same whatever the database holds.
     source = f"--controller {args.controller[0]}" if args.controller else args.db

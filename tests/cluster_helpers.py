@@ -5,8 +5,8 @@ from __future__ import annotations
 import sqlite3
 from pathlib import Path
 
-from common.config import RunConfig, apply_overrides
-from master.store import Store
+from demewalk.common.config import RunConfig, apply_overrides
+from demewalk.master.store import Store
 
 #: One deme of 30, two trials each: a real but short evolution; everything kept for comparisons.
 CHEAP = ["evolution.max_alive=30", "trial.n_trials=2", "seed=4242", "evolution.genome_retention=all"]
@@ -54,8 +54,8 @@ def tables(db: Path) -> dict[str, list[tuple[object, ...]]]:
 
 def fake_reference(db: Path, cfg: RunConfig, generations: int, name: str = "main") -> None:
     """The undisturbed single-process run of cfg with tests/fake_eval.py's evaluator, to `generations`."""
-    from common.genome import GenomeLayout
-    from master.engine import Engine, start_run
+    from demewalk.common.genome import GenomeLayout
+    from demewalk.master.engine import Engine, start_run
     from tests.fake_eval import FakeEvaluator
 
     fake = FakeEvaluator(cfg, 0.0)

@@ -18,9 +18,9 @@ import time
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
-from common.config import RunConfig
-from common.messages import EvalJob, EvalResult, TrialResult
-from master.dispatch import Dispatcher, DispatchEvent
+from demewalk.common.config import RunConfig
+from demewalk.common.messages import EvalJob, EvalResult, TrialResult
+from demewalk.master.dispatch import Dispatcher, DispatchEvent
 
 ROOT = Path(__file__).resolve().parents[1]
 DELAY_ENV = "DEMEWALK_FAKE_DELAY_S"
@@ -171,7 +171,7 @@ def worker_env(delay_s: float = 0.0) -> dict[str, str]:
 
 
 class WorkerProcs:
-    """Starts `python -m worker.service` processes with the fake evaluator; kills leftovers on exit."""
+    """Starts `python -m demewalk.worker.service` processes with the fake evaluator; kills leftovers on exit."""
 
     def __init__(self) -> None:
         self.procs: list[subprocess.Popen[bytes]] = []
@@ -179,7 +179,7 @@ class WorkerProcs:
     def start(self, endpoint: str, delay_s: float = 0.0, processes: int = 1, *args: str,
               stderr: Path | None = None, factory: str = FACTORY) -> subprocess.Popen[bytes]:
         """A worker on endpoint evaluating with `factory`; its stderr (the log) goes to the file `stderr` when given."""
-        cmd = [sys.executable, "-m", "worker.service", "--connect", endpoint, "--processes", str(processes),
+        cmd = [sys.executable, "-m", "demewalk.worker.service", "--connect", endpoint, "--processes", str(processes),
                "--factory", factory, *args]
         if stderr is None:
             p = subprocess.Popen(cmd, cwd=ROOT, env=worker_env(delay_s))

@@ -238,8 +238,8 @@ class _EventLog:
 
 
 def _master_main(events: Path, argv: Sequence[str]) -> int:
-    import master.run_cmd as run_cmd
-    from master.cli import main
+    import demewalk.master.run_cmd as run_cmd
+    from demewalk.master.cli import main
 
     # The real command; only its dispatcher gets an observer.
     run_cmd.Dispatcher = functools.partial(run_cmd.Dispatcher, observer=_EventLog(events))  # type: ignore[misc]
@@ -272,7 +272,7 @@ class Cluster:
         log = self.tmp / "router.log"
         start = log.stat().st_size if log.exists() else 0
         self.router = self.hosts.spawn(
-            "router", [sys.executable, "-m", "master.router", "--listen", self.router_ep], log)
+            "router", [sys.executable, "-m", "demewalk.master.router", "--listen", self.router_ep], log)
         wait_for(lambda: b'"ready"' in log.read_bytes()[start:], 60, "the router", self.tmp)
 
     def start_master(self) -> None:
@@ -285,7 +285,7 @@ class Cluster:
         from tests.fake_eval import FACTORY, worker_env
 
         self.workers[name] = self.hosts.spawn(name, [
-            sys.executable, "-m", "worker.service", "--connect", connect or self.router_ep, "--processes", "1",
+            sys.executable, "-m", "demewalk.worker.service", "--connect", connect or self.router_ep, "--processes", "1",
             "--factory", FACTORY, "-v"], self.tmp / f"{name}.log", env=worker_env(delay_s))
 
     def tag(self, name: str) -> str:

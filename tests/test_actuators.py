@@ -12,15 +12,15 @@ import numpy as np
 import numpy.typing as npt
 import pytest
 
-from common.config import ConfigError, PneumaticConfig, load_config
-from common.config.pneumatics import (
+from demewalk.common.config import ConfigError, PneumaticConfig, load_config
+from demewalk.common.config.pneumatics import (
     ANKLE_GROUP,
     LEVER_GROUPS,
     PEAK_STATIC_LOAD_NM,
     STALL_MARGIN,
     LeverCylinderConfig,
 )
-from common.robot import (
+from demewalk.common.robot import (
     ACTUATOR_MIRROR_SIGN,
     ACTUATORS,
     JOINT_MIRROR_PERM,
@@ -36,7 +36,7 @@ from common.robot import (
     joints_to_actuators,
     mirror_joints,
 )
-from worker.actuators import ActuatorBank, actuator_group, joint_stall_torques_nm
+from demewalk.worker.actuators import ActuatorBank, actuator_group, joint_stall_torques_nm
 
 URDF_DIR = Path(__file__).resolve().parents[1] / "urdf"
 DT = 0.002

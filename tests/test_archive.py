@@ -20,14 +20,21 @@ from pathlib import Path
 import msgpack
 import pytest
 
-from common.config import RunConfig
-from common.genome import GenomeLayout
-from common.messages import EvalJob, EvalResult
-from master import viz_cli
-from master.archive import FORMAT_VERSION, MAGIC, ArchiveError, describe_archive, restore_archive, write_archive
-from master.engine import Engine, start_run
-from master.run_cmd import run_local
-from master.store import Store
+from demewalk.common.config import RunConfig
+from demewalk.common.genome import GenomeLayout
+from demewalk.common.messages import EvalJob, EvalResult
+from demewalk.master import viz_cli
+from demewalk.master.archive import (
+    FORMAT_VERSION,
+    MAGIC,
+    ArchiveError,
+    describe_archive,
+    restore_archive,
+    write_archive,
+)
+from demewalk.master.engine import Engine, start_run
+from demewalk.master.run_cmd import run_local
+from demewalk.master.store import Store
 from tests.cluster_helpers import cheap_config, history
 from tests.helpers import small_ladder
 from tests.test_engine import dump, fake_result
@@ -184,7 +191,7 @@ def test_restore_into_a_store_that_has_the_name_changes_nothing(tmp_path: Path, 
 # -- the commands, with real physics ------------------------------------------------------------------
 
 def _demewalk(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "master.cli", *args], cwd=cwd, capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "demewalk.master.cli", *args], cwd=cwd, capture_output=True, text=True,
                           timeout=600, env={**os.environ, "PYTHONPATH": str(ROOT)})
 
 

@@ -5,11 +5,11 @@ import json
 import numpy as np
 import pytest
 
-from common.config import ConfigError, RunConfig, apply_overrides
-from common.config.controller import BALANCER_FILE
-from common.networks import TOPO_STEP_OFF, NetworkFileError, load_network, make_topologies
-from worker.balancer import check_balancer
-from worker.controller import load_balancer
+from demewalk.common.config import ConfigError, RunConfig, apply_overrides
+from demewalk.common.config.controller import BALANCER_FILE
+from demewalk.common.networks import TOPO_STEP_OFF, NetworkFileError, load_network, make_topologies
+from demewalk.worker.balancer import check_balancer
+from demewalk.worker.controller import load_balancer
 
 CFG = RunConfig()
 

@@ -18,14 +18,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.config import RunConfig, apply_overrides
-from common.genome import GenomeLayout
-from master.engine import start_run
-from master.store import Store
+from demewalk.common.config import RunConfig, apply_overrides
+from demewalk.common.genome import GenomeLayout
+from demewalk.master.engine import start_run
+from demewalk.master.store import Store
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = Path(sys.executable).parent / "demewalk"
-ENTRY = [str(SCRIPT)] if SCRIPT.is_file() else [sys.executable, "-m", "master.cli"]
+ENTRY = [str(SCRIPT)] if SCRIPT.is_file() else [sys.executable, "-m", "demewalk.master.cli"]
 
 
 @pytest.fixture(scope="module")

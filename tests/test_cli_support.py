@@ -6,10 +6,10 @@ import argparse
 
 import pytest
 
-from master.archive import ArchiveError
-from master.cli_support import guarded
-from master.export import VizError
-from master.store import StoreError
+from demewalk.master.archive import ArchiveError
+from demewalk.master.cli_support import guarded
+from demewalk.master.export import VizError
+from demewalk.master.store import StoreError
 
 
 def _raising(err: BaseException) -> argparse.Namespace:

@@ -22,10 +22,10 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from common import keys
-from common.zconf import free_port, make_config
-from master.run_cmd import run_local
-from master.store import Store, StoreError
+from demewalk.common import keys
+from demewalk.common.zconf import free_port, make_config
+from demewalk.master.run_cmd import run_local
+from demewalk.master.store import Store, StoreError
 from tests.cluster_helpers import cheap_config, fake_reference, history, tables
 from tests.fake_eval import WorkerProcs
 from tests.netns_helpers import Event, read_events
@@ -34,7 +34,7 @@ ROOT = Path(__file__).resolve().parents[1]
 GENERATIONS = 2
 
 
-def _spawn(*args: str, log: Path, module: Sequence[str] = ("master.cli",)) -> subprocess.Popen[bytes]:
+def _spawn(*args: str, log: Path, module: Sequence[str] = ("demewalk.master.cli",)) -> subprocess.Popen[bytes]:
     """`python -m <module> args` (the demewalk command by default), its output to log."""
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     with open(log, "wb") as fh:

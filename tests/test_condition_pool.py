@@ -9,11 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.config import LEGACY_VALUES, ConfigError, RunConfig, apply_overrides, validate_config
-from common.messages import EvalJob
-from common.seeding import condition_pool, trial_seeds
-from master.archive import read_archive
-from worker.trial import TrialRunner
+from demewalk.common.config import LEGACY_VALUES, ConfigError, RunConfig, apply_overrides, validate_config
+from demewalk.common.messages import EvalJob
+from demewalk.common.seeding import condition_pool, trial_seeds
+from demewalk.master.archive import read_archive
+from demewalk.worker.trial import TrialRunner
 
 ROOT = 20070214
 POOL = {"common_random_numbers": False, "condition_pool_size": 40}

@@ -2,7 +2,7 @@ import json
 
 import pytest
 
-from common.config import ConfigError, RunConfig, apply_overrides, load_config
+from demewalk.common.config import ConfigError, RunConfig, apply_overrides, load_config
 
 
 def test_defaults_validate_and_digest_is_stable():

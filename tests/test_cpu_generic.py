@@ -25,10 +25,10 @@ SCRIPT = """
 import hashlib, json
 import numpy as np
 import numba
-from common.config import RunConfig
-from common.robot import N_JOINTS, joints_to_actuators
-from common.trajectories import standing_pose
-from worker.world import World
+from demewalk.common.config import RunConfig
+from demewalk.common.robot import N_JOINTS, joints_to_actuators
+from demewalk.common.trajectories import standing_pose
+from demewalk.worker.world import World
 
 cfg = RunConfig()
 q0 = standing_pose(cfg.trajectory)

@@ -23,21 +23,21 @@ import pytest
 import zenoh
 from PIL import Image
 
-from common import keys
-from common.config import RunConfig, apply_overrides
-from common.genome import GenomeLayout
-from common.messages import EvalJob, EvalResult, TrialResult
-from common.protocol import HistoryReport
-from common.zconf import free_port, loopback_endpoint, loopback_master_config, make_config
-from master import history as history_mod
-from master.cli import main
-from master.dashboard.server import Dashboard, bind, default_renderer
-from master.dispatch import Dispatcher, StatusBoard
-from master.engine import Engine, start_run
-from master.history import HistorySource
-from master.run_cmd import RunOutcome, _best_fn, _with_ticker, write_demo_pictures
-from master.status_client import fetch_history
-from master.store import Store
+from demewalk.common import keys
+from demewalk.common.config import RunConfig, apply_overrides
+from demewalk.common.genome import GenomeLayout
+from demewalk.common.messages import EvalJob, EvalResult, TrialResult
+from demewalk.common.protocol import HistoryReport
+from demewalk.common.zconf import free_port, loopback_endpoint, loopback_master_config, make_config
+from demewalk.master import history as history_mod
+from demewalk.master.cli import main
+from demewalk.master.dashboard.server import Dashboard, bind, default_renderer
+from demewalk.master.dispatch import Dispatcher, StatusBoard
+from demewalk.master.engine import Engine, start_run
+from demewalk.master.history import HistorySource
+from demewalk.master.run_cmd import RunOutcome, _best_fn, _with_ticker, write_demo_pictures
+from demewalk.master.status_client import fetch_history
+from demewalk.master.store import Store
 from tests import viz_fixtures as vf
 from tests.cdp import Browser
 
@@ -257,7 +257,7 @@ def test_the_progress_bar_passes_every_result_through() -> None:
 
 def test_no_pybullet_banner_on_the_screen(tmp_path: Path) -> None:
     """Both streams of a command that imports PyBullet and connects clients (a world and a render scene)."""
-    res = subprocess.run([sys.executable, "-m", "master.cli", "evaluate", "--genome", "zero", "--deme", "0",
+    res = subprocess.run([sys.executable, "-m", "demewalk.master.cli", "evaluate", "--genome", "zero", "--deme", "0",
                           "--set", "trial.n_trials=1"], capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert res.returncode == 0, res.stderr
     assert "score (mean of 1 totals)" in res.stdout

@@ -2,8 +2,8 @@ import itertools
 
 import pytest
 
-from common.config import RunConfig
-from common.deme_tests import deme_tests
+from demewalk.common.config import RunConfig
+from demewalk.common.deme_tests import deme_tests
 
 
 @pytest.fixture

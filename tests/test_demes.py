@@ -10,8 +10,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from common.config import ConfigError, EvolutionConfig, validate_config
-from master.demes import NO_THRESHOLD, Ladder, allot, deme_of, keep_inside, thresholds, walk
+from demewalk.common.config import ConfigError, EvolutionConfig, validate_config
+from demewalk.master.demes import NO_THRESHOLD, Ladder, allot, deme_of, keep_inside, thresholds, walk
 
 PAPER_LENGTHS_S = [1.0 + 0.2 * d for d in range(16)] + [4.6, 5.2, 5.8]
 

@@ -18,8 +18,8 @@ from typing import Any
 import pytest
 import zenoh
 
-from common.zconf import DEFAULT_PORT
-from master.cli import build_parser
+from demewalk.common.zconf import DEFAULT_PORT
+from demewalk.master.cli import build_parser
 
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"
@@ -348,8 +348,8 @@ def test_dockerfile_builds_the_wheel_and_installs_it() -> None:
 
 # -- the README of deploy/zenoh ------------------------------------------------------------------
 def test_readme_commands_parse(monkeypatch: pytest.MonkeyPatch) -> None:
-    from master import router
-    from worker import service
+    from demewalk.master import router
+    from demewalk.worker import service
 
     calls: list[tuple[Any, ...]] = []
     monkeypatch.setattr(router, "run_router", lambda *a, **k: calls.append((a, k)) or 0)
@@ -366,12 +366,12 @@ def test_readme_commands_parse(monkeypatch: pytest.MonkeyPatch) -> None:
         where = f"README: {line.strip()}"
         if words[0] == "demewalk":
             _parse(words[1:], where)
-        elif words[:3] == ["python", "-m", "worker.service"]:
+        elif words[:3] == ["python", "-m", "demewalk.worker.service"]:
             try:
                 service.build_parser().parse_args(words[3:])
             except SystemExit as exc:
                 pytest.fail(f"{where}: does not parse ({exc.code})")
-        elif words[:3] == ["python", "-m", "master.router"]:
+        elif words[:3] == ["python", "-m", "demewalk.master.router"]:
             try:
                 assert router.main(words[3:]) == 0, where
             except SystemExit as exc:
@@ -382,6 +382,6 @@ def test_readme_commands_parse(monkeypatch: pytest.MonkeyPatch) -> None:
         else:
             continue
         seen.add(words[0] if words[0] != "python" else words[2])
-    assert seen >= {"demewalk", "worker.service", "master.router", "zenohd", "sh"}, seen
+    assert seen >= {"demewalk", "demewalk.worker.service", "demewalk.master.router", "zenohd", "sh"}, seen
     (args, kwargs), = calls
     assert kwargs["config_file"] == "deploy/zenoh/router-tls.json5" and list(args[0]) == ["tls/0.0.0.0:7447"]

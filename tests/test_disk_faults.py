@@ -16,8 +16,8 @@ from pathlib import Path
 
 import pytest
 
-from common.zconf import free_port, loopback_endpoint
-from master.store import Store, StoreError
+from demewalk.common.zconf import free_port, loopback_endpoint
+from demewalk.master.store import Store, StoreError
 from tests.cluster_helpers import cheap_config, fake_reference, tables
 from tests.fake_eval import WorkerProcs
 
@@ -27,7 +27,7 @@ MB = 1024 * 1024
 
 
 def _master(db: Path, cfg_file: Path, port: int, generations: int = GENERATIONS) -> list[str]:
-    return [sys.executable, "-m", "master.cli", "master", "--db", str(db), "--config", str(cfg_file),
+    return [sys.executable, "-m", "demewalk.master.cli", "master", "--db", str(db), "--config", str(cfg_file),
             "--listen", loopback_endpoint(port), "--generations", str(generations)]
 
 
@@ -142,8 +142,8 @@ def test_a_second_store_on_an_open_file_leaves_its_commits_visible_to_other_proc
     (Its header was read and closed by Python: POSIX then released every lock of the process on the
     file, and another process read the file without the writer's log, as if nothing had been committed.)
     """
-    from common.genome import GenomeLayout
-    from master.engine import start_run
+    from demewalk.common.genome import GenomeLayout
+    from demewalk.master.engine import start_run
 
     db = tmp_path / "two.db"
     cfg = cheap_config()

@@ -27,9 +27,9 @@ from fake_eval import (
     pid_tag,
 )
 
-from common import keys, wire
-from common.messages import EvalJob
-from common.protocol import (
+from demewalk.common import keys, wire
+from demewalk.common.messages import EvalJob
+from demewalk.common.protocol import (
     BestGenome,
     DemeStatus,
     EngineStatus,
@@ -39,9 +39,9 @@ from common.protocol import (
     ResultAck,
     ResultBatch,
 )
-from common.zconf import free_port, loopback_endpoint, loopback_master_config, loopback_worker_config
-from master.dispatch import Dispatcher, JobFailedError, StatusBoard
-from master.status_client import QueryError, fetch_best, fetch_status, list_runs
+from demewalk.common.zconf import free_port, loopback_endpoint, loopback_master_config, loopback_worker_config
+from demewalk.master.dispatch import Dispatcher, JobFailedError, StatusBoard
+from demewalk.master.status_client import QueryError, fetch_best, fetch_status, list_runs
 
 RUN = "t-run"
 

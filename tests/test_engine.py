@@ -20,12 +20,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.config import RunConfig
-from common.genome import GenomeLayout
-from common.messages import EvalJob, EvalResult, TrialResult
-from common.seeding import condition_pool
-from master.engine import Engine, EngineError, measure_lifecycle_ms, start_run, stop_on_sigint
-from master.store import Store
+from demewalk.common.config import RunConfig
+from demewalk.common.genome import GenomeLayout
+from demewalk.common.messages import EvalJob, EvalResult, TrialResult
+from demewalk.common.seeding import condition_pool
+from demewalk.master.engine import Engine, EngineError, measure_lifecycle_ms, start_run, stop_on_sigint
+from demewalk.master.store import Store
 from tests.helpers import small_ladder
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -287,8 +287,8 @@ def test_measure_lifecycle_ms_reports_a_figure() -> None:
 MASTER_SCRIPT = """
 import sys, time
 sys.path[:0] = [{root!r}, {tests!r}]
-from master.engine import Engine, start_run
-from master.store import Store, StoreError
+from demewalk.master.engine import Engine, start_run
+from demewalk.master.store import Store, StoreError
 from test_engine import CFG, LAYOUT, fake_result
 
 def evaluate(jobs):

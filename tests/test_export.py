@@ -10,10 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.config import ConfigError
-from common.messages import EvalJob
-from common.networks import TOPOLOGY_NAMES
-from master.export import (
+from demewalk.common.config import ConfigError
+from demewalk.common.messages import EvalJob
+from demewalk.common.networks import TOPOLOGY_NAMES
+from demewalk.master.export import (
     FORMAT,
     VERSION,
     BalancerMismatchWarning,
@@ -26,9 +26,9 @@ from master.export import (
     pick_run,
     read_controller,
 )
+from demewalk.worker.trial import TrialRunner
 from tests import viz_fixtures as vf
 from tests.viz_fixtures import assert_clean_failure, run_cli
-from worker.trial import TrialRunner
 
 tiny_db, tiny_store, empty_db = vf.tiny_db, vf.tiny_store, vf.empty_db
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.config.controller import NetworkConfig, TrajectoryConfig
-from common.ga_ops import mutate, mutate_weight, segregate
-from common.genome import GenomeError, GenomeLayout
+from demewalk.common.config.controller import NetworkConfig, TrajectoryConfig
+from demewalk.common.ga_ops import mutate, mutate_weight, segregate
+from demewalk.common.genome import GenomeError, GenomeLayout
 
 LAYOUT = GenomeLayout.from_config(TrajectoryConfig(), NetworkConfig())
 # A tiny layout (no networks needed by the operators) to look at where in a chromosome they act.

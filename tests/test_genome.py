@@ -7,10 +7,10 @@ import struct
 import numpy as np
 import pytest
 
-from common.config.controller import NetworkConfig, TrajectoryConfig
-from common.genome import GenomeError, GenomeLayout, blended_deviation
-from common.networks import TOPO_BALANCE, TOPO_WALK_LEFT, TOPO_WALK_RIGHT, deviation
-from common.schedule import BALANCE, BlendPart, Schedule
+from demewalk.common.config.controller import NetworkConfig, TrajectoryConfig
+from demewalk.common.genome import GenomeError, GenomeLayout, blended_deviation
+from demewalk.common.networks import TOPO_BALANCE, TOPO_WALK_LEFT, TOPO_WALK_RIGHT, deviation
+from demewalk.common.schedule import BALANCE, BlendPart, Schedule
 
 LAYOUT = GenomeLayout.from_config(TrajectoryConfig(), NetworkConfig())
 

@@ -36,9 +36,9 @@ import zenoh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from common import keys, wire
-from common.messages import EvalJob, EvalResult, TrialResult
-from common.protocol import (
+from demewalk.common import keys, wire
+from demewalk.common.messages import EvalJob, EvalResult, TrialResult
+from demewalk.common.protocol import (
     BestGenome,
     ConfigReply,
     JobBatch,
@@ -48,9 +48,9 @@ from common.protocol import (
     ResultBatch,
     RunInfo,
 )
-from common.wire import MSGPACK, WireError
-from common.zconf import free_port, loopback_endpoint, make_config, open_session
-from master.store import Store
+from demewalk.common.wire import MSGPACK, WireError
+from demewalk.common.zconf import free_port, loopback_endpoint, make_config, open_session
+from demewalk.master.store import Store
 from tests.cluster_helpers import cheap_config, fake_reference, tables
 from tests.fake_eval import WorkerProcs, fake_score
 
@@ -168,7 +168,7 @@ def master(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Master]:
     db, log = tmp / "run.db", tmp / "master.log"
     # Lease 2 s: jobs that hostile but valid requests take are issued again soon.
     with open(log, "wb") as fh:
-        proc = subprocess.Popen([sys.executable, "-m", "master.cli", "master", "--db", str(db), "--config",
+        proc = subprocess.Popen([sys.executable, "-m", "demewalk.master.cli", "master", "--db", str(db), "--config",
                                  str(cfg_file), "--listen", ep, "--generations", "1000", "--lease", "2"],
                                 cwd=ROOT, stdout=fh, stderr=subprocess.STDOUT)
     try:
@@ -428,8 +428,8 @@ def test_the_worker_lived_and_still_evaluates(hostile_master: tuple[HostileMaste
 
 def test_only_the_holder_of_a_job_can_fail_it() -> None:
     """Failures naming a real job from a worker that does not hold it are rejected: three would stop a run."""
-    from common.zconf import loopback_master_config, loopback_worker_config
-    from master.dispatch import Dispatcher
+    from demewalk.common.zconf import loopback_master_config, loopback_worker_config
+    from demewalk.master.dispatch import Dispatcher
     from tests.fake_eval import Collector, Events, FakeEvaluator, check_results, kind, make_jobs
 
     port = free_port()
@@ -463,7 +463,7 @@ BAD_ARGUMENTS = (
 
 def test_a_bad_run_name_gets_one_line_and_exit_2_from_the_command(tmp_path: Path) -> None:
     db = tmp_path / "never.db"
-    out = subprocess.run([sys.executable, "-m", "master.cli", *BAD_ARGUMENTS[0], "--db", str(db)], cwd=ROOT,
+    out = subprocess.run([sys.executable, "-m", "demewalk.master.cli", *BAD_ARGUMENTS[0], "--db", str(db)], cwd=ROOT,
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 2, out.stderr
     assert out.stderr.strip().splitlines() == [out.stderr.strip()] and "Traceback" not in out.stderr, out.stderr
@@ -474,7 +474,7 @@ def test_a_bad_run_name_gets_one_line_and_exit_2_from_the_command(tmp_path: Path
 @pytest.mark.parametrize("args", BAD_ARGUMENTS[1:], ids=lambda a: "-".join(a[:3]))
 def test_bad_arguments_of_run_and_master_get_one_line_and_exit_2(tmp_path: Path, args: list[str],
                                                                  capsys: pytest.CaptureFixture[str]) -> None:
-    from master.cli import main
+    from demewalk.master.cli import main
 
     db = tmp_path / "never.db"
     # Listening on loopback only: should a check give way, nothing listens beyond this machine.

@@ -13,10 +13,10 @@ import random
 import pytest
 from fake_eval import CFG, FakeEvaluator, make_jobs
 
-from common.messages import EvalJob, EvalResult
-from common.protocol import JobFailure
-from master.dispatch import Batch, DispatchEvent, JobBook, JobFailedError, SpotCheckMismatch
-from master.dispatch.spot import first_difference, selected
+from demewalk.common.messages import EvalJob, EvalResult
+from demewalk.common.protocol import JobFailure
+from demewalk.master.dispatch import Batch, DispatchEvent, JobBook, JobFailedError, SpotCheckMismatch
+from demewalk.master.dispatch.spot import first_difference, selected
 
 RUN = "book-run"
 LEASE_S = 10.0
@@ -341,7 +341,7 @@ def test_a_mismatch_under_warn_is_logged_counted_and_the_first_result_delivered(
     b.ids("wA", 1, now=1.0)
     b.book.accept(result(job, "wA"), "wA", now=2.0)
     b.ids("wB", 1, now=3.0)
-    with caplog.at_level("WARNING", logger="master.dispatch.book"):
+    with caplog.at_level("WARNING", logger="demewalk.master.dispatch.book"):
         assert b.book.accept(altered(result(job, "wB"), trial=1), "wB", now=4.0) == "accepted"
     assert b.delivered() == [result(job, "wA")]
     (ev,) = b.kinds("spot-check-mismatch")

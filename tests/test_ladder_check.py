@@ -8,11 +8,11 @@ import sys
 import numpy as np
 import pytest
 
-from common.config import RunConfig, apply_overrides
-from common.seeding import held_out_seeds
-from master.demes import thresholds
-from master.ladder_check import check_ladder, reach_probability
-from worker.trial import TrialRunner
+from demewalk.common.config import RunConfig, apply_overrides
+from demewalk.common.seeding import held_out_seeds
+from demewalk.master.demes import thresholds
+from demewalk.master.ladder_check import check_ladder, reach_probability
+from demewalk.worker.trial import TrialRunner
 
 
 def test_reach_probability_on_cases_with_known_answers() -> None:
@@ -60,13 +60,13 @@ def test_bad_input_is_refused_with_a_clear_message() -> None:
         check_ladder(RunConfig(), demes=[19], n_conditions=5)
     with pytest.raises(ValueError, match="--conditions"):
         check_ladder(RunConfig(), demes=[0], n_conditions=2)
-    res = subprocess.run([sys.executable, "-m", "master.cli", "ladder-check", "--demes", "zero-3"],
+    res = subprocess.run([sys.executable, "-m", "demewalk.master.cli", "ladder-check", "--demes", "zero-3"],
                          capture_output=True, text=True, timeout=120)
     assert res.returncode == 2 and "deme list" in res.stderr and "Traceback" not in res.stderr
 
 
 def test_set_applies_to_an_exported_controllers_config(tmp_path, capsys) -> None:
-    from master.cli import main
+    from demewalk.master.cli import main
     from tests.viz_fixtures import run_cli, tiny_db_path
 
     class _Factory:  # tiny_db_path wants a TempPathFactory; one directory is all it uses

@@ -7,11 +7,11 @@ import math
 import numpy as np
 import pytest
 
-from common.config import EvolutionConfig
-from common.genome import GenomeLayout
-from common.seeding import founders_rng, lifecycle_rng, trial_seeds
-from master.demes import NO_THRESHOLD, Ladder
-from master.lifecycle import Individual, Population, advance, found, scaled_scores
+from demewalk.common.config import EvolutionConfig
+from demewalk.common.genome import GenomeLayout
+from demewalk.common.seeding import founders_rng, lifecycle_rng, trial_seeds
+from demewalk.master.demes import NO_THRESHOLD, Ladder
+from demewalk.master.lifecycle import Individual, Population, advance, found, scaled_scores
 
 ROOT = 20070214
 

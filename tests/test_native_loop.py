@@ -10,15 +10,15 @@ import numpy as np
 import pybullet as pb
 import pytest
 
-from common.config import RunConfig
-from common.genome import GenomeLayout
-from common.robot import N_JOINTS, joints_to_actuators
-from common.trajectories import standing_pose
+from demewalk.common.config import RunConfig
+from demewalk.common.genome import GenomeLayout
+from demewalk.common.robot import N_JOINTS, joints_to_actuators
+from demewalk.common.trajectories import standing_pose
+from demewalk.worker import c_symbols, native_binding
+from demewalk.worker.actuators import ActuatorBank
+from demewalk.worker.trial import TrialRunner
+from demewalk.worker.world import World
 from tests.helpers import require
-from worker import c_symbols, native_binding
-from worker.actuators import ActuatorBank
-from worker.trial import TrialRunner
-from worker.world import World
 
 CFG = RunConfig()
 Q0 = standing_pose(CFG.trajectory)
@@ -195,7 +195,7 @@ def test_a_client_table_in_the_wrong_place_is_never_trusted_nor_driven(monkeypat
 
 @needs_c_api
 def test_bench_sim_reports_which_path_it_timed():
-    from worker.benchmarks import bench_sim
+    from demewalk.worker.benchmarks import bench_sim
 
     out = bench_sim(CFG, seconds=0.2)
     assert out["native_loop"] is True

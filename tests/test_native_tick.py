@@ -16,13 +16,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.networks import _forward as reference_forward
-from common.networks import make_topologies
+from demewalk.common.networks import _forward as reference_forward
+from demewalk.common.networks import make_topologies
+from demewalk.worker import c_symbols, native_binding
+from demewalk.worker import native_loop as nl
+from demewalk.worker.trial import TrialRunner
 from tests.helpers import require
 from tests.tick_cases import CFG, CONFIGS, SCALES, as_record, genome
-from worker import c_symbols, native_binding
-from worker import native_loop as nl
-from worker.trial import TrialRunner
 
 ROOT = Path(__file__).resolve().parents[1]
 SEEDS = (11, 22)
@@ -136,8 +136,8 @@ def test_a_diverging_simulation_is_the_same_fall_on_both_ticks_and_in_python_phy
 
 
 def test_the_disable_variable_keeps_the_tick_in_python():
-    code = ("from worker import native_binding; from common.config import RunConfig; "
-            "from worker.trial import TrialRunner\n"
+    code = ("from demewalk.worker import native_binding; from demewalk.common.config import RunConfig; "
+            "from demewalk.worker.trial import TrialRunner\n"
             "with TrialRunner(RunConfig()) as r:\n"
             "    r.run_trial(r.layout.zeros(), r.tests[0], 11)\n"
             "    print(native_binding.blas_api() is None, r.native_walks, r.world.native_loop)")

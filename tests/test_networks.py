@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from common.config.controller import NetworkConfig
-from common.networks import (
+from demewalk.common.config.controller import NetworkConfig
+from demewalk.common.networks import (
     TOPO_BALANCE,
     TOPO_STEP_OFF,
     TOPO_WALK_LEFT,
@@ -20,7 +20,7 @@ from common.networks import (
     make_topologies,
     save_network,
 )
-from common.robot import (
+from demewalk.common.robot import (
     ACTUATORS,
     CONTROLLER_INPUTS,
     INPUT_MIRROR_SIGN,

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from master.export import VizError, pick_run
-from master.plots import (
+from demewalk.master.export import VizError, pick_run
+from demewalk.master.plots import (
     DPI,
     FIGSIZE_IN,
     deme_curves,
@@ -19,7 +19,7 @@ from master.plots import (
     plot_run,
     run_figure,
 )
-from master.store import DemeStatRecord, InvasionRecord
+from demewalk.master.store import DemeStatRecord, InvasionRecord
 from tests import viz_fixtures as vf
 from tests.viz_fixtures import assert_clean_failure, pixel_std, run_cli
 

@@ -16,8 +16,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common.config import PneumaticConfig
-from worker import pneumatics as pn
+from demewalk.common.config import PneumaticConfig
+from demewalk.worker import pneumatics as pn
 
 STROKE_M = 0.075
 MASS_KG = 5.0

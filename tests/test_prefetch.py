@@ -21,14 +21,14 @@ import pytest
 import zenoh
 from fake_eval import CFG, ROOT, Collector, Events, WorkerProcs, check_results, kind, make_jobs, pid_tag, worker_env
 
-from common.genome import GenomeLayout
-from common.zconf import free_port, loopback_endpoint, loopback_master_config
-from master.dispatch import Dispatcher, DispatchEvent
-from master.engine import Engine
-from master.run_cmd import open_or_start, run_local
-from master.store import Store
+from demewalk.common.genome import GenomeLayout
+from demewalk.common.zconf import free_port, loopback_endpoint, loopback_master_config
+from demewalk.master.dispatch import Dispatcher, DispatchEvent
+from demewalk.master.engine import Engine
+from demewalk.master.run_cmd import open_or_start, run_local
+from demewalk.master.store import Store
+from demewalk.worker.prefetch import MAX_PREFETCH, prefetch_for
 from tests.cluster_helpers import cheap_config, history
-from worker.prefetch import MAX_PREFETCH, prefetch_for
 
 RUN = "pf-run"
 
@@ -134,8 +134,8 @@ def test_a_held_job_past_its_lease_is_issued_again_and_its_late_result_dropped(m
 
 
 def _real_worker(endpoint: str, log: Path) -> subprocess.Popen[bytes]:
-    cmd = [sys.executable, "-m", "worker.service", "--connect", endpoint, "--processes", "1", "--factory",
-           "worker.service:trial_runner_factory"]
+    cmd = [sys.executable, "-m", "demewalk.worker.service", "--connect", endpoint, "--processes", "1", "--factory",
+           "demewalk.worker.service:trial_runner_factory"]
     with open(log, "wb") as fh:
         return subprocess.Popen(cmd, cwd=ROOT, env=worker_env(), stdout=subprocess.DEVNULL, stderr=fh)
 

@@ -8,12 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.seeding import held_out_seeds, trial_seeds
-from master.export import VizError, pick_run
-from master.progress import run_progress, sample_generations
+from demewalk.common.seeding import held_out_seeds, trial_seeds
+from demewalk.master.export import VizError, pick_run
+from demewalk.master.progress import run_progress, sample_generations
+from demewalk.worker.trial import TrialRunner
 from tests import viz_fixtures as vf
 from tests.viz_fixtures import assert_clean_failure, run_cli
-from worker.trial import TrialRunner
 
 tiny_db, tiny_store, empty_db = vf.tiny_db, vf.tiny_store, vf.empty_db
 

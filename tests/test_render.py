@@ -10,13 +10,11 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from common.deme_tests import ladder
-from common.schedule import Schedule
-from master.export import demes_with_best, pick_best, pick_run
-from tests import viz_fixtures as vf
-from tests.viz_fixtures import assert_clean_failure, changed_mask, pixel_std, run_cli
-from worker import render
-from worker.render import (
+from demewalk.common.deme_tests import ladder
+from demewalk.common.schedule import Schedule
+from demewalk.master.export import demes_with_best, pick_best, pick_run
+from demewalk.worker import render
+from demewalk.worker.render import (
     Camera,
     FilmRow,
     RenderError,
@@ -29,7 +27,9 @@ from worker.render import (
     record_walk,
     write_animation,
 )
-from worker.trial import TrialRunner
+from demewalk.worker.trial import TrialRunner
+from tests import viz_fixtures as vf
+from tests.viz_fixtures import assert_clean_failure, changed_mask, pixel_std, run_cli
 
 tiny_db, tiny_store = vf.tiny_db, vf.tiny_store
 CAM = Camera(160, 120)
@@ -211,7 +211,7 @@ def test_cli_replay_without_a_display_points_to_animate(tiny_db, monkeypatch):
 
 
 def test_a_walk_that_differs_from_the_store_is_reported(bests, records):
-    from master.report import differences
+    from demewalk.master.report import differences
 
     assert differences(bests, records) == []
     off = replace(records[0], result=records[0].result.model_copy(update={"total": records[0].result.total + 1}))

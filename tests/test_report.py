@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from master.export import demes_with_best, pick_run
-from master.report import ANIMATION_FILE, FIGURE_FILE, FILMSTRIP_FILE, build_report
+from demewalk.master.export import demes_with_best, pick_run
+from demewalk.master.report import ANIMATION_FILE, FIGURE_FILE, FILMSTRIP_FILE, build_report
+from demewalk.worker.render import Camera, filmstrip_size
 from tests import viz_fixtures as vf
 from tests.viz_fixtures import CHROMIUM, assert_clean_failure, need_chromium, pixel_std, run_cli
-from worker.render import Camera, filmstrip_size
 
 tiny_db, tiny_store, empty_db = vf.tiny_db, vf.tiny_store, vf.empty_db
 STRIP, ANIM = Camera(160, 120), Camera(160, 120)

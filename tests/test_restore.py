@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+from demewalk.worker.trial import TrialRunner
 from tests.tick_cases import NOISY, SCALES, as_record, genome
-from worker.trial import TrialRunner
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -62,7 +62,7 @@ import json, sys
 sys.path.insert(0, {root!r})
 from tests.test_restore import _run, _sequence
 from tests.tick_cases import NOISY
-from worker.trial import TrialRunner
+from demewalk.worker.trial import TrialRunner
 with TrialRunner(NOISY) as r:
     print(json.dumps(_run(r, _sequence(8, 5))))
 """

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from common.robot import (
+from demewalk.common.robot import (
     ACTUATORS,
     JOINTS,
     actuator_index,

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from master.run_cmd import run_local
-from master.store import Store
+from demewalk.master.run_cmd import run_local
+from demewalk.master.store import Store
 from tests.cluster_helpers import cheap_config, history
 
 GENERATIONS = 3
@@ -75,7 +75,7 @@ def test_resume_continues_to_the_same_run(tmp_path, reference):
 
 
 def test_a_changed_config_is_refused_unless_asked_for(tmp_path):
-    from common.config import ConfigError, apply_overrides
+    from demewalk.common.config import ConfigError, apply_overrides
 
     db = tmp_path / "c.db"
     cfg = cheap_config()
@@ -92,7 +92,7 @@ def test_a_changed_config_is_refused_unless_asked_for(tmp_path):
 
 
 def _committed(db) -> int:
-    from master.store import StoreError
+    from demewalk.master.store import StoreError
 
     try:
         with Store(db, create=False) as s:
@@ -125,7 +125,7 @@ def test_a_real_run_process_stopped_mid_generation_resumes_identically(
     cfg_file = tmp_path / "cfg.json"
     cfg_file.write_text(cheap_config(retention).canonical_json())
     db = tmp_path / "run.db"
-    cmd = [sys.executable, "-m", "master.cli", "run", "--db", str(db), "--config", str(cfg_file),
+    cmd = [sys.executable, "-m", "demewalk.master.cli", "run", "--db", str(db), "--config", str(cfg_file),
            "--generations", str(GENERATIONS), *(["--single-process"] if mode == "--single-process" else [])]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             start_new_session=True)
@@ -151,7 +151,7 @@ def test_a_real_run_process_stopped_mid_generation_resumes_identically(
 
 
 def test_a_config_change_that_breaks_the_stored_genomes_is_refused(tmp_path):
-    from common.config import ConfigError, apply_overrides
+    from demewalk.common.config import ConfigError, apply_overrides
 
     db = tmp_path / "layout.db"
     cfg = cheap_config()

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.config.controller import TrajectoryConfig
-from common.networks import TOPO_BALANCE, TOPO_STEP_OFF, TOPO_WALK_LEFT, TOPO_WALK_RIGHT
-from common.schedule import BALANCE, Schedule, ScheduleError
+from demewalk.common.config.controller import TrajectoryConfig
+from demewalk.common.networks import TOPO_BALANCE, TOPO_STEP_OFF, TOPO_WALK_LEFT, TOPO_WALK_RIGHT
+from demewalk.common.schedule import BALANCE, Schedule, ScheduleError
 
 CFG = TrajectoryConfig()
 SCHED = Schedule(CFG)

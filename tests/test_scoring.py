@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from common.config import ScoreConfig
-from worker.scoring import TERMS, ScoreAccumulator
+from demewalk.common.config import ScoreConfig
+from demewalk.worker.scoring import TERMS, ScoreAccumulator
 
 
 def _run(cfg, n=50, rpy=(0.0, 0.0, 0.0), com=0.0, joints=0.0, support=0.0, survived=0.5):

@@ -4,9 +4,9 @@ import io
 
 import numpy as np
 
-from master.export import export_controller, open_store, pick_best, pick_run, read_controller
-from master.run_cmd import run_local
-from master.store import Store
+from demewalk.master.export import export_controller, open_store, pick_best, pick_run, read_controller
+from demewalk.master.run_cmd import run_local
+from demewalk.master.store import Store
 from tests.cluster_helpers import cheap_config
 
 
@@ -43,9 +43,9 @@ def test_a_run_seeded_from_an_export_starts_from_that_genome(tmp_path):
 
 
 def test_a_seeded_deme_is_founded_not_invaded(tmp_path):
-    from common.genome import GenomeLayout
-    from master.engine import Engine, start_run
-    from master.store import Store as _Store
+    from demewalk.common.genome import GenomeLayout
+    from demewalk.master.engine import Engine, start_run
+    from demewalk.master.store import Store as _Store
     from tests.test_engine import fake_result
 
     cfg = cheap_config()

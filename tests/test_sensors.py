@@ -4,7 +4,7 @@ import numpy as np
 import pybullet as pb
 import pytest
 
-from worker.sensors import controller_inputs, euler_zyx, imu_reading, quat_to_matrix, tilt_rad
+from demewalk.worker.sensors import controller_inputs, euler_zyx, imu_reading, quat_to_matrix, tilt_rad
 
 
 @pytest.mark.parametrize("rpy", [(0.1, -0.2, 0.3), (-0.4, 0.3, -2.0), (0.0, 0.0, 1.0)])

@@ -20,11 +20,11 @@ from pathlib import Path
 
 import zenoh
 
-from common.protocol import StatusReport
-from common.zconf import free_port, make_config, open_session
-from master.dispatch.spot import selected
-from master.status_client import QueryError, fetch_status
-from master.store import Store, StoreError
+from demewalk.common.protocol import StatusReport
+from demewalk.common.zconf import free_port, make_config, open_session
+from demewalk.master.dispatch.spot import selected
+from demewalk.master.status_client import QueryError, fetch_status
+from demewalk.master.store import Store, StoreError
 from tests.cluster_helpers import cheap_config, fake_reference, tables
 from tests.fake_eval import WorkerProcs, pid_tag
 from tests.netns_helpers import read_events, wait_for

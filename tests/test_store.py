@@ -12,13 +12,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.config import RunConfig
-from common.genome import GenomeLayout
-from common.messages import EvalResult, TrialResult
-from common.seeding import founders_rng, lifecycle_rng
-from master.demes import NO_THRESHOLD, Ladder
-from master.lifecycle import Advance, Population, advance, found
-from master.store import SCHEMA_VERSION, IndividualRecord, RunRecord, Store, StoreError, genome_bytes
+from demewalk.common.config import RunConfig
+from demewalk.common.genome import GenomeLayout
+from demewalk.common.messages import EvalResult, TrialResult
+from demewalk.common.seeding import founders_rng, lifecycle_rng
+from demewalk.master.demes import NO_THRESHOLD, Ladder
+from demewalk.master.lifecycle import Advance, Population, advance, found
+from demewalk.master.store import SCHEMA_VERSION, IndividualRecord, RunRecord, Store, StoreError, genome_bytes
 from tests.helpers import small_ladder
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -341,7 +341,7 @@ def test_a_reader_never_creates_the_schema_of_a_file_being_created(tmp_path: Pat
 
 def test_processes_creating_one_new_file_at_once_all_open_it(tmp_path: Path) -> None:
     db = tmp_path / "raced.db"
-    code = ("import sys; from master.store import Store\n"
+    code = ("import sys; from demewalk.master.store import Store\n"
             "with Store(sys.argv[1]) as s: print(len(s.runs()))")
     procs = [subprocess.Popen([sys.executable, "-c", code, str(db)], cwd=ROOT, stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True) for _ in range(6)]

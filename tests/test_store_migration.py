@@ -15,7 +15,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from master.store import SCHEMA_VERSION, EvaluationRecord, IndividualRecord, Store, StoreError, TrialRecord, migrations
+from demewalk.master.store import (
+    SCHEMA_VERSION,
+    EvaluationRecord,
+    IndividualRecord,
+    Store,
+    StoreError,
+    TrialRecord,
+    migrations,
+)
 from tests.test_store import CFG, founders, one_generation
 
 V1_DDL = """

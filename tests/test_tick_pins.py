@@ -9,8 +9,8 @@ import json
 
 import pytest
 
+from demewalk.worker.trial import TrialRunner
 from tests.tick_cases import CONFIGS, PIN_FILE, as_record, genome
-from worker.trial import TrialRunner
 
 PINS = json.loads(PIN_FILE.read_text())
 

@@ -26,11 +26,11 @@ import pytest
 import zenoh
 from fake_eval import CFG, Collector, Events, WorkerProcs, check_results, kind, make_jobs
 
-from common import keys, wire
-from common.protocol import BestGenome, ConfigReply, JobBatch, JobRequest, ResultAck, ResultBatch
-from common.zconf import free_port, make_config
-from master.dispatch import Dispatcher
-from master.status_client import fetch_best, fetch_status, list_runs
+from demewalk.common import keys, wire
+from demewalk.common.protocol import BestGenome, ConfigReply, JobBatch, JobRequest, ResultAck, ResultBatch
+from demewalk.common.zconf import free_port, make_config
+from demewalk.master.dispatch import Dispatcher
+from demewalk.master.status_client import fetch_best, fetch_status, list_runs
 
 ROOT = Path(__file__).resolve().parents[1]
 ZENOH_DIR = ROOT / "deploy" / "zenoh"
@@ -250,7 +250,7 @@ def test_status_role_cannot_pull_jobs_fetch_config_or_announce_a_worker(site: Si
 
 # -- end to end: a worker process on client-tls.json5 ---------------------------------------------
 def test_worker_process_with_client_tls_config_evaluates_a_batch(site: Site, tmp_path: Path) -> None:
-    """`python -m worker.service --zenoh-config` with the shipped client file (user worker, its cert)."""
+    """`python -m demewalk.worker.service --zenoh-config` with the shipped client file (user worker, its cert)."""
     run = "acl-e2e"
     jobs = make_jobs(run, 12)
     with served(site, run) as (d, ev), WorkerProcs() as procs:
@@ -261,10 +261,10 @@ def test_worker_process_with_client_tls_config_evaluates_a_batch(site: Site, tmp
 
 # -- the Python router on the same config (deploy/zenoh/README.md) --------------------------------
 def test_python_router_serves_the_tls_config(site: Site) -> None:
-    """`python -m master.router --zenoh-config router-tls.json5 --listen tls/...`: TLS, users, mTLS."""
+    """`python -m demewalk.master.router --zenoh-config router-tls.json5 --listen tls/...`: TLS, users, mTLS."""
     port = free_port()
     endpoint = f"tls/127.0.0.1:{port}"
-    cmd = [sys.executable, "-m", "master.router", "--zenoh-config", str(site.etc / "router.json5"),
+    cmd = [sys.executable, "-m", "demewalk.master.router", "--zenoh-config", str(site.etc / "router.json5"),
            "--listen", endpoint]
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, text=True)

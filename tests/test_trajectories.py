@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from common.config.controller import TrajectoryConfig
-from common.kinematics import joint_limits_rad, kinematics
-from common.robot import JOINTS, LEGS, joint_index, joints_to_actuators, mirror_joints
-from common.trajectories import TORSO_TARGET_RPY, SuggestedWalk, TrajectoryError, standing_pose
+from demewalk.common.config.controller import TrajectoryConfig
+from demewalk.common.kinematics import joint_limits_rad, kinematics
+from demewalk.common.robot import JOINTS, LEGS, joint_index, joints_to_actuators, mirror_joints
+from demewalk.common.trajectories import TORSO_TARGET_RPY, SuggestedWalk, TrajectoryError, standing_pose
 
 CFG = TrajectoryConfig()
 WALK = SuggestedWalk(CFG)

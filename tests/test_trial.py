@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.config import RunConfig
-from common.deme_tests import ladder
-from common.messages import EvalJob
-from worker.trial import TrialRunner, trial_condition
+from demewalk.common.config import RunConfig
+from demewalk.common.deme_tests import ladder
+from demewalk.common.messages import EvalJob
+from demewalk.worker.trial import TrialRunner, trial_condition
 
 ROOT = Path(__file__).resolve().parents[1]
 CFG = RunConfig()
@@ -111,9 +111,9 @@ def test_divergence_is_a_fall_at_that_moment(runner, monkeypatch):
 
 _CHILD = """
 import json, sys
-from common.config import RunConfig
-from common.messages import EvalJob
-from worker.trial import TrialRunner
+from demewalk.common.config import RunConfig
+from demewalk.common.messages import EvalJob
+from demewalk.worker.trial import TrialRunner
 job = EvalJob.model_validate_json(sys.stdin.read())
 with TrialRunner(RunConfig()) as r:
     print(r.evaluate(job).model_copy(update={"wall_time_s": 0.0}).model_dump_json())
@@ -133,7 +133,7 @@ def test_same_job_in_two_fresh_processes_is_bit_identical(runner):
 
 
 def test_sensor_noise_depends_on_the_trial_not_on_what_ran_before():
-    from common.config import apply_overrides
+    from demewalk.common.config import apply_overrides
 
     cfg = apply_overrides(CFG, ["world.imu_gyro_noise_rad_s=0.5", "world.imu_accel_noise_m_s2=2.0",
                                 "world.joint_angle_noise_rad=0.01"])
@@ -157,7 +157,7 @@ def test_sensor_noise_depends_on_the_trial_not_on_what_ran_before():
 
 
 def test_a_condition_that_falls_before_the_walk_is_replaced(monkeypatch):
-    import worker.trial as trial_mod
+    import demewalk.worker.trial as trial_mod
 
     runner = TrialRunner(CFG)
     try:

@@ -4,9 +4,9 @@ from xml.etree import ElementTree
 
 import pytest
 
-from common.resources import ROBOT_FILE, ROBOT_SHA256_FILE
-from common.robot import JOINTS, LINKS, TORSO_LINK
-from urdf import make_dexter
+from demewalk.common.resources import ROBOT_FILE, ROBOT_SHA256_FILE
+from demewalk.common.robot import JOINTS, LINKS, TORSO_LINK
+from demewalk.urdf import make_dexter
 
 URDF_DIR = Path(__file__).resolve().parents[1] / "urdf"
 

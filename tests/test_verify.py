@@ -7,8 +7,8 @@ import shutil
 import sqlite3
 from pathlib import Path
 
-from master.export import pick_run
-from master.verify import verify_run
+from demewalk.master.export import pick_run
+from demewalk.master.verify import verify_run
 from tests import viz_fixtures as vf
 from tests.viz_fixtures import assert_clean_failure, run_cli
 

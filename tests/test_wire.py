@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 import zenoh
 
-from common import keys, wire
-from common.messages import PROTOCOL_VERSION, EvalJob, EvalResult, TrialResult
-from common.protocol import ConfigReply, JobBatch, JobRequest, ResultAck, ResultBatch, StatusReport
-from common.wire import VersionError, WireError
+from demewalk.common import keys, wire
+from demewalk.common.messages import PROTOCOL_VERSION, EvalJob, EvalResult, TrialResult
+from demewalk.common.protocol import ConfigReply, JobBatch, JobRequest, ResultAck, ResultBatch, StatusReport
+from demewalk.common.wire import VersionError, WireError
 
 DIGEST = "ab" * 32
 
@@ -98,7 +98,7 @@ def test_validation_failures_name_the_field() -> None:
 
 
 def test_config_reply_checks_its_digest() -> None:
-    from common.config import RunConfig
+    from demewalk.common.config import RunConfig
 
     cfg = RunConfig()
     reply = wire.decode(wire.encode(ConfigReply.of("r1", cfg)), ConfigReply)

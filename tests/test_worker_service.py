@@ -26,9 +26,9 @@ from fake_eval import (
     pid_tag,
 )
 
-from common.zconf import embedded_config, free_port, loopback_endpoint, loopback_master_config, make_config
-from master.dispatch import Dispatcher
-from worker.service import InProcessWorker
+from demewalk.common.zconf import embedded_config, free_port, loopback_endpoint, loopback_master_config, make_config
+from demewalk.master.dispatch import Dispatcher
+from demewalk.worker.service import InProcessWorker
 
 RUN = "svc-run"
 #: What worker.service and master.router return after SIGTERM or SIGINT (their handlers close the session
@@ -96,14 +96,14 @@ def test_ctrl_c_mid_job_exits_and_the_job_is_issued_again(master, procs) -> None
 
 
 class Router:
-    """A `python -m master.router` process on one endpoint."""
+    """A `python -m demewalk.master.router` process on one endpoint."""
 
     def __init__(self, endpoint: str) -> None:
         self.endpoint = endpoint
         self.proc: subprocess.Popen[str] | None = None
 
     def start(self) -> None:
-        self.proc = subprocess.Popen([sys.executable, "-m", "master.router", "--listen", self.endpoint],
+        self.proc = subprocess.Popen([sys.executable, "-m", "demewalk.master.router", "--listen", self.endpoint],
                                      cwd=ROOT, stdout=subprocess.PIPE, text=True)
         assert self.proc.stdout is not None
         ready, _, _ = select.select([self.proc.stdout], [], [], 30)

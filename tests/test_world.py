@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from common.config import RunConfig, apply_overrides
-from common.robot import joints_to_actuators
-from common.trajectories import standing_pose
-from worker.world import World
+from demewalk.common.config import RunConfig, apply_overrides
+from demewalk.common.robot import joints_to_actuators
+from demewalk.common.trajectories import standing_pose
+from demewalk.worker.world import World
 
 CFG = RunConfig()
 Q0 = standing_pose(CFG.trajectory)

@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from common.config import RunConfig, apply_overrides
-from common.genome import GenomeLayout
-from common.messages import TrialResult
+from demewalk.common.config import RunConfig, apply_overrides
+from demewalk.common.genome import GenomeLayout
+from demewalk.common.messages import TrialResult
 
 CFG = RunConfig()
 #: Sensor noise on every channel, of the size a real IMU and encoders have.
@@ -47,7 +47,7 @@ def as_record(tr: TrialResult) -> dict[str, object]:
 
 
 def _write_pins() -> None:
-    from worker.trial import TrialRunner
+    from demewalk.worker.trial import TrialRunner
 
     out = []
     for name, cfg in CONFIGS.items():

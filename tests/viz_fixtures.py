@@ -16,13 +16,13 @@ from typing import Any
 import numpy as np
 import pytest
 
-from common.cli_args import OneLineParser
-from common.config import RunConfig, apply_overrides
-from common.genome import GenomeLayout
-from master import viz_cli
-from master.engine import start_run
-from master.run_cmd import run_local
-from master.store import Store
+from demewalk.common.cli_args import OneLineParser
+from demewalk.common.config import RunConfig, apply_overrides
+from demewalk.common.genome import GenomeLayout
+from demewalk.master import viz_cli
+from demewalk.master.engine import start_run
+from demewalk.master.run_cmd import run_local
+from demewalk.master.store import Store
 
 TINY_OVERRIDES = [
     "evolution.deme_size=10", "evolution.max_alive=20", "trial.n_trials=1",

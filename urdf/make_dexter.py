@@ -15,7 +15,7 @@ import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 
-from common.robot import JOINT_KINDS, LEGS, LINK_KINDS, TORSO_LINK
+from demewalk.common.robot import JOINT_KINDS, LEGS, LINK_KINDS, TORSO_LINK
 
 OUT = Path(__file__).with_name("dexter.urdf")
 OUT_SHA256 = OUT.with_name(OUT.name + ".sha256")

@@ -28,14 +28,14 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from common.config.pneumatics import (
+from demewalk.common.config.pneumatics import (
     ANKLE_GROUP,
     LEVER_GROUPS,
     AnkleCylinderConfig,
     LeverCylinderConfig,
     PneumaticConfig,
 )
-from common.robot import (
+from demewalk.common.robot import (
     ACTUATOR_MIRROR_SIGN,
     ACTUATORS,
     JOINT_KINDS,
@@ -46,7 +46,7 @@ from common.robot import (
     N_ACTUATORS,
     N_JOINTS,
 )
-from worker import pneumatics as pn
+from demewalk.worker import pneumatics as pn
 
 #: The controller never divides by a lever's moment arm below this fraction of its crank.
 MIN_ARM_FRACTION = 0.1

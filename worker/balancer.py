@@ -18,14 +18,14 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from common.config import RunConfig
-from common.config.controller import BALANCER_FILE
-from common.ga_ops import mutate_weight
-from common.networks import TOPO_BALANCE, make_topologies, save_network
-from common.robot import joints_to_actuators
-from worker.controller import balance_deviation
-from worker.trial import push, trial_condition
-from worker.world import World
+from demewalk.common.config import RunConfig
+from demewalk.common.config.controller import BALANCER_FILE
+from demewalk.common.ga_ops import mutate_weight
+from demewalk.common.networks import TOPO_BALANCE, make_topologies, save_network
+from demewalk.common.robot import joints_to_actuators
+from demewalk.worker.controller import balance_deviation
+from demewalk.worker.trial import push, trial_condition
+from demewalk.worker.world import World
 
 Vec = npt.NDArray[np.float64]
 
@@ -45,7 +45,7 @@ def balance_trial(
 ) -> BalanceTrial:
     """Stand for duration_s (s) under the balancer (or the fixed pose when weights is None)."""
     cond = trial_condition(cfg, seed)
-    from common.trajectories import standing_pose
+    from demewalk.common.trajectories import standing_pose
 
     topo = make_topologies(cfg.network)[TOPO_BALANCE]
     q0 = standing_pose(cfg.trajectory, width_offset_m=cond.width_offset_m)

@@ -12,11 +12,11 @@ import json
 import time
 from typing import Any
 
-from common.config import RunConfig
-from common.robot import joints_to_actuators
-from common.trajectories import standing_pose
-from worker.actuators import measure_kernel_us_per_step
-from worker.world import World
+from demewalk.common.config import RunConfig
+from demewalk.common.robot import joints_to_actuators
+from demewalk.common.trajectories import standing_pose
+from demewalk.worker.actuators import measure_kernel_us_per_step
+from demewalk.worker.world import World
 
 
 def bench_sim(cfg: RunConfig, seconds: float = 5.0) -> dict[str, Any]:
@@ -86,9 +86,9 @@ def bench_eval(cfg: RunConfig, demes: tuple[int, ...] = (0, 8, 18), repeats: int
     native_tick say which paths ran; without the compiled tick the Python one is timed twice and
     the speedup is about 1.
     """
-    from common.messages import EvalJob
-    from common.seeding import trial_seeds
-    from worker.trial import TrialRunner
+    from demewalk.common.messages import EvalJob
+    from demewalk.common.seeding import trial_seeds
+    from demewalk.worker.trial import TrialRunner
 
     out: dict[str, Any] = {"evals_per_s": {}, "eval_over_test_sim": {}, "prewalk_cost_s": {},
                            "physics_share": {}, "step_share_by_deme": {}, "speedup_over_python_tick": {},

@@ -23,7 +23,7 @@ import numpy as np
 import numpy.typing as npt
 import pybullet as pb
 
-from worker.native_loop import BLAS_FUNCTIONS, C_FUNCTIONS
+from demewalk.worker.native_loop import BLAS_FUNCTIONS, C_FUNCTIONS
 
 #: Setting this environment variable to 1 keeps every World on the Python path.
 DISABLE_ENV = "DEMEWALK_NO_NATIVE_LOOP"

@@ -13,12 +13,12 @@ import json
 from collections.abc import Callable, Mapping
 from typing import TYPE_CHECKING, Any
 
-from common.argtypes import nonnegative_int, positive_float, positive_int
-from common.cli_args import config_args, config_from_args, endpoints_arg, zenoh_config_arg
-from common.config import RunConfig
+from demewalk.common.argtypes import nonnegative_int, positive_float, positive_int
+from demewalk.common.cli_args import config_args, config_from_args, endpoints_arg, zenoh_config_arg
+from demewalk.common.config import RunConfig
 
 if TYPE_CHECKING:
-    from common.cli_args import Subparsers
+    from demewalk.common.cli_args import Subparsers
 
 #: A benchmark of another package: (config, parsed arguments) -> its figures, one per key.
 Benchmark = Callable[[RunConfig, argparse.Namespace], dict[str, Any]]
@@ -30,7 +30,7 @@ def add_bench(sub: Subparsers, more: Mapping[str, Benchmark], more_args: Callabl
               ) -> None:
     """`demewalk bench`: the simulation benchmarks, then those of `more` (whose options more_args adds)."""
     def run(args: argparse.Namespace) -> int:
-        from worker import benchmarks
+        from demewalk.worker import benchmarks
 
         cfg = config_from_args(args)
         if args.what in more:
@@ -51,8 +51,8 @@ def add_bench(sub: Subparsers, more: Mapping[str, Benchmark], more_args: Callabl
 def _cmd_worker(args: argparse.Namespace) -> int:
     import os
 
-    from common.zconf import make_config
-    from worker.service import run_worker
+    from demewalk.common.zconf import make_config
+    from demewalk.worker.service import run_worker
 
     make_config("client", connect=args.connect)  # a bad endpoint is one line here, not one per process
     RunConfig().world.robot_file()  # this install's robot: a missing or altered file stops here, not each job
@@ -74,9 +74,9 @@ def _cmd_balance(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from common.config.controller import BALANCER_FILE
-    from worker import balancer
-    from worker.controller import load_balancer
+    from demewalk.common.config.controller import BALANCER_FILE
+    from demewalk.worker import balancer
+    from demewalk.worker.controller import load_balancer
 
     cfg = config_from_args(args)
     procs = args.processes or os.cpu_count() or 1

@@ -12,11 +12,11 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from common.config import RunConfig
-from common.genome import GenomeLayout, blended_deviation
-from common.networks import TOPO_BALANCE, Topology, deviation, load_network, make_topologies
-from common.schedule import BALANCE, Schedule
-from common.trajectories import SuggestedWalk
+from demewalk.common.config import RunConfig
+from demewalk.common.genome import GenomeLayout, blended_deviation
+from demewalk.common.networks import TOPO_BALANCE, Topology, deviation, load_network, make_topologies
+from demewalk.common.schedule import BALANCE, Schedule
+from demewalk.common.trajectories import SuggestedWalk
 
 Vec = npt.NDArray[np.float64]
 

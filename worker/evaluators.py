@@ -19,11 +19,11 @@ from typing import Any
 
 import zenoh
 
-from common import keys, wire
-from common.config import RunConfig
-from common.messages import EvalJob, EvalResult
-from common.protocol import ConfigReply
-from common.wire import WireError
+from demewalk.common import keys, wire
+from demewalk.common.config import RunConfig
+from demewalk.common.messages import EvalJob, EvalResult
+from demewalk.common.protocol import ConfigReply
+from demewalk.common.wire import WireError
 
 log = logging.getLogger(__name__)
 

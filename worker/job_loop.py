@@ -23,24 +23,24 @@ from typing import Any
 
 import zenoh
 
-from common import keys, wire
-from common.messages import EvalJob, EvalResult
-from common.protocol import JobBatch, JobFailure, JobRequest, ResultAck, ResultBatch, RunInfo
-from common.wire import WireError
-from common.zconf import Mode, make_config
-from worker.evaluators import (
+from demewalk.common import keys, wire
+from demewalk.common.messages import EvalJob, EvalResult
+from demewalk.common.protocol import JobBatch, JobFailure, JobRequest, ResultAck, ResultBatch, RunInfo
+from demewalk.common.wire import WireError
+from demewalk.common.zconf import Mode, make_config
+from demewalk.worker.evaluators import (
     BadConfigError,
     ConfigUnavailableError,
     EvaluatorCache,
     EvaluatorFactory,
     resolve_factory,
 )
-from worker.prefetch import MAX_PREFETCH, EvalSpeed, prefetch_for
+from demewalk.worker.prefetch import MAX_PREFETCH, EvalSpeed, prefetch_for
 
 log = logging.getLogger(__name__)
 
 #: The evaluator of `demewalk worker`: worker.trial.TrialRunner.
-DEFAULT_FACTORY = "worker.service:trial_runner_factory"
+DEFAULT_FACTORY = "demewalk.worker.service:trial_runner_factory"
 #: A job pull waits wait_s at the master; the get allows this much more (s) for the reply to travel.
 REPLY_MARGIN_S = 5.0
 #: How long (s) a result delivery waits for its ack before sending again.

@@ -24,11 +24,11 @@ import numpy.typing as npt
 import pybullet as pb
 import pybullet_data
 
-from common.robot import FOOT_LINK_INDICES, N_JOINTS
-from worker import pneumatics as pn
-from worker.actuators import ActuatorBank
-from worker.c_symbols import CApi, client_handle, find_c_api, find_openblas
-from worker.native_loop import (
+from demewalk.common.robot import FOOT_LINK_INDICES, N_JOINTS
+from demewalk.worker import pneumatics as pn
+from demewalk.worker.actuators import ActuatorBank
+from demewalk.worker.c_symbols import CApi, client_handle, find_c_api, find_openblas
+from demewalk.worker.native_loop import (
     D_ACCEL,
     D_DT,
     D_FEET,

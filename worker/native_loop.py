@@ -503,7 +503,7 @@ def _clip_unit(x: float) -> float:
 @njit(cache=True)
 def _forward(w: npt.NDArray[Any], x: Vec, in_idx: npt.NDArray[np.int64], in_sign: Vec, n_in: int, n_hidden: int,
              n_out: int, conn: npt.NDArray[np.int64], conn_sign: Vec, n_conn: int, scale: float, dev: Vec) -> None:
-    """common.networks' forward pass with the same operations in the same order, into dev (12,):
+    """demewalk.common.networks' forward pass with the same operations in the same order, into dev (12,):
     hidden tanh layer, bounded outputs scattered onto the actuators. A test holds the two equal."""
     row1 = n_in + 1
     hidden = np.empty(n_hidden)

@@ -32,7 +32,7 @@ import numpy as np
 import numpy.typing as npt
 from numba import carray, cfunc, njit, types
 
-from common.config.pneumatics import PneumaticConfig, critical_pressure_ratio
+from demewalk.common.config.pneumatics import PneumaticConfig, critical_pressure_ratio
 
 # State columns, per actuator.
 S_MASS1, S_MASS2 = 0, 1  # gas mass (kg)

@@ -33,16 +33,16 @@ import pybullet_data
 from PIL import Image, ImageDraw, ImageFont
 from pybullet_utils.bullet_client import BulletClient
 
-from common.config import RunConfig
-from common.cstdout import quiet_c_output
-from common.deme_tests import DemeTest
-from common.messages import TrialResult
-from common.robot import N_JOINTS
-from common.schedule import Schedule
-from worker.controller import Controller
-from worker.scoring import ScoreAccumulator
-from worker.trial import TrialRunner
-from worker.world import Measurement, World
+from demewalk.common.config import RunConfig
+from demewalk.common.cstdout import quiet_c_output
+from demewalk.common.deme_tests import DemeTest
+from demewalk.common.messages import TrialResult
+from demewalk.common.robot import N_JOINTS
+from demewalk.common.schedule import Schedule
+from demewalk.worker.controller import Controller
+from demewalk.worker.scoring import ScoreAccumulator
+from demewalk.worker.trial import TrialRunner
+from demewalk.worker.world import Measurement, World
 
 Rgb = npt.NDArray[np.uint8]
 #: Called as progress(frames done, frames in all) while frames are drawn.

@@ -13,7 +13,7 @@ from typing import Final
 import numpy as np
 import numpy.typing as npt
 
-from common.config import ScoreConfig
+from demewalk.common.config import ScoreConfig
 
 ERROR_TERMS: Final = ("pitch", "roll", "yaw", "com", "joints", "support")
 TERMS: Final = ("time", *ERROR_TERMS)

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from common.robot import CONTROLLER_INPUTS
+from demewalk.common.robot import CONTROLLER_INPUTS
 
 Vec = npt.NDArray[np.float64]
 

@@ -36,13 +36,13 @@ from typing import Any
 
 import zenoh
 
-from common import keys
-from common.config import RunConfig
-from common.messages import EvalJob, EvalResult, TrialResult
-from common.zconf import DEFAULT_CONNECT, open_session
-from worker.evaluators import EvaluatorFactory
-from worker.job_loop import DEFAULT_FACTORY, WorkerLoop, WorkerOptions
-from worker.prefetch import MAX_PREFETCH
+from demewalk.common import keys
+from demewalk.common.config import RunConfig
+from demewalk.common.messages import EvalJob, EvalResult, TrialResult
+from demewalk.common.zconf import DEFAULT_CONNECT, open_session
+from demewalk.worker.evaluators import EvaluatorFactory
+from demewalk.worker.job_loop import DEFAULT_FACTORY, WorkerLoop, WorkerOptions
+from demewalk.worker.prefetch import MAX_PREFETCH
 
 log = logging.getLogger(__name__)
 
@@ -50,7 +50,7 @@ log = logging.getLogger(__name__)
 # -- evaluators ---------------------------------------------------------------------------------
 def trial_runner_factory(cfg: RunConfig) -> Any:
     """The real evaluator: worker.trial.TrialRunner (imported here: it loads PyBullet)."""
-    from worker.trial import TrialRunner
+    from demewalk.worker.trial import TrialRunner
 
     return TrialRunner(cfg)
 
@@ -120,7 +120,7 @@ def _child_main(opts: WorkerOptions, parent: int, level: int) -> None:
 
 def _supervise(opts: WorkerOptions, processes: int) -> int:
     """Start `processes` evaluating processes, restart those that die, stop all on a signal."""
-    from worker import service as this  # picklable by module name even when run as __main__
+    from demewalk.worker import service as this  # picklable by module name even when run as __main__
 
     ctx = multiprocessing.get_context("spawn")  # no fork after zenoh's threads exist
     stop = threading.Event()
@@ -213,8 +213,8 @@ class InProcessWorker:
 def local_workers(
     connect: Sequence[str], processes: int, evaluate_factory: str = DEFAULT_FACTORY, *extra_args: str
 ) -> Iterator[subprocess.Popen[bytes]]:
-    """`demewalk run`'s local workers: a `python -m worker.service` child, stopped (SIGTERM) on exit."""
-    cmd = [sys.executable, "-m", "worker.service", "--processes", str(processes), "--factory",
+    """`demewalk run`'s local workers: a `python -m demewalk.worker.service` child, stopped (SIGTERM) on exit."""
+    cmd = [sys.executable, "-m", "demewalk.worker.service", "--processes", str(processes), "--factory",
            evaluate_factory, *extra_args]
     for ep in connect:
         cmd += ["--connect", ep]

@@ -28,17 +28,17 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 
-from common.config import RunConfig
-from common.deme_tests import DemeTest, ladder
-from common.genome import GenomeLayout
-from common.messages import EvalJob, EvalResult, TrialResult
-from common.networks import TOPOLOGY_NAMES
-from common.robot import joints_to_actuators
-from common.schedule import BALANCE, Schedule
-from common.trajectories import SuggestedWalk
-from worker.controller import Controller, load_balancer
-from worker.native_binding import NativeTick, WalkOutcome
-from worker.native_loop import (
+from demewalk.common.config import RunConfig
+from demewalk.common.deme_tests import DemeTest, ladder
+from demewalk.common.genome import GenomeLayout
+from demewalk.common.messages import EvalJob, EvalResult, TrialResult
+from demewalk.common.networks import TOPOLOGY_NAMES
+from demewalk.common.robot import joints_to_actuators
+from demewalk.common.schedule import BALANCE, Schedule
+from demewalk.common.trajectories import SuggestedWalk
+from demewalk.worker.controller import Controller, load_balancer
+from demewalk.worker.native_binding import NativeTick, WalkOutcome
+from demewalk.worker.native_loop import (
     MAX_PARTS,
     PF_T,
     PF_WEIGHTS,
@@ -48,8 +48,8 @@ from worker.native_loop import (
     W_FELL,
     W_HANDOFF,
 )
-from worker.scoring import ScoreAccumulator
-from worker.world import Measurement, World
+from demewalk.worker.scoring import ScoreAccumulator
+from demewalk.worker.world import Measurement, World
 
 Vec = npt.NDArray[np.float64]
 

@@ -23,14 +23,14 @@ import pybullet as pb
 import pybullet_data
 from pybullet_utils.bullet_client import BulletClient
 
-from common.config import PneumaticConfig, WorldConfig
-from common.cstdout import quiet_c_output
-from common.networks import Topology
-from common.robot import FOOT_LINK_INDICES, LINKS, N_JOINTS, joints_to_actuators
-from worker import pneumatics as pn
-from worker.actuators import ActuatorBank
-from worker.native_binding import NativeLoop, NativeTick, WalkOutcome, blas_api, native_loop_for
-from worker.native_loop import (
+from demewalk.common.config import PneumaticConfig, WorldConfig
+from demewalk.common.cstdout import quiet_c_output
+from demewalk.common.networks import Topology
+from demewalk.common.robot import FOOT_LINK_INDICES, LINKS, N_JOINTS, joints_to_actuators
+from demewalk.worker import pneumatics as pn
+from demewalk.worker.actuators import ActuatorBank
+from demewalk.worker.native_binding import NativeLoop, NativeTick, WalkOutcome, blas_api, native_loop_for
+from demewalk.worker.native_loop import (
     MAX_CONTACTS,
     N_PARAMS,
     P_DT,
@@ -43,7 +43,7 @@ from worker.native_loop import (
     SUM_SENSE,
     SUM_TOUCH,
 )
-from worker.sensors import Imu, Rows, controller_inputs, euler_zyx, imu_reading, quat_to_rows, tilt_rad
+from demewalk.worker.sensors import Imu, Rows, controller_inputs, euler_zyx, imu_reading, quat_to_rows, tilt_rad
 
 Vec = npt.NDArray[np.float64]
 _FOOT_SET = frozenset(FOOT_LINK_INDICES)

@@ -13,13 +13,13 @@ from typing import Any
 
 from pydantic import Field, ValidationError, model_validator
 
-from common.config.base import Section
-from common.config.controller import NetworkConfig, TrajectoryConfig
-from common.config.evaluation import ScoreConfig, TrialConfig
-from common.config.evolution import EvolutionConfig
-from common.config.pneumatics import PneumaticConfig
-from common.config.world import WorldConfig
-from common.deme_tests import deme_tests
+from demewalk.common.config.base import Section
+from demewalk.common.config.controller import NetworkConfig, TrajectoryConfig
+from demewalk.common.config.evaluation import ScoreConfig, TrialConfig
+from demewalk.common.config.evolution import EvolutionConfig
+from demewalk.common.config.pneumatics import PneumaticConfig
+from demewalk.common.config.world import WorldConfig
+from demewalk.common.deme_tests import deme_tests
 
 __all__ = [
     "ConfigError",

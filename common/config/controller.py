@@ -12,11 +12,11 @@ import math
 
 from pydantic import Field, model_validator
 
-from common.config.base import Section
-from common.config.world import shipped_robot_intact
-from common.kinematics import KinematicsError
-from common.resources import BALANCER_FILE  # the shipped pre-evolved balance network
-from common.trajectories import check_walk
+from demewalk.common.config.base import Section
+from demewalk.common.config.world import shipped_robot_intact
+from demewalk.common.kinematics import KinematicsError
+from demewalk.common.resources import BALANCER_FILE  # the shipped pre-evolved balance network
+from demewalk.common.trajectories import check_walk
 
 # Durations must be whole numbers of slices; this absorbs float noise such as 0.6 / 0.1.
 _SLICE_TOLERANCE = 1e-9

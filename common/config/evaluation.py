@@ -6,7 +6,7 @@ from typing import Literal
 
 from pydantic import Field, model_validator
 
-from common.config.base import Section
+from demewalk.common.config.base import Section
 
 
 class TrialConfig(Section):

@@ -11,7 +11,7 @@ from typing import Literal
 
 from pydantic import Field, ValidationInfo, field_validator, model_validator
 
-from common.config.base import Section
+from demewalk.common.config.base import Section
 
 #: The paper's migration step "normally distributed about zero with variance 0.3": read as a variance.
 PAPER_STEP_VARIANCE = 0.3

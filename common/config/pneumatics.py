@@ -67,7 +67,7 @@ import math
 
 from pydantic import Field, model_validator
 
-from common.config.base import Section
+from demewalk.common.config.base import Section
 
 #: Config groups of the one-cylinder joints (named like their actuator kinds) and of the ankle pair.
 LEVER_GROUPS: tuple[str, ...] = ("hip_yaw", "hip_roll", "hip_pitch", "knee")

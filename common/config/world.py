@@ -7,9 +7,9 @@ from pathlib import Path
 
 from pydantic import Field, field_validator, model_validator
 
-from common.config.base import Section
-from common.resources import ROBOT_SHA256_FILE
-from common.robot import DEFAULT_URDF
+from demewalk.common.config.base import Section
+from demewalk.common.resources import ROBOT_SHA256_FILE
+from demewalk.common.robot import DEFAULT_URDF
 
 
 def urdf_sha256(path: str | Path) -> str:
@@ -100,7 +100,7 @@ class WorldConfig(Section):
         Every command that loads the robot checks it here before it starts; a missing or altered
         file is a ConfigError of one line that names it.
         """
-        from common.config import ConfigError  # lazily: that package imports this module
+        from demewalk.common.config import ConfigError  # lazily: that package imports this module
 
         path = self.urdf
         whose = "world.urdf_path" if self.urdf_path else "the robot shipped with demewalk"

@@ -21,9 +21,9 @@ ANIMATION_HEIGHT_PX: Final = 240
 def render_walk_gif(config_json: str, genome: bytes, deme: int, seed: int, title: str,
                     width_px: int = ANIMATION_WIDTH_PX, height_px: int = ANIMATION_HEIGHT_PX) -> bytes:
     """The GIF (bytes) of genome (raw little-endian float32) walking deme's test on trial `seed`."""
-    from common.config import RunConfig
-    from worker.render import Camera, animation_frames, record_walk, write_animation
-    from worker.trial import TrialRunner
+    from demewalk.common.config import RunConfig
+    from demewalk.worker.render import Camera, animation_frames, record_walk, write_animation
+    from demewalk.worker.trial import TrialRunner
 
     cfg = RunConfig.from_stored(config_json, "the run's config")
     with TrialRunner(cfg) as runner:

@@ -23,9 +23,9 @@ from typing import Any
 import msgpack
 import zenoh
 
-from common import keys, wire
-from common.messages import PROTOCOL_VERSION
-from common.protocol import (
+from demewalk.common import keys, wire
+from demewalk.common.messages import PROTOCOL_VERSION
+from demewalk.common.protocol import (
     BestGenome,
     ConfigReply,
     GenerationStats,
@@ -34,7 +34,7 @@ from common.protocol import (
     RunInfo,
     StatusReport,
 )
-from common.wire import WireError
+from demewalk.common.wire import WireError
 
 log = logging.getLogger(__name__)
 

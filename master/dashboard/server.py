@@ -28,9 +28,9 @@ from typing import Final
 import zenoh
 from aiohttp import web
 
-from common.messages import PROTOCOL_VERSION
-from common.resources import dashboard_file
-from master.dashboard.follower import Follower, Renderer
+from demewalk.common.messages import PROTOCOL_VERSION
+from demewalk.common.resources import dashboard_file
+from demewalk.master.dashboard.follower import Follower, Renderer
 
 DEFAULT_PORT: Final = 8080
 DEFAULT_HOST: Final = "127.0.0.1"
@@ -170,7 +170,7 @@ class Dashboard:
 
 
 def default_renderer() -> Renderer:
-    from master.dashboard.animation import render_walk_gif
+    from demewalk.master.dashboard.animation import render_walk_gif
 
     return render_walk_gif
 
@@ -201,7 +201,7 @@ def check_runs(follower: Follower, run_id: str | None, where: str) -> None:
 def dashboard_main(connect: Sequence[str], run_id: str | None = None, port: int = DEFAULT_PORT,
                    host: str = DEFAULT_HOST, config_file: str | Path | None = None) -> int:
     """`demewalk dashboard`: serve the page until Ctrl-C (DashboardError for bad input)."""
-    from common.zconf import DEFAULT_CONNECT, make_config
+    from demewalk.common.zconf import DEFAULT_CONNECT, make_config
 
     sock = bind(port, host)
     endpoints = list(connect) or ([] if config_file else list(DEFAULT_CONNECT))

@@ -46,11 +46,18 @@ The package (callers import from `master.dispatch` alone):
     bench.py   measure_dispatch_jobs_per_s: dispatch capacity with no-op workers (benchmarks only)
 """
 
-from master.dispatch.bench import measure_dispatch_jobs_per_s
-from master.dispatch.book import Batch, DispatchEvent, DispatchStats, JobBook, JobFailedError, SpotCheckMismatch
-from master.dispatch.server import Dispatcher
-from master.dispatch.spot import POLICIES, MismatchPolicy, check_fraction
-from master.dispatch.status import StatusBoard
+from demewalk.master.dispatch.bench import measure_dispatch_jobs_per_s
+from demewalk.master.dispatch.book import (
+    Batch,
+    DispatchEvent,
+    DispatchStats,
+    JobBook,
+    JobFailedError,
+    SpotCheckMismatch,
+)
+from demewalk.master.dispatch.server import Dispatcher
+from demewalk.master.dispatch.spot import POLICIES, MismatchPolicy, check_fraction
+from demewalk.master.dispatch.status import StatusBoard
 
 __all__ = [
     "POLICIES",

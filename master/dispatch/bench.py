@@ -13,10 +13,10 @@ from pathlib import Path
 
 import zenoh
 
-from common.config import RunConfig
-from common.messages import EvalJob
-from master.dispatch.book import DispatchEvent
-from master.dispatch.server import Dispatcher
+from demewalk.common.config import RunConfig
+from demewalk.common.messages import EvalJob
+from demewalk.master.dispatch.book import DispatchEvent
+from demewalk.master.dispatch.server import Dispatcher
 
 
 def measure_dispatch_jobs_per_s(
@@ -34,7 +34,7 @@ def measure_dispatch_jobs_per_s(
     """
     import numpy as np
 
-    from common.zconf import free_port, loopback_endpoint, loopback_master_config
+    from demewalk.common.zconf import free_port, loopback_endpoint, loopback_master_config
 
     cfg = RunConfig()
     run_id = "bench-dispatch"
@@ -56,8 +56,8 @@ def measure_dispatch_jobs_per_s(
             joined.put(ev.worker)
 
     root = Path(__file__).resolve().parents[2]  # the checkout: worker.service runs from it
-    cmd = [sys.executable, "-m", "worker.service", "--connect", loopback_endpoint(port), "--processes", "1",
-           "--factory", "worker.service:noop_factory", "--prefetch", str(batch - 1)]
+    cmd = [sys.executable, "-m", "demewalk.worker.service", "--connect", loopback_endpoint(port), "--processes", "1",
+           "--factory", "demewalk.worker.service:noop_factory", "--prefetch", str(batch - 1)]
     with zenoh.open(loopback_master_config(port)) as s, \
             Dispatcher(s, run_id, cfg, lease_s=60.0, observer=observe, max_batch=batch) as d:
         procs = [subprocess.Popen(cmd, cwd=root) for _ in range(workers)]

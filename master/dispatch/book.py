@@ -46,9 +46,9 @@ import queue
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
-from common.messages import EvalJob, EvalResult
-from common.protocol import AckStatus, JobFailure
-from master.dispatch.spot import POLICIES, MismatchPolicy, check_fraction, first_difference, selected
+from demewalk.common.messages import EvalJob, EvalResult
+from demewalk.common.protocol import AckStatus, JobFailure
+from demewalk.master.dispatch.spot import POLICIES, MismatchPolicy, check_fraction, first_difference, selected
 
 log = logging.getLogger(__name__)
 

@@ -17,12 +17,12 @@ from typing import Any
 
 import zenoh
 
-from common import keys, wire
-from common.config import RunConfig
-from common.protocol import BestGenome, EngineStatus, HistoryReport, StatusReport
-from common.wire import MSGPACK
-from master.dispatch.book import DispatchStats
-from master.dispatch.replies import drop, reply_err
+from demewalk.common import keys, wire
+from demewalk.common.config import RunConfig
+from demewalk.common.protocol import BestGenome, EngineStatus, HistoryReport, StatusReport
+from demewalk.common.wire import MSGPACK
+from demewalk.master.dispatch.book import DispatchStats
+from demewalk.master.dispatch.replies import drop, reply_err
 
 log = logging.getLogger(__name__)
 

@@ -23,10 +23,10 @@ from typing import Any
 
 import zenoh
 
-from common import keys, wire
-from common.config import RunConfig
-from common.messages import EvalJob, EvalResult
-from common.protocol import (
+from demewalk.common import keys, wire
+from demewalk.common.config import RunConfig
+from demewalk.common.messages import EvalJob, EvalResult
+from demewalk.common.protocol import (
     AckStatus,
     ConfigReply,
     JobBatch,
@@ -36,11 +36,11 @@ from common.protocol import (
     RunInfo,
     StatusReport,
 )
-from common.wire import MSGPACK, WireError
-from master.dispatch.book import Batch, DispatchEvent, DispatchStats, JobBook, JobFailedError
-from master.dispatch.queries import BestFn, HistoryFn, RunQueries, StatusFn
-from master.dispatch.replies import drop, reply_err
-from master.dispatch.spot import MismatchPolicy
+from demewalk.common.wire import MSGPACK, WireError
+from demewalk.master.dispatch.book import Batch, DispatchEvent, DispatchStats, JobBook, JobFailedError
+from demewalk.master.dispatch.queries import BestFn, HistoryFn, RunQueries, StatusFn
+from demewalk.master.dispatch.replies import drop, reply_err
+from demewalk.master.dispatch.spot import MismatchPolicy
 
 log = logging.getLogger(__name__)
 

@@ -17,7 +17,7 @@ from typing import Literal
 
 from pydantic import BaseModel
 
-from common.messages import EvalResult
+from demewalk.common.messages import EvalResult
 
 #: What a mismatch does: "warn" logs it and keeps the first result; "stop" stops the run.
 MismatchPolicy = Literal["warn", "stop"]

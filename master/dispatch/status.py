@@ -11,7 +11,7 @@ import math
 import threading
 from typing import Any
 
-from common.protocol import DemeStatus, EngineStatus
+from demewalk.common.protocol import DemeStatus, EngineStatus
 
 
 class StatusBoard:

@@ -19,7 +19,7 @@ The package, from the ground up (callers import from `master.store` alone):
     writes.py      Store(StoreReads): the writes (runs, config changes, evaluations, life cycles)
 """
 
-from master.store.records import (
+from demewalk.master.store.records import (
     ConfigChangeRecord,
     DemeStatRecord,
     EvaluationRecord,
@@ -30,7 +30,7 @@ from master.store.records import (
     RunRecord,
     TrialRecord,
 )
-from master.store.schema import (
+from demewalk.master.store.schema import (
     SCHEMA_VERSION,
     Base,
     ConfigChangeRow,
@@ -46,7 +46,7 @@ from master.store.schema import (
     StoreError,
     genome_bytes,
 )
-from master.store.writes import RETENTIONS, Store
+from demewalk.master.store.writes import RETENTIONS, Store
 
 __all__ = [
     "RETENTIONS",

@@ -26,8 +26,8 @@ from sqlalchemy import exc as sa_exc
 from sqlalchemy.engine import Engine as SAEngine
 from sqlalchemy.orm import Session, sessionmaker
 
-from master.store import migrations
-from master.store.schema import SCHEMA_VERSION, Base, MetaRow, StoreError
+from demewalk.master.store import migrations
+from demewalk.master.store.schema import SCHEMA_VERSION, Base, MetaRow, StoreError
 
 _SQLITE_MAGIC: Final = b"SQLite format 3\x00"
 

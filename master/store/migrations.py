@@ -19,7 +19,7 @@ from typing import Final
 from sqlalchemy.dialects import sqlite as sqlite_dialect
 from sqlalchemy.schema import CreateTable
 
-from master.store.schema import SCHEMA_VERSION, Base, GenomeRow, StoreError
+from demewalk.master.store.schema import SCHEMA_VERSION, Base, GenomeRow, StoreError
 
 
 def _v1_to_v2(con: sqlite3.Connection) -> None:

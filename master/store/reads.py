@@ -9,8 +9,8 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 from sqlalchemy.sql import Select
 
-from master.store.file import StoreFile
-from master.store.records import (
+from demewalk.master.store.file import StoreFile
+from demewalk.master.store.records import (
     ConfigChangeRecord,
     DemeStatRecord,
     EvaluationRecord,
@@ -24,7 +24,7 @@ from master.store.records import (
     run_record,
     stat_record,
 )
-from master.store.schema import (
+from demewalk.master.store.schema import (
     ConfigChangeRow,
     DemeStatRow,
     EvaluationRow,

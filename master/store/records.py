@@ -7,8 +7,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from common.config import RunConfig
-from master.store.schema import DemeStatRow, EvaluationRow, IndividualRow, RunRow
+from demewalk.common.config import RunConfig
+from demewalk.master.store.schema import DemeStatRow, EvaluationRow, IndividualRow, RunRow
 
 
 @dataclass(frozen=True, slots=True)

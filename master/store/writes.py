@@ -16,12 +16,12 @@ from sqlalchemy import delete, select, update
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session
 
-from common.config import RunConfig
-from common.messages import EvalResult
-from master.lifecycle import Advance, Population
-from master.store.reads import StoreReads
-from master.store.records import ConfigChangeRecord
-from master.store.schema import (
+from demewalk.common.config import RunConfig
+from demewalk.common.messages import EvalResult
+from demewalk.master.lifecycle import Advance, Population
+from demewalk.master.store.reads import StoreReads
+from demewalk.master.store.records import ConfigChangeRecord
+from demewalk.master.store.schema import (
     SCHEMA_VERSION,
     ConfigChangeRow,
     DemeStatRow,
