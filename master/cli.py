@@ -298,8 +298,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"demewalk: {err}", file=sys.stderr)
         return 2
     except SpotCheckMismatch as err:
-        print(f"demewalk: {err}; the run stopped (--on-mismatch stop), its committed results are kept (take "
-              "the odd worker out and run the same command to resume)", file=sys.stderr)
+        print(f"demewalk: {err}; the run stopped (--on-mismatch stop), its committed results are kept (find "
+              "the worker that computes other numbers, take it out, and run the same command to resume)",
+              file=sys.stderr)
         return 2
     except JobFailedError as err:
         print(f"demewalk: {err}; the run stopped, its committed results are kept (fix the cause and run the "
