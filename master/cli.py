@@ -24,6 +24,7 @@ from demewalk.common.genome import GenomeError
 from demewalk.master import archive_cli, genome_cli, viz_cli
 from demewalk.master.archive import ArchiveError
 from demewalk.master.dispatch import POLICIES, JobFailedError, SpotCheckMismatch
+from demewalk.master.dispatch.spot import DEFAULT_SPOT_FRACTION
 from demewalk.master.store import StoreError
 from demewalk.worker import cli as worker_cli
 
@@ -45,9 +46,9 @@ def _evaluations_arg(p: argparse.ArgumentParser) -> None:
 
 def _spot_args(p: argparse.ArgumentParser) -> None:
     """--spot-check and --on-mismatch: process options (like --lease), not part of the run's config."""
-    p.add_argument("--spot-check", type=fraction, default=0.0, metavar="FRACTION",
+    p.add_argument("--spot-check", type=fraction, default=DEFAULT_SPOT_FRACTION, metavar="FRACTION",
                    help="evaluate this fraction of the jobs (chosen by job id) on a second worker and compare "
-                        "the two results bit for bit (default 0: off)")
+                        f"the two results bit for bit (default {DEFAULT_SPOT_FRACTION}; 0: off)")
     p.add_argument("--on-mismatch", choices=POLICIES, default="warn",
                    help="when a spot check's two results differ: warn (log it, keep the first result, go on) "
                         "or stop the run (default warn)")

@@ -23,6 +23,11 @@ from demewalk.common.messages import EvalResult
 MismatchPolicy = Literal["warn", "stop"]
 POLICIES: tuple[MismatchPolicy, ...] = ("warn", "stop")
 
+#: The share of jobs `demewalk master` and `demewalk run` spot-check unless told otherwise: small
+#: enough to cost little (about 2 % more evaluations with two or more workers, none with one),
+#: large enough that a worker computing other numbers shows up within a generation or two.
+DEFAULT_SPOT_FRACTION = 0.02
+
 #: Fields of EvalResult that say who evaluated a job and how long it took, not what came out.
 CIRCUMSTANCE = frozenset({"worker", "wall_time_s"})
 
