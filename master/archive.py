@@ -361,11 +361,14 @@ def _summary(path: Path, payload: dict[str, Any], size: int) -> ArchiveSummary:
     current = run["generation"]
     n_evals = int(sizes[~np.isnan(done)].sum()) + sum(1 for e in payload["evaluations"] if e["generation"] == current)
     invaded = [int(v["deme"]) for v in payload["invasions"]]
+    # A single-deme run lives in its home deme, the last, from generation 0 without an invasion.
+    evo = RunConfig.from_stored(run["config_json"]).evolution
+    home = evo.n_demes - 1 if evo.single_deme else 0
     return ArchiveSummary(
         path=path, run_name=str(run["name"]), config_digest=str(run["config_digest"]), generation=int(current),
         evaluations=n_evals, n_individuals=int(payload["individuals"]["id"]["n"]),
         n_genomes=int(payload["genomes"]["individual_id"]["n"]), n_evaluations=len(payload["evaluations"]),
-        highest_invaded=max(invaded, default=0), size_bytes=size,
+        highest_invaded=max(invaded, default=home), size_bytes=size,
     )
 
 

@@ -249,3 +249,11 @@ def test_bad_archives_get_one_line_and_exit_2(tmp_path: Path, archived: Path) ->
         assert len(lines) == 1 and lines[0].startswith("demewalk"), (argv, done.stderr)
         assert "Traceback" not in done.stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.dwa"]
+
+
+def test_a_single_deme_archive_names_its_home_deme_as_the_highest() -> None:
+    # The committed control run: one deme, the last, founded at generation 0 without an invasion.
+    runs = Path(__file__).resolve().parents[1] / "runs"
+    control = describe_archive(runs / "control-r4.dwa")
+    assert control.highest_invaded == 18
+    assert describe_archive(runs / "ladder-r4.dwa").highest_invaded >= 15
