@@ -69,7 +69,7 @@ def test_a_config_stored_before_the_pool_keeps_its_digest_and_meaning() -> None:
     old = apply_overrides(RunConfig(), ["evolution.condition_pool_size=0", "evolution.common_random_numbers=true"])
     stored = old.canonical_json()
     assert "condition_pool_size" not in stored
-    assert set(LEGACY_VALUES) == {("evolution", "condition_pool_size")}
+    assert ("evolution", "condition_pool_size") in LEGACY_VALUES
     back = RunConfig.from_stored(stored)
     assert back == old and back.digest() == old.digest()
     assert back.evolution.condition_pool_size == 0
@@ -91,7 +91,9 @@ def test_the_committed_run_of_the_common_random_numbers_era_keeps_its_digest_and
     assert cfg.digest() == run["config_digest"] and cfg.digest()[:12] == "000e65856995"
     assert cfg.evolution.common_random_numbers and cfg.evolution.condition_pool_size == 0
     assert cfg.canonical_json() == run["config_json"]
-    assert RunConfig().digest() == run["config_digest"]  # and it is the default config
+    # Its config is today's default but for the soles' torsional friction, which came after it.
+    assert apply_overrides(RunConfig(), ["world.foot_spinning_friction_m=0"]).digest() == run["config_digest"]
+    assert cfg.world.foot_spinning_friction_m == 0.0 and RunConfig().digest() != run["config_digest"]
 
 
 def test_a_worker_simulates_each_pool_condition_once() -> None:

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from demewalk.common.config import RunConfig
 from demewalk.common.networks import _forward as reference_forward
 from demewalk.common.networks import make_topologies
 from demewalk.worker import c_symbols, native_binding
@@ -77,8 +78,9 @@ def test_every_deme_gives_identical_trials_on_the_compiled_and_the_python_tick(n
 
 
 @needs_c_api
-def test_every_weight_size_at_the_longest_deme():
-    with TrialRunner(CFG) as runner:
+@pytest.mark.parametrize("cfg", [CFG, RunConfig()], ids=["without-sole-torsion", "default"])
+def test_every_weight_size_at_the_longest_deme(cfg):
+    with TrialRunner(cfg) as runner:
         for scale in SCALES:
             py, native = _both_paths(runner, genome(runner.layout, scale, seed=3), 18, SEEDS[1])
             assert native == py, f"weights of size {scale}"

@@ -8,9 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from demewalk.common.config import RunConfig
+from demewalk.common.config import RunConfig, apply_overrides
 from demewalk.common.deme_tests import ladder
 from demewalk.common.messages import EvalJob
+from demewalk.common.seeding import held_out_seeds
 from demewalk.worker.trial import TrialRunner, trial_condition
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -111,8 +112,9 @@ def test_divergence_is_a_fall_at_that_moment(runner, monkeypatch):
 
 _CHILD = """
 import json, sys
-from demewalk.common.config import RunConfig
+from demewalk.common.config import RunConfig, apply_overrides
 from demewalk.common.messages import EvalJob
+from demewalk.common.seeding import held_out_seeds
 from demewalk.worker.trial import TrialRunner
 job = EvalJob.model_validate_json(sys.stdin.read())
 with TrialRunner(RunConfig()) as r:
@@ -176,3 +178,26 @@ def test_a_condition_that_falls_before_the_walk_is_replaced(monkeypatch):
         assert trial_mod.trial_condition(CFG, SEEDS[2], 1) != trial_mod.trial_condition(CFG, SEEDS[2], 0)
     finally:
         runner.close()
+
+
+def _max_yaw_and_survival(cfg: RunConfig, seed: int) -> tuple[float, float]:
+    """The largest torso yaw (rad) the zero genome reaches in the whole task, and its time survived (s)."""
+    yaw = [0.0]
+
+    def hook(t: float, m, ctrl) -> None:
+        yaw[0] = max(yaw[0], abs(m.torso_rpy[2]))
+
+    with TrialRunner(cfg) as runner:
+        r = runner.run_trial(runner.layout.zeros(), runner.tests[18], seed, on_tick=hook)
+    return yaw[0], r.time_survived_s
+
+
+def test_the_soles_torsional_friction_stops_the_robot_spinning_on_one_corner():
+    # Without it the stance foot, on one corner in the swing, pivots freely: the suggested walk turns
+    # the whole robot by more than a radian within a step. The flat sole's torsional friction stops it.
+    seed = held_out_seeds(555, 1)[0]
+    free_yaw, _ = _max_yaw_and_survival(apply_overrides(RunConfig(), ["world.foot_spinning_friction_m=0"]), seed)
+    held_yaw, held_t = _max_yaw_and_survival(RunConfig(), seed)
+    assert free_yaw > 1.0
+    assert held_yaw < 0.5
+    assert held_t > 1.0, "the walk got going"

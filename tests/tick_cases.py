@@ -19,7 +19,8 @@ from demewalk.common.config import RunConfig, apply_overrides
 from demewalk.common.genome import GenomeLayout
 from demewalk.common.messages import TrialResult
 
-CFG = RunConfig()
+#: The pins predate the soles' torsional friction, so they hold the config of their time (none).
+CFG = apply_overrides(RunConfig(), ["world.foot_spinning_friction_m=0"])
 #: Sensor noise on every channel, of the size a real IMU and encoders have.
 NOISY = apply_overrides(CFG, ["world.imu_accel_noise_m_s2=0.05", "world.imu_gyro_noise_rad_s=0.01",
                               "world.joint_angle_noise_rad=0.002"])

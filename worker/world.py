@@ -142,6 +142,10 @@ class World:
         c.changeDynamics(self.plane, -1, lateralFriction=cfg.ground_friction)
         for link in FOOT_LINK_INDICES:
             c.changeDynamics(self.robot, link, lateralFriction=cfg.foot_friction)
+            if cfg.foot_spinning_friction_m > 0.0:
+                # Bullet combines it with the ground's lateral friction (the ground has none of its
+                # own), per contact point; without it a foot on one corner spins freely about it.
+                c.changeDynamics(self.robot, link, spinningFriction=cfg.foot_spinning_friction_m)
         for j in range(N_JOINTS):
             # No joint damping from PyBullet: the actuator model has its own friction.
             c.changeDynamics(self.robot, j, linearDamping=0.0, angularDamping=0.0, jointDamping=0.0)

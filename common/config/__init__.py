@@ -41,6 +41,7 @@ __all__ = [
 #: lacks it. Append only: stored digests depend on it.
 LEGACY_VALUES: dict[tuple[str, str], Any] = {
     ("evolution", "condition_pool_size"): 0,
+    ("world", "foot_spinning_friction_m"): 0.0,
 }
 
 

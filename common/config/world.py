@@ -48,6 +48,18 @@ class WorldConfig(Section):
     gravity_m_s2: float = Field(default=9.81, ge=0.0, le=30.0)
     ground_friction: float = Field(default=0.9, ge=0.0, le=5.0)
     foot_friction: float = Field(default=0.9, ge=0.0, le=5.0)
+    foot_spinning_friction_m: float = Field(
+        default=0.06,
+        ge=0.0,
+        le=1.0,
+        description=(
+            "torsional friction of each sole contact point (m: the torque about the contact normal it "
+            "resists is this times the ground friction times the normal force). A rigid box foot that "
+            "rolls onto an edge or corner touches the ground at one or two points, about which it would "
+            "otherwise pivot freely; 0.06 gives the torsional friction of the flat 22 x 11 cm sole under "
+            "uniform pressure (friction times its mean radius, 0.065 m). 0: none, as before it existed"
+        ),
+    )
     imu_accel_noise_m_s2: float = Field(default=0.0, ge=0.0)
     imu_gyro_noise_rad_s: float = Field(default=0.0, ge=0.0)
     joint_angle_noise_rad: float = Field(default=0.0, ge=0.0)
