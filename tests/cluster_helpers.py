@@ -1,8 +1,14 @@
-"""Helpers for tests that run real demewalk processes: a cheap config and store comparisons."""
+"""Helpers for tests that run real demewalk processes: a cheap config, store comparisons, and the
+processes a command started (read from /proc)."""
 
 from __future__ import annotations
 
+import contextlib
+import os
+import signal
 import sqlite3
+import time
+from dataclasses import dataclass
 from pathlib import Path
 
 from demewalk.common.config import RunConfig, apply_overrides
@@ -63,3 +69,60 @@ def fake_reference(db: Path, cfg: RunConfig, generations: int, name: str = "main
     with Store(db) as s:
         run_id = start_run(s, cfg, layout, name)
         Engine(s, run_id, cfg, layout, lambda jobs: (fake.evaluate(j, "reference") for j in jobs)).run(generations)
+
+
+# -- processes -------------------------------------------------------------------------------------
+@dataclass(frozen=True, slots=True)
+class Proc:
+    """A process as /proc shows it; (pid, start) names it even after its pid is reused."""
+
+    pid: int
+    ppid: int
+    start: int  # start time after boot, in clock ticks
+    state: str  # "Z": a zombie, dead but not yet reaped
+    cmdline: str
+
+
+def _proc(pid: int) -> Proc | None:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+        cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace").strip()
+    except (FileNotFoundError, ProcessLookupError):
+        return None
+    # The command name, in parentheses, may hold spaces and parentheses: the fields follow its last ")".
+    fields = stat[stat.rindex(")") + 2:].split()
+    return Proc(pid=pid, ppid=int(fields[1]), start=int(fields[19]), state=fields[0], cmdline=cmdline)
+
+
+def descendants(root: int) -> list[Proc]:
+    """The processes below process `root` now (its children, theirs, ...), from a scan of /proc."""
+    procs = [p for p in (_proc(int(d.name)) for d in Path("/proc").iterdir() if d.name.isdigit()) if p is not None]
+    out: list[Proc] = []
+    parents = {root}
+    while True:
+        found = [p for p in procs if p.ppid in parents and p not in out]
+        if not found:
+            return out
+        out += found
+        parents = {p.pid for p in found}
+
+
+def running(procs: list[Proc]) -> list[Proc]:
+    """Those of procs that still run: the same pid and start time, and not a zombie."""
+    now = [(p, _proc(p.pid)) for p in procs]
+    return [p for p, q in now if q is not None and q.start == p.start and q.state != "Z"]
+
+
+def wait_gone(procs: list[Proc], timeout_s: float) -> list[Proc]:
+    """Poll until none of procs runs or timeout_s has passed; those still running (none: all gone)."""
+    deadline = time.monotonic() + timeout_s
+    while (left := running(procs)) and time.monotonic() < deadline:
+        time.sleep(0.2)  # polling /proc, not synchronising on elapsed time
+    return left
+
+
+def kill_left(procs: list[Proc]) -> None:
+    """SIGKILL those of procs that still run (a failed test's leftovers; only processes it started)."""
+    for p in running(procs):
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(p.pid, signal.SIGKILL)

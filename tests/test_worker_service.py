@@ -24,11 +24,13 @@ from fake_eval import (
     make,
     make_jobs,
     pid_tag,
+    worker_env,
 )
 
 from demewalk.common.zconf import embedded_config, free_port, loopback_endpoint, loopback_master_config, make_config
 from demewalk.master.dispatch import Dispatcher
 from demewalk.worker.service import InProcessWorker
+from tests.cluster_helpers import descendants, kill_left, wait_gone
 
 RUN = "svc-run"
 #: What worker.service and master.router return after SIGTERM or SIGINT (their handlers close the session
@@ -93,6 +95,56 @@ def test_ctrl_c_mid_job_exits_and_the_job_is_issued_again(master, procs) -> None
         ev.wait(kind("reissued", job_id=jobs[0].job_id, detail="worker-lost"))
         procs.start(ep, 0.0)
         check_results(jobs, col.join())
+
+
+#: A master stand-in: a process that holds local_workers (the fake evaluator's) open until it is killed.
+_HOLDS_LOCAL_WORKERS = """
+import sys, threading
+from demewalk.worker.service import local_workers
+with local_workers([sys.argv[1]], int(sys.argv[2]), "fake_eval:make"):
+    threading.Event().wait()
+"""
+
+
+@pytest.mark.parametrize("processes", [1, 2])
+def test_local_workers_die_with_a_killed_master(master, tmp_path, processes) -> None:
+    """A SIGKILLed master runs no `finally`: its local workers' service (the supervisor, or with one
+    process the evaluating process itself) and every process under it stop all the same."""
+    s, ep, _ = master
+    ev = Events()
+    with Dispatcher(s, RUN, CFG, lease_s=600, observer=ev):
+        holder = subprocess.Popen([sys.executable, "-c", _HOLDS_LOCAL_WORKERS, ep, str(processes)], cwd=ROOT,
+                                  env=worker_env(), start_new_session=True)
+        tree = []
+        try:
+            joined = {e.worker for e in ev.wait(kind("worker-joined"), count=processes)}
+            tree = descendants(holder.pid)
+            service = [p for p in tree if p.ppid == holder.pid]
+            assert len(service) == 1 and "demewalk.worker.service" in service[0].cmdline, tree
+            assert f"--parent {holder.pid}" in service[0].cmdline
+            holder.kill()
+            assert holder.wait(timeout=30) == -signal.SIGKILL
+            assert wait_gone(tree, 60) == [], "the local workers outlived their master"
+            assert {e.worker for e in ev.wait(kind("worker-left"), count=processes)} == joined
+        finally:
+            if holder.poll() is None:
+                holder.kill()
+                holder.wait(timeout=30)
+            kill_left(tree)
+
+
+def test_a_service_whose_parent_is_already_gone_starts_no_workers(master, procs, tmp_path) -> None:
+    """--parent names a process that is not (any more) the parent, as after a master that died
+    before the service asked to die with it: it returns at once instead of serving forever."""
+    s, ep, _ = master
+    ev = Events()
+    with Dispatcher(s, RUN, CFG, lease_s=600, observer=ev):
+        log = tmp_path / "w.log"
+        not_the_parent = 1
+        w = procs.start(ep, 0.0, 2, "--parent", str(not_the_parent), stderr=log)
+        assert _exit_code(w, 60) == EXIT_CLEAN
+        assert "parent process 1 is gone" in log.read_text()
+        assert ev.matching(kind("worker-joined")) == []
 
 
 class Router:

@@ -7,7 +7,9 @@ lease. Behind a shared session a dead child would leave the token standing (only
 catch it) and a dead parent would take every child's job at once; the pool's local queue would
 also hold jobs no other worker can take. With `processes > 1` a supervisor (no session of its
 own) starts the processes, restarts any that die, and stops them on SIGTERM/Ctrl-C; they also get
-SIGTERM from the kernel if the supervisor is killed.
+SIGTERM from the kernel if the supervisor is killed. Started by a master as its local workers
+(--parent), the service itself gets SIGTERM from the kernel when the master dies; a standalone
+`demewalk worker` outlives any master.
 
 Each process runs worker/job_loop.WorkerLoop (pull, evaluate, deliver) with an evaluator factory
 named "module:function" (this module's trial_runner_factory by default, noop_factory for
@@ -101,19 +103,29 @@ def serve_process(opts: WorkerOptions, worker_id: str | None = None) -> int:
     return 0
 
 
-def _die_with_parent() -> None:
-    # A SIGKILLed supervisor cannot stop its children: have the kernel send them SIGTERM.
+_PR_SET_PDEATHSIG = 1  # prctl(2) option: the signal this process gets when its parent dies
+
+
+def _die_with_parent(parent: int) -> bool:
+    """Have the kernel send this process SIGTERM when its parent (the thread that started it) dies;
+    False if the parent, process id `parent`, is already gone.
+
+    A SIGKILLed parent cannot stop its children; this process then stops as on any SIGTERM (a
+    supervisor stops its evaluating processes first). Linux's PR_SET_PDEATHSIG; elsewhere nothing is
+    asked, only the parent checked. The check comes after the request: a parent that died before it
+    would otherwise go unnoticed.
+    """
     try:
         libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
     except Exception:
-        pass
+        pass  # no prctl (not Linux): the check below is all there is
+    return os.getppid() == parent
 
 
 def _child_main(opts: WorkerOptions, parent: int, level: int) -> None:
     logging.basicConfig(level=level, format=f"%(asctime)s worker[{os.getpid()}] %(levelname)s %(message)s")
-    _die_with_parent()
-    if os.getppid() != parent:
+    if not _die_with_parent(parent):
         return
     sys.exit(serve_process(opts))
 
@@ -213,9 +225,13 @@ class InProcessWorker:
 def local_workers(
     connect: Sequence[str], processes: int, evaluate_factory: str = DEFAULT_FACTORY, *extra_args: str
 ) -> Iterator[subprocess.Popen[bytes]]:
-    """`demewalk run`'s local workers: a `python -m demewalk.worker.service` child, stopped (SIGTERM) on exit."""
+    """`demewalk run`'s local workers: a `python -m demewalk.worker.service` child, stopped (SIGTERM) on
+    exit, and by the kernel if this process dies first (--parent: a SIGKILLed master runs no `finally`).
+
+    The kernel's signal follows the thread that started the child, which the block keeps alive.
+    """
     cmd = [sys.executable, "-m", "demewalk.worker.service", "--processes", str(processes), "--factory",
-           evaluate_factory, *extra_args]
+           evaluate_factory, "--parent", str(os.getpid()), *extra_args]
     for ep in connect:
         cmd += ["--connect", ep]
     root = Path(__file__).resolve().parents[1]
@@ -249,6 +265,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lease", type=float, default=None, help="zenoh link lease to announce (s)")
     p.add_argument("--zenoh-config", default=None, help="zenoh config file (json5)")
     p.add_argument("-v", "--verbose", action="store_true")
+    p.add_argument("--parent", type=int, default=None, metavar="PID",
+                   help="stop when the parent process PID (the one starting this) dies: a master's local workers")
     return p
 
 
@@ -259,6 +277,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"--prefetch {args.prefetch}: give 0 to {MAX_PREFETCH}")
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(asctime)s worker %(levelname)s %(message)s")
+    if args.parent is not None and not _die_with_parent(args.parent):
+        log.warning("parent process %d is gone (this process's parent is %d now); not starting the workers",
+                    args.parent, os.getppid())
+        return 0
     return run_worker(
         args.connect, args.processes, args.factory, mode=args.mode, listen=args.listen, runs=args.runs,
         prefetch=args.prefetch, wait_s=args.wait, lease_s=args.lease, config_file=args.zenoh_config,
