@@ -6,16 +6,22 @@ balance are the worker's (worker/cli.py); evaluate and ladder-check evaluate one
 (master/genome_cli.py); the commands that show a run are in master/viz_cli.py, the run archives
 in master/archive_cli.py. Each subcommand's work lives in the module that owns it; the handlers
 only parse arguments. main() turns the expected failures (bad config, missing files) into one
-clear line on stderr and exit code 2.
+clear line on stderr and exit code 2. In `run` and `master`, SIGTERM and SIGHUP (`kill`, systemd,
+`docker stop`, a batch scheduler, a closed terminal) stop the run as Ctrl-C does; the exit code is
+then 128 + the signal's number (143 for SIGTERM), as for a process the signal had ended.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import signal
 import sys
-from collections.abc import Sequence
-from typing import TYPE_CHECKING, Any
+import threading
+from collections.abc import Iterator, Sequence
+from types import FrameType
+from typing import TYPE_CHECKING, Any, Final
 
 from demewalk.common.argtypes import fraction, nonnegative_int, positive_float, positive_int
 from demewalk.common.cli_args import OneLineParser, config_args, config_from_args, endpoints_arg, zenoh_config_arg
@@ -30,6 +36,12 @@ from demewalk.worker import cli as worker_cli
 
 if TYPE_CHECKING:
     from demewalk.common.cli_args import Subparsers
+
+#: The exit code of a command stopped by Ctrl-C: 128 + SIGINT, what a shell reports for it.
+INTERRUPTED: Final = 130
+#: The commands that evolve a run, and the signals that stop them as Ctrl-C does.
+_STOPPABLE: Final = frozenset({"run", "master"})
+_STOP_SIGNALS: Final = tuple(getattr(signal, n) for n in ("SIGTERM", "SIGHUP") if hasattr(signal, n))
 
 
 def _client_args(p: argparse.ArgumentParser) -> None:
@@ -122,7 +134,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
           f"--generations {target}{budget}")
     print(f"  watch it:    {prog} run --db {outcome.db} --run {outcome.run_name} --generations {target}{budget} "
           "--dashboard 8080   (then open http://127.0.0.1:8080/)")
-    return 130 if outcome.stopped else 0
+    return INTERRUPTED if outcome.stopped else 0
 
 
 def _cmd_master(args: argparse.Namespace) -> int:
@@ -136,7 +148,7 @@ def _cmd_master(args: argparse.Namespace) -> int:
                          zenoh_config=args.zenoh_config, evaluations=args.evaluations,
                          spot_check=args.spot_check, on_mismatch=args.on_mismatch)
     print(f"run {outcome.run_name!r} at generation {outcome.generation} in {outcome.db}")
-    return 130 if outcome.stopped else 0
+    return INTERRUPTED if outcome.stopped else 0
 
 
 def _cmd_router(args: argparse.Namespace) -> int:
@@ -286,10 +298,63 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+@contextlib.contextmanager
+def signals_as_ctrl_c(signals: Sequence[signal.Signals]) -> Iterator[list[int]]:
+    """While active, each of `signals` does what Ctrl-C would do at that moment; yields the list of
+    the signals received, in order.
+
+    Inside a run's loop a Ctrl-C asks the engine to stop between results (master/engine.py
+    stop_on_sigint): the results committed so far stay, the generation's life cycle is not
+    committed, and leaving the loop's blocks stops the local workers. Anywhere else (and for a
+    second signal) it raises KeyboardInterrupt, which unwinds through the same blocks; the store
+    commits whole transactions or nothing, so that too leaves the run resumable. Without a handler
+    these signals end the process at once, skipping every `finally`: the local workers' supervisor
+    would live on. A signal that the parent set to be ignored (nohup) stays ignored.
+    """
+    received: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield received  # handlers can only be installed from the main thread
+        return
+
+    def as_ctrl_c(signum: int, frame: FrameType | None) -> None:
+        received.append(signum)
+        on_ctrl_c = signal.getsignal(signal.SIGINT)
+        if callable(on_ctrl_c):
+            on_ctrl_c(signal.SIGINT, frame)
+        else:
+            raise KeyboardInterrupt  # Ctrl-C ignored (a background job's SIGINT) must not make these ignored
+
+    previous = {sig: signal.getsignal(sig) for sig in signals}
+    for sig, old in previous.items():
+        if old != signal.SIG_IGN:
+            signal.signal(sig, as_ctrl_c)
+    try:
+        yield received
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run one `demewalk` command; its exit code (2 for bad input, 130 when interrupted)."""
+    """Run one `demewalk` command; its exit code (2 for bad input, 130 when interrupted, 128 + the
+    signal's number when `run` or `master` was stopped by SIGTERM or SIGHUP)."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    with signals_as_ctrl_c(_STOP_SIGNALS if args.command in _STOPPABLE else ()) as received:
+        try:
+            code = _guarded(args)
+        except KeyboardInterrupt:
+            code = INTERRUPTED
+            if received:
+                print(f"demewalk: stopped by {signal.Signals(received[0]).name}; the committed results are kept "
+                      "(run the same command to resume)", file=sys.stderr)
+            else:
+                print("demewalk: interrupted", file=sys.stderr)
+    return 128 + received[0] if received and code == INTERRUPTED else code
+
+
+def _guarded(args: argparse.Namespace) -> int:
+    """args' command; its expected failures as one line on stderr and exit code 2."""
     try:
         return int(args.func(args))
     except ConfigError as err:
@@ -310,9 +375,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     except FileNotFoundError as err:
         print(f"demewalk: {err}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("demewalk: interrupted", file=sys.stderr)
-        return 130
 
 
 if __name__ == "__main__":

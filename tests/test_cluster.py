@@ -215,3 +215,49 @@ def test_a_killed_master_started_again_with_the_same_command_finishes_the_same_r
     got, want = tables(db), tables(tmp_path / "ref.db")
     assert got["evaluations"] == want["evaluations"]
     assert got == want
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
+def test_a_master_stopped_by_sigterm_or_sighup_stops_cleanly_and_resumes(tmp_path, sig):
+    """`demewalk master` given SIGTERM (systemd, docker stop, kill) or SIGHUP (a closed terminal)
+    mid-generation while (fake-evaluating) workers are live: the Ctrl-C stop, exit code 128 + the
+    signal, one line on how to resume; the same command finishes the run every table of which
+    equals a single-process run's."""
+    generations = 3
+    cfg = cheap_config()
+    fake_reference(tmp_path / "ref.db", cfg, generations)
+    cfg_file = tmp_path / "cfg.json"
+    cfg_file.write_text(cfg.canonical_json())
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    db = tmp_path / "master.db"
+    cmd = ("master", "--db", str(db), "--config", str(cfg_file), "--listen", ep, "--generations", str(generations))
+    master = _spawn(*cmd, log=tmp_path / "master1.log")
+    try:
+        with WorkerProcs() as procs:
+            procs.start(ep, 0.1)
+
+            def well_into_generation_1() -> bool:
+                assert master.poll() is None, (tmp_path / "master1.log").read_text()[-3000:]
+                return _count(db) >= 40
+
+            _wait_for(well_into_generation_1, 120, "results of generation 1", tmp_path)
+            master.send_signal(sig)
+            assert master.wait(timeout=60) == 128 + sig, (tmp_path / "master1.log").read_text()[-3000:]
+            log = (tmp_path / "master1.log").read_text()
+            with Store(db, create=False) as s:
+                g = s.run_by_name("main").generation
+            assert 1 <= g < generations, "it was stopped before the end"
+            assert "Traceback" not in log
+            assert [ln for ln in log.splitlines() if ln.startswith("stopped")] == [
+                f"stopped at generation {g}; run the same command again to resume"], log[-3000:]
+            kept = tables(db)["evaluations"]
+            master = _spawn(*cmd, log=tmp_path / "master2.log")
+            assert master.wait(timeout=120) == 0, (tmp_path / "master2.log").read_text()[-3000:]
+    finally:
+        if master.poll() is None:
+            master.kill()
+            master.wait(timeout=30)
+    got, want = tables(db), tables(tmp_path / "ref.db")
+    assert set(kept) <= set(got["evaluations"]), "a result committed before the stop was lost"
+    assert got["evaluations"] == want["evaluations"]
+    assert got == want

@@ -294,6 +294,7 @@ def test_systemd_units() -> None:
     assert parsed["demewalk-master.service"].command == "master"
     assert Path(parsed["demewalk-master.service"].db).parent == Path("/var/lib") / master["Service"]["StateDirectory"]
     assert "demewalk-router.service" in master["Unit"]["After"]
+    assert "143" in master["Service"]["SuccessExitStatus"].split(), "a stop (SIGTERM, exit 143) is no failure"
     assert parsed["demewalk-worker@.service"].connect == [f"tcp/router.example.org:{DEFAULT_PORT}"]
 
 

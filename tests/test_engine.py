@@ -179,6 +179,40 @@ def test_ctrl_c_stops_between_results(tmp_path: Path) -> None:
     assert signal.getsignal(signal.SIGINT) is before
 
 
+def test_sigterm_does_what_ctrl_c_does(tmp_path: Path) -> None:
+    """In `demewalk run` and `master` (master/cli.py): inside the engine's block SIGTERM stops it
+    between results; outside it, it raises KeyboardInterrupt; an ignored SIGHUP (nohup) stays ignored."""
+    from demewalk.master.cli import signals_as_ctrl_c
+
+    path = tmp_path / "term.sqlite"
+    rid = fresh_run(path)
+
+    def terminated(jobs: list[EvalJob]) -> Iterator[EvalResult]:
+        for k, job in enumerate(jobs):
+            if k == 4:
+                os.kill(os.getpid(), signal.SIGTERM)
+            yield fake_result(job)
+
+    before = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGHUP)
+    signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    try:
+        with signals_as_ctrl_c([signal.SIGTERM, signal.SIGHUP]) as received:
+            with Store(path) as store:
+                engine = Engine(store, rid, CFG, LAYOUT, terminated)
+                with stop_on_sigint(engine):
+                    progress = engine.run(GENERATIONS)
+                assert progress.stopped and store.count_evaluations(rid) == 5
+            assert received == [signal.SIGTERM]
+            os.kill(os.getpid(), signal.SIGHUP)  # ignored, as before
+            with pytest.raises(KeyboardInterrupt):
+                os.kill(os.getpid(), signal.SIGTERM)  # outside the engine: the hard stop
+            assert received == [signal.SIGTERM, signal.SIGTERM]
+        assert signal.getsignal(signal.SIGHUP) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGHUP, before[1])
+    assert signal.getsignal(signal.SIGTERM) is before[0]
+
+
 def test_a_restart_dispatches_only_the_missing_jobs(tmp_path: Path) -> None:
     path = tmp_path / "m.sqlite"
     rid = fresh_run(path)

@@ -2,6 +2,7 @@
 
 import io
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -12,7 +13,7 @@ import pytest
 
 from demewalk.master.run_cmd import run_local
 from demewalk.master.store import Store
-from tests.cluster_helpers import cheap_config, history
+from tests.cluster_helpers import cheap_config, descendants, history, kill_left, wait_gone
 
 GENERATIONS = 3
 ROOT = Path(__file__).resolve().parents[1]
@@ -160,3 +161,103 @@ def test_a_config_change_that_breaks_the_stored_genomes_is_refused(tmp_path):
     with pytest.raises(ConfigError, match="genome layout"):
         run_local(db, bigger, name="main", generations=2, processes=1, single_process=True, allow_change=True,
                   out=io.StringIO())
+
+
+def _generation(db) -> int:
+    """The run's current generation in db (0 until the file and its run exist)."""
+    from demewalk.master.store import StoreError
+
+    try:
+        with Store(db, create=False) as s:
+            return s.run_by_name("main").generation
+    except StoreError:
+        return 0
+
+
+def _start_run(tmp_path, name: str, *args: str) -> tuple[list[str], subprocess.Popen[bytes]]:
+    """`demewalk run` of the cheap config to GENERATIONS with args, in a session of its own (a signal
+    sent to it reaches it alone, as `kill PID` does); its output in tmp_path/name.out and .err."""
+    cfg_file = tmp_path / "cfg.json"
+    cfg_file.write_text(cheap_config().canonical_json())
+    cmd = [sys.executable, "-m", "demewalk.master.cli", "run", "--db", str(tmp_path / "run.db"), "--config",
+           str(cfg_file), "--generations", str(GENERATIONS), *args]
+    with open(tmp_path / f"{name}.out", "wb") as out, open(tmp_path / f"{name}.err", "wb") as err:
+        return cmd, subprocess.Popen(cmd, cwd=ROOT, stdout=out, stderr=err, start_new_session=True)
+
+
+def _wait_until(proc: subprocess.Popen[bytes], err, pred, what: str) -> None:
+    deadline = time.monotonic() + 300
+    while not pred():
+        assert proc.poll() is None, err.read_text()[-3000:]
+        assert time.monotonic() < deadline, f"the run made no progress: {what}"
+        time.sleep(0.2)  # polling the database file, not synchronising on elapsed time
+
+
+def _worker_tree(proc: subprocess.Popen[bytes], evaluators: int):
+    """The processes under a `demewalk run`: its workers' service and, under it, its evaluating processes."""
+    tree = descendants(proc.pid)
+    (service,) = [p for p in tree if p.ppid == proc.pid]
+    assert "demewalk.worker.service" in service.cmdline, tree
+    assert len([p for p in tree if "spawn_main" in p.cmdline and p.ppid == service.pid]) == evaluators, tree
+    return tree
+
+
+def test_sigterm_stops_a_run_and_its_local_workers_and_the_same_command_resumes_it(tmp_path, reference):
+    """`kill PID` (systemd, docker stop, a batch scheduler) on `demewalk run --processes 2` after a
+    generation: the Ctrl-C stop. Exit code 143, one line saying how to resume, none of its worker
+    processes left, every committed result kept; the same command then finishes the uninterrupted run."""
+    db = tmp_path / "run.db"
+    cmd, first = _start_run(tmp_path, "first", "--processes", "2")
+    tree = []
+    try:
+        _wait_until(first, tmp_path / "first.err", lambda: _generation(db) >= 1, "no generation committed")
+        tree = _worker_tree(first, 2)
+        first.send_signal(signal.SIGTERM)
+        rc = first.wait(timeout=120)
+        left = wait_gone(tree, 60)
+    finally:
+        if first.poll() is None:
+            first.kill()
+            first.wait(timeout=30)
+        kill_left(tree)
+    out, err = (tmp_path / "first.out").read_text(), (tmp_path / "first.err").read_text()
+    assert rc == 128 + signal.SIGTERM, err[-3000:]
+    assert "Traceback" not in err, err[-3000:]
+    assert left == [], "processes of the run's workers outlived it"
+    with Store(db, create=False) as s:
+        s.check_integrity()
+        g = s.run_by_name("main").generation
+    assert 1 <= g < GENERATIONS, "it was stopped after a generation and before the end"
+    assert [ln for ln in out.splitlines() if ln.startswith("stopped")] == [
+        f"stopped at generation {g}; run the same command again to resume"]
+    kept = history(db)["evaluations"]
+    done = sum(1 for job in kept if job.startswith(f"main:{g}:"))  # results of generation g committed at the stop
+
+    with open(tmp_path / "second.out", "wb") as fh:
+        second = subprocess.run(cmd, cwd=ROOT, stdout=fh, stderr=subprocess.PIPE, timeout=600)
+    assert second.returncode == 0, second.stderr.decode()[-3000:]
+    out = (tmp_path / "second.out").read_text()
+    assert f"generation {g}, target {GENERATIONS}" in out.splitlines()[0]
+    # it dispatched only the jobs of generation g whose results were not committed before the stop
+    assert re.search(rf"^gen {g:5d} \| {30 - done:4d} evals", out, re.M), out
+    got = history(db)
+    assert {job: got["evaluations"][job] for job in kept} == kept
+    assert got == reference
+
+
+def test_a_killed_run_takes_its_local_workers_with_it(tmp_path):
+    """kill -9 of `demewalk run --processes 2`: no `finally` runs, yet its workers' service and the
+    evaluating processes under it stop (the kernel signals the service when its parent dies)."""
+    _, proc = _start_run(tmp_path, "run", "--processes", "2")
+    tree = []
+    try:
+        _wait_until(proc, tmp_path / "run.err", lambda: _committed(tmp_path / "run.db") >= 1, "no result")
+        tree = _worker_tree(proc, 2)
+        proc.kill()
+        assert proc.wait(timeout=30) == -signal.SIGKILL
+        assert wait_gone(tree, 60) == [], "processes of the run's workers outlived it"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=30)
+        kill_left(tree)
