@@ -91,8 +91,8 @@ def pick_run(store: Store, name: str | None) -> RunRecord:
     raise VizError(f"no run named {name!r} in {str(store.path)!r}; runs: {', '.join(r.name for r in runs)}")
 
 
-def _ranges(values: list[int]) -> str:
-    """1, 2, 3, 7 -> "1-3, 7"."""
+def number_ranges(values: list[int]) -> str:
+    """Whole numbers as runs: 1, 2, 3, 7 -> "1-3, 7"."""
     out: list[str] = []
     for v in sorted(set(values)):
         if out and v == int(out[-1].split("-")[-1]) + 1:
@@ -155,14 +155,14 @@ def pick_best(store: Store, run: RunRecord, deme: int, generation: int | None = 
         pair = store.best(run.id, deme)
         if pair is None:
             have = demes_with_best(store, run)
-            where = f"demes with a best: {_ranges(have)}" if have else (
+            where = f"demes with a best: {number_ranges(have)}" if have else (
                 f"no deme has one yet (run {run.name!r} is at generation {run.generation})")
             raise VizError(f"deme {deme} has no stored best; {where}")
     else:
         pair = _best_at(store, run, deme, generation)
         if pair is None:
             gens = [s.generation for s in store.deme_stats(run.id) if s.deme == deme and s.best_individual is not None]
-            where = (f"generations with a best of deme {deme}: {_ranges(gens)}" if gens
+            where = (f"generations with a best of deme {deme}: {number_ranges(gens)}" if gens
                      else f"deme {deme} has none in any completed generation")
             raise VizError(f"deme {deme} has no stored best in generation {generation}; {where}")
     ind, ev = pair

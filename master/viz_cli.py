@@ -3,7 +3,8 @@
 `register(subparsers)` adds them to the `demewalk` parser; `python -m demewalk.master.viz_cli ...` runs them
 alone. Each reads a run's SQLite database (`--run NAME` picks a run, default the file's first).
 This module holds the commands that read the run's records (plot, export, report, progress,
-verify); the ones that walk a controller again (filmstrip, animate, replay) are walk_cli's. Expected
+verify; `export --select` also tries the deme's bests again, master/selection.py); the ones that walk
+a controller again (filmstrip, animate, replay) are walk_cli's. Expected
 failures (no such run, deme or generation; a foreign file; a format that cannot be written) print
 one line on stderr and exit with 2 (cli_support). Heavy modules are imported inside the handlers,
 so that registering the commands costs nothing.
@@ -15,10 +16,15 @@ import argparse
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from demewalk.common.argtypes import positive_int
+from demewalk.common.argtypes import nonnegative_int, positive_int
 from demewalk.master import walk_cli
 from demewalk.master.cli_support import StderrProgress, add_deme_generation_args, add_run_args, guarded, open_run
+
+if TYPE_CHECKING:
+    from demewalk.master.export import Best
+    from demewalk.master.selection import Outcome, Selection
 
 # --------------------------------------------------------------------------------------------
 # Handlers
@@ -39,25 +45,66 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
 @guarded
 def cmd_export(args: argparse.Namespace) -> int:
-    from demewalk.master.export import export_controller, pick_best
+    from demewalk.master import selection as sel
+    from demewalk.master.export import VizError, export_controller, pick_best
 
+    if args.select is None:
+        given = [f for f, v in (("--select-seed", args.select_seed), ("--since-generation", args.since_generation),
+                                ("--candidates", args.candidates), ("--processes", args.processes)) if v is not None]
+        if given:
+            raise VizError(f"{', '.join(given)} {'needs' if len(given) == 1 else 'need'} --select N")
+    elif args.generation is not None:
+        raise VizError("--select chooses among the deme's generations; it cannot be combined with --generation")
+    seed = sel.DEFAULT_SEED if args.select_seed is None else args.select_seed
+    seeds = sel.selection_seeds(args.select, seed) if args.select is not None else ()
     store, run = open_run(args)
     with store:
-        best = pick_best(store, run, args.deme, args.generation)
-    extra: dict[str, object] = {}
-    if args.archive:
-        from demewalk.master.archive import describe_archive
-        from demewalk.master.export import VizError
-
-        # The archive the run was continued from: the file then says where its genome can be found again.
-        info = describe_archive(args.archive)
-        if info.run_name != run.name:
-            raise VizError(f"{args.archive!r} holds run {info.run_name!r}, not {run.name!r}")
-        extra = {"archive": Path(args.archive).name, "archive_sha256": info.sha256,
-                 "archive_generation": info.generation}
+        extra = _archive_provenance(args.archive, run.name) if args.archive else {}
+        bests = [pick_best(store, run, args.deme, args.generation)] if args.select is None else sel.candidates(
+            store, run, args.deme, args.since_generation,
+            sel.DEFAULT_CANDIDATES if args.candidates is None else args.candidates)
+    best = bests[0]
+    if args.select is not None:
+        chosen = _select(bests, seeds, seed, args.processes or 1)
+        best = chosen.chosen
+        extra.update(chosen.provenance())
     out = export_controller(best, args.out, provenance=extra)
     print(f"wrote {out}: {best.label}, individual {best.individual.id} of run {run.name!r}")
     return 0
+
+
+def _archive_provenance(archive: str, run_name: str) -> dict[str, object]:
+    """What a controller file's provenance says of the run's archive (demewalk archive)."""
+    from demewalk.master.archive import describe_archive
+    from demewalk.master.export import VizError
+
+    # The archive the run was continued from: the file then says where its genome can be found again.
+    info = describe_archive(archive)
+    if info.run_name != run_name:
+        raise VizError(f"{archive!r} holds run {info.run_name!r}, not {run_name!r}")
+    return {"archive": Path(archive).name, "archive_sha256": info.sha256, "archive_generation": info.generation}
+
+
+def _select(bests: list[Best], seeds: tuple[int, ...], seed: int, processes: int) -> Selection:
+    """export --select: try the candidates, print them ranked, and say which one was chosen."""
+    from demewalk.common.deme_tests import ladder
+    from demewalk.master import selection as sel
+    from demewalk.master.export import number_ranges
+
+    deme = bests[-1].evaluation.deme
+    test_s = ladder(bests[-1].config)[deme].end_s
+    print(f"deme {deme}: {len(bests)} stored best(s), generations "
+          f"{number_ranges([b.evaluation.generation for b in bests])}, each tried on the deme's {test_s:g} s "
+          f"test under {len(seeds)} held-out conditions (seed {seed})", flush=True)
+
+    def show(o: Outcome) -> None:
+        print(f"  generation {o.generation}: survived {o.n_survived} of {len(o.times_s)}, "
+              f"mean time {o.mean_time_s:.2f} s", file=sys.stderr, flush=True)
+
+    outcomes = sel.try_candidates(bests, seeds, processes=processes, on_outcome=show)
+    chosen = sel.choose(bests, outcomes, len(seeds), seed)
+    print("\n".join(sel.format_table(chosen)))
+    return chosen
 
 
 @guarded
@@ -149,6 +196,20 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--out", required=True, metavar="FILE", help="the controller file to write (JSON)")
     p.add_argument("--archive", metavar="FILE",
                    help="the run's archive (demewalk archive), named with its SHA-256 in the file's provenance")
+    p.add_argument("--select", type=positive_int, metavar="N",
+                   help="choose among the deme's stored bests (one per generation) by N held-out trials on its "
+                        "test instead of the latest in-run score: the most surviving the whole test, then mean "
+                        "time survived, mean score, later generation; the file's provenance records it")
+    p.add_argument("--select-seed", type=nonnegative_int, metavar="S",
+                   help="seed of the selection's conditions (default 777); 555 is refused: it gives the "
+                        "held-out test's own conditions (ladder-check --seed 555), so the test would no "
+                        "longer be held out")
+    p.add_argument("--since-generation", type=nonnegative_int, metavar="G0",
+                   help="with --select: only the bests of generation G0 on (default: all)")
+    p.add_argument("--candidates", type=positive_int, metavar="M",
+                   help="with --select: try the M most recent bests at most (default 50)")
+    p.add_argument("--processes", type=positive_int, metavar="P",
+                   help="with --select: run the trials in P worker processes (default 1: this one)")
     p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("report", help="an HTML report of the run: index.html and its images in DIR")

@@ -111,6 +111,8 @@ CASES: list[tuple[tuple[str, ...], str, str | None]] = [
     (("animate", "fresh.db", "--deme", "0", "--out", "walk.txt"), "walk.txt", "walk.txt"),
     (("replay", "fresh.db"), "", None),  # no display here, or no --deme: either way one line
     (("export", "fresh.db", "--deme", "0", "--out", "best.json"), "no stored best", "best.json"),
+    (("export", "fresh.db", "--deme", "0", "--select", "5", "--generation", "3", "--out", "best.json"),
+     "cannot be combined with --generation", "best.json"),
     (("report", "fresh.db", "--out", "rep"), "no completed generation", "rep"),
     (("progress", "fresh.db", "--every", "0"), "not at least 1", None),
     (("verify", "fresh.db"), "no completed generation", None),

@@ -1,0 +1,291 @@
+"""Choosing a deme's best controller by held-out trials instead of by its in-run score.
+
+The in-run score of a deme's best is the mean of n_trials trials under its generation's common
+conditions: the best of the latest generation is the one that did best on one small draw, partly
+by luck. Here the stored bests of many generations of the deme (one per generation that has one)
+are each tried again on the deme's test under the same N held-out conditions, and the one that
+does best there is chosen:
+
+1. the share of conditions in which it survives the whole test,
+2. then its mean time survived (s),
+3. then its mean trial total (score units),
+4. then the later generation.
+
+The selection's conditions must be disjoint from those that later judge the chosen controller,
+or the judgement is no longer held out: choosing the best of 50 candidates on the test's own
+conditions picks the one luckiest on them, and the test then reports that luck as skill. The
+project judges its controllers on held-out conditions of seed TEST_SEED (`demewalk ladder-check
+--seed 555`); held_out_seeds(seed, n) is a prefix of held_out_seeds(seed, m) for m > n, so the
+same seed would give the same conditions whatever N. Selection therefore refuses that seed, and
+defaults to DEFAULT_SEED; any other seed's conditions are independent 63-bit draws, which meet
+the test's with a chance of about N * 20 / 2**63.
+
+rank() is a pure function of the trial outcomes; try_candidates() is the one place trials run,
+in this process or in spawned worker processes (the results are the same: a trial is a pure
+function of genome, test, seed and config); the command line is master/viz_cli's export.
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+import multiprocessing.util
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Final
+
+import numpy as np
+import numpy.typing as npt
+
+from demewalk.common.config import RunConfig
+from demewalk.common.deme_tests import DemeTest, ladder
+from demewalk.common.seeding import held_out_seeds
+from demewalk.master.export import Best, VizError, number_ranges, pick_best
+from demewalk.master.store import RunRecord, Store
+
+if TYPE_CHECKING:
+    from demewalk.worker.trial import TrialRunner
+
+#: The seed of the held-out conditions that judge the project's controllers (docs/results.md).
+TEST_SEED: Final = 555
+#: The default seed of the selection's conditions: anything but TEST_SEED.
+DEFAULT_SEED: Final = 777
+#: How many of the deme's most recent stored bests are tried, by default.
+DEFAULT_CANDIDATES: Final = 50
+#: A trial survived the whole test if its time survived reaches the test's length within this (s).
+SURVIVED_TOL_S: Final = 1e-9
+
+
+@dataclass(frozen=True, slots=True)
+class Outcome:
+    """One candidate's held-out trials on its deme's test."""
+
+    generation: int  # the generation whose best it was
+    individual_id: int
+    in_run_score: float | None  # its stored score in the run, score units
+    test_length_s: float  # the deme's test, from the start of the walk, s
+    times_s: tuple[float, ...]  # time survived in each held-out trial, s
+    totals: tuple[float, ...]  # each trial's total, score units
+
+    @property
+    def n_survived(self) -> int:
+        """Trials in which it survived the whole test."""
+        return sum(t >= self.test_length_s - SURVIVED_TOL_S for t in self.times_s)
+
+    @property
+    def survived_share(self) -> float:
+        """Share of the held-out trials in which it survived the whole test, 0..1."""
+        return self.n_survived / len(self.times_s)
+
+    @property
+    def mean_time_s(self) -> float:
+        """Mean time survived over the held-out trials, s."""
+        return float(np.mean(self.times_s))
+
+    @property
+    def mean_score(self) -> float:
+        """Mean trial total over the held-out trials, score units."""
+        return float(np.mean(self.totals))
+
+
+def rank(outcomes: Sequence[Outcome]) -> list[Outcome]:
+    """The outcomes best first: by survived share, then mean time, then mean score, then the later generation.
+
+    Candidates equal in all four keep their given order (the sort is stable).
+    """
+    return sorted(outcomes, key=lambda o: (-o.survived_share, -o.mean_time_s, -o.mean_score, -o.generation))
+
+
+def selection_seeds(n_conditions: int, seed: int = DEFAULT_SEED) -> tuple[int, ...]:
+    """The selection's n_conditions held-out trial seeds; the test's seed is refused (see the module)."""
+    if n_conditions < 1:
+        raise VizError(f"--select must be at least 1 condition, got {n_conditions}")
+    if seed == TEST_SEED:
+        raise VizError(f"--select-seed {TEST_SEED} gives the held-out test's own conditions (ladder-check --seed "
+                       f"{TEST_SEED}); choosing by them would select on the test set: use another seed "
+                       f"(default {DEFAULT_SEED})")
+    if seed < 0:
+        raise VizError(f"--select-seed must be >= 0, got {seed}")
+    return held_out_seeds(seed, n_conditions)
+
+
+def candidates(
+    store: Store, run: RunRecord, deme: int, since_generation: int | None = None, limit: int = DEFAULT_CANDIDATES
+) -> list[Best]:
+    """The deme's stored bests, one per generation from since_generation on: the `limit` most recent, oldest first.
+
+    A generation whose best has no stored genome is skipped. A deme with no stored best at all is
+    pick_best's error; one with none from since_generation on names the generations it has.
+    """
+    if limit < 1:
+        raise VizError(f"--candidates must be at least 1, got {limit}")
+    pick_best(store, run, deme)  # the deme exists and has a stored best, or the usual error
+    gens = sorted({s.generation for s in store.deme_stats(run.id)
+                   if s.deme == deme and s.best_individual is not None}, reverse=True)
+    g0 = 0 if since_generation is None else since_generation
+    picked: list[Best] = []
+    for g in gens:
+        if g < g0 or len(picked) == limit:
+            break
+        try:
+            picked.append(pick_best(store, run, deme, g))
+        except VizError:  # its genome was pruned
+            continue
+    if not picked:
+        raise VizError(f"deme {deme} has no stored best from generation {g0} on; "
+                       f"generations with a best of deme {deme}: {number_ranges(gens)}")
+    return picked[::-1]
+
+
+# --------------------------------------------------------------------------------------------
+# Running the trials
+
+
+def held_out_trials(
+    runner: TrialRunner, genome: npt.NDArray[np.float32], test: DemeTest, seeds: Sequence[int]
+) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """Times survived (s) and totals (score units) of genome's trials on test under these seeds."""
+    trials = [runner.run_trial(genome, test, s) for s in seeds]
+    return tuple(t.time_survived_s for t in trials), tuple(t.total for t in trials)
+
+
+class _Runners:
+    """One TrialRunner per config (a run's config may change between the candidates' generations)."""
+
+    def __init__(self) -> None:
+        self._by_config: dict[str, TrialRunner] = {}
+
+    def get(self, cfg: RunConfig) -> TrialRunner:
+        from demewalk.worker.trial import TrialRunner
+
+        key = cfg.digest()
+        if key not in self._by_config:
+            self._by_config[key] = TrialRunner(cfg)
+        return self._by_config[key]
+
+    def close(self) -> None:
+        for r in self._by_config.values():
+            r.close()
+        self._by_config.clear()
+
+
+#: A candidate as sent to a worker process: config JSON, genome bytes, deme, seeds.
+_Task = tuple[str, bytes, int, tuple[int, ...]]
+
+_WORKER_RUNNERS: _Runners | None = None  # a pool worker's runners
+_WORKER_CONFIGS: dict[str, RunConfig] = {}
+
+
+def _init_worker() -> None:
+    global _WORKER_RUNNERS
+    _WORKER_RUNNERS = _Runners()
+    # A worker ends normally after the pool is closed; its runners then delete their snapshot folders.
+    multiprocessing.util.Finalize(None, _WORKER_RUNNERS.close, exitpriority=10)
+
+
+def _worker_trials(task: _Task) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    assert _WORKER_RUNNERS is not None, "pool worker used before its initialiser ran"
+    cfg_json, genome, deme, seeds = task
+    cfg = _WORKER_CONFIGS.get(cfg_json)
+    if cfg is None:
+        cfg = _WORKER_CONFIGS[cfg_json] = RunConfig.from_stored(cfg_json)
+    runner = _WORKER_RUNNERS.get(cfg)
+    return held_out_trials(runner, runner.layout.from_bytes(genome), runner.tests[deme], seeds)
+
+
+def _results(bests: Sequence[Best], seeds: tuple[int, ...], processes: int) -> Iterator[
+        tuple[tuple[float, ...], tuple[float, ...]]]:
+    """Each candidate's (times, totals), in the candidates' order."""
+    if processes <= 1 or len(bests) <= 1:
+        runners = _Runners()
+        try:
+            for b in bests:
+                runner = runners.get(b.config)
+                yield held_out_trials(runner, b.genome, runner.tests[b.evaluation.deme], seeds)
+        finally:
+            runners.close()
+        return
+    tasks: list[_Task] = []
+    for b in bests:
+        assert b.individual.genome is not None  # pick_best gives stored genomes only
+        tasks.append((b.config.model_dump_json(), b.individual.genome, b.evaluation.deme, seeds))
+    # spawn: a fresh interpreter per worker, with no PyBullet client or store connection inherited.
+    pool = mp.get_context("spawn").Pool(min(processes, len(bests)), initializer=_init_worker)
+    try:
+        yield from pool.imap(_worker_trials, tasks, chunksize=1)
+    except BaseException:
+        pool.terminate()
+        pool.join()
+        raise
+    pool.close()
+    pool.join()
+
+
+def try_candidates(
+    bests: Sequence[Best],
+    seeds: Sequence[int],
+    processes: int = 1,
+    on_outcome: Callable[[Outcome], None] | None = None,
+) -> list[Outcome]:
+    """Each candidate's trials on its deme's test under the seeds, in the candidates' order.
+
+    processes > 1 runs them in that many spawned worker processes; the outcomes are the same.
+    """
+    out: list[Outcome] = []
+    for b, (times, totals) in zip(bests, _results(bests, tuple(seeds), processes), strict=True):
+        e = b.evaluation
+        o = Outcome(e.generation, b.individual.id, e.score, float(ladder(b.config)[e.deme].end_s), times, totals)
+        out.append(o)
+        if on_outcome is not None:
+            on_outcome(o)
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# The selection
+
+
+@dataclass(frozen=True, slots=True)
+class Selection:
+    """The chosen candidate and how every candidate did (ranked, best first)."""
+
+    chosen: Best
+    ranked: tuple[Outcome, ...]
+    n_conditions: int
+    seed: int
+
+    @property
+    def outcome(self) -> Outcome:
+        """The chosen candidate's outcome."""
+        return self.ranked[0]
+
+    def provenance(self) -> dict[str, Any]:
+        """What the controller file's provenance says of the selection."""
+        o = self.outcome
+        return {"selection": {
+            "by": "held-out trials on the deme's test: survived share, then mean time, mean score, later generation",
+            "n_conditions": self.n_conditions, "seed": self.seed, "test_length_s": o.test_length_s,
+            "candidates": len(self.ranked), "generations": number_ranges([r.generation for r in self.ranked]),
+            "survived_share": o.survived_share, "mean_time_s": o.mean_time_s, "mean_score": o.mean_score,
+        }}
+
+
+def choose(bests: Sequence[Best], outcomes: Sequence[Outcome], n_conditions: int, seed: int) -> Selection:
+    """The selection made from these candidates' outcomes (in the same order)."""
+    if not bests or len(bests) != len(outcomes):
+        raise ValueError(f"{len(bests)} candidates but {len(outcomes)} outcomes")
+    ranked = tuple(rank(outcomes))
+    by_generation = {b.evaluation.generation: b for b in bests}
+    return Selection(by_generation[ranked[0].generation], ranked, n_conditions, seed)
+
+
+def format_table(sel: Selection) -> list[str]:
+    """The ranked candidates as text lines, the chosen one first and marked with '*'."""
+    n = sel.n_conditions
+    lines = [f"{'':1} {'generation':>10} {'individual':>10} {'in-run score':>12} {'survived':>8} "
+             f"{'of ' + str(n):>5} {'mean time s':>11} {'mean score':>10}"]
+    for i, o in enumerate(sel.ranked):
+        score = "failed" if o.in_run_score is None or not math.isfinite(o.in_run_score) else f"{o.in_run_score:.2f}"
+        lines.append(f"{'*' if i == 0 else ' ':1} {o.generation:>10} {o.individual_id:>10} {score:>12} "
+                     f"{o.survived_share:>8.0%} {o.n_survived:>5} {o.mean_time_s:>11.2f} {o.mean_score:>10.2f}")
+    return lines
