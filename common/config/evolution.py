@@ -69,8 +69,11 @@ class EvolutionConfig(Section):
             "none for deme 0"
         ),
     )
+    # 0.7, not 0.8: with the errors at about 11 % of the score, 0.8 asked a resident to survive about
+    # 90 % of its test in the mean of five trials, which the front demes' bests met only on easy draws,
+    # so the deme at the walk's hard point stood empty most generations (docs/results.md).
     threshold_fraction: float = Field(
-        default=0.8,
+        default=0.7,
         ge=0.0,
         le=10.0,
         description=(
