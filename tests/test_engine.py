@@ -299,6 +299,29 @@ def test_single_deme_mode_runs_the_last_test_with_everyone(tmp_path: Path) -> No
         assert {(s.deme, s.n_offspring, s.threshold) for s in store.deme_stats(rid)} == {(5, 24, None)}
 
 
+def test_a_single_deme_history_does_not_depend_on_the_threshold_fraction(tmp_path: Path) -> None:
+    # control-r6 changed evolution.threshold_fraction mid-run with its ladder (docs/results.md): the
+    # claim that its history is the one it would have had rests on this.
+    def cfg(fraction: float) -> RunConfig:
+        evo = {**EVO, "thresholds": None, "threshold_fraction": fraction, "single_deme": True}
+        return RunConfig.model_validate({"evolution": evo, "trial": TRIAL})
+
+    straight, changed = tmp_path / "straight.sqlite", tmp_path / "changed.sqlite"
+    fresh_run(straight, cfg(0.8))
+    run_to(straight, 5, cfg=cfg(0.8))
+    fresh_run(changed, cfg(0.8))
+    run_to(changed, 2, cfg=cfg(0.8))
+    lower = cfg(0.1)
+    with Store(changed) as store:
+        rid = store.run_by_name("r").id
+        Engine(store, rid, lower, LAYOUT, in_order, allow_config_change=True).run(5)
+        assert [c.generation for c in store.config_changes(rid)] == [2]
+    a, b = dump(straight), dump(changed)
+    for table in ("individuals", "evaluations", "genomes", "deme_stats", "generations"):
+        assert a[table] == b[table], table
+    assert a["evaluations"]
+
+
 def test_a_changed_config_is_refused_unless_allowed_and_then_recorded(tmp_path: Path) -> None:
     path = tmp_path / "cc.sqlite"
     rid = fresh_run(path)
