@@ -10,6 +10,8 @@ from pydantic import BaseModel, ConfigDict, Field
 
 PROTOCOL_VERSION = 1
 N_TRIALS = 5
+#: The most trial seeds one job carries.
+MAX_TRIAL_SEEDS = 64
 
 
 class Message(BaseModel):
@@ -27,7 +29,7 @@ class EvalJob(Message):
     generation: int = Field(ge=0)
     deme: int = Field(ge=0)
     genome: bytes
-    trial_seeds: tuple[int, ...] = Field(min_length=1, max_length=64)
+    trial_seeds: tuple[int, ...] = Field(min_length=1, max_length=MAX_TRIAL_SEEDS)
     config_digest: str = Field(min_length=64, max_length=64)
 
 
