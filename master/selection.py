@@ -21,30 +21,28 @@ defaults to DEFAULT_SEED; any other seed's conditions are independent 63-bit dra
 the test's with a chance of about N * 20 / 2**63.
 
 rank() is a pure function of the trial outcomes; try_candidates() is the one place trials run,
-in this process or in spawned worker processes (the results are the same: a trial is a pure
-function of genome, test, seed and config); the command line is master/viz_cli's export.
+through master/local's LocalEvaluator, in this process or in spawned worker processes (the results
+are the same: a trial is a pure function of genome, test, seed and config); the command line is
+master/viz_cli's export.
 """
 
 from __future__ import annotations
 
 import math
-import multiprocessing as mp
-import multiprocessing.util
 from collections.abc import Callable, Iterator, Sequence
+from contextlib import closing
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Final
+from itertools import groupby
+from typing import Any, Final
 
 import numpy as np
-import numpy.typing as npt
 
-from demewalk.common.config import RunConfig
-from demewalk.common.deme_tests import DemeTest, ladder
+from demewalk.common.deme_tests import ladder
+from demewalk.common.messages import TrialResult
 from demewalk.common.seeding import held_out_seeds
 from demewalk.master.export import Best, VizError, number_ranges, pick_best
+from demewalk.master.local import LocalEvaluator, TrialCase
 from demewalk.master.store import RunRecord, Store
-
-if TYPE_CHECKING:
-    from demewalk.worker.trial import TrialRunner
 
 #: The seed of the held-out conditions that judge the project's controllers (docs/results.md).
 TEST_SEED: Final = 555
@@ -141,84 +139,21 @@ def candidates(
 # Running the trials
 
 
-def held_out_trials(
-    runner: TrialRunner, genome: npt.NDArray[np.float32], test: DemeTest, seeds: Sequence[int]
-) -> tuple[tuple[float, ...], tuple[float, ...]]:
-    """Times survived (s) and totals (score units) of genome's trials on test under these seeds."""
-    trials = [runner.run_trial(genome, test, s) for s in seeds]
-    return tuple(t.time_survived_s for t in trials), tuple(t.total for t in trials)
+def _results(bests: Sequence[Best], seeds: tuple[int, ...], processes: int) -> Iterator[tuple[TrialResult, ...]]:
+    """Each candidate's trials, in the candidates' order.
 
-
-class _Runners:
-    """One TrialRunner per config (a run's config may change between the candidates' generations)."""
-
-    def __init__(self) -> None:
-        self._by_config: dict[str, TrialRunner] = {}
-
-    def get(self, cfg: RunConfig) -> TrialRunner:
-        from demewalk.worker.trial import TrialRunner
-
-        key = cfg.digest()
-        if key not in self._by_config:
-            self._by_config[key] = TrialRunner(cfg)
-        return self._by_config[key]
-
-    def close(self) -> None:
-        for r in self._by_config.values():
-            r.close()
-        self._by_config.clear()
-
-
-#: A candidate as sent to a worker process: config JSON, genome bytes, deme, seeds.
-_Task = tuple[str, bytes, int, tuple[int, ...]]
-
-_WORKER_RUNNERS: _Runners | None = None  # a pool worker's runners
-_WORKER_CONFIGS: dict[str, RunConfig] = {}
-
-
-def _init_worker() -> None:
-    global _WORKER_RUNNERS
-    _WORKER_RUNNERS = _Runners()
-    # A worker ends normally after the pool is closed; its runners then delete their snapshot folders.
-    multiprocessing.util.Finalize(None, _WORKER_RUNNERS.close, exitpriority=10)
-
-
-def _worker_trials(task: _Task) -> tuple[tuple[float, ...], tuple[float, ...]]:
-    assert _WORKER_RUNNERS is not None, "pool worker used before its initialiser ran"
-    cfg_json, genome, deme, seeds = task
-    cfg = _WORKER_CONFIGS.get(cfg_json)
-    if cfg is None:
-        cfg = _WORKER_CONFIGS[cfg_json] = RunConfig.from_stored(cfg_json)
-    runner = _WORKER_RUNNERS.get(cfg)
-    return held_out_trials(runner, runner.layout.from_bytes(genome), runner.tests[deme], seeds)
-
-
-def _results(bests: Sequence[Best], seeds: tuple[int, ...], processes: int) -> Iterator[
-        tuple[tuple[float, ...], tuple[float, ...]]]:
-    """Each candidate's (times, totals), in the candidates' order."""
-    if processes <= 1 or len(bests) <= 1:
-        runners = _Runners()
-        try:
-            for b in bests:
-                runner = runners.get(b.config)
-                yield held_out_trials(runner, b.genome, runner.tests[b.evaluation.deme], seeds)
-        finally:
-            runners.close()
-        return
-    tasks: list[_Task] = []
-    for b in bests:
-        assert b.individual.genome is not None  # pick_best gives stored genomes only
-        tasks.append((b.config.model_dump_json(), b.individual.genome, b.evaluation.deme, seeds))
-    # spawn: a fresh interpreter per worker, with no PyBullet client or store connection inherited.
-    pool = mp.get_context("spawn").Pool(min(processes, len(bests)), initializer=_init_worker)
-    try:
-        yield from pool.imap(_worker_trials, tasks, chunksize=1)
-    except BaseException:
-        pool.terminate()
-        pool.join()
-        raise
-    pool.close()
-    pool.join()
+    A run's config may change between the candidates' generations: each run of consecutive
+    candidates under one config has an evaluator of its own, in at most `processes` workers.
+    """
+    for _, same in groupby(bests, key=lambda b: b.config.digest()):
+        group = list(same)
+        workers = min(processes, len(group))
+        cases = []
+        for b in group:
+            assert b.individual.genome is not None  # pick_best gives stored genomes only
+            cases.append(TrialCase(b.evaluation.generation, b.evaluation.deme, b.individual.genome))
+        with LocalEvaluator(group[0].config, workers, in_process=workers <= 1) as evaluate:
+            yield from evaluate.trials(group[0].run.name, cases, seeds)
 
 
 def try_candidates(
@@ -232,12 +167,15 @@ def try_candidates(
     processes > 1 runs them in that many spawned worker processes; the outcomes are the same.
     """
     out: list[Outcome] = []
-    for b, (times, totals) in zip(bests, _results(bests, tuple(seeds), processes), strict=True):
-        e = b.evaluation
-        o = Outcome(e.generation, b.individual.id, e.score, float(ladder(b.config)[e.deme].end_s), times, totals)
-        out.append(o)
-        if on_outcome is not None:
-            on_outcome(o)
+    # closing: an on_outcome that raises stops the workers now, not when the generator is collected.
+    with closing(_results(bests, tuple(seeds), processes)) as results:
+        for b, trials in zip(bests, results, strict=True):
+            e = b.evaluation
+            o = Outcome(e.generation, b.individual.id, e.score, float(ladder(b.config)[e.deme].end_s),
+                        tuple(t.time_survived_s for t in trials), tuple(t.total for t in trials))
+            out.append(o)
+            if on_outcome is not None:
+                on_outcome(o)
     return out
 
 

@@ -6,6 +6,7 @@ against trials re-run here through TrialRunner, in this process and in spawned w
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 from pathlib import Path
@@ -13,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from demewalk.common.config import apply_overrides
 from demewalk.common.genome import GenomeLayout
 from demewalk.common.seeding import held_out_seeds
 from demewalk.master.export import VizError, config_at, pick_best, pick_run, read_controller
@@ -161,3 +163,48 @@ def test_bad_select_arguments_get_one_line(tiny_db: Path, tmp_path: Path) -> Non
     assert_clean_failure(run_cli("export", tiny_db, "--deme", 18, "--select", 3, "--out", out),
                          "deme 18 has no stored best")
     assert not out.exists()
+
+
+def _direct(b, seeds) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """A candidate's times and totals under seeds, from a TrialRunner of its own config."""
+    with TrialRunner(b.config) as runner:
+        trials = [runner.run_trial(b.genome, runner.tests[b.evaluation.deme], s) for s in seeds]
+    return tuple(t.time_survived_s for t in trials), tuple(t.total for t in trials)
+
+
+def test_candidates_are_tried_under_their_own_generations_configs(tiny_store) -> None:
+    # A run's config can change mid-history (config_changes): here the tiny run's bests of demes 0
+    # and 2 in runs of configs A, B, A, with B scoring time twice as high (the same genome layout).
+    run = pick_run(tiny_store, None)
+    a = run.config()
+    b = apply_overrides(a, [f"score.time_weight_per_s={2 * a.score.time_weight_per_s}"])
+    d0, d2 = candidates(tiny_store, run, 0), candidates(tiny_store, run, DEME)
+    bests = [d0[0], dataclasses.replace(d0[1], config=b), dataclasses.replace(d0[2], config=b), *d2]
+    assert [x.config.digest() for x in bests] == [a.digest(), b.digest(), b.digest(), a.digest(), a.digest()]
+    seeds = selection_seeds(2)
+    want = [_direct(x, seeds) for x in bests]
+    assert want[1] != _direct(d0[1], seeds), "config B should change the trials' totals"
+    for processes in (1, 3):
+        got = try_candidates(bests, seeds, processes=processes)
+        assert [(o.generation, o.individual_id) for o in got] == [
+            (x.evaluation.generation, x.individual.id) for x in bests]
+        assert [(o.times_s, o.totals) for o in got] == want
+
+
+def _snapshot_folders(where: Path) -> list[Path]:
+    return sorted(where.glob("demewalk-prewalk-*"))
+
+
+def test_worker_processes_leave_no_snapshot_folder_behind(tiny_store, tmp_path: Path,
+                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    # Each spawned worker's TrialRunner keeps its pre-walk snapshots in a temporary folder; the
+    # workers (fresh interpreters) take their temporary directory from TMPDIR.
+    monkeypatch.setenv("TMPDIR", str(tmp_path))
+    run = pick_run(tiny_store, None)
+    bests = candidates(tiny_store, run, 0)
+    during: list[int] = []
+    got = try_candidates(bests, selection_seeds(1), processes=2,
+                         on_outcome=lambda o: during.append(len(_snapshot_folders(tmp_path))))
+    assert len(got) == 3
+    assert min(during) >= 1, "the workers should keep their snapshots under TMPDIR while they run"
+    assert _snapshot_folders(tmp_path) == []
