@@ -16,20 +16,20 @@ from __future__ import annotations
 import csv
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
+from itertools import groupby
 from pathlib import Path
 from typing import TYPE_CHECKING, Final
 
 import numpy as np
 
-from demewalk.common.genome import GenomeLayout
+from demewalk.common.deme_tests import ladder
 from demewalk.common.seeding import held_out_seeds
 from demewalk.master.export import VizError, config_at
+from demewalk.master.local import LocalEvaluator, TrialCase
 from demewalk.master.store import RunRecord, Store
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
-
-    from demewalk.worker.trial import TrialRunner
 
 #: Trials per try on the whole task: the paper's five.
 DEFAULT_TRIALS: Final = 5
@@ -70,8 +70,6 @@ def run_progress(
     on_point: Callable[[ProgressPoint], None] | None = None,
 ) -> list[ProgressPoint]:
     """The run's best time survived in the whole task at every `every`-th completed generation."""
-    from demewalk.worker.trial import TrialRunner
-
     if n_trials < 1:
         raise VizError(f"--trials must be at least 1, got {n_trials}")
     done = [g for g in store.generations(run.id) if g.completed_at is not None]
@@ -83,39 +81,36 @@ def run_progress(
         if s.best_individual is not None:
             bests.setdefault(s.generation, []).append((s.deme, s.best_individual))
     seeds = held_out_seeds(seed, n_trials)
-    runners: dict[str, tuple[TrialRunner, GenomeLayout]] = {}
+    sampled = [(g, config_at(store, run, g)) for g in sample_generations([g.generation for g in done], every)]
     points: list[ProgressPoint] = []
-    try:
-        for g in sample_generations([g.generation for g in done], every):
-            cfg = config_at(store, run, g)
-            key = cfg.digest()
-            if key not in runners:
-                runners[key] = (TrialRunner(cfg), GenomeLayout.from_config(cfg.trajectory, cfg.network))
-            runner, layout = runners[key]
-            task = runner.tests[-1]
-            best: tuple[float, float, int, int] | None = None
-            tried = 0
-            for deme, ind_id in sorted(bests.get(g, [])):
-                ind = store.individual(run.id, ind_id)
-                if ind.genome is None:
+    # One evaluator for each run of sampled generations under one config (a run's config may change).
+    for _, same in groupby(sampled, key=lambda gc: gc[1].digest()):
+        same_cfg = list(same)
+        cfg = same_cfg[0][1]
+        tests = ladder(cfg)
+        task, whole = tests[-1], len(tests) - 1  # the last deme's test is the whole task
+        with LocalEvaluator(cfg, in_process=True) as evaluate:
+            for g, _ in same_cfg:
+                tried: list[tuple[int, int]] = []  # (deme, individual id)
+                cases: list[TrialCase] = []
+                for deme, ind_id in sorted(bests.get(g, [])):
+                    genome = store.individual(run.id, ind_id).genome
+                    if genome is not None:
+                        tried.append((deme, ind_id))
+                        cases.append(TrialCase(g, whole, genome))
+                best: tuple[float, float, int, int] | None = None
+                for (deme, ind_id), trials in zip(tried, evaluate.trials(run.name, cases, seeds), strict=True):
+                    t = float(np.mean([tr.time_survived_s for tr in trials]))
+                    sc = float(np.mean([tr.total for tr in trials]))
+                    if best is None or (t, sc, deme) > best[:3]:  # ties go to the higher deme
+                        best = (t, sc, deme, ind_id)
+                if best is None:
                     continue
-                genome = layout.from_bytes(ind.genome)
-                trials = [runner.run_trial(genome, task, s) for s in seeds]
-                tried += 1
-                t = float(np.mean([tr.time_survived_s for tr in trials]))
-                sc = float(np.mean([tr.total for tr in trials]))
-                if best is None or (t, sc, deme) > best[:3]:  # ties go to the higher deme
-                    best = (t, sc, deme, ind_id)
-            if best is None:
-                continue
-            point = ProgressPoint(g, int(so_far[g]), best[2], best[3], round(best[0], 6), round(best[1], 6),
-                                  float(task.end_s), tried)
-            points.append(point)
-            if on_point is not None:
-                on_point(point)
-    finally:
-        for runner, _ in runners.values():
-            runner.close()
+                point = ProgressPoint(g, int(so_far[g]), best[2], best[3], round(best[0], 6), round(best[1], 6),
+                                      float(task.end_s), len(tried))
+                points.append(point)
+                if on_point is not None:
+                    on_point(point)
     if not points:
         raise VizError(f"run {run.name!r} has no stored best genome in any completed generation")
     return points
