@@ -11,22 +11,43 @@ the walk the falls cluster says which part of the task the controller has not le
 from __future__ import annotations
 
 import argparse
+import functools
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from demewalk.common.config import RunConfig
+from demewalk.common.config import RunConfig, apply_overrides
+from demewalk.common.deme_tests import DemeTest
+from demewalk.common.messages import TrialResult
 from demewalk.common.seeding import held_out_seeds
 from demewalk.master.export import load_controller
+from demewalk.worker.controller import Controller
 from demewalk.worker.trial import TrialRunner
+from demewalk.worker.world import Measurement
+
+#: A hook at every control tick of the i-th trial: (i, walk time s, the measurement, the controller).
+TrialTickHook = Callable[[int, float, Measurement, Controller], None]
+
+
+def held_out_trials(
+    path: str, deme: int, n_conditions: int, seed: int, overrides: Sequence[str] = (),
+    on_tick: TrialTickHook | None = None,
+) -> tuple[DemeTest, list[TrialResult]]:
+    """Deme's test and the trials in it of the controller at `path` (or "zero": the zero genome under
+    the default config), one per held-out condition; overrides (`a.b=value`) change its config."""
+    cfg, genome = (RunConfig(), None) if path == "zero" else load_controller(path)
+    if overrides:
+        cfg = apply_overrides(cfg, list(overrides))
+    with TrialRunner(cfg) as runner:
+        test = runner.tests[deme]
+        g = runner.layout.zeros() if genome is None else runner.layout.check(genome)
+        return test, [runner.run_trial(g, test, s, on_tick=None if on_tick is None else functools.partial(on_tick, i))
+                      for i, s in enumerate(held_out_seeds(seed, n_conditions))]
 
 
 def fall_times(path: str, deme: int, n_conditions: int, seed: int) -> list[float]:
     """Times survived (s) of the controller at `path` (or "zero") in deme's test, one per condition."""
-    cfg, genome = (RunConfig(), None) if path == "zero" else load_controller(path)
-    with TrialRunner(cfg) as runner:
-        test = runner.tests[deme]
-        g = runner.layout.zeros() if genome is None else runner.layout.check(genome)
-        return [runner.run_trial(g, test, s).time_survived_s for s in held_out_seeds(seed, n_conditions)]
+    return [t.time_survived_s for t in held_out_trials(path, deme, n_conditions, seed)[1]]
 
 
 def main() -> None:

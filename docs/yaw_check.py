@@ -15,33 +15,25 @@ from __future__ import annotations
 import argparse
 
 import numpy as np
+from fall_times import held_out_trials  # this folder's script, found beside this one when run
 
-from demewalk.common.config import RunConfig, apply_overrides
-from demewalk.common.seeding import held_out_seeds
-from demewalk.master.export import load_controller
-from demewalk.worker.trial import TrialRunner
+from demewalk.worker.controller import Controller
+from demewalk.worker.world import Measurement
 
 YAW_LIMIT_RAD = 0.5
 
 
 def yaw_check(path: str, spin_m: float, deme: int, n_conditions: int, seed: int) -> tuple[int, float, float]:
     """(trials whose |yaw| passes YAW_LIMIT_RAD, share surviving the whole test, mean time survived s)."""
-    cfg, genome = (RunConfig(), None) if path == "zero" else load_controller(path)
-    cfg = apply_overrides(cfg, [f"world.foot_spinning_friction_m={spin_m}"])
-    turned, times = 0, []
-    with TrialRunner(cfg) as runner:
-        test = runner.tests[deme]
-        g = runner.layout.zeros() if genome is None else runner.layout.check(genome)
-        for s in held_out_seeds(seed, n_conditions):
-            peak = [0.0]
+    peaks = [0.0] * n_conditions  # largest |yaw| of each trial, rad
 
-            def hook(t: float, m, ctrl, peak: list[float] = peak) -> None:
-                peak[0] = max(peak[0], abs(m.torso_rpy[2]))
+    def hook(i: int, t: float, m: Measurement, ctrl: Controller) -> None:
+        peaks[i] = max(peaks[i], abs(m.torso_rpy[2]))
 
-            times.append(runner.run_trial(g, test, s, on_tick=hook).time_survived_s)
-            turned += peak[0] > YAW_LIMIT_RAD
-    t = np.array(times)
-    return turned, float(np.mean(t >= test.end_s - 1e-9)), float(t.mean())
+    test, trials = held_out_trials(path, deme, n_conditions, seed, [f"world.foot_spinning_friction_m={spin_m}"],
+                                   on_tick=hook)
+    t = np.array([tr.time_survived_s for tr in trials])
+    return sum(p > YAW_LIMIT_RAD for p in peaks), float(np.mean(t >= test.end_s - 1e-9)), float(t.mean())
 
 
 def main() -> None:
