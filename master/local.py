@@ -111,21 +111,20 @@ class LocalEvaluator:
 
     def close(self) -> None:
         """Let the workers finish their jobs and end normally (each deletes its snapshot folder); wait for them."""
-        if self._pool is not None:
-            self._pool.close()
-            self._pool.join()
-            self._pool = None
-        self._close_runner()
+        self._stop(at_once=False)
 
     def terminate(self) -> None:
         """Stop the workers at once, their jobs unfinished (after an error or an interrupt)."""
+        self._stop(at_once=True)
+
+    def _stop(self, at_once: bool) -> None:
         if self._pool is not None:
-            self._pool.terminate()
+            if at_once:
+                self._pool.terminate()
+            else:
+                self._pool.close()
             self._pool.join()
             self._pool = None
-        self._close_runner()
-
-    def _close_runner(self) -> None:
         if self._runner is not None:
             self._runner.close()
             self._runner = None
