@@ -94,6 +94,15 @@ def _bench_cluster_args(p: argparse.ArgumentParser) -> None:
 
 
 # -- runs ------------------------------------------------------------------------------------------
+def _config_request(args: argparse.Namespace) -> tuple[RunConfig | None, list[str]]:
+    """(cfg, overrides) for run and master: --config FILE, with its --set, is a whole config (checked
+    here, before anything is made); --set alone stays a list of overrides, to be laid on the stored
+    config of the run it resumes (or on the defaults for a new run)."""
+    if args.config:
+        return config_from_args(args), []
+    return None, list(args.overrides)
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     import os
     from pathlib import Path
@@ -101,7 +110,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from demewalk.master.dashboard.server import DashboardError
     from demewalk.master.run_cmd import DEMO_GENERATIONS, run_local, write_demo_pictures
 
-    cfg = config_from_args(args) if (args.config or args.overrides) else None
+    cfg, overrides = _config_request(args)
     generations = args.generations if args.generations is not None else (DEMO_GENERATIONS if args.demo else 50)
     db = Path(args.db or ("runs/demo.db" if args.demo else "runs/demewalk.db"))
     name = args.run or "main"
@@ -113,7 +122,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
               f"run {name!r} is already in {db}: resuming it, --from-archive is not used")
     try:
         outcome = run_local(db, cfg, name=name, generations=generations, processes=args.processes,
-                            single_process=args.single_process, lease_s=args.lease,
+                            single_process=args.single_process, overrides=overrides, lease_s=args.lease,
                             allow_change=args.allow_config_change, seed_from=[Path(p) for p in args.seed_from],
                             evaluations=args.evaluations, dashboard_port=args.dashboard,
                             spot_check=args.spot_check, on_mismatch=args.on_mismatch)
@@ -142,11 +151,11 @@ def _cmd_master(args: argparse.Namespace) -> int:
 
     from demewalk.master.run_cmd import run_master
 
-    cfg = config_from_args(args) if (args.config or args.overrides) else None
+    cfg, overrides = _config_request(args)
     outcome = run_master(Path(args.db), cfg, name=args.run, generations=args.generations, listen=args.listen,
-                         connect=args.connect, lease_s=args.lease, allow_change=args.allow_config_change,
-                         zenoh_config=args.zenoh_config, evaluations=args.evaluations,
-                         spot_check=args.spot_check, on_mismatch=args.on_mismatch)
+                         connect=args.connect, overrides=overrides, lease_s=args.lease,
+                         allow_change=args.allow_config_change, zenoh_config=args.zenoh_config,
+                         evaluations=args.evaluations, spot_check=args.spot_check, on_mismatch=args.on_mismatch)
     print(f"run {outcome.run_name!r} at generation {outcome.generation} in {outcome.db}")
     return INTERRUPTED if outcome.stopped else 0
 
@@ -221,7 +230,8 @@ def _add_run_commands(sub: Subparsers) -> None:
     p.add_argument("--dashboard", type=positive_int, nargs="?", const=8080, default=None, metavar="PORT",
                    help="serve the live dashboard on this machine's PORT (default 8080) while the run goes")
     p.add_argument("--allow-config-change", action="store_true",
-                   help="resume an existing run with a different config (recorded)")
+                   help="resume an existing run with a different config (recorded): --set alone changes "
+                        "the stored config, --config FILE replaces it")
     p.add_argument("--lease", type=positive_float, default=DEFAULT_LEASE_S, metavar="S",
                    help=f"seconds before a silent worker's job is re-issued (default {DEFAULT_LEASE_S:g})")
     p.add_argument("--seed-from", action="append", default=[], metavar="FILE",
@@ -240,7 +250,8 @@ def _add_run_commands(sub: Subparsers) -> None:
     p.add_argument("--lease", type=positive_float, default=DEFAULT_LEASE_S, metavar="S",
                    help=f"seconds before a silent worker's job is re-issued (default {DEFAULT_LEASE_S:g})")
     p.add_argument("--allow-config-change", action="store_true",
-                   help="resume an existing run with a different config (recorded)")
+                   help="resume an existing run with a different config (recorded): --set alone changes "
+                        "the stored config, --config FILE replaces it")
     _spot_args(p)
     config_args(p)
     zenoh_config_arg(p)

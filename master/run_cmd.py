@@ -1,9 +1,13 @@
 """`demewalk run`: start or resume a run in a SQLite file and evaluate it on this machine.
 
-A run is found by name in the database; if it exists it is resumed with its stored config (a
-different --config/--set is refused unless --allow-config-change, and then recorded). Progress is
-printed as the run goes: a line per generation with the evaluation rate and, per occupied deme,
-its occupancy, mean and best score and threshold, and the highest deme reached so far.
+A run is found by name in the database; if it exists it is resumed with its stored config.
+--set alone is laid on that stored config (on the defaults for a new run); --config FILE (with
+any --set laid on it) is the whole config and replaces the stored one. A config that differs
+from the stored one is refused, naming the changed fields, unless --allow-config-change; then
+the change is printed and recorded.
+
+Progress is printed as the run goes: a line per generation with the evaluation rate and, per
+occupied deme, its occupancy, mean and best score and threshold, and the highest deme reached so far.
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ import numpy as np
 import numpy.typing as npt
 import zenoh
 
-from demewalk.common.config import ConfigError, RunConfig
+from demewalk.common.config import ConfigError, RunConfig, apply_overrides, describe_changes
 from demewalk.common.genome import GenomeLayout
 from demewalk.common.keys import KeyExprError, check_run_id
 from demewalk.common.messages import EvalJob, EvalResult
@@ -89,12 +93,29 @@ class ProgressPrinter:
               f"{self.highest:2d} | {demes}", file=self.out, flush=True)
 
 
+def _laid_on(base: RunConfig, overrides: Sequence[str]) -> RunConfig:
+    """base with the --set overrides, its robot file checked as the command line checks a config's."""
+    cfg = apply_overrides(base, list(overrides))
+    cfg.world.robot_file()
+    return cfg
+
+
 def open_or_start(
-    store: Store, cfg: RunConfig | None, name: str, allow_change: bool, seed_from: Sequence[Path] = ()
+    store: Store,
+    cfg: RunConfig | None,
+    name: str,
+    allow_change: bool,
+    seed_from: Sequence[Path] = (),
+    overrides: Sequence[str] = (),
+    out: TextIO = sys.stdout,
 ) -> tuple[int, RunConfig]:
     """The run's id and config: resumed if the file has it, else started from cfg (or defaults).
 
-    seed_from: controller files (`demewalk export`) whose genomes found a new run, each in its deme.
+    cfg: the whole config asked for (--config), or None for the stored one (the defaults for a new
+    run); overrides: --set KEY=VALUE laid on that. A resumed run whose config would change is a
+    ConfigError naming the changed fields, unless allow_change (then the change is printed on out;
+    the engine records it). seed_from: controller files (`demewalk export`) whose genomes found a
+    new run, each in its deme.
     """
     try:
         rec = store.run_by_name(name)
@@ -102,6 +123,8 @@ def open_or_start(
         rec = None
     if rec is None:
         cfg = cfg or RunConfig()
+        if overrides:
+            cfg = _laid_on(cfg, overrides)
         layout = GenomeLayout.from_config(cfg.trajectory, cfg.network)
         seeds = [_seed_genome(p, cfg, layout) for p in seed_from]
         run_id = start_run(store, cfg, layout, name, seeds=seeds)
@@ -112,13 +135,16 @@ def open_or_start(
         # The same command resumes the run it started; the seeds only ever found a new run.
         print(f"run {name!r} exists: resuming it, --seed-from is not used", file=sys.stderr)
     stored = rec.config()
+    if overrides:
+        cfg = _laid_on(cfg or stored, overrides)
     if cfg is None or cfg.digest() == stored.digest():
         return rec.id, stored
+    changes = describe_changes(stored, cfg)
     if not allow_change:
         raise ConfigError(
-            f"run {name!r} in {str(store.path)!r} was made with config {stored.digest()[:12]}; the given "
-            f"config is {cfg.digest()[:12]}. Resume without --config/--set, use another --run name, or "
-            "pass --allow-config-change to change it (the change is recorded)"
+            f"run {name!r} in {str(store.path)!r} was made with another config ({changes}). Resume without "
+            "--config/--set, use another --run name, or pass --allow-config-change to change it (the change "
+            "is recorded)"
         )
     old_layout = GenomeLayout.from_config(stored.trajectory, stored.network)
     new_layout = GenomeLayout.from_config(cfg.trajectory, cfg.network)
@@ -127,7 +153,19 @@ def open_or_start(
             f"the new config changes the genome layout or the number of demes of run {name!r}; its stored "
             "genomes could not be used. Start a new run (--run NAME), or --seed-from an export of this one"
         )
+    print(f"run {name!r}: config changed from generation {rec.generation} on (recorded): {changes}", file=out,
+          flush=True)
     return rec.id, cfg
+
+
+def _new_file_config(
+    db: Path, cfg: RunConfig | None, overrides: Sequence[str]
+) -> tuple[RunConfig | None, tuple[str, ...]]:
+    """(cfg, overrides) to open db with. A file not there yet can only start a new run: its --set
+    overrides are laid on cfg (or the defaults) now, so that a bad one stops before the file is made."""
+    if not overrides or db.exists():
+        return cfg, tuple(overrides)
+    return _laid_on(cfg or RunConfig(), overrides), ()
 
 
 def _seed_genome(path: Path, cfg: RunConfig, layout: GenomeLayout) -> tuple[npt.NDArray[np.float32], int]:
@@ -293,6 +331,7 @@ def run_local(
     generations: int,
     processes: int,
     single_process: bool,
+    overrides: Sequence[str] = (),
     lease_s: float = DEFAULT_LEASE_S,
     allow_change: bool = False,
     seed_from: Sequence[Path] = (),
@@ -303,8 +342,9 @@ def run_local(
     out: TextIO = sys.stdout,
 ) -> RunOutcome:
     """Start or resume run `name` in db and advance it until `generations` life cycles are done
-    (or, with `evaluations`, that many evaluations in total); with dashboard_port, serve the
-    dashboard on 127.0.0.1:dashboard_port meanwhile (a port in use is a DashboardError, at once).
+    (or, with `evaluations`, that many evaluations in total). cfg and overrides: --config and
+    --set, as open_or_start takes them. With dashboard_port, serve the dashboard on
+    127.0.0.1:dashboard_port meanwhile (a port in use is a DashboardError, at once).
     spot_check: the fraction of jobs evaluated by a second worker process and compared (0: none),
     on_mismatch what a difference does (master/dispatch/book.py); neither changes any result.
 
@@ -313,6 +353,7 @@ def run_local(
     """
     _check_name(name)
     spot = _check_spot(spot_check, on_mismatch)
+    cfg, overrides = _new_file_config(db, cfg, overrides)
     with contextlib.ExitStack() as stack:
         sock = None
         if dashboard_port is not None:
@@ -320,8 +361,9 @@ def run_local(
 
             sock = stack.enter_context(bind(dashboard_port))  # before anything starts: a taken port stops here
         return _run_local(db, cfg, name=name, generations=generations, processes=processes,
-                          single_process=single_process, lease_s=lease_s, allow_change=allow_change,
-                          seed_from=seed_from, evaluations=evaluations, dashboard=sock, spot=spot, out=out)
+                          single_process=single_process, overrides=overrides, lease_s=lease_s,
+                          allow_change=allow_change, seed_from=seed_from, evaluations=evaluations, dashboard=sock,
+                          spot=spot, out=out)
 
 
 def _run_local(
@@ -332,6 +374,7 @@ def _run_local(
     generations: int,
     processes: int,
     single_process: bool,
+    overrides: Sequence[str],
     lease_s: float,
     allow_change: bool,
     seed_from: Sequence[Path],
@@ -342,7 +385,7 @@ def _run_local(
 ) -> RunOutcome:
     db.parent.mkdir(parents=True, exist_ok=True)
     with Store(db) as store:
-        run_id, run_cfg = open_or_start(store, cfg, name, allow_change, seed_from)
+        run_id, run_cfg = open_or_start(store, cfg, name, allow_change, seed_from, overrides, out)
         run_cfg.world.robot_file()  # the robot its evaluations load: missing or altered stops here
         n = processes or os.cpu_count() or 1
         mode = "in this process" if single_process else f"{n} local worker process(es) over loopback"
@@ -368,6 +411,7 @@ def run_master(
     generations: int,
     listen: list[str],
     connect: list[str],
+    overrides: Sequence[str] = (),
     lease_s: float = DEFAULT_LEASE_S,
     allow_change: bool = False,
     zenoh_config: str | None = None,
@@ -377,13 +421,14 @@ def run_master(
     out: TextIO = sys.stdout,
 ) -> RunOutcome:
     """`demewalk master`: the same run loop, its jobs served to whatever workers reach the session
-    (spot_check, on_mismatch: as for run_local, between any two of them)."""
+    (name, cfg, overrides, spot_check, on_mismatch: as for run_local; spot checks between any two of them)."""
     _check_name(name)
     spot = _check_spot(spot_check, on_mismatch)
     session_cfg = _session_config(listen, connect, zenoh_config)  # before the file is made
+    cfg, overrides = _new_file_config(db, cfg, overrides)
     db.parent.mkdir(parents=True, exist_ok=True)
     with Store(db) as store:
-        run_id, run_cfg = open_or_start(store, cfg, name, allow_change)
+        run_id, run_cfg = open_or_start(store, cfg, name, allow_change, overrides=overrides, out=out)
         print(f"master for run {name!r} (id {run_id}) in {db}: generation {store.run(run_id).generation}, "
               f"target {generations}, listen {listen or '-'}, connect {connect or '-'}", file=out, flush=True)
         _print_spot(spot, out)

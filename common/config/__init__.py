@@ -32,6 +32,8 @@ __all__ = [
     "TrialConfig",
     "WorldConfig",
     "apply_overrides",
+    "changed_fields",
+    "describe_changes",
     "load_config",
 ]
 
@@ -112,6 +114,34 @@ class RunConfig(Section):
     def digest(self) -> str:
         """SHA-256 hex digest of the canonical JSON: the config's identity on the wire."""
         return hashlib.sha256(self.canonical_json().encode()).hexdigest()
+
+
+def changed_fields(old: RunConfig, new: RunConfig) -> list[tuple[str, Any, Any]]:
+    """The fields whose value differs between two configs: (dotted key, old value, new value), by key.
+
+    Values are in their JSON form; a list (thresholds) is one field. Empty exactly when the digests agree.
+    """
+    out: list[tuple[str, Any, Any]] = []
+
+    def walk(a: Any, b: Any, key: str) -> None:
+        if isinstance(a, dict) and isinstance(b, dict):
+            for k in sorted(a.keys() | b.keys()):
+                walk(a.get(k), b.get(k), f"{key}.{k}" if key else k)
+        elif a != b:
+            out.append((key, a, b))
+
+    walk(old.model_dump(mode="json"), new.model_dump(mode="json"), "")
+    return out
+
+
+def describe_changes(old: RunConfig, new: RunConfig, limit: int = 8) -> str:
+    """The changed fields on one line, "evolution.threshold_fraction: 0.8 -> 0.7; ...", at most
+    `limit` of them and then how many more (a whole other config can differ in dozens)."""
+    fields = changed_fields(old, new)
+    parts = [f"{k}: {json.dumps(a)} -> {json.dumps(b)}" for k, a, b in fields[:limit]]
+    if len(fields) > limit:
+        parts.append(f"and {len(fields) - limit} more")
+    return "; ".join(parts) or "no field"
 
 
 def _explain(err: ValidationError, source: str) -> ConfigError:
