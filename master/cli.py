@@ -113,7 +113,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     cfg, overrides = _config_request(args)
     generations = args.generations if args.generations is not None else (DEMO_GENERATIONS if args.demo else 50)
     db = Path(args.db or ("runs/demo.db" if args.demo else "runs/demewalk.db"))
-    name = args.run or "main"
+    name = args.run
     if args.from_archive:
         from demewalk.master.archive import restore_for_run
 
@@ -219,7 +219,9 @@ def _add_run_commands(sub: Subparsers) -> None:
 
     p = sub.add_parser("run", help="start or resume a run and evolve it on this machine")
     p.add_argument("--db", metavar="PATH", help="SQLite file (default runs/demewalk.db; runs/demo.db with --demo)")
-    p.add_argument("--run", metavar="NAME", help="run name inside the file (default main, or the archived name)")
+    p.add_argument("--run", metavar="NAME",
+                   help="run name inside the file (default: the file's only run, main in a file without runs, "
+                        "or the archived name)")
     p.add_argument("--generations", type=nonnegative_int, help="run until this many generations are done in total")
     _evaluations_arg(p)
     p.add_argument("--processes", type=nonnegative_int, default=0, help="local worker processes (0: one per core)")
@@ -242,7 +244,8 @@ def _add_run_commands(sub: Subparsers) -> None:
 
     p = sub.add_parser("master", help="run (or resume) the evolution, dispatching jobs over Zenoh")
     p.add_argument("--db", required=True, metavar="PATH", help="SQLite file of the run")
-    p.add_argument("--run", default="main", metavar="NAME", help="run name inside the file (default main)")
+    p.add_argument("--run", metavar="NAME",
+                   help="run name inside the file (default: the file's only run, main in a file without runs)")
     p.add_argument("--generations", type=nonnegative_int, default=5000, help="run until this many generations in total")
     _evaluations_arg(p)
     endpoints_arg(p, "--listen", "Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")

@@ -1,10 +1,11 @@
 """`demewalk run`: start or resume a run in a SQLite file and evaluate it on this machine.
 
-A run is found by name in the database; if it exists it is resumed with its stored config.
---set alone is laid on that stored config (on the defaults for a new run); --config FILE (with
-any --set laid on it) is the whole config and replaces the stored one. A config that differs
-from the stored one is refused, naming the changed fields, unless --allow-config-change; then
-the change is printed and recorded.
+Which run: the one --run names; without --run, the file's only run, or a new run "main" in a
+file that holds none (several runs and no --run is an error that lists them). Which config: a
+run that exists is resumed with its stored config. --set alone is laid on that stored config
+(on the defaults for a new run); --config FILE (with any --set laid on it) is the whole config
+and replaces the stored one. A config that differs from the stored one is refused, naming the
+changed fields, unless --allow-config-change; then the change is printed and recorded.
 
 Progress is printed as the run goes: a line per generation with the evaluation rate and, per
 occupied deme, its occupancy, mean and best score and threshold, and the highest deme reached so far.
@@ -47,6 +48,8 @@ from demewalk.master.history import HistorySource
 from demewalk.master.store import Store, StoreError
 from demewalk.worker.service import InProcessWorker, local_workers, trial_runner_factory
 
+#: The name of the run a command starts in a file that holds none, when --run does not name one.
+DEFAULT_RUN = "main"
 #: The demonstration `make run` performs (README "The first run" has its measured length).
 DEMO_GENERATIONS = 6
 #: A job not answered within this time (s) goes to another worker: a hung worker's lease. It is a
@@ -91,6 +94,22 @@ class ProgressPrinter:
         )
         print(f"gen {rep.generation:5d} | {rep.n_dispatched:4d} evals {rate:6.1f}/s | highest invaded "
               f"{self.highest:2d} | {demes}", file=self.out, flush=True)
+
+
+def resolve_run_name(store: Store, name: str | None, out: TextIO = sys.stdout) -> str:
+    """The run a command works on: `name` if given; else the file's only run (said in a line on
+    out), or DEFAULT_RUN in a file that holds none. ConfigError, listing the names, for a file of
+    several runs and no name: a user who means one of them must not get a new run beside them."""
+    if name is not None:
+        return name
+    runs = store.runs()
+    if not runs:
+        return DEFAULT_RUN
+    if len(runs) == 1:
+        print(f"no --run given: resuming {runs[0].name!r}, the only run in {str(store.path)!r}", file=out)
+        return runs[0].name
+    raise ConfigError(f"{str(store.path)!r} holds {len(runs)} runs ({', '.join(repr(r.name) for r in runs)}); "
+                      "name the one to resume, or a new one to start, with --run NAME")
 
 
 def _laid_on(base: RunConfig, overrides: Sequence[str]) -> RunConfig:
@@ -327,7 +346,7 @@ def run_local(
     db: Path,
     cfg: RunConfig | None,
     *,
-    name: str,
+    name: str | None = None,
     generations: int,
     processes: int,
     single_process: bool,
@@ -342,8 +361,9 @@ def run_local(
     out: TextIO = sys.stdout,
 ) -> RunOutcome:
     """Start or resume run `name` in db and advance it until `generations` life cycles are done
-    (or, with `evaluations`, that many evaluations in total). cfg and overrides: --config and
-    --set, as open_or_start takes them. With dashboard_port, serve the dashboard on
+    (or, with `evaluations`, that many evaluations in total). name None: the file's only run, or
+    DEFAULT_RUN in a file without runs (resolve_run_name); cfg and overrides: --config and --set,
+    as open_or_start takes them. With dashboard_port, serve the dashboard on
     127.0.0.1:dashboard_port meanwhile (a port in use is a DashboardError, at once).
     spot_check: the fraction of jobs evaluated by a second worker process and compared (0: none),
     on_mismatch what a difference does (master/dispatch/book.py); neither changes any result.
@@ -351,7 +371,8 @@ def run_local(
     Jobs go through the Zenoh protocol either way: to local worker processes over loopback (no port
     beyond 127.0.0.1), or, with single_process, to a worker thread over an in-process session.
     """
-    _check_name(name)
+    if name is not None:
+        _check_name(name)
     spot = _check_spot(spot_check, on_mismatch)
     cfg, overrides = _new_file_config(db, cfg, overrides)
     with contextlib.ExitStack() as stack:
@@ -370,7 +391,7 @@ def _run_local(
     db: Path,
     cfg: RunConfig | None,
     *,
-    name: str,
+    name: str | None,
     generations: int,
     processes: int,
     single_process: bool,
@@ -385,6 +406,7 @@ def _run_local(
 ) -> RunOutcome:
     db.parent.mkdir(parents=True, exist_ok=True)
     with Store(db) as store:
+        name = resolve_run_name(store, name, out)
         run_id, run_cfg = open_or_start(store, cfg, name, allow_change, seed_from, overrides, out)
         run_cfg.world.robot_file()  # the robot its evaluations load: missing or altered stops here
         n = processes or os.cpu_count() or 1
@@ -407,7 +429,7 @@ def run_master(
     db: Path,
     cfg: RunConfig | None,
     *,
-    name: str,
+    name: str | None = None,
     generations: int,
     listen: list[str],
     connect: list[str],
@@ -422,12 +444,14 @@ def run_master(
 ) -> RunOutcome:
     """`demewalk master`: the same run loop, its jobs served to whatever workers reach the session
     (name, cfg, overrides, spot_check, on_mismatch: as for run_local; spot checks between any two of them)."""
-    _check_name(name)
+    if name is not None:
+        _check_name(name)
     spot = _check_spot(spot_check, on_mismatch)
     session_cfg = _session_config(listen, connect, zenoh_config)  # before the file is made
     cfg, overrides = _new_file_config(db, cfg, overrides)
     db.parent.mkdir(parents=True, exist_ok=True)
     with Store(db) as store:
+        name = resolve_run_name(store, name, out)
         run_id, run_cfg = open_or_start(store, cfg, name, allow_change, overrides=overrides, out=out)
         print(f"master for run {name!r} (id {run_id}) in {db}: generation {store.run(run_id).generation}, "
               f"target {generations}, listen {listen or '-'}, connect {connect or '-'}", file=out, flush=True)

@@ -1,7 +1,8 @@
-"""Resuming through the real `demewalk` command: what --set and --config do to a stored run's config.
+"""Resuming through the real `demewalk` command: which run a file resumes, and what --set and --config do to it.
 
 --set alone is laid on the resumed run's stored config (never on the defaults); --config FILE is a
-whole config.
+whole config. Without --run a file's only run is resumed, a file of several is refused with their
+names, and a file without runs starts "main".
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import pytest
 from demewalk.common.config import ConfigError, RunConfig, apply_overrides, changed_fields
 from demewalk.common.genome import GenomeLayout
 from demewalk.master.engine import start_run
-from demewalk.master.run_cmd import open_or_start
+from demewalk.master.run_cmd import open_or_start, run_local
 from demewalk.master.store import Store
 from tests.cluster_helpers import cheap_config
 
@@ -89,7 +90,7 @@ def test_a_set_that_leaves_the_stored_value_resumes_without_a_change(tmp_path):
     db = tmp_path / "control.db"
     _store_runs(db, "control-r6")
     before = _runs(db)
-    res = _demewalk(tmp_path, "run", "--db", str(db), "--run", "control-r6", "--set", "evolution.single_deme=true",
+    res = _demewalk(tmp_path, "run", "--db", str(db), "--set", "evolution.single_deme=true",
                     "--generations", "0", "--single-process")
     assert res.returncode == 0, res.stderr[-2000:]
     assert _runs(db) == before
@@ -108,3 +109,41 @@ def test_a_config_file_is_the_whole_config_and_set_is_laid_on_it(tmp_path):
         _, cfg = open_or_start(store, cheap_config(), "control-r6", allow_change=True, overrides=[SET],
                                out=io.StringIO())
     assert cfg == whole
+
+
+def test_a_file_of_one_run_is_resumed_without_run(tmp_path):
+    db = tmp_path / "one.db"
+    run_local(db, _control(), name="control-r6", generations=1, processes=1, single_process=True, out=io.StringIO())
+    (name, generation, digest, changes), = _runs(db)
+    assert (name, generation) == ("control-r6", 1)
+    with Store(db, create=False) as s:
+        evaluated = s.count_evaluations(s.run_by_name(name).id)
+    res = _demewalk(tmp_path, "run", "--db", str(db), "--generations", "2", "--single-process")
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert f"no --run given: resuming 'control-r6', the only run in {str(db)!r}" in res.stdout.splitlines()
+    assert _runs(db) == [("control-r6", 2, digest, changes)], "the same run went on; no run 'main' beside it"
+    with Store(db, create=False) as s:
+        assert s.count_evaluations(s.run_by_name(name).id) > evaluated
+
+
+@pytest.mark.parametrize("command", [("run", "--single-process"), ("master",)])
+def test_a_file_of_several_runs_without_run_is_refused_and_left_alone(tmp_path, command):
+    db = tmp_path / "two.db"
+    _store_runs(db, "control-r6", "full-r6")
+    before = _runs(db)
+    res = _demewalk(tmp_path, command[0], "--db", str(db), "--generations", "1", *command[1:])
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert res.returncode == 2 and len(lines) == 1 and lines[0].startswith("demewalk"), res.stderr[-2000:]
+    assert "holds 2 runs ('control-r6', 'full-r6')" in lines[0] and "--run NAME" in lines[0]
+    assert _runs(db) == before
+
+
+def test_a_file_without_runs_starts_main(tmp_path):
+    db = tmp_path / "empty.db"
+    Store(db).close()
+    res = _demewalk(tmp_path, "run", "--db", str(db), "--generations", "0", "--single-process",
+                    "--set", "trial.n_trials=2")
+    assert res.returncode == 0, res.stderr[-2000:]
+    ((name, generation, digest, _),) = _runs(db)
+    assert (name, generation) == ("main", 0) and "no --run given" not in res.stdout
+    assert digest == apply_overrides(RunConfig(), ["trial.n_trials=2"]).digest(), "--set on the defaults"
