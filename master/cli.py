@@ -15,7 +15,9 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import errno
 import json
+import os
 import signal
 import sys
 import threading
@@ -104,7 +106,6 @@ def _config_request(args: argparse.Namespace) -> tuple[RunConfig | None, list[st
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    import os
     from pathlib import Path
 
     from demewalk.master.dashboard.server import DashboardError
@@ -356,15 +357,36 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     with signals_as_ctrl_c(_STOP_SIGNALS if args.command in _STOPPABLE else ()) as received:
         try:
-            code = _guarded(args)
-        except KeyboardInterrupt:
-            code = INTERRUPTED
-            if received:
-                print(f"demewalk: stopped by {signal.Signals(received[0]).name}; the committed results are kept "
-                      "(run the same command to resume)", file=sys.stderr)
-            else:
-                print("demewalk: interrupted", file=sys.stderr)
+            try:
+                code = _guarded(args)
+            except KeyboardInterrupt:
+                code = INTERRUPTED
+                if received:
+                    print(f"demewalk: stopped by {signal.Signals(received[0]).name}; the committed results are "
+                          "kept (run the same command to resume)", file=sys.stderr)
+                else:
+                    print("demewalk: interrupted", file=sys.stderr)
+        except OSError as err:
+            if args.command not in _STOPPABLE or err.errno not in _LOST_OUTPUT:
+                raise
+            # The terminal closed (EIO) or the reader of a pipe left (EPIPE): there is no one to tell,
+            # and the store commits whole transactions, so the run is as resumable as after Ctrl-C.
+            _silence_output()
+            return 128 + (received[0] if received else signal.SIGPIPE)
     return 128 + received[0] if received and code == INTERRUPTED else code
+
+
+#: errno values of a write to an output that is gone: a hung-up terminal, a pipe with no reader.
+_LOST_OUTPUT: Final = frozenset({errno.EIO, errno.EPIPE})
+
+
+def _silence_output() -> None:
+    """Point stdout and stderr at the null device, so that flushing them at exit cannot fail again."""
+    null = os.open(os.devnull, os.O_WRONLY)
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(OSError, ValueError):
+            os.dup2(null, stream.fileno())
+    os.close(null)
 
 
 def _guarded(args: argparse.Namespace) -> int:

@@ -261,3 +261,43 @@ def test_a_killed_run_takes_its_local_workers_with_it(tmp_path):
             proc.kill()
             proc.wait(timeout=30)
         kill_left(tree)
+
+
+def test_a_run_whose_terminal_goes_away_stops_cleanly_and_resumes(tmp_path, reference):
+    """The terminal of `demewalk run` closes: its output is gone (here a pipe whose reader left) and it
+    gets SIGHUP. Whichever comes first, the run stops as after Ctrl-C, with no traceback, 128 + SIGHUP
+    or 128 + SIGPIPE, no worker left and every committed result kept; the same command finishes it."""
+    cfg_file = tmp_path / "cfg.json"
+    cfg_file.write_text(cheap_config().canonical_json())
+    db = tmp_path / "run.db"
+    cmd = [sys.executable, "-m", "demewalk.master.cli", "run", "--db", str(db), "--config", str(cfg_file),
+           "--generations", str(GENERATIONS), "--processes", "2"]
+    with open(tmp_path / "first.err", "wb") as err:
+        first = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=err, start_new_session=True)
+    tree = []
+    try:
+        _wait_until(first, tmp_path / "first.err", lambda: _generation(db) >= 1, "no generation committed")
+        tree = _worker_tree(first, 2)
+        assert first.stdout is not None
+        first.stdout.close()  # the reader leaves: the run's next write fails
+        first.send_signal(signal.SIGHUP)
+        rc = first.wait(timeout=120)
+        left = wait_gone(tree, 60)
+    finally:
+        if first.poll() is None:
+            first.kill()
+            first.wait(timeout=30)
+        kill_left(tree)
+    err_text = (tmp_path / "first.err").read_text()
+    assert rc in (128 + signal.SIGHUP, 128 + signal.SIGPIPE), err_text[-3000:]
+    assert "Traceback" not in err_text and "Exception ignored" not in err_text, err_text[-3000:]
+    assert left == [], "processes of the run's workers outlived it"
+    with Store(db, create=False) as s:
+        s.check_integrity()
+        assert s.run_by_name("main").generation < GENERATIONS
+    kept = history(db)["evaluations"]
+    second = subprocess.run(cmd, cwd=ROOT, capture_output=True, timeout=600)
+    assert second.returncode == 0, second.stderr.decode()[-3000:]
+    got = history(db)
+    assert {job: got["evaluations"][job] for job in kept} == kept
+    assert got == reference
