@@ -53,6 +53,24 @@ def _set(conf: zenoh.Config, key: str, value: Any) -> None:
         raise ConfigError(f"bad Zenoh setting {key}={json.dumps(value)}: {zenoh_reason(err)}") from None
 
 
+def _from_file(path: Path) -> zenoh.Config:
+    """A Zenoh config file, or a ConfigError of one line naming the file and, for bad JSON5, where."""
+    if not path.is_file():
+        raise ConfigError(f"Zenoh config file {str(path)!r} does not exist")
+    try:
+        return zenoh.Config.from_file(str(path))
+    except zenoh.ZError as err:
+        text = str(err)
+        # A JSON5 syntax error comes as a parser's multi-line picture: " --> LINE:COL ... = what it expected".
+        where = re.search(r"-->\s*(\d+):(\d+)", text)
+        what = re.search(r"^\s*=\s*(.+?)(?: at /\S+)?\s*$", text, re.MULTILINE)
+        if where and what:
+            reason = f"line {where.group(1)}, column {where.group(2)}: {what.group(1).rstrip('.')}"
+        else:
+            reason = " ".join(zenoh_reason(err).split())
+        raise ConfigError(f"Zenoh config file {str(path)!r} is not valid: {reason}") from None
+
+
 def make_config(
     mode: Mode = "peer",
     *,
@@ -66,7 +84,7 @@ def make_config(
     """A config of this mode and these endpoints; lease_s is the announced link lease (s)."""
     if mode not in MODES:
         raise ValueError(f"zenoh mode {mode!r} is not one of {MODES}")
-    conf = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
+    conf = _from_file(Path(config_file)) if config_file else zenoh.Config()
     _set(conf, "mode", mode)
     if connect or not config_file:
         _set(conf, "connect/endpoints", list(connect))

@@ -47,6 +47,7 @@ def files(tmp_path_factory: pytest.TempPathFactory) -> Path:
     np.zeros(7, dtype="<f4").tofile(d / "short.f32")
     (d / "cfg.json").write_text('{"pneumatics": {"hip_pitch": {"bore_m": -0.01}}}')
     (d / "notes.dwa").write_text("an archive? no\n")
+    (d / "bad.json5").write_text('{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:7447"] \n')
     # Robot files: runs stored with a copy of the robot that is then altered or removed, and a
     # config that names the shipped robot's digest for an altered copy.
     for name in ("altered", "gone"):
@@ -101,6 +102,13 @@ CASES: list[tuple[tuple[str, ...], str, str | None]] = [
     (("run", "--db", "new.db", "--on-mismatch", "ignore"), "invalid choice", "new.db"),
     (("worker", "--connect", "bogus"), "bad Zenoh setting connect/endpoints", None),
     (("router", "--listen", "bogus"), "bad Zenoh setting listen/endpoints", None),
+    # A Zenoh config file with a JSON5 syntax error, or none, for every command that takes one.
+    (("worker", "--zenoh-config", "bad.json5"), "'bad.json5' is not valid: line 1, column", None),
+    (("router", "--zenoh-config", "bad.json5"), "'bad.json5' is not valid: line 1, column", None),
+    (("master", "--db", "m.db", "--zenoh-config", "bad.json5"), "'bad.json5' is not valid: line 1", "m.db"),
+    (("status", "--zenoh-config", "bad.json5"), "'bad.json5' is not valid: line 1, column", None),
+    (("best", "--deme", "0", "--out", "b.json", "--zenoh-config", "bad.json5"), "is not valid", "b.json"),
+    (("worker", "--zenoh-config", "none.json5"), "'none.json5' does not exist", None),
     (("status", "--watch", "0"), "not above zero", None),
     (("best", "--deme", "0"), "required: --out", None),
     (("balance", "check", "--trials", "0"), "not at least 1", None),

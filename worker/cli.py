@@ -54,7 +54,8 @@ def _cmd_worker(args: argparse.Namespace) -> int:
     from demewalk.common.zconf import make_config
     from demewalk.worker.service import run_worker
 
-    make_config("client", connect=args.connect)  # a bad endpoint is one line here, not one per process
+    # A bad endpoint or Zenoh config file is one line here, not a traceback in every process.
+    make_config("client", connect=args.connect, config_file=args.zenoh_config)
     RunConfig().world.robot_file()  # this install's robot: a missing or altered file stops here, not each job
     return run_worker(args.connect, args.processes or os.cpu_count() or 1, config_file=args.zenoh_config)
 
