@@ -210,10 +210,48 @@ def test_config_changes_are_recorded(tmp_path: Path) -> None:
     with Store(tmp_path / "s.sqlite") as store:
         rid = store.create_run("r", CFG, founders())
         store.change_config(rid, new, note="bigger")
-        (ch,) = store.config_changes(rid)
+        store.change_config(rid, CFG, note="back")
+        ch, back = store.config_changes(rid)
         assert (ch.old_digest, ch.new_digest) == (CFG.digest(), new.digest())
         assert (ch.generation, ch.note) == (0, "bigger")
-        assert store.run(rid).config() == new
+        assert (ch.old_config(), ch.config()) == (CFG, new)  # both configs, not only the old one's digest
+        assert (back.old_config(), back.config()) == (new, CFG)
+        assert store.run(rid).config() == CFG
+
+
+def _lose_old_configs(path: Path) -> None:
+    """What a store of schema 2 held of its config changes: no old config."""
+    con = sqlite3.connect(path)
+    with con:
+        con.execute("UPDATE config_changes SET old_config_json = NULL")
+    con.close()
+
+
+def test_a_lost_old_config_is_taken_back_only_from_a_config_of_its_digest(tmp_path: Path) -> None:
+    new = RunConfig.model_validate(
+        {"evolution": {"n_demes": 4, "deme_size": 6, "max_alive": 18}, "trial": small_ladder(4)}
+    )
+    path = tmp_path / "s.sqlite"
+    with Store(path) as store:
+        a, b = store.create_run("a", CFG, founders()), store.create_run("b", CFG, founders())
+        for rid in (a, b):
+            store.change_config(rid, new)
+    _lose_old_configs(path)
+    with Store(path, create=False) as store:
+        assert [c.old_config_json for rid in (a, b) for c in store.config_changes(rid)] == [None, None]
+        before = [store.config_changes(rid) for rid in (a, b)]
+        with pytest.raises(StoreError, match=f"no config change of run 'a' left config {new.digest()[:12]}.*"
+                                             f"the changes left {CFG.digest()[:12]}"):
+            store.supply_old_config(new, a)
+        assert [store.config_changes(rid) for rid in (a, b)] == before  # refused: nothing written
+        (filled,) = store.supply_old_config(CFG, a)
+        assert (filled.run_id, filled.old_config()) == (a, CFG)
+        assert store.config_changes(b) == before[1]  # another run's change is left alone with --run
+        assert [c.run_id for c in store.supply_old_config(CFG)] == [b]  # the whole file: the one still lacking it
+        assert store.supply_old_config(CFG) == ()  # nothing left to fill
+        assert [c.old_config() for rid in (a, b) for c in store.config_changes(rid)] == [CFG, CFG]
+        with pytest.raises(StoreError, match="no run with id 99"):
+            store.supply_old_config(CFG, 99)
 
 
 def test_the_file_is_in_wal_mode(tmp_path: Path) -> None:

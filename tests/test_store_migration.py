@@ -6,6 +6,7 @@ version-1 run file), so the test does not depend on old code.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sqlite3
 import subprocess
@@ -15,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from demewalk.common.config import RunConfig
 from demewalk.master.store import (
     SCHEMA_VERSION,
     EvaluationRecord,
@@ -165,7 +167,7 @@ def test_a_version_1_file_is_upgraded_with_everything_kept(tmp_path: Path) -> No
     assert schema_of(p) == ("1", _v1_tables(), _v1_individual_columns())
     assert_same_records(p)
     version, tables, columns = schema_of(p)
-    assert version == str(SCHEMA_VERSION) == "2"
+    assert version == str(SCHEMA_VERSION) == "3"
     assert "genomes" in tables and "genome" not in columns
     con = sqlite3.connect(p)
     try:  # only the stored genomes moved: individual 3 of generation 0, all 8 of generation 1
@@ -206,7 +208,7 @@ def test_a_failed_upgrade_leaves_the_version_1_file_as_it_was(tmp_path: Path, mo
     assert _dump(p) == before
     monkeypatch.undo()
     assert_same_records(p)  # the real upgrade still goes through
-    assert schema_of(p)[0] == "2"
+    assert schema_of(p)[0] == "3"
 
 
 def test_a_version_1_file_another_process_has_open_is_not_upgraded(tmp_path: Path) -> None:
@@ -244,3 +246,64 @@ def _dump(path: Path) -> dict[str, list[tuple[object, ...]]]:
         return {t: sorted(con.execute(f"SELECT * FROM {t}").fetchall(), key=repr) for t in tables}
     finally:
         con.close()
+
+
+# -- version 2: config changes recorded only the old config's digest ---------------------------------
+
+def as_schema_2(path: Path) -> None:
+    """Turn a store of this code into what schema 2 held: the same tables without config_changes.old_config_json."""
+    con = sqlite3.connect(path)
+    with con:
+        con.execute("ALTER TABLE config_changes DROP COLUMN old_config_json")
+        con.execute("UPDATE demewalk_meta SET value = '2' WHERE key = 'schema_version'")
+        con.execute("UPDATE runs SET schema_version = 2")
+    con.close()
+
+
+def _changes_columns(path: Path) -> list[str]:
+    con = sqlite3.connect(path)
+    try:
+        return [r[1] for r in con.execute("PRAGMA table_info(config_changes)")]
+    finally:
+        con.close()
+
+
+def test_a_version_2_file_gets_the_old_configs_it_can_know(tmp_path: Path) -> None:
+    # Three changes of one run (CFG -> b -> c, then c -> CFG at the next generation) and one of
+    # another: a change's old config is the previous change's new one, a run's first is lost.
+    b, c = (RunConfig.model_validate({**CFG.model_dump(mode="json"),
+                                      "score": {**CFG.score.model_dump(mode="json"), "time_weight_per_s": w}})
+            for w in (2.0, 3.0))
+    p = tmp_path / "v2.sqlite"
+    with Store(p) as store:
+        rid, other = store.create_run("r", CFG, founders()), store.create_run("o", CFG, founders())
+        store.change_config(rid, b)
+        store.change_config(other, c)
+        store.change_config(rid, c)
+        one_generation(store, rid, founders())
+        store.change_config(rid, CFG)
+        before = {r: store.config_changes(r) for r in (rid, other)}
+    as_schema_2(p)
+    assert "old_config_json" not in _changes_columns(p)
+    with Store(p, create=False) as store:
+        got = {r: store.config_changes(r) for r in (rid, other)}
+        assert [x.old_config_json for x in got[rid]] == [None, b.canonical_json(), c.canonical_json()]
+        assert [x.old_config_json for x in got[other]] == [None]
+        assert got == {r: tuple(dataclasses.replace(x, old_config_json=None) if k == 0 else x
+                                for k, x in enumerate(before[r])) for r in before}
+    assert schema_of(p)[0] == str(SCHEMA_VERSION) == "3" and "old_config_json" in _changes_columns(p)
+
+
+def test_a_version_1_file_is_upgraded_through_version_2(tmp_path: Path) -> None:
+    p = tmp_path / "v1.sqlite"
+    write_v1(p)
+    con = sqlite3.connect(p)
+    with con:
+        con.execute("INSERT INTO config_changes VALUES (1, 1, 1, 1700000000.5, 'a', ?, ?, '')",
+                    (CFG.digest(), CFG.canonical_json()))
+    con.close()
+    assert_same_records(p)
+    with Store(p, create=False) as store:
+        (change,) = store.config_changes(1)
+        assert (change.old_digest, change.config(), change.old_config_json) == ("a", CFG, None)
+    assert "old_config_json" in _changes_columns(p) and schema_of(p)[0] == "3"

@@ -13,7 +13,7 @@ The package, from the ground up (callers import from `master.store` alone):
 
     schema.py      the tables (ORM rows), SCHEMA_VERSION, StoreError, genome_bytes
     records.py     the frozen records reads return, and the conversions from rows
-    migrations.py  upgrades of older schema versions (1: genome in the individuals row)
+    migrations.py  upgrades of older schema versions (1: genome in the individuals row; 2: no old config)
     file.py        StoreFile: the file opened (once per process, WAL), transactions, errors, integrity
     reads.py       StoreReads(StoreFile): every read
     writes.py      Store(StoreReads): the writes (runs, config changes, evaluations, life cycles)

@@ -1,8 +1,10 @@
 """Schema upgrades: each older version of a store file brought to SCHEMA_VERSION in one transaction.
 
 Version 1 kept the genome in the individuals row; version 2 keeps it in the genomes table.
-Opening an older file upgrades it (a failure leaves it as it was), then VACUUMs it. A file that
-another process (an older demewalk still running) has open is left alone, with an error.
+Version 2 recorded of a config change only the old config's digest; version 3 keeps the old
+config too (config_changes.old_config_json). Opening an older file upgrades it step by step in
+one transaction (a failure leaves it as it was), then VACUUMs it. A file that another process (an
+older demewalk still running) has open is left alone, with an error.
 """
 
 from __future__ import annotations
@@ -33,8 +35,23 @@ def _v1_to_v2(con: sqlite3.Connection) -> None:
     con.execute("ALTER TABLE individuals DROP COLUMN genome")
 
 
-#: The step from each older schema version to the current one.
-UPGRADES: Final[dict[int, Callable[[sqlite3.Connection], None]]] = {1: _v1_to_v2}
+def _v2_to_v3(con: sqlite3.Connection) -> None:
+    """Add config_changes.old_config_json, filled where the run's previous change gives it.
+
+    A change's old config is the config of the run's change before it when that one's new digest is
+    this one's old digest; a first change's old config was lost (NULL), to be supplied later.
+    """
+    con.execute("ALTER TABLE config_changes ADD COLUMN old_config_json TEXT")
+    rows = con.execute(
+        "SELECT id, run_id, old_digest, new_digest, config_json FROM config_changes ORDER BY run_id, id"
+    ).fetchall()
+    for (cid, run_id, old_digest, _new, _cfg), prev in zip(rows[1:], rows[:-1], strict=True):
+        if prev[1] == run_id and prev[3] == old_digest:
+            con.execute("UPDATE config_changes SET old_config_json = ? WHERE id = ?", (prev[4], cid))
+
+
+#: The step from each older schema version to the next; upgrade() takes them in turn.
+UPGRADES: Final[dict[int, Callable[[sqlite3.Connection], None]]] = {1: _v1_to_v2, 2: _v2_to_v3}
 
 _SHM_DMS_BYTE: Final = 128  # SQLite's unix VFS: each connection in WAL mode read-locks this byte of -shm
 
@@ -80,7 +97,8 @@ def upgrade(path: Path, version: int) -> None:
                     f"{SCHEMA_VERSION}, but process {other} has it open (a run of an older demewalk?); "
                     f"open it again once that process has finished"
                 )
-            UPGRADES[version](con)
+            for step in range(version, SCHEMA_VERSION):
+                UPGRADES[step](con)
             con.execute("UPDATE demewalk_meta SET value = ? WHERE key = 'schema_version'", (str(SCHEMA_VERSION),))
             con.execute("COMMIT")
         except BaseException:

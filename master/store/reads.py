@@ -19,6 +19,7 @@ from demewalk.master.store.records import (
     InvasionRecord,
     MigrationRecord,
     RunRecord,
+    config_change_record,
     evaluation_record,
     individual_record,
     run_record,
@@ -74,12 +75,7 @@ class StoreReads(StoreFile):
             rows = s.scalars(
                 select(ConfigChangeRow).where(ConfigChangeRow.run_id == run_id).order_by(ConfigChangeRow.id)
             )
-            return tuple(
-                ConfigChangeRecord(
-                    r.run_id, r.generation, r.changed_at, r.old_digest, r.new_digest, r.config_json, r.note
-                )
-                for r in rows
-            )
+            return tuple(config_change_record(r) for r in rows)
 
     @staticmethod
     def _run_row(s: Session, run_id: int) -> RunRow:

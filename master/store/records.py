@@ -8,7 +8,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from demewalk.common.config import RunConfig
-from demewalk.master.store.schema import DemeStatRow, EvaluationRow, IndividualRow, RunRow
+from demewalk.master.store.schema import ConfigChangeRow, DemeStatRow, EvaluationRow, IndividualRow, RunRow
 
 
 @dataclass(frozen=True, slots=True)
@@ -32,15 +32,24 @@ class RunRecord:
 
 @dataclass(frozen=True, slots=True)
 class ConfigChangeRecord:
-    """A config change as stored."""
+    """A config change as stored: from `generation` on the run's config was config_json, before it old_config_json."""
 
     run_id: int
-    generation: int
-    changed_at: float
+    generation: int  # the first generation evaluated under the new config
+    changed_at: float  # unix time, s
     old_digest: str
     new_digest: str
-    config_json: str
+    config_json: str  # the new config
     note: str
+    old_config_json: str | None = None  # the old config; None where a store of schema 2 or before lost it
+
+    def config(self) -> RunConfig:
+        """The new config, validated."""
+        return RunConfig.from_stored(self.config_json)
+
+    def old_config(self) -> RunConfig | None:
+        """The old config, validated; None where it is not known."""
+        return None if self.old_config_json is None else RunConfig.from_stored(self.old_config_json)
 
 
 @dataclass(frozen=True, slots=True)
@@ -144,6 +153,13 @@ def run_record(r: RunRow) -> RunRecord:
     return RunRecord(
         r.id, r.name, r.config_json, r.config_digest, r.root_seed, r.created_at, r.schema_version,
         r.generation, r.next_individual_id,
+    )
+
+
+def config_change_record(r: ConfigChangeRow) -> ConfigChangeRecord:
+    """A config change row as a record."""
+    return ConfigChangeRecord(
+        r.run_id, r.generation, r.changed_at, r.old_digest, r.new_digest, r.config_json, r.note, r.old_config_json
     )
 
 

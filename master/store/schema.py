@@ -17,7 +17,7 @@ import numpy.typing as npt
 from sqlalchemy import JSON, Float, ForeignKey, ForeignKeyConstraint, Index, Integer, LargeBinary, String, Text
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
-SCHEMA_VERSION: Final = 2
+SCHEMA_VERSION: Final = 3
 
 
 class StoreError(RuntimeError):
@@ -52,7 +52,11 @@ class RunRow(Base):
 
 
 class ConfigChangeRow(Base):
-    """A run's config replaced from some generation on."""
+    """A run's config replaced from some generation on: the config before (NULL where lost) and after.
+
+    Stores of schema 2 and before kept only the old config's digest; their old config can be
+    supplied later, proved by that digest (Store.supply_old_config).
+    """
 
     __tablename__ = "config_changes"
     id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
@@ -61,8 +65,9 @@ class ConfigChangeRow(Base):
     changed_at: Mapped[float] = mapped_column(Float)
     old_digest: Mapped[str] = mapped_column(String(64))
     new_digest: Mapped[str] = mapped_column(String(64))
-    config_json: Mapped[str] = mapped_column(Text)
+    config_json: Mapped[str] = mapped_column(Text)  # the new config
     note: Mapped[str] = mapped_column(Text, default="")
+    old_config_json: Mapped[str | None] = mapped_column(Text, nullable=True)  # NULL: not known
 
 
 class GenerationRow(Base):

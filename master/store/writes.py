@@ -20,7 +20,7 @@ from demewalk.common.config import RunConfig
 from demewalk.common.messages import EvalResult
 from demewalk.master.lifecycle import Advance, Population
 from demewalk.master.store.reads import StoreReads
-from demewalk.master.store.records import ConfigChangeRecord
+from demewalk.master.store.records import ConfigChangeRecord, config_change_record
 from demewalk.master.store.schema import (
     SCHEMA_VERSION,
     ConfigChangeRow,
@@ -70,19 +70,51 @@ class Store(StoreReads):
             return row.id
 
     def change_config(self, run_id: int, cfg: RunConfig, note: str = "") -> ConfigChangeRecord:
-        """Replace a run's config from its current generation on, and record the change."""
+        """Replace a run's config from its current generation on, and record the change with both configs."""
         now = time.time()
         with self._tx() as s:
             run = self._run_row(s, run_id)
             rec = ConfigChangeRecord(
-                run_id, run.generation, now, run.config_digest, cfg.digest(), cfg.canonical_json(), note
+                run_id, run.generation, now, run.config_digest, cfg.digest(), cfg.canonical_json(), note,
+                run.config_json,
             )
             s.add(ConfigChangeRow(
                 run_id=run_id, generation=rec.generation, changed_at=now, old_digest=rec.old_digest,
                 new_digest=rec.new_digest, config_json=rec.config_json, note=note,
+                old_config_json=rec.old_config_json,
             ))
             run.config_json, run.config_digest = rec.config_json, rec.new_digest
             return rec
+
+    def supply_old_config(self, cfg: RunConfig, run_id: int | None = None) -> tuple[ConfigChangeRecord, ...]:
+        """Fill in cfg as the old config of every change (of run_id, or of any run) that left it unrecorded.
+
+        Stores of schema 2 and before kept of a change only the old config's digest; a config with
+        exactly that digest is that config, so only such a change takes cfg. Returns the changes
+        filled, oldest first (none if they all hold it already); a digest that no change left is a
+        StoreError naming the digests that changes did leave.
+        """
+        digest = cfg.digest()
+        with self._tx() as s:
+            q = select(ConfigChangeRow).order_by(ConfigChangeRow.run_id, ConfigChangeRow.id)
+            where = repr(str(self.path))
+            if run_id is not None:
+                where = f"run {self._run_row(s, run_id).name!r}"
+                q = q.where(ConfigChangeRow.run_id == run_id)
+            rows = list(s.scalars(q))
+            mine = [r for r in rows if r.old_digest == digest]
+            if not mine:
+                left = sorted({r.old_digest[:12] for r in rows})
+                raise StoreError(
+                    f"no config change of {where} left config {digest[:12]}, so it cannot be supplied; "
+                    + (f"the changes left {', '.join(left)}" if left else "it has no config change")
+                )
+            filled = [r for r in mine if r.old_config_json is None]
+            text = cfg.canonical_json()
+            for r in filled:
+                r.old_config_json = text
+            s.flush()
+            return tuple(config_change_record(r) for r in filled)
 
     def add_evaluation(
         self, run_id: int, individual_id: int, deme: int, generation: int, result: EvalResult
