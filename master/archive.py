@@ -8,7 +8,8 @@ continues it with the identical history.
 What an archive holds, per run:
 
 - the run row: name, config (and its digest), root seed, creation time, generation, next id;
-- every config change, generation row (size and times), deme statistic, migration and invasion;
+- every config change (the configs before and after it), generation row (size and times), deme
+  statistic, migration and invasion;
 - every individual's ids, birth generation, deme, position and parents (no genome);
 - the genomes of the living population (the current generation), of every first invasion's founder,
   of each deme's best every `keep_every`-th generation and in the last completed generation;
@@ -29,6 +30,12 @@ File layout, little-endian:
 
 Reading checks all of it, and that the config fits this code (its robot file and genome layout),
 before anything is written; a bad archive creates nothing.
+
+Format versions: a reader reads its own version and every older one, and refuses a newer one with
+an error that says so (a new field makes the version new: an older reader would not know it).
+Version 2 adds each config change's old config ("old_config_json", None where the store had
+lost it); a version 1 archive has none, read as None, except where the run's previous change
+gives it (that change's new config, when its digest is this change's old digest).
 
 One module, though near 500 lines: it holds one concept, the format, whose writer (`_snapshot`)
 and reader (`_insert`, `_summary`) must agree table by table and column by column; side by side,
@@ -76,7 +83,7 @@ from demewalk.master.store import (
 )
 
 MAGIC: Final = b"DWARCHV\n"
-FORMAT_VERSION: Final = 1
+FORMAT_VERSION: Final = 2
 _HEADER: Final = struct.Struct("<8sIQ32s")
 #: Keep each deme's best genome every this many generations (and in the last completed one).
 DEFAULT_KEEP_EVERY: Final = 25
@@ -200,7 +207,8 @@ def _snapshot(s: Session, run: RunRow, keep_every: int) -> dict[str, Any]:
         },
         "config_changes": [
             {"generation": c.generation, "changed_at": c.changed_at, "old_digest": c.old_digest,
-             "new_digest": c.new_digest, "config_json": c.config_json, "note": c.note}
+             "new_digest": c.new_digest, "config_json": c.config_json, "note": c.note,
+             "old_config_json": c.old_config_json}
             for c in changes
         ],
         "generations": {
@@ -391,6 +399,17 @@ def _rows(payload: dict[str, Any], table: str, run_id: int) -> Iterator[dict[str
         yield {"run_id": run_id, **dict(zip(names, values, strict=True))}
 
 
+def _config_changes(changes: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The archived config changes as rows; one of version 1 takes its old config from the change before it."""
+    out: list[dict[str, Any]] = []
+    for c in changes:
+        row = {"old_config_json": None, **c}
+        if row["old_config_json"] is None and out and out[-1]["new_digest"] == row["old_digest"]:
+            row["old_config_json"] = out[-1]["config_json"]
+        out.append(row)
+    return out
+
+
 def _insert(s: Session, payload: dict[str, Any], name: str, n_weights: int) -> int:
     run = payload["run"]
     row = RunRow(
@@ -402,7 +421,7 @@ def _insert(s: Session, payload: dict[str, Any], name: str, n_weights: int) -> i
     s.add(row)
     s.flush()
     rid = row.id
-    for c in payload["config_changes"]:
+    for c in _config_changes(payload["config_changes"]):
         s.add(ConfigChangeRow(run_id=rid, **c))
     gens = [{**r, "completed_at": _float_or_none(r["completed_at"])} for r in _rows(payload, "generations", rid)]
     inds = [{**r, "parent_a": _id_or_none(r["parent_a"]), "parent_b": _id_or_none(r["parent_b"])}
