@@ -58,6 +58,10 @@ class VizError(ValueError):
     """What was asked to be shown or exported is not in the store; the message says what is."""
 
 
+class UnknownConfigError(VizError):
+    """A generation's config is one the store no longer holds (only its digest); it can be supplied."""
+
+
 class ControllerFileError(VizError, ConfigError):
     """A controller file of the wrong format, version or shape (a ConfigError too, for the CLI)."""
 
@@ -108,15 +112,35 @@ def demes_with_best(store: Store, run: RunRecord) -> list[int]:
 
 
 def config_at(store: Store, run: RunRecord, generation: int) -> RunConfig:
-    """The config a generation was evaluated under (a run's config may change from some generation on)."""
+    """The config a generation was evaluated under (a run's config may change from some generation on).
+
+    Before the first change: that change's old config; from a change on: its new config. Each is
+    checked against the digest the change recorded. An old config the store lost (schema 2 and
+    before kept only its digest) is an UnknownConfigError that says how to supply it.
+    """
     changes = store.config_changes(run.id)
     applied = [c for c in changes if c.generation <= generation]
     if applied:
-        return RunConfig.from_stored(applied[-1].config_json)
-    if changes:
-        raise VizError(f"generation {generation} of run {run.name!r} was evaluated under config "
-                       f"{changes[0].old_digest[:12]}, which the store no longer holds")
-    return run.config()
+        return _checked(run, applied[-1].config_json, applied[-1].new_digest)
+    if not changes:
+        return run.config()
+    first = changes[0]
+    if first.old_config_json is None:
+        raise UnknownConfigError(
+            f"generation {generation} of run {run.name!r} was evaluated under config {first.old_digest[:12]}, "
+            f"which the store lost when it was changed at generation {first.generation} (before store schema 3 "
+            f"only its digest was kept); write it to a file (demewalk config [--set KEY=VALUE]... > old.json) "
+            f"and give it with demewalk config-history {store.path} --run {run.name} --supply old.json"
+        )
+    return _checked(run, first.old_config_json, first.old_digest)
+
+
+def _checked(run: RunRecord, stored: str, digest: str) -> RunConfig:
+    cfg = RunConfig.from_stored(stored)
+    if cfg.digest() != digest:
+        raise VizError(f"run {run.name!r} stores config {digest[:12]}, which this demewalk reads as "
+                       f"{cfg.digest()[:12]} (a config field changed meaning); use the demewalk that wrote it")
+    return cfg
 
 
 @dataclass(frozen=True, slots=True)

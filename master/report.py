@@ -1,6 +1,6 @@
 """`demewalk report`: one self-contained HTML page of a run, index.html and its images in one folder.
 
-The page shows the config (key fields, digest, the full JSON), Figure 6, the first invasions, a
+The page shows the config (key fields, digest, the full JSON, its changes), Figure 6, the first invasions, a
 filmstrip of the best of the highest demes, an animation of the highest one's best, and the score
 terms of every deme's best from the stored trials. It references only files it writes beside
 itself, and a small inline script writes how many of its images loaded into <pre id="check">, so
@@ -20,6 +20,7 @@ from typing import Final
 
 import numpy as np
 
+from demewalk.master.config_history import changes
 from demewalk.master.export import Best, VizError, demes_with_best, pick_best
 from demewalk.master.plots import run_figure
 from demewalk.master.store import RunRecord, Store
@@ -105,6 +106,14 @@ def config_rows(run: RunRecord) -> list[tuple[str, object]]:
         ("walk (s)", c.trajectory.duration_s), ("physics (Hz)", c.world.physics_hz),
         ("control step (s)", c.world.control_dt_s), ("solver iterations", c.world.solver_iterations),
     ]
+
+
+def config_change_rows(store: Store, run: RunRecord) -> list[tuple[object, ...]]:
+    """Each config change of the run: from which generation, old and new digest, the fields it changed."""
+    return [(c.record.generation, c.record.old_digest[:12], c.record.new_digest[:12],
+             "unknown (the old config is not in the store)" if c.fields is None
+             else "; ".join(f"{f.name}: {json.dumps(f.old)} -> {json.dumps(f.new)}" for f in c.fields))
+            for c in changes(store, run)]
 
 
 def invasion_rows(store: Store, run: RunRecord) -> list[tuple[object, ...]]:
@@ -216,6 +225,7 @@ def _page(
     inv = invasion_rows(store, run)
     th, tr = term_rows(bests)
     cfg_json = json.dumps(run.config().model_dump(mode="json"), indent=1, sort_keys=True)
+    changed = config_change_rows(store, run)
     made = datetime.now(UTC).isoformat(timespec="seconds")
     shown_txt = ", ".join(str(b.evaluation.deme) for b in shown)
     parts = [
@@ -228,6 +238,10 @@ def _page(
         f"Report made {made}.</p>",
         "<h2>Config</h2>", _table(["field", "value"], config_rows(run), left=2),
         f"<details><summary>Full config (JSON)</summary><pre>{_e(cfg_json)}</pre></details>",
+        *(["<p>The run's config changed: the config above is the one since its last change; each best "
+           "below walks under the config of its own generation.</p>",
+           _table(["from generation", "old config", "new config", "fields changed"], changed, left=4)]
+          if changed else []),
         "<h2>Progress through the demes (paper Figure 6)</h2>",
         f'<img src="{FIGURE_FILE}" alt="Mean score in each deme by generation, first invasions marked; '
         'highest deme reached">',

@@ -40,7 +40,7 @@ import numpy as np
 from demewalk.common.deme_tests import ladder
 from demewalk.common.messages import TrialResult
 from demewalk.common.seeding import held_out_seeds
-from demewalk.master.export import Best, VizError, number_ranges, pick_best
+from demewalk.master.export import Best, UnknownConfigError, VizError, number_ranges, pick_best
 from demewalk.master.local import LocalEvaluator, TrialCase
 from demewalk.master.store import RunRecord, Store
 
@@ -108,28 +108,48 @@ def selection_seeds(n_conditions: int, seed: int = DEFAULT_SEED) -> tuple[int, .
 
 
 def candidates(
-    store: Store, run: RunRecord, deme: int, since_generation: int | None = None, limit: int = DEFAULT_CANDIDATES
+    store: Store,
+    run: RunRecord,
+    deme: int,
+    since_generation: int | None = None,
+    limit: int = DEFAULT_CANDIDATES,
+    on_unknown_config: Callable[[int, UnknownConfigError], None] | None = None,
 ) -> list[Best]:
     """The deme's stored bests, one per generation from since_generation on: the `limit` most recent, oldest first.
 
-    A generation whose best has no stored genome is skipped. A deme with no stored best at all is
-    pick_best's error; one with none from since_generation on names the generations it has.
+    A generation whose best has no stored genome is skipped. So is one evaluated under a config the
+    store lost (UnknownConfigError), but only if on_unknown_config is given: it is told each such
+    generation, newest first, and the caller says so; without it the error is raised. A deme with
+    no stored best at all is pick_best's error; one with none from since_generation on names the
+    generations it has (or, if every one was skipped for its config, is that config's error).
     """
     if limit < 1:
         raise VizError(f"--candidates must be at least 1, got {limit}")
-    pick_best(store, run, deme)  # the deme exists and has a stored best, or the usual error
+    try:
+        pick_best(store, run, deme)  # the deme exists and has a stored best, or the usual error
+    except UnknownConfigError:
+        if on_unknown_config is None:
+            raise  # else the loop below meets that best again, and says so
     gens = sorted({s.generation for s in store.deme_stats(run.id)
                    if s.deme == deme and s.best_individual is not None}, reverse=True)
     g0 = 0 if since_generation is None else since_generation
     picked: list[Best] = []
+    unknown: UnknownConfigError | None = None
     for g in gens:
         if g < g0 or len(picked) == limit:
             break
         try:
             picked.append(pick_best(store, run, deme, g))
+        except UnknownConfigError as err:
+            if on_unknown_config is None:
+                raise
+            unknown = unknown or err
+            on_unknown_config(g, err)
         except VizError:  # its genome was pruned
             continue
     if not picked:
+        if unknown is not None:
+            raise unknown
         raise VizError(f"deme {deme} has no stored best from generation {g0} on; "
                        f"generations with a best of deme {deme}: {number_ranges(gens)}")
     return picked[::-1]

@@ -1,9 +1,10 @@
-"""The commands that show a run: plot, filmstrip, animate, replay, export, report, progress, verify.
+"""The commands that show a run: plot, filmstrip, animate, replay, export, report, progress, verify, config-history.
 
 `register(subparsers)` adds them to the `demewalk` parser; `python -m demewalk.master.viz_cli ...` runs them
 alone. Each reads a run's SQLite database (`--run NAME` picks a run, default the file's first).
 This module holds the commands that read the run's records (plot, export, report, progress,
-verify; `export --select` also tries the deme's bests again, master/selection.py); the ones that walk
+verify, config-history, whose --supply is the one that writes: an old config the store lost;
+`export --select` also tries the deme's bests again, master/selection.py); the ones that walk
 a controller again (filmstrip, animate, replay) are walk_cli's. Expected
 failures (no such run, deme or generation; a foreign file; a format that cannot be written) print
 one line on stderr and exit with 2 (cli_support). Heavy modules are imported inside the handlers,
@@ -46,7 +47,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
 @guarded
 def cmd_export(args: argparse.Namespace) -> int:
     from demewalk.master import selection as sel
-    from demewalk.master.export import VizError, export_controller, pick_best
+    from demewalk.master.export import VizError, export_controller, number_ranges, pick_best
 
     if args.select is None:
         given = [f for f, v in (("--select-seed", args.select_seed), ("--since-generation", args.since_generation),
@@ -58,11 +59,16 @@ def cmd_export(args: argparse.Namespace) -> int:
     seed = sel.DEFAULT_SEED if args.select_seed is None else args.select_seed
     seeds = sel.selection_seeds(args.select, seed) if args.select is not None else ()
     store, run = open_run(args)
+    unknown: list[tuple[int, VizError]] = []  # (generation, why): bests evaluated under a config the store lost
     with store:
         extra = _archive_provenance(args.archive, run.name) if args.archive else {}
         bests = [pick_best(store, run, args.deme, args.generation)] if args.select is None else sel.candidates(
             store, run, args.deme, args.since_generation,
-            sel.DEFAULT_CANDIDATES if args.candidates is None else args.candidates)
+            sel.DEFAULT_CANDIDATES if args.candidates is None else args.candidates,
+            on_unknown_config=lambda g, err: unknown.append((g, err)))
+    if unknown:
+        print(f"demewalk export: skipped the bests of {len(unknown)} generation(s) "
+              f"({number_ranges([g for g, _ in unknown])}): {unknown[-1][1]}", file=sys.stderr, flush=True)
     best = bests[0]
     if args.select is not None:
         chosen = _select(bests, seeds, seed, args.processes or 1)
@@ -176,12 +182,34 @@ def cmd_verify(args: argparse.Namespace) -> int:
     return 1 if bad else 0
 
 
+@guarded
+def cmd_config_history(args: argparse.Namespace) -> int:
+    from demewalk.master import config_history as ch
+    from demewalk.master.export import open_store, pick_run
+
+    with open_store(args.db) as store:
+        runs = [pick_run(store, args.run)] if args.run else list(store.runs())
+        if args.supply:
+            cfg, filled = ch.supply(store, args.supply, pick_run(store, args.run) if args.run else None)
+            names = {r.id: r.name for r in runs}
+            for c in filled:
+                print(f"run {names[c.run_id]!r}, change at generation {c.generation}: its old config "
+                      f"{c.old_digest[:12]} is now in the store (from {args.supply})")
+            if not filled:
+                print(f"the changes that left config {cfg.digest()[:12]} hold it already; nothing was written")
+            runs = [r for r in runs if any(c.old_digest == cfg.digest() for c in store.config_changes(r.id))]
+        for run in runs:
+            print("\n".join(ch.describe(run, ch.changes(store, run))))
+    return 0
+
+
 # --------------------------------------------------------------------------------------------
 # Parser
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    """Add plot, filmstrip, animate, replay, export, report, progress and verify to the demewalk subcommands."""
+    """Add plot, filmstrip, animate, replay, export, report, progress, verify and config-history to the demewalk
+    subcommands."""
     p = sub.add_parser("plot", help="Figure 6: mean score per deme by generation, and the highest deme")
     add_run_args(p)
     p.add_argument("--out", default="deme-scores.png", metavar="FILE", help="PNG, SVG or PDF (by extension)")
@@ -235,6 +263,16 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="check every N-th generation (default 10)")
     p.add_argument("--limit", type=positive_int, metavar="N", help="stop after N evaluations")
     p.set_defaults(func=cmd_verify)
+
+
+    p = sub.add_parser("config-history", help="a run's config changes and what each changed; --supply a config "
+                                              "the store lost")
+    p.add_argument("db", metavar="DB", help="the run's SQLite database")
+    p.add_argument("--run", metavar="NAME", help="run name inside the file (default: every run)")
+    p.add_argument("--supply", metavar="FILE",
+                   help="a config (JSON, as demewalk config prints it, or an exported controller file): fill it in "
+                        "as the old config of every change that left a config of its digest and lost it")
+    p.set_defaults(func=cmd_config_history)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

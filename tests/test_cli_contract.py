@@ -118,6 +118,10 @@ CASES: list[tuple[tuple[str, ...], str, str | None]] = [
     (("verify", "fresh.db"), "no completed generation", None),
     (("archive", "text.db", "--out", "a.dwa"), "is not a SQLite database", "a.dwa"),
     (("restore", "notes.dwa", "--db", "r.db"), "not a demewalk run archive", "r.db"),
+    (("config-history", "text.db"), "is not a SQLite database", None),
+    (("config-history", "fresh.db", "--supply", "cfg.json"), "bore_m", None),
+    (("config-history", "fresh.db", "--supply", "robot.json"), "has no config change", None),
+    (("config-history", "fresh.db", "--run", "other"), "no run named 'other'", None),
 ]
 
 
