@@ -276,19 +276,17 @@ def test_a_version_1_archive_is_read_and_its_lost_config_can_be_supplied(changed
         assert [config_at(store, run, g) for g in (0, CHANGE, END)] == [A, B, A]
 
 
-def test_the_committed_ladder_archive_is_read_and_takes_its_old_config(tmp_path: Path) -> None:
-    # ladder-r6 went from threshold fraction 0.8 to 0.7 at generation 298 (docs/results.md), archived
-    # in format version 1 with only the old config's digest.
+def test_the_committed_ladder_archive_keeps_the_config_before_its_change(tmp_path: Path) -> None:
+    # ladder-r6 went from threshold fraction 0.8 to 0.7 at generation 298 (docs/results.md); its store
+    # was given the lost old config by `config-history --supply`, and its archive (format 2) keeps it.
     restore_archive(RUNS / "ladder-r6.dwa", tmp_path / "l6.db")
     with Store(tmp_path / "l6.db", create=False) as store:
         run = store.run_by_name("ladder-r6")
         (c,) = store.config_changes(run.id)
-        assert (c.generation, c.old_config_json, c.old_digest[:12]) == (298, None, "628040b7e259")
-        with pytest.raises(UnknownConfigError, match="generation 297 of run 'ladder-r6'"):
-            config_at(store, run, 297)
+        assert (c.generation, c.old_digest[:12]) == (298, "628040b7e259")
         before = apply_overrides(c.config(), ["evolution.threshold_fraction=0.8"])
-        (filled,) = store.supply_old_config(before, run.id)
-        assert filled.old_config() == before and config_at(store, run, 297) == before
+        assert c.old_config() == before and config_at(store, run, 297) == before
+        assert before.digest() == c.old_digest
         assert config_at(store, run, 298) == c.config() == run.config()
 
 
