@@ -126,3 +126,10 @@ def kill_left(procs: list[Proc]) -> None:
     for p in running(procs):
         with contextlib.suppress(ProcessLookupError):
             os.kill(p.pid, signal.SIGKILL)
+
+
+def default_stop_signals() -> None:
+    """A child's preexec_fn: SIGHUP and SIGTERM do what they do by default on it, even when the tests
+    were started with them ignored (`nohup make test`), which a child inherits and demewalk keeps."""
+    for sig in (signal.SIGHUP, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_DFL)

@@ -26,7 +26,7 @@ from demewalk.common import keys
 from demewalk.common.zconf import free_port, make_config
 from demewalk.master.run_cmd import run_local
 from demewalk.master.store import Store, StoreError
-from tests.cluster_helpers import cheap_config, fake_reference, history, tables
+from tests.cluster_helpers import cheap_config, default_stop_signals, fake_reference, history, tables
 from tests.fake_eval import WorkerProcs
 from tests.netns_helpers import Event, read_events
 
@@ -39,7 +39,7 @@ def _spawn(*args: str, log: Path, module: Sequence[str] = ("demewalk.master.cli"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     with open(log, "wb") as fh:
         return subprocess.Popen([sys.executable, "-m", *module, *args], cwd=ROOT, env=env, stdout=fh,
-                                stderr=subprocess.STDOUT)
+                                stderr=subprocess.STDOUT, preexec_fn=default_stop_signals)
 
 
 def _held(events: list[Event], worker: str, t: float) -> set[str]:

@@ -13,7 +13,7 @@ import pytest
 
 from demewalk.master.run_cmd import run_local
 from demewalk.master.store import Store
-from tests.cluster_helpers import cheap_config, descendants, history, kill_left, wait_gone
+from tests.cluster_helpers import cheap_config, default_stop_signals, descendants, history, kill_left, wait_gone
 
 GENERATIONS = 3
 ROOT = Path(__file__).resolve().parents[1]
@@ -273,7 +273,8 @@ def test_a_run_whose_terminal_goes_away_stops_cleanly_and_resumes(tmp_path, refe
     cmd = [sys.executable, "-m", "demewalk.master.cli", "run", "--db", str(db), "--config", str(cfg_file),
            "--generations", str(GENERATIONS), "--processes", "2"]
     with open(tmp_path / "first.err", "wb") as err:
-        first = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=err, start_new_session=True)
+        first = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=err, start_new_session=True,
+                                 preexec_fn=default_stop_signals)
     tree = []
     try:
         _wait_until(first, tmp_path / "first.err", lambda: _generation(db) >= 1, "no generation committed")
