@@ -126,9 +126,14 @@ def term_rows(bests: Sequence[Best]) -> tuple[list[str], list[list[object]]]:
     """Header and rows: each deme's best, its score and the mean of every stored score term."""
     if not bests:
         return [], []
-    weights = ScoreAccumulator(bests[0].config.score).weights()
+    weights = [ScoreAccumulator(b.config.score).weights() for b in bests]
+    # A config change may have changed the weights between the bests' generations: the header can
+    # name one weight per term only when they all share it; otherwise each row names its config.
+    uniform = all(w == weights[0] for w in weights)
     header = ["deme", "generation", "individual", "score", "trials", "falls", "survived (s)"]
-    header += [f"{t} (weight {weights[t]:+g})" for t in TERMS]
+    header += [f"{t} (weight {weights[0][t]:+g})" if uniform else t for t in TERMS]
+    if not uniform:
+        header.append("score weights of config")
     rows: list[list[object]] = []
     for b in bests:
         e = b.evaluation
@@ -137,6 +142,8 @@ def term_rows(bests: Sequence[Best]) -> tuple[list[str], list[list[object]]]:
                      sum(tr.fell for tr in e.trials),
                      _num(float(np.mean([tr.time_survived_s for tr in e.trials]))),
                      *(_num(m, 3) for m in means)])
+        if not uniform:
+            rows[-1].append(b.config.digest()[:12])
     return header, rows
 
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from demewalk.master.export import demes_with_best, pick_run
+from demewalk.master.export import demes_with_best, pick_best, pick_run
 from demewalk.master.report import ANIMATION_FILE, FIGURE_FILE, FILMSTRIP_FILE, build_report
 from demewalk.worker.render import Camera, filmstrip_size
 from tests import viz_fixtures as vf
@@ -141,3 +141,24 @@ def test_cli_report(tiny_db, tmp_path: Path):
     assert res.code == 0, res.err
     assert (tmp_path / "r" / "index.html").is_file() and "wrote" in res.out
     assert "animation: frames" in res.err
+
+
+def test_the_score_terms_header_names_weights_only_when_every_best_shares_them(tiny_store) -> None:
+    from dataclasses import replace
+
+    from demewalk.common.config import apply_overrides
+    from demewalk.master.report import term_rows
+
+    run = pick_run(tiny_store, None)
+    bests = [pick_best(tiny_store, run, d) for d in demes_with_best(tiny_store, run)]
+    header, rows = term_rows(bests)
+    w = bests[0].config.score.support_weight
+    assert f"support (weight -{w:g})" in header and len(rows[0]) == len(header)
+    # As if a config change had doubled the support weight before the last best's generation.
+    heavier = apply_overrides(bests[-1].config, [f"score.support_weight={2 * w}"])
+    mixed = [*bests[:-1], replace(bests[-1], config=heavier)]
+    header, rows = term_rows(mixed)
+    assert "support" in header and not any("(weight" in h for h in header)
+    assert header[-1] == "score weights of config"
+    assert [r[-1] for r in rows] == [b.config.digest()[:12] for b in mixed]
+    assert all(len(r) == len(header) for r in rows)
