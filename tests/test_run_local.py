@@ -7,7 +7,10 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -202,24 +205,31 @@ def _worker_tree(proc: subprocess.Popen[bytes], evaluators: int):
     return tree
 
 
+@contextmanager
+def _reaping(proc: subprocess.Popen[bytes]) -> Iterator[list[Any]]:
+    """A list to put the run's worker processes in; whatever happens, none of them nor the run outlives the block."""
+    tree: list[Any] = []
+    try:
+        yield tree
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=30)
+        kill_left(tree)
+
+
 def test_sigterm_stops_a_run_and_its_local_workers_and_the_same_command_resumes_it(tmp_path, reference):
     """`kill PID` (systemd, docker stop, a batch scheduler) on `demewalk run --processes 2` after a
     generation: the Ctrl-C stop. Exit code 143, one line saying how to resume, none of its worker
     processes left, every committed result kept; the same command then finishes the uninterrupted run."""
     db = tmp_path / "run.db"
     cmd, first = _start_run(tmp_path, "first", "--processes", "2")
-    tree = []
-    try:
+    with _reaping(first) as tree:
         _wait_until(first, tmp_path / "first.err", lambda: _generation(db) >= 1, "no generation committed")
-        tree = _worker_tree(first, 2)
+        tree += _worker_tree(first, 2)
         first.send_signal(signal.SIGTERM)
         rc = first.wait(timeout=120)
         left = wait_gone(tree, 60)
-    finally:
-        if first.poll() is None:
-            first.kill()
-            first.wait(timeout=30)
-        kill_left(tree)
     out, err = (tmp_path / "first.out").read_text(), (tmp_path / "first.err").read_text()
     assert rc == 128 + signal.SIGTERM, err[-3000:]
     assert "Traceback" not in err, err[-3000:]
@@ -249,18 +259,12 @@ def test_a_killed_run_takes_its_local_workers_with_it(tmp_path):
     """kill -9 of `demewalk run --processes 2`: no `finally` runs, yet its workers' service and the
     evaluating processes under it stop (the kernel signals the service when its parent dies)."""
     _, proc = _start_run(tmp_path, "run", "--processes", "2")
-    tree = []
-    try:
+    with _reaping(proc) as tree:
         _wait_until(proc, tmp_path / "run.err", lambda: _committed(tmp_path / "run.db") >= 1, "no result")
-        tree = _worker_tree(proc, 2)
+        tree += _worker_tree(proc, 2)
         proc.kill()
         assert proc.wait(timeout=30) == -signal.SIGKILL
         assert wait_gone(tree, 60) == [], "processes of the run's workers outlived it"
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(timeout=30)
-        kill_left(tree)
 
 
 def test_a_run_whose_terminal_goes_away_stops_cleanly_and_resumes(tmp_path, reference):
@@ -275,20 +279,14 @@ def test_a_run_whose_terminal_goes_away_stops_cleanly_and_resumes(tmp_path, refe
     with open(tmp_path / "first.err", "wb") as err:
         first = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=err, start_new_session=True,
                                  preexec_fn=default_stop_signals)
-    tree = []
-    try:
+    with _reaping(first) as tree:
         _wait_until(first, tmp_path / "first.err", lambda: _generation(db) >= 1, "no generation committed")
-        tree = _worker_tree(first, 2)
+        tree += _worker_tree(first, 2)
         assert first.stdout is not None
         first.stdout.close()  # the reader leaves: the run's next write fails
         first.send_signal(signal.SIGHUP)
         rc = first.wait(timeout=120)
         left = wait_gone(tree, 60)
-    finally:
-        if first.poll() is None:
-            first.kill()
-            first.wait(timeout=30)
-        kill_left(tree)
     err_text = (tmp_path / "first.err").read_text()
     assert rc in (128 + signal.SIGHUP, 128 + signal.SIGPIPE), err_text[-3000:]
     assert "Traceback" not in err_text and "Exception ignored" not in err_text, err_text[-3000:]
