@@ -20,11 +20,13 @@ from demewalk.worker.render import (
     RenderError,
     Scene,
     animation_frames,
+    annotate,
     filmstrip,
     filmstrip_size,
     frame_indices,
     network_label,
     record_walk,
+    wrap_text,
     write_animation,
 )
 from demewalk.worker.trial import TrialRunner
@@ -131,6 +133,26 @@ def test_frame_indices_cover_the_record():
     assert frame_indices(1, 3) == [0, 0, 0]
     with pytest.raises(RenderError):
         frame_indices(10, 0)
+
+
+def test_wrapped_text_keeps_every_word_in_rows_that_fit():
+    assert wrap_text("aa bb cc dd", len, 5) == ["aa bb", "cc dd"]
+    assert wrap_text("aaaaaaa bb", len, 5) == ["aaaaaaa", "bb"]  # a word wider than the row keeps one
+    assert wrap_text("  ", len, 5) == [""]
+
+
+def test_a_footer_longer_than_the_frame_wraps_instead_of_being_cut():
+    blank = np.full((120, 160, 3), 255, np.uint8)
+    short = np.asarray(annotate(blank, [], footer="walker.json"))
+    long = np.asarray(annotate(blank, [], footer="walker.json on deme 18 (whole task) [run ladder-r6, "
+                                                 "generation 433, archive ladder-r6.dwa]"))
+
+    def band_rows(px: np.ndarray) -> int:  # rows darkened by the footer's band, from the bottom up
+        dark = (px[:, :, 0] < 200).any(axis=1)
+        return int(np.argmin(dark[::-1]))
+
+    assert 0 < band_rows(short) < band_rows(long) < 120
+    assert band_rows(long) >= 3 * band_rows(short) - 4, "the long footer takes three rows or more"
 
 
 def test_filmstrip_has_a_labelled_row_per_walk(records):

@@ -251,10 +251,29 @@ def annotate(image: Rgb, lines: Sequence[str], footer: str = "") -> Image.Image:
     for i, s in enumerate(lines):
         draw.text((pad, pad + i * (size + pad)), s, fill=(255, 255, 255), font=font)
     if footer:
-        y = image.shape[0] - size - 2 * pad
-        draw.rectangle([0, y, int(draw.textlength(footer, font=font)) + 2 * pad, image.shape[0]], fill=(0, 0, 0, 150))
-        draw.text((pad, y + pad), footer, fill=(255, 255, 255), font=font)
+        rows = wrap_text(footer, lambda t: draw.textlength(t, font=font), image.shape[1] - 2 * pad)
+        width = max(draw.textlength(r, font=font) for r in rows)
+        y = image.shape[0] - len(rows) * (size + pad) - pad
+        draw.rectangle([0, y, int(width) + 2 * pad, image.shape[0]], fill=(0, 0, 0, 150))
+        for i, r in enumerate(rows):
+            draw.text((pad, y + pad + i * (size + pad)), r, fill=(255, 255, 255), font=font)
     return img
+
+
+def wrap_text(text: str, width_of: Callable[[str], float], max_width_px: float) -> list[str]:
+    """The text in rows of whole words, each as wide as max_width_px at most (px, as width_of measures).
+
+    A frame is narrow and a label (file, deme, run, generation) long: a footer cut at the frame's
+    edge would lose the part that says where the controller came from. A single word wider than
+    the frame keeps a row of its own.
+    """
+    rows: list[str] = []
+    for word in text.split():
+        if rows and width_of(f"{rows[-1]} {word}") <= max_width_px:
+            rows[-1] = f"{rows[-1]} {word}"
+        else:
+            rows.append(word)
+    return rows or [""]
 
 
 def overlay_lines(pose: Pose) -> list[str]:
