@@ -20,6 +20,12 @@ same seed would give the same conditions whatever N. Selection therefore refuses
 defaults to DEFAULT_SEED; any other seed's conditions are independent 63-bit draws, which meet
 the test's with a chance of about N * 20 / 2**63.
 
+A second round (finalists) answers the first round's own luck: the best of 50 candidates on N
+conditions is partly the luckiest on those N. The K best of the first round are tried on M more
+conditions of the same seed (the M after the first N, so disjoint from them), and the one that
+does best on all N + M is chosen: an estimate on N + M conditions of a few, for the cost of N of
+many.
+
 rank() is a pure function of the trial outcomes; try_candidates() is the one place trials run,
 through master/local's LocalEvaluator, in this process or in spawned worker processes (the results
 are the same: a trial is a pure function of genome, test, seed and config); the command line is
@@ -31,7 +37,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import closing
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from itertools import groupby
 from typing import Any, Final
 
@@ -105,6 +111,13 @@ def selection_seeds(n_conditions: int, seed: int = DEFAULT_SEED) -> tuple[int, .
     if seed < 0:
         raise VizError(f"--select-seed must be >= 0, got {seed}")
     return held_out_seeds(seed, n_conditions)
+
+
+def final_seeds(n_conditions: int, n_final: int, seed: int = DEFAULT_SEED) -> tuple[int, ...]:
+    """The second round's n_final seeds: those after the first round's n_conditions, of the same seed."""
+    if n_final < 1:
+        raise VizError(f"--final-conditions must be at least 1, got {n_final}")
+    return selection_seeds(n_conditions + n_final, seed)[n_conditions:]
 
 
 def candidates(
@@ -205,27 +218,38 @@ def try_candidates(
 
 @dataclass(frozen=True, slots=True)
 class Selection:
-    """The chosen candidate and how every candidate did (ranked, best first)."""
+    """The chosen candidate and how every candidate did (ranked, best first).
+
+    With a second round, finalists holds the first round's best few ranked on all the conditions
+    of both rounds (n_conditions + n_final_conditions), and the chosen one is the first of them.
+    """
 
     chosen: Best
     ranked: tuple[Outcome, ...]
     n_conditions: int
     seed: int
+    finalists: tuple[Outcome, ...] = ()
+    n_final_conditions: int = 0
 
     @property
     def outcome(self) -> Outcome:
-        """The chosen candidate's outcome."""
-        return self.ranked[0]
+        """The chosen candidate's outcome (on both rounds' conditions, if there was a second)."""
+        return self.finalists[0] if self.finalists else self.ranked[0]
 
     def provenance(self) -> dict[str, Any]:
         """What the controller file's provenance says of the selection."""
         o = self.outcome
-        return {"selection": {
+        doc: dict[str, Any] = {
             "by": "held-out trials on the deme's test: survived share, then mean time, mean score, later generation",
             "n_conditions": self.n_conditions, "seed": self.seed, "test_length_s": o.test_length_s,
             "candidates": len(self.ranked), "generations": number_ranges([r.generation for r in self.ranked]),
-            "survived_share": o.survived_share, "mean_time_s": o.mean_time_s, "mean_score": o.mean_score,
-        }}
+        }
+        if self.finalists:
+            doc |= {"finalists": len(self.finalists), "final_conditions": self.n_final_conditions,
+                    "finalist_generations": number_ranges([f.generation for f in self.finalists])}
+        # The chosen one's figures: over both rounds' conditions when there were two.
+        doc |= {"survived_share": o.survived_share, "mean_time_s": o.mean_time_s, "mean_score": o.mean_score}
+        return {"selection": doc}
 
 
 def choose(bests: Sequence[Best], outcomes: Sequence[Outcome], n_conditions: int, seed: int) -> Selection:
@@ -237,13 +261,51 @@ def choose(bests: Sequence[Best], outcomes: Sequence[Outcome], n_conditions: int
     return Selection(by_generation[ranked[0].generation], ranked, n_conditions, seed)
 
 
+def finalists(first: Selection, n_finalists: int) -> tuple[Outcome, ...]:
+    """The first round's n_finalists best outcomes (all of them if there are fewer), best first."""
+    if n_finalists < 1:
+        raise VizError(f"--finalists must be at least 1, got {n_finalists}")
+    return first.ranked[:n_finalists]
+
+
+def joined(first: Outcome, more: Outcome) -> Outcome:
+    """One candidate's outcome on the conditions of both rounds: the first round's trials, then the second's."""
+    if (first.generation, first.individual_id) != (more.generation, more.individual_id):
+        raise ValueError(f"outcomes of generation {first.generation} and {more.generation} are not one candidate's")
+    return replace(first, times_s=first.times_s + more.times_s, totals=first.totals + more.totals)
+
+
+def choose_finalist(
+    first: Selection, bests: Sequence[Best], final_outcomes: Sequence[Outcome], n_final_conditions: int,
+) -> Selection:
+    """The second round's selection: first's finalists, in its order, with their outcomes on the
+    second round's conditions (final_outcomes, in the same order), ranked on both rounds'."""
+    picked = first.ranked[:len(final_outcomes)]
+    both = tuple(rank([joined(o, f) for o, f in zip(picked, final_outcomes, strict=True)]))
+    by_generation = {b.evaluation.generation: b for b in bests}
+    return replace(first, chosen=by_generation[both[0].generation], finalists=both,
+                   n_final_conditions=n_final_conditions)
+
+
 def format_table(sel: Selection) -> list[str]:
-    """The ranked candidates as text lines, the chosen one first and marked with '*'."""
-    n = sel.n_conditions
+    """The ranked candidates as text lines, best first; the chosen one marked with '*'.
+
+    With a second round, the first round's table marks its finalists with '+', and a second
+    table ranks them on both rounds' conditions, the chosen one first.
+    """
+    lines = _table(sel.ranked, sel.n_conditions, "+" if sel.finalists else "*", len(sel.finalists) or 1)
+    if sel.finalists:
+        n = sel.n_conditions + sel.n_final_conditions
+        lines += [f"finalists on all {n} conditions ({sel.n_conditions} + {sel.n_final_conditions} more):"]
+        lines += _table(sel.finalists, n, "*", 1)
+    return lines
+
+
+def _table(outcomes: Sequence[Outcome], n: int, mark: str, n_marked: int) -> list[str]:
     lines = [f"{'':1} {'generation':>10} {'individual':>10} {'in-run score':>12} {'survived':>8} "
              f"{'of ' + str(n):>5} {'mean time s':>11} {'mean score':>10}"]
-    for i, o in enumerate(sel.ranked):
+    for i, o in enumerate(outcomes):
         score = "failed" if o.in_run_score is None or not math.isfinite(o.in_run_score) else f"{o.in_run_score:.2f}"
-        lines.append(f"{'*' if i == 0 else ' ':1} {o.generation:>10} {o.individual_id:>10} {score:>12} "
+        lines.append(f"{mark if i < n_marked else ' ':1} {o.generation:>10} {o.individual_id:>10} {score:>12} "
                      f"{o.survived_share:>8.0%} {o.n_survived:>5} {o.mean_time_s:>11.2f} {o.mean_score:>10.2f}")
     return lines

@@ -27,6 +27,9 @@ if TYPE_CHECKING:
     from demewalk.master.export import Best
     from demewalk.master.selection import Outcome, Selection
 
+#: How many more held-out conditions the finalists of `export --select N --finalists K` meet, by default.
+DEFAULT_FINAL_CONDITIONS = 100
+
 # --------------------------------------------------------------------------------------------
 # Handlers
 
@@ -51,13 +54,18 @@ def cmd_export(args: argparse.Namespace) -> int:
 
     if args.select is None:
         given = [f for f, v in (("--select-seed", args.select_seed), ("--since-generation", args.since_generation),
-                                ("--candidates", args.candidates), ("--processes", args.processes)) if v is not None]
+                                ("--candidates", args.candidates), ("--processes", args.processes),
+                                ("--finalists", args.finalists)) if v is not None]
         if given:
             raise VizError(f"{', '.join(given)} {'needs' if len(given) == 1 else 'need'} --select N")
     elif args.generation is not None:
         raise VizError("--select chooses among the deme's generations; it cannot be combined with --generation")
+    if args.final_conditions is not None and args.finalists is None:
+        raise VizError("--final-conditions needs --finalists K")
     seed = sel.DEFAULT_SEED if args.select_seed is None else args.select_seed
     seeds = sel.selection_seeds(args.select, seed) if args.select is not None else ()
+    n_final = DEFAULT_FINAL_CONDITIONS if args.final_conditions is None else args.final_conditions
+    more = sel.final_seeds(args.select, n_final, seed) if args.finalists is not None else ()
     store, run = open_run(args)
     unknown: list[tuple[int, VizError]] = []  # (generation, why): bests evaluated under a config the store lost
     with store:
@@ -71,7 +79,7 @@ def cmd_export(args: argparse.Namespace) -> int:
               f"({number_ranges([g for g, _ in unknown])}): {unknown[-1][1]}", file=sys.stderr, flush=True)
     best = bests[0]
     if args.select is not None:
-        chosen = _select(bests, seeds, seed, args.processes or 1)
+        chosen = _select(bests, seeds, seed, args.processes or 1, args.finalists, more)
         best = chosen.chosen
         extra.update(chosen.provenance())
     out = export_controller(best, args.out, provenance=extra)
@@ -91,8 +99,13 @@ def _archive_provenance(archive: str, run_name: str) -> dict[str, object]:
     return {"archive": Path(archive).name, "archive_sha256": info.sha256, "archive_generation": info.generation}
 
 
-def _select(bests: list[Best], seeds: tuple[int, ...], seed: int, processes: int) -> Selection:
-    """export --select: try the candidates, print them ranked, and say which one was chosen."""
+def _select(bests: list[Best], seeds: tuple[int, ...], seed: int, processes: int,
+            n_finalists: int | None = None, more: tuple[int, ...] = ()) -> Selection:
+    """export --select: try the candidates, print them ranked, and say which one was chosen.
+
+    With n_finalists, the first round's n_finalists best are tried again under the seeds `more`
+    and the choice is made on both rounds' trials.
+    """
     from demewalk.common.deme_tests import ladder
     from demewalk.master import selection as sel
     from demewalk.master.export import number_ranges
@@ -109,6 +122,14 @@ def _select(bests: list[Best], seeds: tuple[int, ...], seed: int, processes: int
 
     outcomes = sel.try_candidates(bests, seeds, processes=processes, on_outcome=show)
     chosen = sel.choose(bests, outcomes, len(seeds), seed)
+    if n_finalists is not None:
+        final = sel.finalists(chosen, n_finalists)
+        by_generation = {b.evaluation.generation: b for b in bests}
+        print(f"finalists: the first round's {len(final)} best, each tried again under {len(more)} more held-out "
+              f"conditions (numbers {len(seeds) + 1} to {len(seeds) + len(more)} of seed {seed})", flush=True)
+        again = sel.try_candidates([by_generation[o.generation] for o in final], more, processes=processes,
+                                   on_outcome=show)
+        chosen = sel.choose_finalist(chosen, bests, again, len(more))
     print("\n".join(sel.format_table(chosen)))
     return chosen
 
@@ -238,6 +259,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="with --select: try the M most recent bests at most (default 50)")
     p.add_argument("--processes", type=positive_int, metavar="P",
                    help="with --select: run the trials in P worker processes (default 1: this one)")
+    p.add_argument("--finalists", type=positive_int, metavar="K",
+                   help="with --select: a second round: the first round's K best are tried again under more "
+                        "held-out conditions of the same seed (--final-conditions), and the one that does best "
+                        "on both rounds' conditions is chosen")
+    p.add_argument("--final-conditions", type=positive_int, metavar="M",
+                   help=f"with --finalists: the second round's conditions (default {DEFAULT_FINAL_CONDITIONS}), "
+                        "those after the first round's N")
     p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("report", help="an HTML report of the run: index.html and its images in DIR")

@@ -23,6 +23,10 @@ from demewalk.master.selection import (
     TEST_SEED,
     Outcome,
     candidates,
+    choose,
+    choose_finalist,
+    final_seeds,
+    joined,
     rank,
     selection_seeds,
     try_candidates,
@@ -208,3 +212,63 @@ def test_worker_processes_leave_no_snapshot_folder_behind(tiny_store, tmp_path: 
     assert len(got) == 3
     assert min(during) >= 1, "the workers should keep their snapshots under TMPDIR while they run"
     assert _snapshot_folders(tmp_path) == []
+
+
+def test_a_second_round_ranks_the_finalists_on_both_rounds_conditions(tiny_store) -> None:
+    run = pick_run(tiny_store, None)
+    bests = candidates(tiny_store, run, DEME)  # generations 1 and 2
+    lucky_first = [_o(1, (1.0, 1.0, 1.0), (9.0,) * 3, 1.4), _o(2, (1.0, 1.0, 0.5), (9.0,) * 3, 1.4)]
+    first = choose(bests, lucky_first, 3, DEFAULT_SEED)
+    assert first.chosen.evaluation.generation == 1
+    # Generation 1 was lucky in the first round: on three more conditions it falls in all.
+    again = [_o(1, (0.1, 0.1, 0.1), (1.0,) * 3, 1.4), _o(2, (1.4, 1.4, 1.4), (9.0,) * 3, 1.4)]
+    final = choose_finalist(first, bests, [again[g - 1] for g in (1, 2)], 3)
+    assert final.chosen.evaluation.generation == 2 and final.outcome.generation == 2
+    assert final.outcome.times_s == (1.0, 1.0, 0.5, 1.4, 1.4, 1.4)
+    assert [o.generation for o in final.finalists] == [2, 1] and final.ranked == first.ranked
+    prov = final.provenance()["selection"]
+    assert (prov["finalists"], prov["final_conditions"], prov["n_conditions"]) == (2, 3, 3)
+    assert prov["survived_share"] == 3 / 6  # the three of the second round
+    # One finalist: the second round cannot change the choice.
+    assert choose_finalist(first, bests, [again[0]], 3).chosen.evaluation.generation == 1
+    with pytest.raises(ValueError, match="not one candidate's"):
+        joined(lucky_first[0], again[1])
+    assert final_seeds(3, 4) == held_out_seeds(DEFAULT_SEED, 7)[3:]
+
+
+def test_select_with_finalists_exports_the_best_of_them_on_all_conditions(tiny_db: Path, tiny_store,
+                                                                          tmp_path: Path) -> None:
+    out, m = tmp_path / "chosen.json", 4
+    res = run_cli("export", tiny_db, "--deme", 0, "--select", N, "--finalists", 2, "--final-conditions", m,
+                  "--out", out)
+    assert res.code == 0, res.err
+    run = pick_run(tiny_store, None)
+    bests = candidates(tiny_store, run, 0)
+    assert len(bests) == 3, "deme 0 of the tiny run should give three candidates"
+    seeds = held_out_seeds(DEFAULT_SEED, N + m)
+
+    def outcome(b, ss) -> Outcome:
+        times, totals = _direct(b, ss)
+        return Outcome(b.evaluation.generation, b.individual.id, b.evaluation.score, 1.0, times, totals)
+
+    top2 = rank([outcome(b, seeds[:N]) for b in bests])[:2]
+    by_gen = {b.evaluation.generation: b for b in bests}
+    best = rank([outcome(by_gen[o.generation], seeds) for o in top2])[0]
+    prov = read_controller(out).provenance
+    assert prov["generation"] == best.generation and prov["individual_id"] == best.individual_id
+    sel = prov["selection"]
+    assert (sel["n_conditions"], sel["finalists"], sel["final_conditions"], sel["candidates"]) == (N, 2, m, 3)
+    assert (sel["survived_share"], sel["mean_time_s"], sel["mean_score"]) == pytest.approx(
+        (best.survived_share, best.mean_time_s, best.mean_score), rel=0, abs=1e-12)
+    assert f"finalists on all {N + m} conditions ({N} + {m} more):" in res.out
+    marked = [ln.split()[1] for ln in res.out.splitlines() if ln.startswith(("+", "*"))]
+    assert marked == [str(o.generation) for o in top2] + [str(best.generation)]
+
+
+def test_bad_finalist_arguments_get_one_line(tiny_db: Path, tmp_path: Path) -> None:
+    out = tmp_path / "c.json"
+    for extra, words in [(("--finalists", 2), "--finalists needs --select N"),
+                         (("--select", 3, "--final-conditions", 5), "--final-conditions needs --finalists K"),
+                         (("--select", 3, "--finalists", 0), "--finalists: 0 is not at least 1")]:
+        assert_clean_failure(run_cli("export", tiny_db, "--deme", DEME, *extra, "--out", out), words)
+    assert not out.exists()
