@@ -12,6 +12,9 @@ from demewalk.worker.balancer import check_balancer
 from demewalk.worker.controller import load_balancer
 
 CFG = RunConfig()
+#: The pushes the balancer was evolved and checked under (its .meta.json), up to 15 N s: the
+#: fixed pose falls in about half of them.
+STRONG = apply_overrides(CFG, ["trial.push_impulse_max_n_s=15.0"])
 
 
 def test_shipped_balancer_file_is_a_balance_network_with_its_provenance():
@@ -37,7 +40,7 @@ def test_a_network_file_of_the_wrong_topology_is_refused():
 
 
 def test_balancer_survives_pushes_that_topple_the_fixed_pose():
-    report = check_balancer(CFG, load_balancer(CFG), trials=20, duration_s=10.0, seed=2024,
+    report = check_balancer(STRONG, load_balancer(STRONG), trials=20, duration_s=10.0, seed=2024,
                             processes=2)
     assert report["trials"] == 20
     assert report["survival"] >= 0.9

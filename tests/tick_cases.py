@@ -19,8 +19,9 @@ from demewalk.common.config import RunConfig, apply_overrides
 from demewalk.common.genome import GenomeLayout
 from demewalk.common.messages import TrialResult
 
-#: The pins predate the soles' torsional friction, so they hold the config of their time (none).
-CFG = apply_overrides(RunConfig(), ["world.foot_spinning_friction_m=0"])
+#: The pins predate the soles' torsional friction and the pushes' cap at 13.5 N s, so they hold the
+#: config of their time (no friction, pushes up to 15 N s).
+CFG = apply_overrides(RunConfig(), ["world.foot_spinning_friction_m=0", "trial.push_impulse_max_n_s=15.0"])
 #: Sensor noise on every channel, of the size a real IMU and encoders have.
 NOISY = apply_overrides(CFG, ["world.imu_accel_noise_m_s2=0.05", "world.imu_gyro_noise_rad_s=0.01",
                               "world.joint_angle_noise_rad=0.002"])

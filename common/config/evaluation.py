@@ -27,7 +27,11 @@ class TrialConfig(Section):
     # robot sideways, which a sagittal balancer (paper 2.5: it reads only the sagittal lean and
     # velocity) cannot prevent.
     push_impulse_min_n_s: float = Field(default=10.5, ge=0.0)
-    push_impulse_max_n_s: float = Field(default=15.0, ge=0.0)
+    # 13.5, not 15: deme 18's bests of the default ladder survived the whole task in about half of
+    # the trials pushed with 13.5-15 N s and in about nine in ten of the rest, so the strongest
+    # pushes, 4 s before the walk, decided it more than the genome did. The paper varies its initial
+    # conditions "slightly" (docs/results.md, "The pushes capped at 13.5 N s").
+    push_impulse_max_n_s: float = Field(default=13.5, ge=0.0)
     # 4 s, not 2 s: the stance is under-damped and still rings 2 s after a push, so the state at the
     # walk's start decided more than the genome did (held-out survival of the zero genome on deme 6,
     # 20 conditions: 10 % at 2 s, 40 % at 4 s; docs/results.md). The paper balances "several seconds".
