@@ -91,9 +91,10 @@ def test_the_committed_run_of_the_common_random_numbers_era_keeps_its_digest_and
     assert cfg.digest() == run["config_digest"] and cfg.digest()[:12] == "000e65856995"
     assert cfg.evolution.common_random_numbers and cfg.evolution.condition_pool_size == 0
     assert cfg.canonical_json() == run["config_json"]
-    # Its config is today's default but for the soles' torsional friction and the threshold fraction,
-    # which came after it.
-    old = apply_overrides(RunConfig(), ["world.foot_spinning_friction_m=0", "evolution.threshold_fraction=0.8"])
+    # Its config is today's default but for the soles' torsional friction, the threshold fraction and
+    # the pushes' cap, which came after it.
+    old = apply_overrides(RunConfig(), ["world.foot_spinning_friction_m=0", "evolution.threshold_fraction=0.8",
+                                        "trial.push_impulse_max_n_s=15.0"])
     assert old.digest() == run["config_digest"]
     assert cfg.world.foot_spinning_friction_m == 0.0 and RunConfig().digest() != run["config_digest"]
 

@@ -276,18 +276,23 @@ def test_a_version_1_archive_is_read_and_its_lost_config_can_be_supplied(changed
         assert [config_at(store, run, g) for g in (0, CHANGE, END)] == [A, B, A]
 
 
-def test_the_committed_ladder_archive_keeps_the_config_before_its_change(tmp_path: Path) -> None:
+def test_the_committed_ladder_archive_keeps_the_config_before_its_changes(tmp_path: Path) -> None:
     # ladder-r6 went from threshold fraction 0.8 to 0.7 at generation 298 (docs/results.md); its store
     # was given the lost old config by `config-history --supply`, and its archive (format 2) keeps it.
+    # From generation 665 its pushes are capped at 13.5 N s, today's default.
     restore_archive(RUNS / "ladder-r6.dwa", tmp_path / "l6.db")
     with Store(tmp_path / "l6.db", create=False) as store:
         run = store.run_by_name("ladder-r6")
-        (c,) = store.config_changes(run.id)
+        c, cap = store.config_changes(run.id)
         assert (c.generation, c.old_digest[:12]) == (298, "628040b7e259")
         before = apply_overrides(c.config(), ["evolution.threshold_fraction=0.8"])
         assert c.old_config() == before and config_at(store, run, 297) == before
         assert before.digest() == c.old_digest
-        assert config_at(store, run, 298) == c.config() == run.config()
+        assert config_at(store, run, 298) == c.config()
+        assert (cap.generation, cap.old_digest[:12], cap.new_digest) == (665, "60d0279cefc3", RunConfig().digest())
+        assert cap.old_config() == c.config() == config_at(store, run, 664)
+        assert cap.config() == apply_overrides(c.config(), ["trial.push_impulse_max_n_s=13.5"])
+        assert config_at(store, run, 665) == cap.config() == run.config() == RunConfig()
 
 
 def test_the_report_tables_the_change(changed_db: Path, lost_db: Path) -> None:
