@@ -8,6 +8,7 @@ carries it as package data (pyproject.toml, [tool.setuptools.package-data]).
     urdf/dexter.urdf.sha256          its SHA-256, written beside it: the robot the default config names
     common/data/balancer.json        the pre-evolved balance network (`demewalk balance evolve`)
     common/data/balancer.meta.json   how that network was made
+    common/data/walker.json          the shipped walker, a controller exported from the ladder run ladder-r6
     master/dashboard/static/*        the dashboard's page, script and style
 """
 
@@ -42,6 +43,9 @@ ROBOT_FILE = data_file(_robot_package.__name__, "dexter.urdf")
 ROBOT_SHA256_FILE = data_file(_robot_package.__name__, "dexter.urdf.sha256")
 #: The shipped pre-evolved balance network; its provenance is beside it (.meta.json).
 BALANCER_FILE = data_file(_HERE, "data", "balancer.json")
+#: The shipped walker: deme 18's best of the ladder run `ladder-r6` (runs/README.md), exported with
+#: its config, run, generation and archive (`demewalk export`); the command line calls it 'walker'.
+WALKER_FILE = data_file(_HERE, "data", "walker.json")
 
 
 def dashboard_file(name: str) -> Path:

@@ -45,6 +45,7 @@ import numpy.typing as npt
 from demewalk.common.config import ConfigError, RunConfig
 from demewalk.common.genome import GenomeLayout
 from demewalk.common.networks import TOPO_BALANCE, make_topologies
+from demewalk.common.resources import WALKER_FILE
 from demewalk.common.schedule import Schedule
 from demewalk.master.store import EvaluationRecord, IndividualRecord, RunRecord, Store, StoreError
 
@@ -285,6 +286,16 @@ class ControllerFile:
     genome: Genome
     balancer: npt.NDArray[np.float64]
     provenance: dict[str, Any]
+
+
+#: The name that stands for the shipped walker (common/data/walker.json) wherever a command asks for
+#: a controller file.
+WALKER_NAME = "walker"
+
+
+def controller_path(name: str | Path) -> Path:
+    """The controller file a command-line name means: 'walker' is the shipped walker, anything else a path."""
+    return WALKER_FILE if str(name) == WALKER_NAME else Path(name)
 
 
 def read_controller(path: str | Path) -> ControllerFile:

@@ -62,7 +62,7 @@ def _controller_walks(args: argparse.Namespace, demes: Sequence[int] | None) -> 
     demes None: the whole task (the last deme). The trial condition is --seed, or the file's first
     trial seed, so that the file's own deme replays the trial it was scored on.
     """
-    from demewalk.master.export import VizError, read_controller
+    from demewalk.master.export import VizError, controller_path, read_controller
     from demewalk.worker.render import RenderError, record_walk
     from demewalk.worker.trial import TrialRunner
 
@@ -70,7 +70,8 @@ def _controller_walks(args: argparse.Namespace, demes: Sequence[int] | None) -> 
         raise VizError("give a database or --controller FILE, not both")
     records: list[WalkRecord] = []
     labels: list[str] = []
-    for path in args.controller:
+    for name in args.controller:
+        path = controller_path(name)
         ctrl = read_controller(path)
         prov = ctrl.provenance
         seeds = prov.get("trial_seeds") or [0]
@@ -79,7 +80,7 @@ def _controller_walks(args: argparse.Namespace, demes: Sequence[int] | None) -> 
             last = len(runner.tests) - 1
             for deme in demes if demes else [last]:
                 if not 0 <= deme <= last:
-                    raise RenderError(f"deme {deme} is outside the ladder 0..{last} of {path!r}")
+                    raise RenderError(f"deme {deme} is outside the ladder 0..{last} of {str(path)!r}")
                 records.append(record_walk(runner, ctrl.genome, deme, seed))
                 origin = (f"run {prov.get('run')}, generation {prov.get('generation')}, deme {prov.get('deme')}"
                           if prov else Path(path).name)
@@ -208,7 +209,8 @@ def _walk_source(p: argparse.ArgumentParser) -> None:
     p.add_argument("db", nargs="?", metavar="DB", help="the run's SQLite database (or give --controller)")
     p.add_argument("--run", metavar="NAME", help="run name inside the file (default: its first run)")
     p.add_argument("--controller", action="append", default=[], metavar="FILE",
-                   help="an exported controller (demewalk export, or common/data/walker.json) instead of a database")
+                   help="an exported controller (demewalk export), or 'walker' for the shipped walker, instead of "
+                        "a database")
     p.add_argument("--seed", type=int, metavar="S",
                    help="with --controller: the trial condition (default: the file's first trial seed)")
 

@@ -58,3 +58,17 @@ def test_bad_controller_requests_get_one_clear_line(tiny_db: Path, tmp_path: Pat
         assert res.code == 2, (argv, res.err)
         assert words in res.err and len(res.err.strip().splitlines()) == 1, (argv, res.err)
     assert not Path(gif).exists()
+
+
+def test_walker_names_the_shipped_walker_wherever_a_controller_file_is_asked_for(tmp_path: Path) -> None:
+    from demewalk.common.resources import WALKER_FILE
+    from demewalk.master.export import controller_path
+
+    assert controller_path("walker") == WALKER_FILE and controller_path("walker.json") == Path("walker.json")
+    strips = []
+    for name in ("walker", str(WALKER_FILE)):
+        out = tmp_path / f"{len(strips)}.png"
+        res = run_cli("filmstrip", "--controller", name, "--deme", "0", "--frames", "2", *SMALL, "--out", str(out))
+        assert res.code == 0, res.err
+        strips.append(out.read_bytes())
+    assert strips[0] == strips[1]
