@@ -159,7 +159,7 @@ def installed(tmp_path_factory: pytest.TempPathFactory) -> Path:
         tops = {n.split("/")[0] for n in zf.namelist()}
         assert tops == {"demewalk", f"demewalk-{PYPROJECT['project']['version']}.dist-info"}, tops
         for rel in ("urdf/dexter.urdf", "urdf/dexter.urdf.sha256", "common/data/balancer.json",
-                    "common/data/balancer.meta.json", "master/dashboard/static/index.html"):
+                    "common/data/balancer.meta.json", "common/data/walker.json", "master/dashboard/static/index.html"):
             assert zf.read(f"demewalk/{rel}") == (ROOT / rel).read_bytes(), rel
     with tarfile.open(sdist) as tf:
         assert any(n.endswith("/urdf/dexter.urdf") for n in tf.getnames())
