@@ -33,7 +33,7 @@ from demewalk.common.seeding import founders_rng, lifecycle_rng, trial_seeds
 from demewalk.master import demes
 from demewalk.master.demes import Ladder
 from demewalk.master.lifecycle import Advance, DemeStats, Individual, Invasion, Population, advance, found, found_from
-from demewalk.master.store import IndividualRecord, Store
+from demewalk.master.store import IndividualRecord, RunRecord, Store
 
 EvaluateBatch = Callable[[list[EvalJob]], Iterator[EvalResult]]
 
@@ -54,6 +54,22 @@ def resolve_thresholds(cfg: RunConfig) -> tuple[float, ...]:
         return demes.thresholds(evo, lengths, cfg.score.time_weight_per_s)
     except ValueError as err:
         raise EngineError(str(err)) from None
+
+
+def unfinished_generation(store: Store, run: RunRecord) -> str | None:
+    """Why the run's config cannot change now, or None if it can: a change starts at a generation boundary.
+
+    A generation is evaluated under one config (its residents meet the same trial conditions, and
+    master/export's config_at gives the whole generation one config), but results the current
+    generation already committed were made under the stored config.
+    """
+    done = len(store.evaluations(run.id, run.generation))
+    if not done:
+        return None
+    return (f"run {run.name!r} stopped within generation {run.generation}: {done} of its evaluations were made "
+            f"under config {run.config_digest[:12]}, and a config change starts at a generation boundary. Finish "
+            f"that generation first (resume without the change, with --generations {run.generation + 1}), then "
+            "resume with the change")
 
 
 def _n_trials(cfg: RunConfig) -> int:
@@ -136,6 +152,8 @@ class Engine:
                     f"run {run.name!r} was stored with config {run.config_digest[:12]}, not "
                     f"{cfg.digest()[:12]}; pass allow_config_change=True to change it (recorded)"
                 )
+            if (why := unfinished_generation(store, run)) is not None:
+                raise EngineError(why)
             store.change_config(run_id, cfg, note="engine started with a changed config")
         self.name = run.name
         self.root_seed = run.root_seed

@@ -43,7 +43,14 @@ from demewalk.common.zconf import (
     zenoh_reason,
 )
 from demewalk.master.dispatch import POLICIES, Dispatcher, MismatchPolicy, StatusBoard, check_fraction
-from demewalk.master.engine import Engine, EvaluateBatch, GenerationReport, start_run, stop_on_sigint
+from demewalk.master.engine import (
+    Engine,
+    EvaluateBatch,
+    GenerationReport,
+    start_run,
+    stop_on_sigint,
+    unfinished_generation,
+)
 from demewalk.master.history import HistorySource
 from demewalk.master.store import Store, StoreError
 from demewalk.worker.service import InProcessWorker, local_workers, trial_runner_factory
@@ -167,6 +174,8 @@ def open_or_start(
             "--config/--set, use another --run name, or pass --allow-config-change to change it (the change "
             "is recorded)"
         )
+    if (why := unfinished_generation(store, rec)) is not None:
+        raise ConfigError(why)
     old_layout = GenomeLayout.from_config(stored.trajectory, stored.network)
     new_layout = GenomeLayout.from_config(cfg.trajectory, cfg.network)
     if old_layout.sizes != new_layout.sizes or stored.evolution.n_demes != cfg.evolution.n_demes:

@@ -7,6 +7,7 @@ term of (genome, deme, trial seeds), so every input of an evaluation matters.
 from __future__ import annotations
 
 import hashlib
+import io
 import os
 import random
 import signal
@@ -332,6 +333,38 @@ def test_a_changed_config_is_refused_unless_allowed_and_then_recorded(tmp_path: 
         Engine(store, rid, other, LAYOUT, in_order, allow_config_change=True)
         (change,) = store.config_changes(rid)
         assert change.new_digest == other.digest() and store.run(rid).config_digest == other.digest()
+
+
+def test_a_config_change_waits_for_the_generation_boundary(tmp_path: Path) -> None:
+    # ladder-r6 took its second change after a stop within generation 665, whose first results had
+    # been made under the old config (docs/results.md): a generation must be evaluated under one config.
+    from demewalk.common.config import ConfigError
+    from demewalk.master.run_cmd import open_or_start
+
+    path = tmp_path / "cb.sqlite"
+    rid = fresh_run(path)
+    other = RunConfig.model_validate({"evolution": {**EVO, "max_alive": 32}, "trial": TRIAL})
+
+    def partial(jobs: list[EvalJob]) -> Iterator[EvalResult]:
+        for job in jobs[:5]:
+            yield fake_result(job)
+
+    with Store(path) as store:
+        with pytest.raises(EngineError, match="3 of 8 results"):
+            Engine(store, rid, CFG, LAYOUT, partial).step()
+        for refused in (
+            lambda: Engine(store, rid, other, LAYOUT, in_order, allow_config_change=True),
+            lambda: open_or_start(store, other, "r", allow_change=True, out=io.StringIO()),
+        ):
+            with pytest.raises((EngineError, ConfigError), match=r"within generation 0: 5 of its evaluations.*"
+                                                                 r"--generations 1"):
+                refused()
+        assert store.config_changes(rid) == () and store.run(rid).config_digest == CFG.digest()
+        Engine(store, rid, CFG, LAYOUT, in_order).step()  # the generation finished under its config
+        assert open_or_start(store, other, "r", allow_change=True, out=io.StringIO()) == (rid, other)
+        Engine(store, rid, other, LAYOUT, in_order, allow_config_change=True)
+        (change,) = store.config_changes(rid)
+        assert change.generation == 1 and change.new_digest == other.digest()
 
 
 def test_measure_lifecycle_ms_reports_a_figure() -> None:
