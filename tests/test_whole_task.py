@@ -18,14 +18,15 @@ from demewalk.master.selection import DEFAULT_SEED, TEST_SEED
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("whose", ["default", "walker"])
-def test_the_zero_genome_alone_fails_the_whole_task_in_most_held_out_conditions(whose: str) -> None:
-    # Under the default config and under the one the walker was evolved and is judged under.
-    cfg = RunConfig() if whose == "default" else read_controller(WALKER_FILE).config
-    whole = len(ladder(cfg)) - 1
-    (row,) = check_ladder(cfg, demes=[whole], n_conditions=60, seed=TEST_SEED)
-    assert row.deme == whole and row.test_length_s == ladder(cfg)[whole].end_s
-    assert row.survived_whole < 0.5, f"the zero genome survived {row.survived_whole:.0%} of 60 whole-task trials"
+def test_the_zero_genome_alone_fails_the_whole_task_in_most_held_out_conditions() -> None:
+    # Under the default config and under the walker's, the task it is judged on (once if they are one).
+    configs = {c.digest(): c for c in (RunConfig(), read_controller(WALKER_FILE).config)}
+    for cfg in configs.values():
+        whole = len(ladder(cfg)) - 1
+        (row,) = check_ladder(cfg, demes=[whole], n_conditions=60, seed=TEST_SEED)
+        assert row.deme == whole and row.test_length_s == ladder(cfg)[whole].end_s
+        assert row.survived_whole < 0.5, (f"the zero genome survived {row.survived_whole:.0%} of 60 whole-task "
+                                          f"trials under config {cfg.digest()[:12]}")
 
 
 def test_the_shipped_walker_says_where_it_came_from() -> None:
