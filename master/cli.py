@@ -109,6 +109,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from demewalk.master.dashboard.server import DashboardError
+    from demewalk.master.export import controller_path
     from demewalk.master.run_cmd import DEMO_GENERATIONS, run_local, write_demo_pictures
 
     cfg, overrides = _config_request(args)
@@ -124,7 +125,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     try:
         outcome = run_local(db, cfg, name=name, generations=generations, processes=args.processes,
                             single_process=args.single_process, overrides=overrides, lease_s=args.lease,
-                            allow_change=args.allow_config_change, seed_from=[Path(p) for p in args.seed_from],
+                            allow_change=args.allow_config_change,
+                            seed_from=[controller_path(p) for p in args.seed_from],
                             evaluations=args.evaluations, dashboard_port=args.dashboard,
                             spot_check=args.spot_check, on_mismatch=args.on_mismatch)
     except DashboardError as err:
@@ -237,8 +239,9 @@ def _add_run_commands(sub: Subparsers) -> None:
                         "the stored config, --config FILE replaces it")
     p.add_argument("--lease", type=positive_float, default=DEFAULT_LEASE_S, metavar="S",
                    help=f"seconds before a silent worker's job is re-issued (default {DEFAULT_LEASE_S:g})")
-    p.add_argument("--seed-from", action="append", default=[], metavar="FILE",
-                   help="start a new run from an exported controller (demewalk export), in its deme (repeatable)")
+    p.add_argument("--seed-from", action="append", default=[], metavar="FILE|walker",
+                   help="start a new run from an exported controller (demewalk export) or the shipped walker, "
+                        "in its deme (repeatable)")
     _spot_args(p)
     config_args(p)
     p.set_defaults(func=_cmd_run)

@@ -57,3 +57,20 @@ def test_a_seeded_deme_is_founded_not_invaded(tmp_path):
         assert {r.deme for r in s.population(run_id, 0)} == {2}
         Engine(s, run_id, cfg, layout, lambda jobs: (fake_result(j) for j in jobs)).run(3)
         assert 2 not in {i.deme for i in s.invasions(run_id)}
+
+
+def test_the_command_line_seeds_a_run_from_the_shipped_walker(tmp_path):
+    from demewalk.common.resources import WALKER_FILE
+    from tests.test_resume import _demewalk
+
+    walker = read_controller(WALKER_FILE)
+    db = tmp_path / "w.db"
+    res = _demewalk(tmp_path, "run", "--db", str(db), "--seed-from", "walker", "--generations", "0", "--single-process")
+    assert res.returncode == 0, res.stderr
+    with Store(db, create=False) as s:
+        run = s.run_by_name("main")
+        founders = s.population(run.id, 0)
+    seeded = [f for f in founders if np.array_equal(np.frombuffer(f.genome, dtype="<f4"), walker.genome)]
+    assert seeded, "the walker's genome is among the founders"
+    assert len(seeded) < len(founders), "the other founders are its mutants"
+    assert {f.deme for f in founders} == {walker.provenance["deme"]} == {18}
