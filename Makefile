@@ -21,5 +21,7 @@ test: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 
+# Never runs/ as a whole: it holds the committed run archives (runs/*.dwa) and every local run
+# database beside them. Only the demo's pictures, which `make run` draws again, go.
 clean:
-	rm -rf $(VENV) build *.egg-info .pytest_cache runs
+	rm -rf $(VENV) build *.egg-info .pytest_cache runs/demo-fig6.png runs/demo-report
