@@ -1,20 +1,27 @@
-# Image for the demewalk master and workers (the router uses the official eclipse/zenoh image).
-# Build from the checkout:  docker build -f deploy/Dockerfile -t demewalk:latest .
-# Two stages: the first builds the wheel from the sources; the second installs that wheel alone,
-# data files included (the robot, the balancer, the dashboard), and keeps no source tree.
-FROM python:3.11-slim AS build
-WORKDIR /src
-COPY pyproject.toml README.md ./
-COPY common ./common
-COPY master ./master
-COPY worker ./worker
-COPY urdf ./urdf
-RUN pip wheel --no-cache-dir --no-deps --wheel-dir /dist .
+# Image for the demewalk router, master and workers, built with no network access: demewalk and
+# every dependency come from a wheelhouse made beforehand on the host (deploy/build-image.sh does
+# both steps). BASE is any Debian-like image with Python 3.11 and its venv module:
+#   deploy/build-image.sh                                 # python:3.11-slim, if it can be pulled
+#   deploy/build-image.sh --local-base                    # a Debian 12 base made with debootstrap
+#   docker build -f deploy/Dockerfile --build-arg BASE=NAME -t demewalk:latest .
+# Two stages: the first installs the wheels into a venv; the second copies the venv alone, so the
+# wheelhouse never becomes a layer of the image.
+ARG BASE=python:3.11-slim
 
-FROM python:3.11-slim
-COPY --from=build /dist /dist
-RUN pip install --no-cache-dir /dist/*.whl && rm -rf /dist
+FROM ${BASE} AS build
+# The classic builder keeps this stage as an untagged image; build-image.sh removes it by this label.
+LABEL demewalk.stage=build
+COPY build/wheelhouse /wheelhouse
+# --no-index: nothing is fetched, so a missing wheel fails the build here rather than pulling it.
+RUN python3 -m venv /opt/demewalk/venv \
+ && /opt/demewalk/venv/bin/pip install --no-cache-dir --no-index --find-links /wheelhouse demewalk \
+ && /opt/demewalk/venv/bin/demewalk --help >/dev/null
+
+FROM ${BASE}
+COPY --from=build /opt/demewalk/venv /opt/demewalk/venv
+COPY deploy/entrypoint.sh /usr/local/bin/demewalk-entrypoint
+ENV PATH=/opt/demewalk/venv/bin:$PATH
 # numba compiles the actuator kernel on first use; a writable cache keeps later starts fast.
 ENV NUMBA_CACHE_DIR=/tmp/numba-cache
 WORKDIR /opt/demewalk
-ENTRYPOINT ["demewalk"]
+ENTRYPOINT ["demewalk-entrypoint"]

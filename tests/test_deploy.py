@@ -123,36 +123,37 @@ def test_shell_scripts_are_valid() -> None:
         assert out.returncode == 0, f"{script.name}: {out.stderr}"
 
 
-# -- compose --------------------------------------------------------------------------------------
-def _zenoh_tag_matches_dependency(image: str) -> None:
-    tag = image.split(":", 1)[1]
-    dep = next(d for d in PYPROJECT["project"]["dependencies"] if d.startswith("eclipse-zenoh"))
-    m = re.search(r">=(\d+)\.(\d+)", dep)
-    assert m and tag.startswith(f"{m.group(1)}.{m.group(2)}."), f"router image {image} vs dependency {dep}"
+# -- compose and Kubernetes: one image, one set of commands --------------------------------------
+def _host_port(mapping: str) -> int:
+    """The host side of a compose port mapping such as "${DEMEWALK_PORT:-7447}:7447", at its default."""
+    host = mapping.rsplit(":", 1)[0]
+    m = re.fullmatch(r"\$\{\w+:-(\d+)\}|(\d+)", host)
+    assert m, mapping
+    return int(m.group(1) or m.group(2))
+
+
+def _compose() -> dict[str, Any]:
+    (doc,) = _yaml_docs(DEPLOY / "compose" / "compose.yaml")
+    return doc
 
 
 def test_compose() -> None:
     path = DEPLOY / "compose" / "compose.yaml"
-    (doc,) = _yaml_docs(path)
+    doc = _compose()
     services: dict[str, Any] = doc["services"]
+    assert all(svc["image"].startswith(DEMEWALK_IMAGE) for svc in services.values()), "one image, no pulls"
 
     router = services["router"]
-    assert router["image"].startswith(ZENOH_IMAGE)
-    _zenoh_tag_matches_dependency(router["image"])
-    assert router["command"][0] == "-c"
-    mounts = dict(v.split(":")[1::-1] for v in router["volumes"])  # container path -> host path
-    host = mounts[router["command"][1]]
-    assert zenoh.Config.from_file(str(path.parent / host)), host
-    assert (path.parent / host).resolve() == ZENOH_DIR / "router.json5"
-    assert router["ports"] == [f"{DEFAULT_PORT}:{DEFAULT_PORT}"], "outside workers connect to <host>:7447"
+    args = _parse(router["command"], "compose router")
+    assert args.command == "router" and [_port(ep) for ep in args.listen] == [DEFAULT_PORT]
+    (mapping,) = router["ports"]
+    assert _host_port(mapping) == DEFAULT_PORT and mapping.endswith(f":{DEFAULT_PORT}"), "outside: <host>:7447"
 
     build = services["master"]["build"]
     assert (path.parent / build["context"] / build["dockerfile"]).resolve() == DEPLOY / "Dockerfile"
     for name, svc in services.items():
-        if not svc["image"].startswith(DEMEWALK_IMAGE):
-            continue
         args = _parse(svc["command"], f"compose service {name}")
-        for ep in _endpoints(args):
+        for ep in getattr(args, "connect", []):
             assert _port(ep) == DEFAULT_PORT and ep.split("/")[1].split(":")[0] == "router", ep
 
     master = services["master"]
@@ -161,38 +162,31 @@ def test_compose() -> None:
     volume, target = master["volumes"][0].split(":")[:2]
     assert volume in doc["volumes"], "the master's database needs a named volume"
     assert Path(args.db).parent == Path(target)
+    assert master["restart"] == "on-failure", "a finished run (exit 0) stays down; a crash resumes"
 
     worker = services["worker"]
     assert _parse(worker["command"], "compose worker").command == "worker"
     assert "container_name" not in worker and "ports" not in worker, "--scale worker=N needs neither"
 
 
-# -- Kubernetes -----------------------------------------------------------------------------------
+def _kube() -> dict[str, dict[str, dict[str, Any]]]:
+    by_kind: dict[str, dict[str, dict[str, Any]]] = {}
+    for d in _yaml_docs(DEPLOY / "kubernetes" / "demewalk.yaml"):
+        by_kind.setdefault(d["kind"], {})[d["metadata"]["name"]] = d
+    return by_kind
+
+
 def _containers(obj: dict[str, Any]) -> list[dict[str, Any]]:
     return list(obj["spec"]["template"]["spec"]["containers"])
 
 
 def test_kubernetes() -> None:
-    docs = _yaml_docs(DEPLOY / "kubernetes" / "demewalk.yaml")
-    by_kind: dict[str, dict[str, dict[str, Any]]] = {}
-    for d in docs:
-        by_kind.setdefault(d["kind"], {})[d["metadata"]["name"]] = d
+    by_kind = _kube()
     deployments = by_kind["Deployment"]
 
     router = deployments["demewalk-router"]
-    (zenohd,) = _containers(router)
-    assert zenohd["image"].startswith(ZENOH_IMAGE)
-    _zenoh_tag_matches_dependency(zenohd["image"])
-    assert [p["containerPort"] for p in zenohd["ports"]] == [DEFAULT_PORT]
-    (cm_volume,) = router["spec"]["template"]["spec"]["volumes"]
-    cm = by_kind["ConfigMap"][cm_volume["configMap"]["name"]]
-    (mount,) = zenohd["volumeMounts"]
-    assert zenohd["args"][:1] == ["-c"] and Path(zenohd["args"][1]).parent == Path(mount["mountPath"])
-    conf = zenoh.Config.from_json5(cm["data"][Path(zenohd["args"][1]).name])
-    shipped = zenoh.Config.from_file(str(ZENOH_DIR / "router.json5"))
-    for key in ("mode", "listen/endpoints", "scouting/multicast/enabled"):
-        assert _json(conf, key) == _json(shipped, key), key
-
+    (rc,) = _containers(router)
+    assert [p["containerPort"] for p in rc["ports"]] == [DEFAULT_PORT]
     (svc_name, service), = by_kind["Service"].items()
     assert service["spec"]["selector"].items() <= router["spec"]["template"]["metadata"]["labels"].items()
     assert [(p["port"], p["targetPort"]) for p in service["spec"]["ports"]] == [(DEFAULT_PORT, DEFAULT_PORT)]
@@ -200,10 +194,11 @@ def test_kubernetes() -> None:
     for name, dep in deployments.items():
         assert dep["spec"]["selector"]["matchLabels"].items() <= dep["spec"]["template"]["metadata"]["labels"].items()
         for c in _containers(dep):
-            if c["image"].startswith(DEMEWALK_IMAGE):
-                assert "command" not in c, "the image's ENTRYPOINT is demewalk"
-                args = _parse(c["args"], f"kubernetes {name}")
-                assert [ep.split("/")[1] for ep in _endpoints(args)] == [f"{svc_name}:{DEFAULT_PORT}"]
+            assert c["image"].startswith(DEMEWALK_IMAGE)
+            assert "command" not in c, "the image's ENTRYPOINT runs demewalk"
+            args = _parse(c["args"], f"kubernetes {name}")
+            for ep in getattr(args, "connect", []):
+                assert ep.split("/")[1] == f"{svc_name}:{DEFAULT_PORT}", ep
 
     master = deployments["demewalk-master"]
     assert master["spec"]["replicas"] == 1 and master["spec"]["strategy"]["type"] == "Recreate"
@@ -219,6 +214,26 @@ def test_kubernetes() -> None:
     assert _parse(wc["args"], "kubernetes worker").command == "worker"
 
 
+def test_kubernetes_and_compose_agree() -> None:
+    """The same image, commands, router port and name, and database volume and path in both."""
+    services = _compose()["services"]
+    kube = _kube()
+    containers = {
+        role: _containers(kube["Deployment"][f"demewalk-{role}"])[0] for role in ("router", "master", "worker")
+    }
+    for role, c in containers.items():
+        assert c["image"] == services[role]["image"], role
+        assert c["args"] == services[role]["command"], f"{role}: {c['args']} vs {services[role]['command']}"
+    (svc_name,) = kube["Service"]
+    assert svc_name == "router", "compose's service name is the router's host name in both"
+    (port,) = kube["Service"][svc_name]["spec"]["ports"]
+    assert port["port"] == _host_port(services["router"]["ports"][0])
+    volume, target = services["master"]["volumes"][0].split(":")[:2]
+    (mount,) = containers["master"]["volumeMounts"]
+    (claim,) = kube["PersistentVolumeClaim"]
+    assert (mount["mountPath"], claim) == (target, volume)
+
+
 # -- Slurm ----------------------------------------------------------------------------------------
 def _shell_lines(text: str) -> Iterator[str]:
     """The script's logical lines: continuations joined, comments and blank lines dropped."""
@@ -232,8 +247,9 @@ def test_slurm_starts_router_and_master_on_the_first_node_and_workers_on_all() -
     text = (DEPLOY / "slurm" / "demewalk.sbatch").read_text()
     lines = list(_shell_lines(text))
     assert 'HEAD=$(scontrol show hostnames "$SLURM_JOB_NODELIST" | head -n 1)' in lines
-    port = int(next(line.split("=", 1)[1] for line in lines if line.startswith("PORT=")))
-    assert port == DEFAULT_PORT
+    port_line = next(line for line in lines if line.startswith("PORT="))
+    assert port_line == f'PORT="${{DEMEWALK_PORT:-{DEFAULT_PORT}}}"', port_line
+    port = DEFAULT_PORT
 
     steps: dict[str, tuple[list[str], argparse.Namespace]] = {}
     for i, line in enumerate(lines):
@@ -241,7 +257,8 @@ def test_slurm_starts_router_and_master_on_the_first_node_and_workers_on_all() -
             continue
         words = shlex.split(line.removesuffix("&"))
         at = words.index("$DEMEWALK")
-        argv = [w.replace("$PORT", str(port)).replace("$HEAD", "node1") for w in words[at + 1:]]
+        argv = [w.replace("$PORT", str(port)).replace("$HEAD", "node1").replace("$DB", "runs/demewalk.db")
+                .replace("$GENERATIONS", "5000") for w in words[at + 1:] if w != "${DEMEWALK_MASTER_ARGS:-}"]
         args = _parse(argv, "slurm")
         steps[args.command] = (words[1:at], args)
         if args.command == "master":
@@ -300,51 +317,53 @@ def test_systemd_units() -> None:
 
 # -- Dockerfile -----------------------------------------------------------------------------------
 def _dockerfile_stages() -> list[dict[str, list[str]]]:
-    """deploy/Dockerfile's build stages in order, each its instructions' arguments by instruction."""
+    """deploy/Dockerfile's build stages in order, each its instructions' arguments by instruction
+    (continued lines joined; the ARGs before the first FROM belong to no stage)."""
     stages: list[dict[str, list[str]]] = []
-    for line in (DEPLOY / "Dockerfile").read_text().splitlines():
-        if not line.strip() or line.lstrip().startswith("#"):
+    text = (DEPLOY / "Dockerfile").read_text()
+    lines = [ln for ln in text.splitlines() if not ln.lstrip().startswith("#")]
+    for line in "\n".join(lines).replace("\\\n", " ").splitlines():
+        if not line.strip():
             continue
         op, arg = line.split(None, 1)
         if op.upper() == "FROM":
             stages.append({})
-        stages[-1].setdefault(op.upper(), []).append(arg)
+        if stages:
+            stages[-1].setdefault(op.upper(), []).append(" ".join(arg.split()))
     return stages
 
 
-def test_dockerfile_builds_the_wheel_and_installs_it() -> None:
-    """A build stage makes the wheel from what the package is built of; the image installs only it."""
-    build, image = _dockerfile_stages()
+def test_dockerfile_installs_from_the_wheelhouse_alone() -> None:
+    """The base is a build argument; the build installs demewalk from the wheelhouse with no index
+    (no network), and the image keeps the venv alone, not the wheels."""
+    text = (DEPLOY / "Dockerfile").read_text()
+    m = re.search(r"^ARG BASE=python:3\.(\d+)-slim$", text, flags=re.MULTILINE)
+    assert m and text.index("ARG BASE") < text.index("FROM"), "the base is a build argument, python:3.11-slim first"
     low, high = re.findall(r"3\.(\d+)", PYPROJECT["project"]["requires-python"])[:2]
-    for stage in (build, image):
-        (base,) = stage["FROM"]
-        m = re.fullmatch(r"python:(3\.\d+)(-\S*)?( AS \w+)?", base, flags=re.IGNORECASE)
-        assert m, base
-        assert int(low) <= int(m.group(1).split(".")[1]) < int(high), base
-        (workdir,) = stage["WORKDIR"]
-        assert workdir.startswith("/")
-    build_name = build["FROM"][0].split()[-1]
-
-    copied: dict[str, str] = {}
-    for arg in build["COPY"]:
-        *srcs, dest = arg.split()
-        for src in srcs:
-            copied[src] = dest
-            assert (ROOT / src).exists(), f"COPY {src}: not in the checkout"
-    packages = list(PYPROJECT["tool"]["setuptools"]["package-dir"].values())
-    for pkg in packages:
-        assert (ROOT / pkg / "__init__.py").is_file()
-        assert copied.get(pkg) == f"./{pkg}", f"Dockerfile does not COPY {pkg} ./{pkg}"
-    assert "pyproject.toml" in copied and PYPROJECT["project"]["readme"] in copied
-    (wheel,) = [run for run in build["RUN"] if re.search(r"pip wheel .*--wheel-dir (\S+) \.$", run)]
-    dist = re.search(r"--wheel-dir (\S+)", wheel).group(1)
-
-    # The image: the wheel from the build stage, installed (not editable), and no source tree.
-    assert [c.split() for c in image["COPY"]] == [[f"--from={build_name}", dist, dist]], image["COPY"]
-    assert any(re.search(rf"pip install .*{re.escape(dist)}/\*\.whl", run) for run in image["RUN"]), image["RUN"]
-    assert not any(re.search(r"(-e|--editable)\b", run) for run in image["RUN"]), image["RUN"]
+    assert int(low) <= int(m.group(1)) < int(high)
+    build, image = _dockerfile_stages()
+    assert build["FROM"] == ["${BASE} AS build"] and image["FROM"] == ["${BASE}"]
+    (wheels,) = [c.split() for c in build["COPY"]]
+    assert wheels[0] == "build/wheelhouse", wheels
+    (install,) = build["RUN"]
+    assert "--no-index" in install and f"--find-links {wheels[1]}" in install and " demewalk" in install
+    assert not any(re.search(r"(-e|--editable)\b", run) for run in build["RUN"])
+    assert image["COPY"][0].split() == ["--from=build", "/opt/demewalk/venv", "/opt/demewalk/venv"]
+    assert "RUN" not in image, "the image is the venv and the entrypoint, nothing run on top"
     (entry,) = image["ENTRYPOINT"]
-    assert entry == '["demewalk"]' and "demewalk" in PYPROJECT["project"]["scripts"]
+    (_, src, dest) = ["", *image["COPY"][1].split()]
+    assert entry == f'["{Path(dest).name}"]' and (ROOT / src).is_file()
+    assert "demewalk" in PYPROJECT["project"]["scripts"]
+    # Only what the build copies is sent to the daemon (not .venv, not runs/ with its databases).
+    ignore = [ln for ln in (ROOT / ".dockerignore").read_text().splitlines() if ln and not ln.startswith("#")]
+    assert ignore == ["*", f"!{wheels[0]}", f"!{src}"], ignore
+
+
+def test_build_script_and_entrypoint_are_valid_shell() -> None:
+    for script, shell in ((DEPLOY / "build-image.sh", "bash"), (DEPLOY / "start-dockerd.sh", "bash"),
+                          (DEPLOY / "entrypoint.sh", "sh")):
+        out = subprocess.run([shell, "-n", str(script)], capture_output=True, text=True, timeout=30)
+        assert out.returncode == 0, f"{script.name}: {out.stderr}"
 
 
 # -- the README of deploy/zenoh ------------------------------------------------------------------

@@ -1,18 +1,9 @@
 # demewalk on Kubernetes: a Zenoh router Service, a master with a persistent volume, and a worker
-# Deployment to scale:   kubectl apply -f deploy/kubernetes/demewalk.yaml
-#                        kubectl scale deployment/demewalk-worker --replicas=50
-apiVersion: v1
-kind: ConfigMap
-metadata:
-  name: demewalk-zenoh
-data:
-  router.json5: |
-    {
-      mode: "router",
-      listen: { endpoints: ["tcp/0.0.0.0:7447"] },
-      scouting: { multicast: { enabled: false }, gossip: { enabled: true } },
-    }
----
+# Deployment to scale. One image for all three (deploy/build-image.sh; push it to your registry and
+# change `image:`), with the commands, port and volume of deploy/compose/compose.yaml
+# (tests/test_deploy.py holds the two in agreement):
+#   kubectl apply -f deploy/kubernetes/demewalk.yaml
+#   kubectl scale deployment/demewalk-worker --replicas=50
 apiVersion: apps/v1
 kind: Deployment
 metadata:
@@ -24,19 +15,15 @@ spec:
     metadata: { labels: { app: demewalk-router } }
     spec:
       containers:
-        - name: zenohd
-          image: eclipse/zenoh:1.10.2
-          args: ["-c", "/etc/zenoh/router.json5"]
+        - name: router
+          image: demewalk:latest
+          args: ["router", "--listen", "tcp/0.0.0.0:7447"]
           ports: [{ containerPort: 7447, name: zenoh }]
-          volumeMounts: [{ name: zenoh-config, mountPath: /etc/zenoh }]
-      volumes:
-        - name: zenoh-config
-          configMap: { name: demewalk-zenoh }
 ---
 apiVersion: v1
 kind: Service
 metadata:
-  name: demewalk-router
+  name: router
 spec:
   selector: { app: demewalk-router }
   ports: [{ port: 7447, targetPort: 7447, name: zenoh }]
@@ -44,7 +31,7 @@ spec:
 apiVersion: v1
 kind: PersistentVolumeClaim
 metadata:
-  name: demewalk-db
+  name: demewalk-data
 spec:
   accessModes: ["ReadWriteOnce"]
   resources: { requests: { storage: 5Gi } }
@@ -60,15 +47,16 @@ spec:
   template:
     metadata: { labels: { app: demewalk-master } }
     spec:
+      # SIGTERM is a clean stop of the master; give a generation's commit time to end.
+      terminationGracePeriodSeconds: 30
       containers:
         - name: master
           image: demewalk:latest
-          args: ["master", "--db", "/data/demewalk.db", "--connect", "tcp/demewalk-router:7447",
-                 "--generations", "5000"]
-          volumeMounts: [{ name: db, mountPath: /data }]
+          args: ["master", "--db", "/data/demewalk.db", "--connect", "tcp/router:7447", "--generations", "5000"]
+          volumeMounts: [{ name: demewalk-data, mountPath: /data }]
       volumes:
-        - name: db
-          persistentVolumeClaim: { claimName: demewalk-db }
+        - name: demewalk-data
+          persistentVolumeClaim: { claimName: demewalk-data }
 ---
 apiVersion: apps/v1
 kind: Deployment
@@ -83,5 +71,5 @@ spec:
       containers:
         - name: worker
           image: demewalk:latest
-          args: ["worker", "--connect", "tcp/demewalk-router:7447", "--processes", "1"]
+          args: ["worker", "--connect", "tcp/router:7447", "--processes", "1"]
           resources: { requests: { cpu: "1" }, limits: { cpu: "1" } }

@@ -1,0 +1,91 @@
+"""What the deployment checks share: timed commands, waiting on a condition, free ports, and the
+single-process reference run that a cluster's stored history must equal."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import TypeVar
+
+from tests.cluster_helpers import history
+
+ROOT = Path(__file__).resolve().parents[2]
+DEMEWALK = str(Path(sys.executable).with_name("demewalk"))
+#: The check runs' config: one deme of 20 (of at most 20), two trials each, every genome kept (for the comparison).
+CHECK_SETS = ("evolution.deme_size=20", "evolution.max_alive=20", "trial.n_trials=2", "seed=4242",
+              "evolution.genome_retention=all")
+T = TypeVar("T")
+
+
+def log(msg: str) -> None:
+    print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
+
+
+def sh(argv: Sequence[str], timeout: float = 300, check: bool = True, env: dict[str, str] | None = None,
+       cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
+    """Run argv, output captured; on failure (check) an AssertionError carrying its output."""
+    out = subprocess.run(list(argv), capture_output=True, text=True, timeout=timeout, cwd=cwd,
+                         env=None if env is None else {**os.environ, **env})
+    if check and out.returncode != 0:
+        raise AssertionError(f"`{' '.join(argv)}` exited {out.returncode}:\n{out.stdout}\n{out.stderr}")
+    return out
+
+
+def wait_until(what: str, probe: Callable[[], T | None], timeout_s: float, every_s: float = 1.0) -> T:
+    """probe() until it returns something not None; an AssertionError naming `what` after timeout_s."""
+    end = time.monotonic() + timeout_s
+    while True:
+        got = probe()
+        if got is not None:
+            return got
+        if time.monotonic() > end:
+            raise AssertionError(f"timed out after {timeout_s:.0f} s waiting for {what}")
+        time.sleep(every_s)
+
+
+def free_port() -> int:
+    """A TCP port nobody listens on now (the long runs and other tests keep theirs)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def status(port: int, host: str = "127.0.0.1") -> dict[str, object] | None:
+    """The live master's status as `demewalk status --json` gives it from this host; None if no answer."""
+    out = subprocess.run([DEMEWALK, "status", "--connect", f"tcp/{host}:{port}", "--json"],
+                         capture_output=True, text=True, timeout=60)
+    if out.returncode != 0 or not out.stdout.strip():
+        return None
+    return dict(json.loads(out.stdout.strip().splitlines()[-1]))
+
+
+def reference(db: Path, generations: int) -> subprocess.Popen[str]:
+    """Start the single-process run of the check config (the run the clusters must reproduce)."""
+    argv = [DEMEWALK, "run", "--single-process", "--db", str(db), "--generations", str(generations)]
+    for s in CHECK_SETS:
+        argv += ["--set", s]
+    return subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+def finish(proc: subprocess.Popen[str], timeout_s: float) -> None:
+    _, err = proc.communicate(timeout=timeout_s)
+    assert proc.returncode == 0, f"the reference run exited {proc.returncode}: {err}"
+
+
+def assert_same_history(db: Path, ref: Path, generations: int) -> None:
+    """Every table of the two files equal, times and worker names aside (tests/cluster_helpers.py)."""
+    got, want = history(db), history(ref)
+    assert got["generation"] == want["generation"] == generations, (got["generation"], want["generation"])
+    for key in want:
+        assert got[key] == want[key], f"{db} differs from the single-process run in {key}"
+
+
+def have(*tools: str) -> list[str]:
+    return [t for t in tools if shutil.which(t) is None]

@@ -1,0 +1,179 @@
+"""deploy/compose/compose.yaml, for real: a router, a master with its database on a volume and two
+workers run a short run to the end while a worker container is killed and the master container is
+stopped mid-generation; the stored history equals a single-process run's, and it outlives `down`.
+
+Needs the image (deploy/build-image.sh) and a Docker daemon (deploy/start-dockerd.sh). Compose v2
+(`docker compose`) is used where it is installed, else v1 (`docker-compose`); COMPOSE overrides.
+"""
+
+from __future__ import annotations
+
+import os
+import shlex
+import shutil
+import subprocess
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import yaml
+
+from deploy.checks.support import (
+    CHECK_SETS,
+    ROOT,
+    assert_same_history,
+    finish,
+    free_port,
+    log,
+    reference,
+    sh,
+    status,
+    wait_until,
+)
+
+COMPOSE_DIR = ROOT / "deploy" / "compose"
+CHECKS = ROOT / "deploy" / "checks"
+IMAGE = "demewalk:latest"
+GENERATIONS = 3
+
+
+def _compose_cmd() -> list[str]:
+    if os.environ.get("COMPOSE"):
+        return shlex.split(os.environ["COMPOSE"])
+    if subprocess.run(["docker", "compose", "version"], capture_output=True).returncode == 0:
+        return ["docker", "compose"]
+    if shutil.which("docker-compose"):
+        return ["docker-compose"]
+    pytest.fail("neither `docker compose` (v2) nor `docker-compose` (v1) is installed")
+
+
+class Cluster:
+    """One compose project (its own name, port and volume), driven with the compose command."""
+
+    def __init__(self, project: str, port: int, *overrides: Path) -> None:
+        self.project, self.port = project, port
+        files = [COMPOSE_DIR / "compose.yaml", *overrides]
+        self.base = [*_compose_cmd(), "-p", project, *[a for f in files for a in ("-f", str(f))]]
+        self.env = {"DEMEWALK_PORT": str(port), "DW_CHECK_GENERATIONS": str(GENERATIONS)}
+        self.volume = f"{project}_demewalk-data"
+
+    def __call__(self, *args: str, timeout: float = 300, check: bool = True) -> subprocess.CompletedProcess[str]:
+        return sh([*self.base, *args], timeout=timeout, check=check, env=self.env)
+
+    def ids(self, service: str) -> list[str]:
+        return self("ps", "-q", service).stdout.split()
+
+    def state(self, cid: str) -> tuple[str, int]:
+        st, code = sh(["docker", "inspect", "-f", "{{.State.Status}} {{.State.ExitCode}}", cid]).stdout.split()
+        return st, int(code)
+
+
+@pytest.fixture
+def image() -> str:
+    if sh(["docker", "image", "inspect", IMAGE], check=False).returncode != 0:
+        pytest.fail(f"no image {IMAGE}: run deploy/build-image.sh first (make deploy-check does)")
+    return IMAGE
+
+
+@pytest.fixture
+def cluster(image: str) -> Iterator[Cluster]:
+    c = Cluster(f"dwcheck{os.getpid()}", free_port(), CHECKS / "compose.check.yaml")
+    try:
+        yield c
+    finally:
+        c("down", "-v", "--remove-orphans", check=False, timeout=120)
+
+
+def test_compose_files_agree_with_the_check_config() -> None:
+    (doc,) = yaml.safe_load_all((CHECKS / "compose.check.yaml").read_text())
+    argv = doc["services"]["master"]["command"]
+    assert tuple(argv[i + 1] for i, a in enumerate(argv) if a == "--set") == CHECK_SETS
+
+
+def test_compose_config_parses_with_every_installed_compose() -> None:
+    cmds = [c for c in (["docker-compose"], ["docker", "compose"])
+            if subprocess.run([*c, "version"], capture_output=True).returncode == 0]
+    assert cmds, "no compose installed"
+    for cmd in cmds:
+        out = sh([*cmd, "-f", str(COMPOSE_DIR / "compose.yaml"), "config", "-q"], check=False)
+        assert out.returncode == 0, f"{shlex.join(cmd)}: {out.stderr}"
+    log(f"compose.yaml parses with: {', '.join(shlex.join(c) for c in cmds)}")
+
+
+def test_compose_run_survives_kills_and_equals_a_single_process_run(cluster: Cluster, tmp_path: Path) -> None:
+    t0 = time.monotonic()
+    ref_db = tmp_path / "reference.db"
+    ref = reference(ref_db, GENERATIONS)  # alongside: the same config and seed in one process
+    try:
+        log(f"compose: up, project {cluster.project}, router on host port {cluster.port}")
+        cluster("up", "-d", "--scale", "worker=2", timeout=180)
+        (master,) = cluster.ids("master")
+        workers = cluster.ids("worker")
+        assert len(workers) == 2, workers
+
+        # The host asks the master through the published router port.
+        first = wait_until("a status answer with both workers",
+                           lambda: (s if (s := status(cluster.port)) and s["workers_alive"] == 2 else None), 240)
+        log(f"compose: status from the host: generation {first['generation']}, workers {first['workers_alive']}")
+
+        log("compose: kill -9 a worker container, start it again")
+        sh(["docker", "kill", workers[0]])
+        sh(["docker", "start", workers[0]], check=False)  # the restart policy may have done it already
+        assert cluster.state(workers[0])[0] == "running"
+
+        def mid_generation() -> dict[str, object] | None:
+            st, code = cluster.state(master)
+            assert st in ("running", "restarting") or code == 0, sh(["docker", "logs", master]).stderr[-2000:]
+            s = status(cluster.port)
+            return s if s and int(s["generation"]) >= 1 and int(s["jobs_in_flight"]) > 0 else None
+
+        mid = wait_until("the master mid-generation (generation >= 1, jobs in flight)", mid_generation, 600, 0.5)
+        log(f"compose: stop the master mid-generation ({mid['generation']}, {mid['jobs_in_flight']} in flight)")
+        cluster("stop", "master", timeout=120)
+        assert cluster.state(master) == ("exited", 143), "SIGTERM is a clean stop: exit code 143"
+        cluster("start", "master")
+
+        def done() -> bool | None:
+            st, code = cluster.state(master)
+            assert st != "exited" or code == 0, f"the master exited {code}:\n{sh(['docker', 'logs', master]).stderr}"
+            return True if st == "exited" else None
+
+        wait_until("the master to end the run", done, 900, 2)
+        log(f"compose: the run ended ({time.monotonic() - t0:.0f} s since up); down, the volume kept")
+        cluster("down", timeout=120)
+        assert sh(["docker", "volume", "inspect", cluster.volume], check=False).returncode == 0, "volume gone"
+
+        # The run, read back from the volume alone, after the cluster is gone.
+        out = tmp_path / "volume"
+        out.mkdir()
+        sh(["docker", "run", "--rm", "-v", f"{cluster.volume}:/data:ro", "-v", f"{out}:/out", "--entrypoint",
+            "cp", IMAGE, "-a", "/data/.", "/out/"])
+        finish(ref, 900)
+        assert_same_history(out / "demewalk.db", ref_db, GENERATIONS)
+        log(f"compose: the volume's run equals the single-process run ({time.monotonic() - t0:.0f} s in all)")
+    finally:
+        if ref.poll() is None:
+            ref.kill()
+            ref.wait()
+
+
+def test_master_refuses_a_missing_or_read_only_volume(image: str) -> None:
+    # Without the volume: the run would vanish with the container.
+    out = sh(["docker", "run", "--rm", image, "master", "--db", "/data/demewalk.db",
+              "--connect", "tcp/router:7447"], check=False, timeout=60)
+    assert out.returncode == 2 and out.stdout == "", (out.returncode, out.stdout)
+    (line,) = out.stderr.splitlines()
+    assert "/data is not a mounted volume" in line, line
+
+    # compose.yaml with the volume read-only: one line, and nothing written to the volume.
+    c = Cluster(f"dwcheckro{os.getpid()}", free_port(), CHECKS / "compose.readonly.yaml")
+    try:
+        got = c("run", "--rm", "--no-deps", "master", check=False, timeout=120)
+        assert got.returncode == 2, (got.returncode, got.stdout, got.stderr)
+        lines = [ln for ln in got.stderr.splitlines() if ln.startswith("demewalk:")]
+        assert lines and "/data is read-only" in lines[0], got.stderr
+        ls = sh(["docker", "run", "--rm", "-v", f"{c.volume}:/data:ro", "--entrypoint", "ls", image, "-A", "/data"])
+        assert ls.stdout.strip() == "", f"the read-only start left {ls.stdout!r}"
+    finally:
+        c("down", "-v", check=False, timeout=120)
