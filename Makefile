@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run test lint clean
+.PHONY: run test lint clean deploy-check image
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -17,6 +17,19 @@ run: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
+
+# The deployments run for real (deploy/README.md): the image, a compose cluster, a Slurm job, the
+# Kubernetes schemas, systemd-analyze. Needs root, Docker, Slurm, debootstrap (.ci/run installs
+# them); kept out of `make test`. IMAGE_OPTS: deploy/build-image.sh's (--base python:3.11-slim
+# where a registry can be reached).
+IMAGE_OPTS ?= --local-base
+image: $(STAMP)
+	deploy/start-dockerd.sh
+	deploy/build-image.sh $(IMAGE_OPTS)
+
+deploy-check: image
+	$(BIN)/python -c 'import kubernetes_validate' 2>/dev/null || $(BIN)/pip install --quiet 'kubernetes-validate>=1.35,<2'
+	$(BIN)/python -m pytest -q -s -rs -p no:cacheprovider deploy/checks
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -11,10 +11,13 @@ ARG BASE=python:3.11-slim
 FROM ${BASE} AS build
 # The classic builder keeps this stage as an untagged image; build-image.sh removes it by this label.
 LABEL demewalk.stage=build
+# The dependencies first, demewalk's own wheel after: a rebuild after a change of demewalk alone
+# reuses the dependencies' layer. --no-index: nothing is fetched, so a missing wheel fails here.
 COPY build/wheelhouse /wheelhouse
-# --no-index: nothing is fetched, so a missing wheel fails the build here rather than pulling it.
 RUN python3 -m venv /opt/demewalk/venv \
- && /opt/demewalk/venv/bin/pip install --no-cache-dir --no-index --find-links /wheelhouse demewalk \
+ && /opt/demewalk/venv/bin/pip install --no-cache-dir --no-index --find-links /wheelhouse /wheelhouse/*.whl
+COPY build/dist /dist
+RUN /opt/demewalk/venv/bin/pip install --no-cache-dir --no-index --no-deps /dist/demewalk-*.whl \
  && /opt/demewalk/venv/bin/demewalk --help >/dev/null
 
 FROM ${BASE}

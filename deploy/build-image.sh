@@ -39,11 +39,12 @@ if [ "$pyver" != 3.11 ]; then
   exit 2
 fi
 
-# 1. The wheelhouse: demewalk's wheel and every dependency's. Wheels already there are reused
-# (--find-links), so only demewalk's own wheel is built again on a second run.
+# 1. The wheelhouse: every dependency's wheel in build/wheelhouse, demewalk's own in build/dist
+# (its own layer of the image). Wheels already there are reused (--find-links), so a second run
+# builds only demewalk's wheel.
 t0=$SECONDS
 mkdir -p build/wheelhouse
-rm -f build/wheelhouse/demewalk-*.whl
+rm -rf build/dist build/wheelhouse/demewalk-*.whl
 # setuptools' warnings about data folders are noise here: the log is shown only on a failure.
 if ! "$PYTHON" -m pip wheel --quiet --wheel-dir build/wheelhouse --find-links build/wheelhouse . \
     >build/wheelhouse.log 2>&1; then
@@ -51,7 +52,9 @@ if ! "$PYTHON" -m pip wheel --quiet --wheel-dir build/wheelhouse --find-links bu
   echo "build-image: pip wheel failed (log above, and in build/wheelhouse.log)" >&2
   exit 1
 fi
-echo "build-image: wheelhouse build/wheelhouse: $(ls build/wheelhouse | wc -l) wheels, $(du -sh build/wheelhouse | cut -f1), $((SECONDS - t0)) s"
+mkdir build/dist
+mv build/wheelhouse/demewalk-*.whl build/dist/
+echo "build-image: wheels in build/wheelhouse and build/dist: $(ls build/wheelhouse | wc -l) + 1, $(du -sh build/wheelhouse | cut -f1), $((SECONDS - t0)) s"
 [ "$WHEELS_ONLY" = 1 ] && exit 0
 
 # 2. The base image, made here when asked to.

@@ -343,10 +343,11 @@ def test_dockerfile_installs_from_the_wheelhouse_alone() -> None:
     assert int(low) <= int(m.group(1)) < int(high)
     build, image = _dockerfile_stages()
     assert build["FROM"] == ["${BASE} AS build"] and image["FROM"] == ["${BASE}"]
-    (wheels,) = [c.split() for c in build["COPY"]]
-    assert wheels[0] == "build/wheelhouse", wheels
-    (install,) = build["RUN"]
-    assert "--no-index" in install and f"--find-links {wheels[1]}" in install and " demewalk" in install
+    wheels, dist = [c.split() for c in build["COPY"]]
+    assert [wheels[0], dist[0]] == ["build/wheelhouse", "build/dist"], build["COPY"]
+    deps, own = build["RUN"]
+    assert "--no-index" in deps and f"--find-links {wheels[1]} {wheels[1]}/*.whl" in deps, deps
+    assert "--no-index --no-deps" in own and f"{dist[1]}/demewalk-*.whl" in own, own
     assert not any(re.search(r"(-e|--editable)\b", run) for run in build["RUN"])
     assert image["COPY"][0].split() == ["--from=build", "/opt/demewalk/venv", "/opt/demewalk/venv"]
     assert "RUN" not in image, "the image is the venv and the entrypoint, nothing run on top"
@@ -356,12 +357,12 @@ def test_dockerfile_installs_from_the_wheelhouse_alone() -> None:
     assert "demewalk" in PYPROJECT["project"]["scripts"]
     # Only what the build copies is sent to the daemon (not .venv, not runs/ with its databases).
     ignore = [ln for ln in (ROOT / ".dockerignore").read_text().splitlines() if ln and not ln.startswith("#")]
-    assert ignore == ["*", f"!{wheels[0]}", f"!{src}"], ignore
+    assert ignore == ["*", f"!{wheels[0]}", f"!{dist[0]}", f"!{src}"], ignore
 
 
 def test_build_script_and_entrypoint_are_valid_shell() -> None:
     for script, shell in ((DEPLOY / "build-image.sh", "bash"), (DEPLOY / "start-dockerd.sh", "bash"),
-                          (DEPLOY / "entrypoint.sh", "sh")):
+                          (DEPLOY / "ci.sh", "bash"), (DEPLOY / "entrypoint.sh", "sh")):
         out = subprocess.run([shell, "-n", str(script)], capture_output=True, text=True, timeout=30)
         assert out.returncode == 0, f"{script.name}: {out.stderr}"
 

@@ -21,6 +21,8 @@ DEMEWALK = str(Path(sys.executable).with_name("demewalk"))
 #: The check runs' config: one deme of 20 (of at most 20), two trials each, every genome kept (for the comparison).
 CHECK_SETS = ("evolution.deme_size=20", "evolution.max_alive=20", "trial.n_trials=2", "seed=4242",
               "evolution.genome_retention=all")
+#: Generations of every check run (and of the reference).
+GENERATIONS = 3
 T = TypeVar("T")
 
 
@@ -66,23 +68,32 @@ def status(port: int, host: str = "127.0.0.1") -> dict[str, object] | None:
     return dict(json.loads(out.stdout.strip().splitlines()[-1]))
 
 
-def reference(db: Path, generations: int) -> subprocess.Popen[str]:
-    """Start the single-process run of the check config (the run the clusters must reproduce)."""
-    argv = [DEMEWALK, "run", "--single-process", "--db", str(db), "--generations", str(generations)]
-    for s in CHECK_SETS:
-        argv += ["--set", s]
-    return subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+class Reference:
+    """The single-process run of the check config, the run every cluster must reproduce: started
+    once (beside the first cluster), waited for by whoever compares with it."""
+
+    def __init__(self, db: Path) -> None:
+        self.db = db
+        argv = [DEMEWALK, "run", "--single-process", "--db", str(db), "--generations", str(GENERATIONS)]
+        for s in CHECK_SETS:
+            argv += ["--set", s]
+        self.proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+    def wait(self, timeout_s: float = 900) -> Path:
+        _, err = self.proc.communicate(timeout=timeout_s)
+        assert self.proc.returncode == 0, f"the reference run exited {self.proc.returncode}: {err}"
+        return self.db
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
 
 
-def finish(proc: subprocess.Popen[str], timeout_s: float) -> None:
-    _, err = proc.communicate(timeout=timeout_s)
-    assert proc.returncode == 0, f"the reference run exited {proc.returncode}: {err}"
-
-
-def assert_same_history(db: Path, ref: Path, generations: int) -> None:
+def assert_same_history(db: Path, ref: Path) -> None:
     """Every table of the two files equal, times and worker names aside (tests/cluster_helpers.py)."""
     got, want = history(db), history(ref)
-    assert got["generation"] == want["generation"] == generations, (got["generation"], want["generation"])
+    assert got["generation"] == want["generation"] == GENERATIONS, (got["generation"], want["generation"])
     for key in want:
         assert got[key] == want[key], f"{db} differs from the single-process run in {key}"
 

@@ -21,12 +21,12 @@ import yaml
 
 from deploy.checks.support import (
     CHECK_SETS,
+    GENERATIONS,
     ROOT,
+    Reference,
     assert_same_history,
-    finish,
     free_port,
     log,
-    reference,
     sh,
     status,
     wait_until,
@@ -35,7 +35,7 @@ from deploy.checks.support import (
 COMPOSE_DIR = ROOT / "deploy" / "compose"
 CHECKS = ROOT / "deploy" / "checks"
 IMAGE = "demewalk:latest"
-GENERATIONS = 3
+OTHER_IMAGE = "demewalk:other-version"
 
 
 def _compose_cmd() -> list[str]:
@@ -77,11 +77,20 @@ def image() -> str:
 
 
 @pytest.fixture
+def other_image(image: str) -> str:
+    sh(["docker", "build", "-q", "-t", OTHER_IMAGE, "-f", str(CHECKS / "other-version.Dockerfile"), str(CHECKS)],
+       env={"DOCKER_BUILDKIT": "0"})
+    return OTHER_IMAGE
+
+
+@pytest.fixture
 def cluster(image: str) -> Iterator[Cluster]:
     c = Cluster(f"dwcheck{os.getpid()}", free_port(), CHECKS / "compose.check.yaml")
     try:
         yield c
     finally:
+        for cid in sh(["docker", "ps", "-aq", "--filter", f"label=dwcheck={c.project}"]).stdout.split():
+            sh(["docker", "rm", "-f", cid], check=False)
         c("down", "-v", "--remove-orphans", check=False, timeout=120)
 
 
@@ -101,61 +110,55 @@ def test_compose_config_parses_with_every_installed_compose() -> None:
     log(f"compose.yaml parses with: {', '.join(shlex.join(c) for c in cmds)}")
 
 
-def test_compose_run_survives_kills_and_equals_a_single_process_run(cluster: Cluster, tmp_path: Path) -> None:
+def test_compose_run_survives_kills_and_equals_a_single_process_run(cluster: Cluster, reference: Reference,
+                                                                    tmp_path: Path) -> None:
     t0 = time.monotonic()
-    ref_db = tmp_path / "reference.db"
-    ref = reference(ref_db, GENERATIONS)  # alongside: the same config and seed in one process
-    try:
-        log(f"compose: up, project {cluster.project}, router on host port {cluster.port}")
-        cluster("up", "-d", "--scale", "worker=2", timeout=180)
-        (master,) = cluster.ids("master")
-        workers = cluster.ids("worker")
-        assert len(workers) == 2, workers
+    log(f"compose: up, project {cluster.project}, router on host port {cluster.port}")
+    cluster("up", "-d", "--scale", "worker=2", timeout=180)
+    (master,) = cluster.ids("master")
+    workers = cluster.ids("worker")
+    assert len(workers) == 2, workers
 
-        # The host asks the master through the published router port.
-        first = wait_until("a status answer with both workers",
-                           lambda: (s if (s := status(cluster.port)) and s["workers_alive"] == 2 else None), 240)
-        log(f"compose: status from the host: generation {first['generation']}, workers {first['workers_alive']}")
+    # The host asks the master through the published router port.
+    first = wait_until("a status answer with the workers",
+                       lambda: (s if (s := status(cluster.port)) and int(s["workers_alive"]) >= 2 else None), 240)
+    log(f"compose: status from the host: generation {first['generation']}, workers {first['workers_alive']}")
 
-        log("compose: kill -9 a worker container, start it again")
-        sh(["docker", "kill", workers[0]])
-        sh(["docker", "start", workers[0]], check=False)  # the restart policy may have done it already
-        assert cluster.state(workers[0])[0] == "running"
+    log("compose: kill -9 a worker container, start it again")
+    sh(["docker", "kill", workers[0]])
+    sh(["docker", "start", workers[0]], check=False)  # the restart policy may have done it already
+    assert cluster.state(workers[0])[0] == "running"
 
-        def mid_generation() -> dict[str, object] | None:
-            st, code = cluster.state(master)
-            assert st in ("running", "restarting") or code == 0, sh(["docker", "logs", master]).stderr[-2000:]
-            s = status(cluster.port)
-            return s if s and int(s["generation"]) >= 1 and int(s["jobs_in_flight"]) > 0 else None
+    def mid_generation() -> dict[str, object] | None:
+        st, code = cluster.state(master)
+        assert st in ("running", "restarting") or code == 0, sh(["docker", "logs", master]).stderr[-2000:]
+        s = status(cluster.port)
+        return s if s and int(s["generation"]) >= 1 and int(s["jobs_in_flight"]) > 0 else None
 
-        mid = wait_until("the master mid-generation (generation >= 1, jobs in flight)", mid_generation, 600, 0.5)
-        log(f"compose: stop the master mid-generation ({mid['generation']}, {mid['jobs_in_flight']} in flight)")
-        cluster("stop", "master", timeout=120)
-        assert cluster.state(master) == ("exited", 143), "SIGTERM is a clean stop: exit code 143"
-        cluster("start", "master")
+    mid = wait_until("the master mid-generation (generation >= 1, jobs in flight)", mid_generation, 600, 0.5)
+    log(f"compose: stop the master mid-generation ({mid['generation']}, {mid['jobs_in_flight']} in flight)")
+    cluster("stop", "master", timeout=120)
+    assert cluster.state(master) == ("exited", 143), "SIGTERM is a clean stop: exit code 143"
+    cluster("start", "master")
 
-        def done() -> bool | None:
-            st, code = cluster.state(master)
-            assert st != "exited" or code == 0, f"the master exited {code}:\n{sh(['docker', 'logs', master]).stderr}"
-            return True if st == "exited" else None
+    def done() -> bool | None:
+        st, code = cluster.state(master)
+        assert st != "exited" or code == 0, f"the master exited {code}:\n{sh(['docker', 'logs', master]).stderr}"
+        return True if st == "exited" else None
 
-        wait_until("the master to end the run", done, 900, 2)
-        log(f"compose: the run ended ({time.monotonic() - t0:.0f} s since up); down, the volume kept")
-        cluster("down", timeout=120)
-        assert sh(["docker", "volume", "inspect", cluster.volume], check=False).returncode == 0, "volume gone"
+    wait_until("the master to end the run", done, 900, 2)
+    log(f"compose: the run ended ({time.monotonic() - t0:.0f} s since up); down, the volume kept")
+    cluster("down", timeout=120)
+    assert sh(["docker", "volume", "inspect", cluster.volume], check=False).returncode == 0, "volume gone"
 
-        # The run, read back from the volume alone, after the cluster is gone.
-        out = tmp_path / "volume"
-        out.mkdir()
-        sh(["docker", "run", "--rm", "-v", f"{cluster.volume}:/data:ro", "-v", f"{out}:/out", "--entrypoint",
-            "cp", IMAGE, "-a", "/data/.", "/out/"])
-        finish(ref, 900)
-        assert_same_history(out / "demewalk.db", ref_db, GENERATIONS)
-        log(f"compose: the volume's run equals the single-process run ({time.monotonic() - t0:.0f} s in all)")
-    finally:
-        if ref.poll() is None:
-            ref.kill()
-            ref.wait()
+    # The run, read back from the volume alone, after the cluster is gone.
+    out = tmp_path / "volume"
+    out.mkdir()
+    sh(["docker", "run", "--rm", "-v", f"{cluster.volume}:/data:ro", "-v", f"{out}:/out", "--entrypoint",
+        "cp", IMAGE, "-a", "/data/.", "/out/"])
+    ref_db = reference.wait()
+    assert_same_history(out / "demewalk.db", ref_db)
+    log(f"compose: the volume's run equals the single-process run ({time.monotonic() - t0:.0f} s in all)")
 
 
 def test_master_refuses_a_missing_or_read_only_volume(image: str) -> None:
@@ -177,3 +180,29 @@ def test_master_refuses_a_missing_or_read_only_volume(image: str) -> None:
         assert ls.stdout.strip() == "", f"the read-only start left {ls.stdout!r}"
     finally:
         c("down", "-v", check=False, timeout=120)
+
+
+@pytest.mark.skipif(os.environ.get("DW_CHECK_OTHER_VERSION") != "1",
+                    reason="opt-in (DW_CHECK_OTHER_VERSION=1): the master has no refusal of such workers yet")
+def test_a_worker_of_another_version_is_refused_and_the_run_goes_on(cluster: Cluster, other_image: str,
+                                                                    reference: Reference, tmp_path: Path) -> None:
+    """What the issue asks, not what the master does today: today each of the other version's jobs
+    fails on it and is issued again, a line per failure, and a job failed max_failures (3) times
+    stops the run (seen here: one job failed twice on it in a 3-generation run)."""
+    cluster("up", "-d", "--scale", "worker=2", timeout=180)
+    (master,) = cluster.ids("master")
+    sh(["docker", "run", "-d", "--network", f"{cluster.project}_default", "--label", f"dwcheck={cluster.project}",
+        other_image, "worker", "--connect", "tcp/router:7447", "--processes", "1"])
+
+    def done() -> bool | None:
+        st, code = cluster.state(master)
+        assert st != "exited" or code == 0, f"the master exited {code}"
+        return True if st == "exited" else None
+
+    wait_until("the master to end the run", done, 900, 2)
+    said = [ln for ln in sh(["docker", "logs", master]).stderr.splitlines() if "robot" in ln or "refus" in ln]
+    assert len(said) == 1 and "refus" in said[0], said
+    out = tmp_path / "volume"
+    out.mkdir()
+    sh(["docker", "cp", f"{master}:/data/.", str(out)])
+    assert_same_history(out / "demewalk.db", reference.wait())

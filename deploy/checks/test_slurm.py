@@ -23,20 +23,19 @@ import pytest
 from deploy.checks.support import (
     CHECK_SETS,
     DEMEWALK,
+    GENERATIONS,
     ROOT,
+    Reference,
     assert_same_history,
-    finish,
     free_port,
     have,
     log,
-    reference,
     sh,
     status,
     wait_until,
 )
 
 SBATCH = ROOT / "deploy" / "slurm" / "demewalk.sbatch"
-GENERATIONS = 3
 
 
 @dataclass
@@ -124,47 +123,44 @@ def slurm(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Slurm]:
                     os.kill(int(pid_file.read_text().split()[0]), 15)
 
 
-def test_batch_job_runs_to_the_end_and_a_cancelled_one_resumes_identical(slurm: Slurm, tmp_path: Path) -> None:
+def test_batch_job_runs_to_the_end_and_a_cancelled_one_resumes_identical(slurm: Slurm, reference: Reference,
+                                                                         tmp_path: Path) -> None:
     t0 = time.monotonic()
-    ref_db = tmp_path / "reference.db"
-    ref = reference(ref_db, GENERATIONS)
-    try:
-        # 1. A whole run in one job.
-        port = free_port()
-        data = tmp_path / "data"
-        data.mkdir()
-        job = slurm.submit("whole", port, data / "whole.db")
-        log(f"slurm: job {job} submitted (router port {port})")
-        seen = wait_until("a status answer from the job's master", lambda: status(port), 300)
-        log(f"slurm: status from the host: generation {seen['generation']}, workers {seen['workers_alive']}")
-        info = slurm.wait_ended(job, 900)
-        assert (info["JobState"], info["ExitCode"]) == ("COMPLETED", "0:0"), (info, slurm.output("whole", job))
-        log(f"slurm: job {job} completed ({time.monotonic() - t0:.0f} s)")
+    # 1. A whole run in one job.
+    port = free_port()
+    data = tmp_path / "data"
+    data.mkdir()
+    job = slurm.submit("whole", port, data / "whole.db")
+    log(f"slurm: job {job} submitted (router port {port})")
+    seen = wait_until("a status answer from the job's master", lambda: status(port), 300)
+    log(f"slurm: status from the host: generation {seen['generation']}, workers {seen['workers_alive']}")
+    info = slurm.wait_ended(job, 900)
+    assert (info["JobState"], info["ExitCode"]) == ("COMPLETED", "0:0"), (info, slurm.output("whole", job))
+    log(f"slurm: job {job} completed ({time.monotonic() - t0:.0f} s)")
 
-        # 2. A job cancelled mid-generation, then the same submission again.
-        port = free_port()
-        job = slurm.submit("resumed", port, data / "resumed.db")
-        wait_until("job's master mid-generation",
-                   lambda: (s if (s := status(port)) and int(s["generation"]) >= 1 and int(s["jobs_in_flight"]) > 0
-                            else None), 600, 0.5)
-        slurm("scancel", str(job))
-        info = slurm.wait_ended(job, 120)
-        assert info["JobState"] == "CANCELLED", info
-        assert "stopped by SIGTERM" in slurm.output("resumed", job), slurm.output("resumed", job)
-        log(f"slurm: job {job} cancelled mid-run; resubmitted")
-        job = slurm.submit("resumed", port, data / "resumed.db")
-        info = slurm.wait_ended(job, 900)
-        assert (info["JobState"], info["ExitCode"]) == ("COMPLETED", "0:0"), (info, slurm.output("resumed", job))
-        assert "resum" in slurm.output("resumed", job).lower(), slurm.output("resumed", job)
+    # 2. A job cancelled mid-generation, then the same submission again.
+    port = free_port()
+    job = slurm.submit("resumed", port, data / "resumed.db")
+    wait_until("job's master mid-generation",
+               lambda: (s if (s := status(port)) and int(s["generation"]) >= 1 and int(s["jobs_in_flight"]) > 0
+                        else None), 600, 0.5)
+    slurm("scancel", str(job))
+    info = slurm.wait_ended(job, 120)
+    assert info["JobState"] == "CANCELLED", info
+    text = slurm.output("resumed", job)
+    # The master's step took the SIGTERM as a clean stop (exit code 143), its results committed.
+    assert "run the same command again to resume" in text and "Exited with exit code 143" in text, text
+    log(f"slurm: job {job} cancelled mid-run; resubmitted")
+    job = slurm.submit("resumed", port, data / "resumed.db")
+    info = slurm.wait_ended(job, 900)
+    assert (info["JobState"], info["ExitCode"]) == ("COMPLETED", "0:0"), (info, slurm.output("resumed", job))
+    text = slurm.output("resumed", job)
+    assert re.search(rf"generation [1-9]\d*, target {GENERATIONS}", text), f"it did not resume:\n{text}"
 
-        finish(ref, 900)
-        assert_same_history(data / "whole.db", ref_db, GENERATIONS)
-        assert_same_history(data / "resumed.db", ref_db, GENERATIONS)
-        log(f"slurm: both jobs' runs equal the single-process run ({time.monotonic() - t0:.0f} s in all)")
-    finally:
-        if ref.poll() is None:
-            ref.kill()
-            ref.wait()
+    ref_db = reference.wait()
+    assert_same_history(data / "whole.db", ref_db)
+    assert_same_history(data / "resumed.db", ref_db)
+    log(f"slurm: both jobs' runs equal the single-process run ({time.monotonic() - t0:.0f} s in all)")
 
 
 def test_a_missing_or_read_only_database_directory_is_refused(slurm: Slurm, tmp_path: Path) -> None:
