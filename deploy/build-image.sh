@@ -54,6 +54,9 @@ if ! "$PYTHON" -m pip wheel --quiet --wheel-dir build/wheelhouse --find-links bu
 fi
 mkdir build/dist
 mv build/wheelhouse/demewalk-*.whl build/dist/
+# pip writes the reused wheels again, and the classic builder's cache key of a COPY counts file
+# times: one fixed time lets a rebuild reuse the dependencies' layer while their wheels are the same.
+touch -m -d "2000-01-01 00:00:00 UTC" build/wheelhouse build/wheelhouse/*.whl
 echo "build-image: wheels in build/wheelhouse and build/dist: $(ls build/wheelhouse | wc -l) + 1, $(du -sh build/wheelhouse | cut -f1), $((SECONDS - t0)) s"
 [ "$WHEELS_ONLY" = 1 ] && exit 0
 
