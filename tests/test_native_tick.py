@@ -11,12 +11,14 @@ import math
 import os
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from demewalk.common.config import RunConfig
+from demewalk.common.messages import TrialResult
 from demewalk.common.networks import _forward as reference_forward
 from demewalk.common.networks import make_topologies
 from demewalk.worker import c_symbols, native_binding
@@ -50,13 +52,22 @@ def c_api() -> None:
 needs_c_api = pytest.mark.usefixtures("c_api")
 
 
+def _whole_walk(runner: TrialRunner, run: Callable[[], TrialResult], native: bool) -> TrialResult:
+    """run() (one trial of runner), checked to have walked on the compiled tick from start to end or
+    fall with no hand-over if native, else in Python alone: a tick that handed its walks over to
+    Python at once would otherwise compare Python with Python."""
+    started, whole = runner.native_walks, runner.native_whole_walks
+    tr = run()
+    assert runner.native_walks == started + native, "the compiled tick started exactly when asked"
+    assert runner.native_whole_walks == whole + native, "the compiled tick took the walk to its end, no hand-over"
+    return tr
+
+
 def _both_paths(runner: TrialRunner, g: np.ndarray, deme: int, seed: int) -> tuple[dict, dict]:
     out = []
     for native in (False, True):
         runner.native_tick = native
-        before = runner.native_walks
-        out.append(as_record(runner.run_trial(g, runner.tests[deme], seed)))
-        assert runner.native_walks == before + native, "the compiled tick ran exactly when asked"
+        out.append(as_record(_whole_walk(runner, lambda: runner.run_trial(g, runner.tests[deme], seed), native)))
     return out[0], out[1]
 
 
@@ -91,18 +102,29 @@ def test_every_weight_size_at_the_longest_deme(cfg):
 def test_a_hand_over_to_python_mid_walk_changes_nothing(name):
     with TrialRunner(CONFIGS[name]) as runner:
         g = genome(runner.layout, 0.1, seed=4)
+        def trial() -> TrialResult:
+            return runner.run_trial(g, runner.tests[14], SEEDS[0])
+
         runner.native_tick = False
-        ref = as_record(runner.run_trial(g, runner.tests[14], SEEDS[0]))
+        ref = as_record(_whole_walk(runner, trial, False))
         runner.native_tick = True
-        runner.run_trial(g, runner.tests[14], SEEDS[0])
+        assert as_record(_whole_walk(runner, trial, True)) == ref, "no hand-over"
         assert runner._tick, "the compiled tick is built"
+
+        def handed_over() -> TrialResult:
+            """trial(), checked to have started on the compiled tick and been handed over to Python."""
+            started, whole = runner.native_walks, runner.native_whole_walks
+            tr = trial()
+            assert (runner.native_walks, runner.native_whole_walks) == (started + 1, whole), "a hand-over"
+            return tr
+
         for tick in (0, 1, 5, 6, 77, 150):
             runner._tick.settings[nl.Q_HANDOFF_TICK] = tick
-            assert as_record(runner.run_trial(g, runner.tests[14], SEEDS[0])) == ref, f"hand-over at tick {tick}"
+            assert as_record(handed_over()) == ref, f"hand-over at tick {tick}"
         # More contact points than the tick reads itself: World.measure() asks for them from Python.
         runner._tick.settings[nl.Q_HANDOFF_TICK] = -1
         runner._tick.settings[nl.Q_MAX_CONTACTS] = 0
-        assert as_record(runner.run_trial(g, runner.tests[14], SEEDS[0])) == ref
+        assert as_record(handed_over()) == ref
     assert float.fromhex(ref["time_survived_s"]) > 1.5, "the hand-overs fell inside the walk"
 
 
@@ -110,11 +132,11 @@ def test_a_hand_over_to_python_mid_walk_changes_nothing(name):
 def test_a_tick_hook_takes_the_python_tick_and_sees_the_same_trial():
     with TrialRunner(CFG) as runner:
         g = genome(runner.layout, 0.1, seed=8)
-        native = as_record(runner.run_trial(g, runner.tests[9], SEEDS[0]))
+        native = as_record(_whole_walk(runner, lambda: runner.run_trial(g, runner.tests[9], SEEDS[0]), True))
         seen = []
-        before = runner.native_walks
-        hooked = as_record(runner.run_trial(g, runner.tests[9], SEEDS[0], on_tick=lambda t, m, c: seen.append(t)))
-        assert runner.native_walks == before
+        hooked = as_record(_whole_walk(
+            runner, lambda: runner.run_trial(g, runner.tests[9], SEEDS[0], on_tick=lambda t, m, c: seen.append(t)),
+            False))
     assert hooked == native
     assert len(seen) > 100
 
@@ -131,7 +153,8 @@ def test_a_diverging_simulation_is_the_same_fall_on_both_ticks_and_in_python_phy
             # A NaN in one cylinder's parameters makes its torque NaN from the first physics step on.
             runner.world.actuators._cyl[4, 0] = np.nan
             results.append(runner.run_trial(g, runner.tests[5], SEEDS[1]))
-            assert runner.native_walks == (2 if native_tick else 0)
+            # Both walks on the compiled tick to their end or fall (the diverging one too), no hand-over.
+            assert runner.native_walks == runner.native_whole_walks == (2 if native_tick else 0)
     assert results[0] == results[1] == results[2]
     assert results[0].fell and results[0].diverged and math.isfinite(results[0].total)
     assert results[0].time_survived_s < 0.1

@@ -144,6 +144,9 @@ class TrialRunner:
         self._plans: dict[tuple[float, int, int], tuple[npt.NDArray[np.int64], Vec] | None] = {}
         #: Walks that started in the compiled tick (it may have handed over to Python later on).
         self.native_walks = 0
+        #: Of those, the walks the compiled tick took to their end or their fall with no hand-over:
+        #: tests tell a tick that really ran from one that handed over at once.
+        self.native_whole_walks = 0
 
     def close(self) -> None:
         self.world.close()
@@ -259,6 +262,8 @@ class TrialRunner:
         walked = self._walk_native(ctrl, genome, test, first_walk_tick, n_ticks) if on_tick is None else None
         if walked is not None:
             self.native_walks += 1
+            if walked.status != W_HANDOFF:
+                self.native_whole_walks += 1
             plan = self._plans[(test.control_end_s, first_walk_tick, n_ticks)]
             assert plan is not None
             score.load(walked.sums, int(np.count_nonzero(plan[1][:walked.tick, PF_T] >= -1e-9)))
