@@ -13,7 +13,10 @@ Run as a module it is two small programs that tests start inside hosts:
     python -m tests.netns_helpers master EVENTS -- <demewalk master args>
         the real `demewalk master`, its dispatcher's events appended to EVENTS as JSON lines
     python -m tests.netns_helpers relay --listen HOST:PORT --to HOST:PORT --delay-ms D --max-s T
-        a TCP relay that holds every chunk D ms in each direction (tc netem is missing here)
+        a TCP relay that holds every chunk D ms in each direction (tc netem is missing here); on
+        SIGTERM it prints what it moved and how long it held each chunk
+    python -m tests.netns_helpers tokens --connect EP --count N [--timeout-s T]
+        waits until N workers' liveliness tokens are seen through EP (exit 1 if not in T s)
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ import contextlib
 import functools
 import itertools
 import json
+import math
 import os
 import re
 import shutil
@@ -144,12 +148,30 @@ class Hosts:
                              check=True, capture_output=True, text=True).stdout
         return sum(int(n) for n in re.findall(r"counter packets (\d+)", out))
 
-    def shape(self, name: str, rate_kbit: int) -> None:
-        """Limit the host's link to rate_kbit both ways (tbf on the host's end and the bridge's)."""
+    def shape(self, name: str, rate_kbit: int, burst_bytes: int = 4096) -> None:
+        """Limit the host's link to rate_kbit both ways (tbf on the host's end and the bridge's).
+
+        The bucket holds burst_bytes: a few packets, well under a job's genome (about 10 kB), so
+        that every job waits on the rate, not only a run's busiest moments."""
         h = self.hosts[name]
-        tbf = ["root", "tbf", "rate", f"{rate_kbit}kbit", "burst", "16kb", "latency", "400ms"]
+        tbf = ["root", "tbf", "rate", f"{rate_kbit}kbit", "burst", str(burst_bytes), "latency", "400ms"]
         _ip("netns", "exec", h.netns, "tc", "qdisc", "add", "dev", h.dev, *tbf)
         _ip("netns", "exec", self.bridge_ns, "tc", "qdisc", "add", "dev", h.port, *tbf)
+
+    def shaper_counts(self, name: str) -> dict[str, dict[str, int]]:
+        """The tbf counters of `shape` on each end of the host's link: "host" (its sending end) and
+        "bridge" (the end that sends to it), each {"bytes", "packets", "dropped", "overlimits"}; a
+        packet the rate held back counts as an overlimit."""
+        h = self.hosts[name]
+        out = {}
+        for end, ns, dev in (("host", h.netns, h.dev), ("bridge", self.bridge_ns, h.port)):
+            text = subprocess.run(["ip", "netns", "exec", ns, "tc", "-s", "qdisc", "show", "dev", dev], check=True,
+                                  capture_output=True, text=True).stdout
+            found = re.search(r"qdisc tbf .*?Sent (\d+) bytes (\d+) pkt \(dropped (\d+), overlimits (\d+)", text,
+                              re.DOTALL)
+            assert found, f"no tbf on {dev} of {ns}: {text}"
+            out[end] = dict(zip(("bytes", "packets", "dropped", "overlimits"), map(int, found.groups()), strict=True))
+        return out
 
     # -- processes ----------------------------------------------------------------------------
     def spawn(self, name: str, args: Sequence[str], log: Path, env: dict[str, str] | None = None,
@@ -264,6 +286,11 @@ class Cluster:
         from tests.cluster_helpers import cheap_config  # here: the relay, started from this module, needs neither
 
         self.cfg_file.write_text(cheap_config().canonical_json())
+        # The hosts share this machine's /dev/shm, and Zenoh hands a payload of 3 kB or more (a
+        # job's genome) between same-host sessions through shared memory: only a descriptor would
+        # cross the links under test. Off, everything goes over the links, as between real hosts.
+        self.zenoh_file = tmp / "zenoh.json5"
+        self.zenoh_file.write_text('{ transport: { shared_memory: { enabled: false } } }\n')
         self.router: subprocess.Popen[bytes] | None = None
         self.master: subprocess.Popen[bytes] | None = None
         self.workers: dict[str, subprocess.Popen[bytes]] = {}
@@ -272,21 +299,23 @@ class Cluster:
         log = self.tmp / "router.log"
         start = log.stat().st_size if log.exists() else 0
         self.router = self.hosts.spawn(
-            "router", [sys.executable, "-m", "demewalk.master.router", "--listen", self.router_ep], log)
+            "router", [sys.executable, "-m", "demewalk.master.router", "--listen", self.router_ep,
+                       "--zenoh-config", str(self.zenoh_file)], log)
         wait_for(lambda: b'"ready"' in log.read_bytes()[start:], 60, "the router", self.tmp)
 
     def start_master(self) -> None:
         self.master = self.hosts.spawn("master", [
             sys.executable, "-m", "tests.netns_helpers", "master", str(self.events), "--", "--db", str(self.db),
             "--config", str(self.cfg_file), "--connect", self.router_ep, "--generations", str(self.generations),
-            "--lease", str(self.lease_s)], self.tmp / "master.log")
+            "--lease", str(self.lease_s), "--zenoh-config", str(self.zenoh_file)], self.tmp / "master.log")
 
     def start_worker(self, name: str, connect: str | None = None, delay_s: float = DELAY_S) -> None:
         from tests.fake_eval import FACTORY, worker_env
 
         self.workers[name] = self.hosts.spawn(name, [
             sys.executable, "-m", "demewalk.worker.service", "--connect", connect or self.router_ep, "--processes", "1",
-            "--factory", FACTORY, "-v"], self.tmp / f"{name}.log", env=worker_env(delay_s))
+            "--factory", FACTORY, "--zenoh-config", str(self.zenoh_file), "-v"], self.tmp / f"{name}.log",
+            env=worker_env(delay_s))
 
     def tag(self, name: str) -> str:
         """The part of a worker id that names that host's worker process."""
@@ -323,8 +352,24 @@ class Cluster:
 
 
 # -- a delaying relay ----------------------------------------------------------------------------
-async def _pump(reader: asyncio.StreamReader, writer: asyncio.StreamWriter, delay_s: float) -> None:
-    """Copy reader to writer, each chunk sent delay_s after it arrived, in order."""
+@dataclass
+class _Flow:
+    """What the relay moved one way: bytes and chunks, and the shortest and longest time a chunk was held (s)."""
+
+    bytes: int = 0
+    chunks: int = 0
+    min_hold_s: float = math.inf
+    max_hold_s: float = 0.0
+
+    def sent(self, n: int, hold_s: float) -> None:
+        self.bytes += n
+        self.chunks += 1
+        self.min_hold_s = min(self.min_hold_s, hold_s)
+        self.max_hold_s = max(self.max_hold_s, hold_s)
+
+
+async def _pump(reader: asyncio.StreamReader, writer: asyncio.StreamWriter, delay_s: float, flow: _Flow) -> None:
+    """Copy reader to writer, each chunk sent delay_s after it arrived, in order; counted in flow."""
     held: asyncio.Queue[tuple[float, bytes]] = asyncio.Queue()
     loop = asyncio.get_running_loop()
 
@@ -333,9 +378,12 @@ async def _pump(reader: asyncio.StreamReader, writer: asyncio.StreamWriter, dela
             due, data = await held.get()
             if not data:
                 break
-            await asyncio.sleep(max(0.0, due - loop.time()))
+            # Looped: a timer may fire a hair early, and the stats below claim at least delay_s.
+            while (left := due - loop.time()) > 0:
+                await asyncio.sleep(left)
             writer.write(data)
             await writer.drain()
+            flow.sent(len(data), loop.time() - (due - delay_s))
         with contextlib.suppress(OSError):
             writer.write_eof()
 
@@ -351,21 +399,53 @@ async def _pump(reader: asyncio.StreamReader, writer: asyncio.StreamWriter, dela
 
 
 async def _relay(listen: tuple[str, int], to: tuple[str, int], delay_s: float, max_s: float) -> None:
+    """Serve until max_s passes or SIGTERM comes, then print one line "relay stats {JSON}": per way
+    ("up" to `to`, "down" back), bytes, chunks and the shortest and longest hold (s) of a chunk."""
+    up, down = _Flow(), _Flow()
+
     async def handle(r: asyncio.StreamReader, w: asyncio.StreamWriter) -> None:
         try:
             ur, uw = await asyncio.open_connection(*to)
         except OSError:
             w.close()
             return
-        await asyncio.gather(_pump(r, uw, delay_s), _pump(ur, w, delay_s), return_exceptions=True)
+        await asyncio.gather(_pump(r, uw, delay_s, up), _pump(ur, w, delay_s, down), return_exceptions=True)
         for x in (w, uw):
             x.close()
 
+    stop = asyncio.Event()
+    asyncio.get_running_loop().add_signal_handler(signal.SIGTERM, stop.set)
     server = await asyncio.start_server(handle, *listen)
     print("relay ready", flush=True)
     async with server:
         with contextlib.suppress(TimeoutError):
-            await asyncio.wait_for(server.serve_forever(), timeout=max_s)  # never outlives its test
+            await asyncio.wait_for(stop.wait(), timeout=max_s)  # never outlives its test
+    print("relay stats " + json.dumps({"delay_s": delay_s, "up": vars(up), "down": vars(down)}), flush=True)
+
+
+def relay_stats(log: Path) -> dict[str, Any]:
+    """The stats line a relay printed to its log when it stopped."""
+    for line in log.read_text().splitlines():
+        if line.startswith("relay stats "):
+            return dict(json.loads(line.removeprefix("relay stats ")))
+    raise AssertionError(f"the relay printed no stats: {log.read_text()[-2000:]}")
+
+
+# -- a probe of the workers' tokens ----------------------------------------------------------------
+def _tokens_main(connect: str, count: int, timeout_s: float) -> int:
+    """Wait (as a client of `connect`) until at least `count` worker tokens are seen; print them, one JSON line."""
+    from demewalk.common import keys
+    from demewalk.common.zconf import make_config, open_session
+
+    deadline = time.monotonic() + timeout_s
+    with open_session(make_config("client", connect=[connect]), retry_s=timeout_s) as s:
+        while True:
+            seen = sorted(str(r.ok.key_expr) for r in s.liveliness().get(keys.workers_all(), timeout=5)
+                          if r.ok is not None)
+            if len(seen) >= count or time.monotonic() > deadline:
+                print(json.dumps({"tokens": seen}), flush=True)
+                return 0 if len(seen) >= count else 1
+            time.sleep(0.2)  # asking the router again, not synchronising on elapsed time
 
 
 def _hostport(s: str) -> tuple[str, int]:
@@ -385,7 +465,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     r.add_argument("--to", type=_hostport, required=True)
     r.add_argument("--delay-ms", type=float, required=True)
     r.add_argument("--max-s", type=float, default=300.0)
+    t = sub.add_parser("tokens")
+    t.add_argument("--connect", required=True)
+    t.add_argument("--count", type=int, required=True)
+    t.add_argument("--timeout-s", type=float, default=120.0)
     args = ap.parse_args(argv)
+    if args.cmd == "tokens":
+        return _tokens_main(args.connect, args.count, args.timeout_s)
     asyncio.run(_relay(args.listen, args.to, args.delay_ms / 1000.0, args.max_s))
     return 0
 

@@ -17,15 +17,17 @@ from pathlib import Path
 
 import pytest
 
+from demewalk.common.genome import GenomeLayout
 from tests.cluster_helpers import cheap_config, fake_reference, tables
-from tests.netns_helpers import LEASE_S, PORT, Cluster, Hosts, unavailable, wait_for
-
-_WHY = unavailable()
-pytestmark = pytest.mark.skipif(_WHY is not None, reason=f"no network namespaces here: {_WHY}")
+from tests.helpers import require
+from tests.netns_helpers import LEASE_S, PORT, Cluster, Hosts, relay_stats, unavailable, wait_for
 
 
 @pytest.fixture
 def hosts() -> Iterator[Hosts]:
+    why = unavailable()
+    # Skipped only off CI; .ci/run installs iproute2 and nftables, so there a missing tool is a failure.
+    require(why is None, f"network namespaces ({why})")
     with Hosts(["router", "master", "w1", "w2"]) as h:
         yield h
 
@@ -125,22 +127,57 @@ def assert_every_table(db: Path, reference: dict[str, list[tuple[object, ...]]])
     assert len(got["evaluations"]) >= 30 and got["migrations"], "a run that did something"
 
 
+#: The lossy run: long enough that each worker must deliver results through its fault.
+LOSSY_GENERATIONS = 5
+#: Results of each worker the lossy run must accept at the least: w1's came through 20 % loss,
+#: w2's through 1 Mbit/s and 100 ms each way (a generation is 30 jobs; an even share is 75 each).
+MIN_RESULTS = {"w1": 10, "w2": 10}
+DELAY_MS = 100
+
+
 def test_a_lossy_link_and_a_slow_one(hosts: Hosts, tmp_path: Path) -> None:
-    generations = 1
-    c = Cluster(hosts, tmp_path, generations)
+    c = Cluster(hosts, tmp_path, LOSSY_GENERATIONS)
     hosts.lose("w1", 20)  # 20 % of w1's packets dropped, each way
     hosts.shape("w2", 1000)  # w2's link: 1 Mbit/s each way ...
     relay = f"127.0.0.1:{PORT}"  # ... and 100 ms more each way, through a relay on w2 in front of its link
-    hosts.spawn("w2", [sys.executable, "-m", "tests.netns_helpers", "relay", "--listen", relay, "--to",
-                       f"{hosts['router'].address}:{PORT}", "--delay-ms", "100", "--max-s", "600"],
-                tmp_path / "relay.log")
-    wait_for(lambda: b"relay ready" in (tmp_path / "relay.log").read_bytes(), 60, "the relay", tmp_path)
+    relay_log = tmp_path / "relay.log"
+    relay_proc = hosts.spawn("w2", [sys.executable, "-m", "tests.netns_helpers", "relay", "--listen", relay, "--to",
+                                    f"{hosts['router'].address}:{PORT}", "--delay-ms", str(DELAY_MS),
+                                    "--max-s", "900"], relay_log)
+    wait_for(lambda: b"relay ready" in relay_log.read_bytes(), 60, "the relay", tmp_path)
     c.start_router()
-    c.start_master()
     c.start_worker("w1")
     c.start_worker("w2", connect=f"tcp/{relay}")
-    c.finish(300)
-    assert hosts.lost("w1") > 0, "packets were lost on w1's link"
+    # Both workers' tokens are at the router before the master starts, so before its first batch:
+    # a worker slow to connect through its fault cannot sit out a run that ends without it.
+    probe_log = tmp_path / "tokens.log"
+    probe = hosts.spawn("master", [sys.executable, "-m", "tests.netns_helpers", "tokens", "--connect", c.router_ep,
+                                   "--count", "2", "--timeout-s", "180"], probe_log)
+    assert probe.wait(timeout=240) == 0, f"both workers joined: {probe_log.read_text()[-3000:]}"
+    tokens = probe_log.read_text()
+    assert all(c.tag(w) in tokens for w in ("w1", "w2")), tokens
+    c.start_master()
+    c.finish(600)
+
     for w in ("w1", "w2"):  # w2 can only have come through the relay: it knows no other way to the router
-        assert c.count("accepted", c.tag(w)) > 0, f"{w} served the run"
-    assert_every_table(c.db, _reference(tmp_path, generations))
+        assert c.count("worker-joined", c.tag(w)) > 0, f"{w} joined"
+        got = c.count("accepted", c.tag(w))
+        assert got >= MIN_RESULTS[w], f"{w} delivered {got} results, fewer than {MIN_RESULTS[w]}"
+    assert hosts.lost("w1") > 0, "packets were lost on w1's link"
+
+    # The slow link was slow: the shaper held packets back on their way to w2 (where the jobs go),
+    # and the relay held every chunk at least its delay, each way.
+    relay_proc.send_signal(signal.SIGTERM)
+    assert relay_proc.wait(timeout=30) == 0, relay_log.read_text()[-2000:]
+    stats = relay_stats(relay_log)
+    shaped = hosts.shaper_counts("w2")
+    assert shaped["bridge"]["overlimits"] > 0, f"the rate limit held nothing back: {shaped}"
+    for way, end in (("up", "host"), ("down", "bridge")):
+        assert stats[way]["min_hold_s"] >= DELAY_MS / 1000, f"relay {way}: {stats}"
+        # Everything the relay moved crossed the shaped link (tc counts the frames, headers and all).
+        assert 0 < stats[way]["bytes"] <= shaped[end]["bytes"], (way, stats, shaped)
+    # Each job leased to w2 carried its genome down through the relay.
+    cfg = cheap_config()
+    genome_bytes = 4 * GenomeLayout.from_config(cfg.trajectory, cfg.network).n_weights
+    assert stats["down"]["bytes"] >= c.count("leased", c.tag("w2")) * genome_bytes, stats
+    assert_every_table(c.db, _reference(tmp_path, LOSSY_GENERATIONS))
