@@ -84,6 +84,18 @@ class Host:
     port: str = ""  # the link's end on the bridge
 
 
+@dataclass(frozen=True, slots=True)
+class Shaped:
+    """One end's tbf as tc reports it: its rate (tc's spelling: "1Mbit"), what it sent, what it
+    dropped, and its overlimits (the times a packet found too few tokens and was held back)."""
+
+    rate: str
+    bytes: int
+    packets: int
+    dropped: int
+    overlimits: int
+
+
 class Hosts:
     """Namespaced hosts on one bridge; a context manager that always cleans up."""
 
@@ -158,19 +170,19 @@ class Hosts:
         _ip("netns", "exec", h.netns, "tc", "qdisc", "add", "dev", h.dev, *tbf)
         _ip("netns", "exec", self.bridge_ns, "tc", "qdisc", "add", "dev", h.port, *tbf)
 
-    def shaper_counts(self, name: str) -> dict[str, dict[str, int]]:
-        """The tbf counters of `shape` on each end of the host's link: "host" (its sending end) and
-        "bridge" (the end that sends to it), each {"bytes", "packets", "dropped", "overlimits"}; a
-        packet the rate held back counts as an overlimit."""
+    def shaper_counts(self, name: str) -> dict[str, Shaped]:
+        """The tbf of `shape` on each end of the host's link, as tc reports it: "host" (the end that
+        sends from it) and "bridge" (the end that sends to it)."""
         h = self.hosts[name]
         out = {}
         for end, ns, dev in (("host", h.netns, h.dev), ("bridge", self.bridge_ns, h.port)):
             text = subprocess.run(["ip", "netns", "exec", ns, "tc", "-s", "qdisc", "show", "dev", dev], check=True,
                                   capture_output=True, text=True).stdout
-            found = re.search(r"qdisc tbf .*?Sent (\d+) bytes (\d+) pkt \(dropped (\d+), overlimits (\d+)", text,
-                              re.DOTALL)
+            found = re.search(r"qdisc tbf .*? rate (\S+) .*?Sent (\d+) bytes (\d+) pkt \(dropped (\d+), "
+                              r"overlimits (\d+)", text, re.DOTALL)
             assert found, f"no tbf on {dev} of {ns}: {text}"
-            out[end] = dict(zip(("bytes", "packets", "dropped", "overlimits"), map(int, found.groups()), strict=True))
+            rate, *counts = found.groups()
+            out[end] = Shaped(rate, *map(int, counts))
         return out
 
     # -- processes ----------------------------------------------------------------------------

@@ -138,7 +138,7 @@ DELAY_MS = 100
 def test_a_lossy_link_and_a_slow_one(hosts: Hosts, tmp_path: Path) -> None:
     c = Cluster(hosts, tmp_path, LOSSY_GENERATIONS)
     hosts.lose("w1", 20)  # 20 % of w1's packets dropped, each way
-    hosts.shape("w2", 1000)  # w2's link: 1 Mbit/s each way ...
+    hosts.shape("w2", 1000)  # w2's link: 1 Mbit/s each way (tc: "1Mbit") ...
     relay = f"127.0.0.1:{PORT}"  # ... and 100 ms more each way, through a relay on w2 in front of its link
     relay_log = tmp_path / "relay.log"
     relay_proc = hosts.spawn("w2", [sys.executable, "-m", "tests.netns_helpers", "relay", "--listen", relay, "--to",
@@ -171,11 +171,12 @@ def test_a_lossy_link_and_a_slow_one(hosts: Hosts, tmp_path: Path) -> None:
     assert relay_proc.wait(timeout=30) == 0, relay_log.read_text()[-2000:]
     stats = relay_stats(relay_log)
     shaped = hosts.shaper_counts("w2")
-    assert shaped["bridge"]["overlimits"] > 0, f"the rate limit held nothing back: {shaped}"
+    assert shaped["host"].rate == shaped["bridge"].rate == "1Mbit", shaped
+    assert shaped["bridge"].overlimits > 0, f"the rate limit held nothing back: {shaped}"
     for way, end in (("up", "host"), ("down", "bridge")):
         assert stats[way]["min_hold_s"] >= DELAY_MS / 1000, f"relay {way}: {stats}"
         # Everything the relay moved crossed the shaped link (tc counts the frames, headers and all).
-        assert 0 < stats[way]["bytes"] <= shaped[end]["bytes"], (way, stats, shaped)
+        assert 0 < stats[way]["bytes"] <= shaped[end].bytes, (way, stats, shaped)
     # Each job leased to w2 carried its genome down through the relay.
     cfg = cheap_config()
     genome_bytes = 4 * GenomeLayout.from_config(cfg.trajectory, cfg.network).n_weights
