@@ -20,6 +20,7 @@ from demewalk.common.zconf import free_port, loopback_endpoint
 from demewalk.master.store import Store, StoreError
 from tests.cluster_helpers import cheap_config, fake_reference, tables
 from tests.fake_eval import WorkerProcs
+from tests.helpers import require
 
 ROOT = Path(__file__).resolve().parents[1]
 GENERATIONS = 6
@@ -40,15 +41,15 @@ def _mount_reason() -> str | None:
 @pytest.fixture
 def small_disk(tmp_path: Path) -> Iterator[Path]:
     """A 16 MB tmpfs mounted for this test, unmounted afterwards whatever happens."""
+    # Skipped only off CI (tests/helpers.py require): CI runs as root on Linux, so there a tmpfs
+    # that cannot be mounted is a failure, not a silent skip.
     why = _mount_reason()
-    if why is not None:
-        pytest.skip(why)
+    require(why is None, f"a size-limited tmpfs ({why})")
     mnt = tmp_path / "disk"
     mnt.mkdir()
     made = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=16m", "demewalk-test", str(mnt)], capture_output=True,
                           text=True)
-    if made.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {made.stderr.strip()}")
+    require(made.returncode == 0, f"a tmpfs mount (mount said: {made.stderr.strip()})")
     try:
         yield mnt
     finally:
