@@ -4,8 +4,9 @@ A router on 127.0.0.1 runs the shipped router-tls.json5 itself (only its /etc/de
 pointed at a tmp dir), with certificates from deploy/zenoh/make-certs.sh and the users of
 users.txt.example. Clients are built from the shipped client-tls.json5 with a role's user,
 password and certificate. The master side is a real Dispatcher, so what is allowed is the real
-protocol (keys from common/keys.py); what is denied gets no reply at all (a get with no route ends
-at once, so the short timeout only bounds a failure).
+protocol (keys from common/keys.py); a client without good credentials is refused at zenoh.open,
+and what the ACL denies gets no reply at all (a get with no route ends at once, so the short
+timeout only bounds a failure), each beside a positive control that the same get gets through.
 """
 
 from __future__ import annotations
@@ -181,25 +182,30 @@ BAD_CLIENTS: dict[str, dict[str, Any]] = {
 
 
 @pytest.mark.parametrize("case", [*BAD_CLIENTS, "plain tcp"])
-def test_clients_without_credentials_cannot_reach_the_master(site: Site, case: str) -> None:
+def test_clients_without_credentials_are_refused_at_open(site: Site, case: str) -> None:
     run = "acl-anon"
     if case == "plain tcp":
         conf = make_config("client", connect=[f"tcp/127.0.0.1:{site.port}"])
     else:
         conf = site.client(**BAD_CLIENTS[case])
     with served(site, run):
-        assert _one_ok(site.client("status"), keys.status(run)), "the well-configured status client must get through"
-        assert not _one_ok(conf, keys.status(run)), f"{case}: reached the master's status"
+        # The positive control: the same router lets the well-configured status client in, now.
+        with zenoh.open(site.client("status")) as good:
+            assert fetch_status(good, run).run_id == run
+        err = _refused_at_open(conf)
+    # A client's open fails when no router would have it (zenoh.md (d)): the refusal, not a
+    # session that got in and merely heard nothing back.
+    assert "Unable to connect" in str(err) and str(site.port) in str(err), f"{case}: {err}"
 
 
-def _one_ok(conf: zenoh.Config, key: str) -> bool:
-    """Whether a session of conf gets an ok reply on key (False when its open is refused)."""
+def _refused_at_open(conf: zenoh.Config) -> zenoh.ZError:
+    """The Zenoh error of zenoh.open(conf); a failure if the session opens."""
     try:
         session = zenoh.open(conf)
-    except zenoh.ZError:
-        return False
-    with session:
-        return any(isinstance(r, bytes) for r in _replies(session, key))
+    except zenoh.ZError as err:
+        return err
+    session.close()
+    pytest.fail("the router accepted the session", pytrace=False)
 
 
 # -- (c) each role only its keys -------------------------------------------------------------------
