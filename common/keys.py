@@ -146,6 +146,7 @@ def run_of(key: str) -> str | None:
 def deme_of(key: str) -> int | None:
     """The deme number of a best-genome key, or None if that chunk is not a number."""
     c = _chunks(key)
-    if len(c) == 4 and c[0] == PREFIX and c[2] == "best" and c[3].isdigit():
+    # ASCII only: str.isdigit() also holds for "²", which int() refuses.
+    if len(c) == 4 and c[0] == PREFIX and c[2] == "best" and c[3].isascii() and c[3].isdigit():
         return int(c[3])
     return None

@@ -1,12 +1,17 @@
 """Hostile bytes: random and mutated messages to every queryable of a live master, and to a worker's config fetch.
 
 The master is the real `demewalk master` (a process) running a run with one fake-evaluating worker
-process over loopback; a hostile client sends, for each of its queryables, at least MESSAGES
-messages drawn by hypothesis: random bytes, valid msgpack of any shape, valid messages with fields
-deleted, retyped, added, inflated or of another protocol version, unknown run and job ids, and
-truncated frames. Each must get a clear error reply (or the reply its request asks for); the master
-must stay up and log what it dropped, and its run must be the run an undisturbed single-process
-run of the same config and seed has, row for row. A worker's config fetch is answered by a hostile
+process over loopback. Which queryables it has is read from the master itself (its Zenoh admin
+space, turned on for this test), so a queryable added to it is fuzzed as soon as it exists. A
+hostile client sends each of them at least MESSAGES messages drawn by hypothesis: random bytes,
+valid msgpack of any shape, valid messages with fields deleted, retyped, added, inflated or of
+another protocol version, unknown run and job ids, and truncated frames; each on a selector whose
+wildcard chunks and parameters (those the master reads, master/dispatch/queries.py PARAMETERS, and
+others) are hypothesis-made strings and numbers, Unicode digits among them. Each must get one
+reply: a clear error (one that names the parameter, for a bad value of one the key reads) or the
+reply its request asks for. No input may put a traceback in the master's log; the master must stay
+up and log what it dropped, and its run must be the run an undisturbed single-process run of the
+same config and seed has, row for row. A worker's config fetch is answered by a hostile
 master with such bytes: each job it fetched them for must come back failed, and the worker must
 live on and still evaluate a job whose config is sound.
 """
@@ -14,6 +19,7 @@ live on and still evaluate a job whose config is sound.
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import json
 import queue
@@ -41,6 +47,7 @@ from demewalk.common.messages import EvalJob, EvalResult, TrialResult
 from demewalk.common.protocol import (
     BestGenome,
     ConfigReply,
+    HistoryReport,
     JobBatch,
     JobFailure,
     JobRequest,
@@ -50,6 +57,7 @@ from demewalk.common.protocol import (
 )
 from demewalk.common.wire import MSGPACK, WireError
 from demewalk.common.zconf import free_port, loopback_endpoint, make_config, open_session
+from demewalk.master.dispatch.queries import PARAMETERS
 from demewalk.master.store import Store
 from tests.cluster_helpers import cheap_config, fake_reference, tables
 from tests.fake_eval import WorkerProcs, fake_score
@@ -136,18 +144,30 @@ class Master:
     session: zenoh.Session
     db: Path
     log: Path
-    sent: Counter[str] = field(default_factory=Counter)
+    sent: Counter[str] = field(default_factory=Counter)  # messages sent, by the key expression asked
+
+    log_seen: int = 0  # bytes of the log already checked for tracebacks
 
     def alive(self) -> None:
         rc = self.proc.poll()
         assert rc is None, f"the master died ({rc}): {self.log.read_text()[-3000:]}"
 
-    def ask(self, target: str, requests: list[tuple[str, bytes]], timeout_s: float = REPLY_TIMEOUT_S
-            ) -> list[list[zenoh.Reply]]:
-        """Send every (key, payload) at once; the replies to each."""
-        self.sent[target] += len(requests)
-        pending = [self.session.get(key, payload=payload, timeout=timeout_s) for key, payload in requests]
-        return [list(p) for p in pending]
+    def no_traceback(self) -> None:
+        """No traceback in what the master logged since the last call (it logs before it replies)."""
+        with self.log.open("rb") as fh:
+            fh.seek(self.log_seen)
+            new = fh.read()
+        self.log_seen += len(new)
+        assert b"Traceback" not in new, new.decode(errors="replace")[-3000:]
+
+    def declared(self) -> list[str]:
+        """The key expressions of the master's queryables, as its admin space lists them
+        (@/<zid>/<mode>/queryable/<key>): the only session here that declares any."""
+        found = set()
+        for r in self.session.get("@/*/*/queryable/**", timeout=REPLY_TIMEOUT_S):
+            if r.ok is not None:
+                found.add("/".join(str(r.ok.key_expr).split("/")[4:]))
+        return sorted(found)
 
 
 def _submitted(session: zenoh.Session) -> bool:
@@ -166,10 +186,14 @@ def master(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Master]:
     port = free_port()
     ep = loopback_endpoint(port)
     db, log = tmp / "run.db", tmp / "master.log"
+    # The admin space, read only: where the test learns which queryables the master declared.
+    zenoh_file = tmp / "zenoh.json5"
+    zenoh_file.write_text("{ adminspace: { enabled: true, permissions: { read: true, write: false } } }\n")
     # Lease 2 s: jobs that hostile but valid requests take are issued again soon.
     with open(log, "wb") as fh:
         proc = subprocess.Popen([sys.executable, "-m", "demewalk.master.cli", "master", "--db", str(db), "--config",
-                                 str(cfg_file), "--listen", ep, "--generations", "1000", "--lease", "2"],
+                                 str(cfg_file), "--listen", ep, "--generations", "1000", "--lease", "2",
+                                 "--zenoh-config", str(zenoh_file)],
                                 cwd=ROOT, stdout=fh, stderr=subprocess.STDOUT)
     try:
         with WorkerProcs() as workers, open_session(make_config("client", connect=[ep]), retry_s=120) as session:
@@ -190,20 +214,6 @@ def _err_text(r: zenoh.Reply) -> str:
     return r.err.payload.to_bytes().decode(errors="replace")
 
 
-def _batch(s: st.SearchStrategy[Any]) -> st.SearchStrategy[list[Any]]:
-    return st.lists(s, min_size=BATCH, max_size=BATCH)
-
-
-@HYPO
-@given(payloads=_batch(hostile(_JOB_REQUEST)))
-def test_job_requests(master: Master, payloads: list[bytes]) -> None:
-    master.alive()
-    # A well-formed request may be parked up to the master's longest wait (10 s) for a job.
-    for payload, replies in zip(payloads, master.ask("jobs", [(keys.jobs(RUN), p) for p in payloads],
-                                                     REPLY_TIMEOUT_S + 10), strict=True):
-        _check_job_reply(payload, replies)
-
-
 def _check_job_reply(payload: bytes, replies: list[zenoh.Reply]) -> None:
     try:
         req = wire.decode(payload, JobRequest)
@@ -214,15 +224,6 @@ def _check_job_reply(payload: bytes, replies: list[zenoh.Reply]) -> None:
     # Well-formed: an ordinary request (a batch now, or after waiting up to its wait_s).
     assert len(replies) == 1 and replies[0].ok is not None and req.capacity >= 0
     assert len(wire.decode(replies[0].ok.payload, JobBatch).jobs) <= req.capacity
-
-
-@HYPO
-@given(payloads=_batch(hostile(_RESULTS)))
-def test_result_batches(master: Master, payloads: list[bytes]) -> None:
-    master.alive()
-    for payload, replies in zip(payloads, master.ask("results", [(keys.results(RUN), p) for p in payloads]),
-                                strict=True):
-        _check_result_reply(payload, replies)
 
 
 def _check_result_reply(payload: bytes, replies: list[zenoh.Reply]) -> None:
@@ -237,54 +238,154 @@ def _check_result_reply(payload: bytes, replies: list[zenoh.Reply]) -> None:
     assert "accepted" not in ack.acks.values(), ack  # nothing forged is ever taken
 
 
-@pytest.mark.parametrize("target", ["config", "info", "status"])
-@HYPO
-@given(payloads=_batch(hostile(_JOB_REQUEST)))
-def test_config_info_and_status(master: Master, payloads: list[bytes], target: str) -> None:
-    master.alive()
-    key = {"config": keys.config(RUN, CFG.digest()), "info": keys.run_info(RUN), "status": keys.status(RUN)}[target]
-    for replies in master.ask(target, [(key, p) for p in payloads]):
-        _check_plain_reply(target, replies)
-
-
-def _check_plain_reply(target: str, replies: list[zenoh.Reply]) -> None:
+def _check_plain_reply(key: str, replies: list[zenoh.Reply]) -> None:
     (reply,) = replies
     assert reply.ok is not None, _err_text(reply)  # these ignore what is sent and answer as always
     body = reply.ok.payload.to_bytes()
-    if target == "config":
+    if key == keys.config(RUN, CFG.digest()):
         assert body == _CONFIG_REPLY  # the run's config, byte for byte
-    elif target == "info":
+    elif key == keys.run_info(RUN):
         assert wire.decode(body, RunInfo).run_id == RUN
     else:
         assert b'"run_id":"main"' in body
 
 
 _CONFIG_REPLY = wire.encode(ConfigReply.of(RUN, CFG))
-_chunk = st.text(alphabet="abcdefghijklmnopqrstuvwxyz0123456789_-.", min_size=1, max_size=30)
-
-
-@HYPO
-@given(asks=_batch(st.tuples(hostile(_JOB_REQUEST), st.one_of(st.integers(0, 10**40).map(str), _chunk))))
-def test_best_genome(master: Master, asks: list[tuple[bytes, str]]) -> None:
-    master.alive()
-    for (_, deme), replies in zip(asks, master.ask("best", [(f"{keys.run_root(RUN)}/best/{d}", p) for p, d in asks]),
-                                  strict=True):
-        _check_best_reply(deme, replies)
-
-
 def _check_best_reply(deme: str, replies: list[zenoh.Reply]) -> None:
     (reply,) = replies
     if reply.ok is not None:
+        assert deme.isascii() and deme.isdigit(), f"best/{deme} answered"
         assert wire.decode(reply.ok.payload, BestGenome).deme == int(deme)
     else:
         assert _err_text(reply).startswith("demewalk: "), _err_text(reply)
 
 
+def _batch(s: st.SearchStrategy[Any]) -> st.SearchStrategy[list[Any]]:
+    return st.lists(s, min_size=BATCH, max_size=BATCH)
+
+
+@pytest.fixture(scope="module")
+def declared(master: Master) -> list[str]:
+    """What the master serves, read from the master; checked only to be a reading of it at all."""
+    found = master.declared()
+    assert keys.status(RUN) in found and keys.jobs(RUN) in found, found
+    return found
+
+
+# -- selectors: the key's wildcard chunks and its parameters ----------------------------------------
+#: Digits that are not a number's ASCII digits: "²".isdigit() holds and int("²") fails; int("١٢")
+#: is 12; and the other spellings a parser might let through.
+_ODD_NUMBERS = ("²", "¹⁰", "١٢", "٣", "𝟙", "１", "Ⅻ", "½", "", " 1", "1 ", "+1", "-1", "-0", "1_000", "0x1f", "1e3",
+                "1.0", "007", str(2**63 - 1), str(2**63), "9" * 40)
+_numbers = st.one_of(
+    st.integers(-(10**30), 10**30).map(str),
+    st.text(alphabet=st.characters(categories=("Nd", "No", "Nl")), min_size=1, max_size=5),  # any script's digits
+    st.sampled_from(_ODD_NUMBERS),
+)
+#: What a parameter's value may hold and still be one value (";" separates parameters).
+_text = st.text(alphabet=st.characters(exclude_categories=("Cs", "Cc"), exclude_characters=";"), max_size=12)
+_name = st.text(alphabet=st.characters(exclude_categories=("Cs", "Cc"), exclude_characters=";="), min_size=1,
+                max_size=8)
+
+
+def _valid_key(key: str) -> bool:
+    try:
+        zenoh.KeyExpr(key)
+    except zenoh.ZError:
+        return False
+    return True
+
+
+#: A chunk in place of a wildcard: numbers of every spelling, or any text a key chunk may hold.
+_chunk = st.one_of(_numbers, st.text(alphabet=st.characters(exclude_categories=("Cs", "Cc"),
+                                                            exclude_characters="/*$?#"), min_size=1, max_size=12))
+
+
+@dataclass(frozen=True)
+class Ask:
+    """One message to a declared key: the key with its wildcards filled, parameters, payload."""
+
+    pattern: str
+    key: str
+    params: dict[str, str]
+    payload: bytes
+
+    @property
+    def selector(self) -> str:
+        return f"{self.key}?{';'.join(f'{k}={v}' for k, v in self.params.items())}" if self.params else self.key
+
+
+def _suffix(pattern: str) -> str:
+    """The key after the run's root ("history", "best/*"), or the whole key outside it."""
+    return pattern.removeprefix(keys.run_root(RUN) + "/")
+
+
+def _reads(pattern: str) -> dict[str, str]:
+    """The parameters the master reads on this key (its own table)."""
+    return PARAMETERS.get(_suffix(pattern), {})
+
+
+@functools.cache
+def _asks(pattern: str) -> st.SearchStrategy[Ask]:
+    base = _RESULTS if pattern == keys.results(RUN) else _JOB_REQUEST
+    chunks = pattern.split("/")
+    filled = st.tuples(*(_chunk if c in ("*", "**", "$*") else st.just(c) for c in chunks)).map("/".join)
+    read = sorted(_reads(pattern))
+    names = st.one_of(st.sampled_from(read), _name) if read else _name
+    params = st.dictionaries(names, st.one_of(_numbers, _text), max_size=3)
+    return st.builds(Ask, st.just(pattern), filled.filter(_valid_key), params, hostile(base))
+
+
+@HYPO
+@given(data=st.data())
+def test_every_queryable_the_master_declared(master: Master, declared: list[str], data: st.DataObject) -> None:
+    master.alive()
+    asks = [data.draw(_asks(p), label=p) for p in declared for _ in range(BATCH)]
+    # A well-formed job request may be parked up to the master's longest wait (10 s) for a job.
+    pending = [master.session.get(a.selector, payload=a.payload, timeout=REPLY_TIMEOUT_S + 10) for a in asks]
+    for a, p in zip(asks, pending, strict=True):
+        master.sent[a.pattern] += 1
+        _check_reply(a, list(p))
+    master.no_traceback()
+
+
+def _check_reply(a: Ask, replies: list[zenoh.Reply]) -> None:
+    assert len(replies) == 1, (a.selector, replies)
+    (reply,) = replies
+    if reply.err is not None:
+        assert _err_text(reply).startswith("demewalk: "), _err_text(reply)
+    bad = [n for n in _reads(a.pattern) if n in a.params and not _good_value(a.pattern, n, a.params[n])]
+    if bad:  # a bad value of a parameter the key reads: one error, naming it
+        assert reply.err is not None and f"parameter {bad[0]}=" in _err_text(reply), (a.selector, _err_text(reply))
+        return
+    if a.pattern == keys.jobs(RUN):
+        _check_job_reply(a.payload, replies)
+    elif a.pattern == keys.results(RUN):
+        _check_result_reply(a.payload, replies)
+    elif a.pattern in (keys.config(RUN, CFG.digest()), keys.run_info(RUN), keys.status(RUN)):
+        _check_plain_reply(a.pattern, replies)  # these ignore payload and parameters and answer as always
+    elif a.pattern == keys.best_all(RUN):
+        _check_best_reply(a.key.rsplit("/", 1)[1], replies)
+    elif a.pattern == keys.history(RUN):
+        assert reply.ok is not None, (a.selector, _err_text(reply))
+        report = HistoryReport.model_validate_json(reply.ok.payload.to_bytes())
+        assert report.since == int(a.params.get("since", "0"))
+    # Any other (a queryable this test does not know yet) is held to what all are held to above:
+    # one reply, an error in our words, and no traceback.
+
+
+def _good_value(pattern: str, name: str, value: str) -> bool:
+    """Whether value is good for that parameter of that key: the one the master reads is a
+    generation number, ASCII digits only, within SQLite's integers."""
+    assert (_suffix(pattern), name) == ("history", "since"), f"no rule here for {pattern}?{name}: add one"
+    return value.isascii() and value.isdigit() and int(value) <= 2**63 - 1
+
+
 def test_the_master_lived_logged_and_its_run_is_unchanged(master: Master, tmp_path: Path) -> None:
     """After the barrage (the tests above run first, in file order): the run is still the undisturbed one."""
     master.alive()
-    for target in ("jobs", "results", "config", "info", "status", "best"):
-        assert master.sent[target] >= MESSAGES, master.sent
+    for key in master.declared():  # every queryable the master has, asked again now
+        assert master.sent[key] >= MESSAGES, (key, master.sent)
     master.proc.send_signal(signal.SIGINT)  # the run stops between results, as after a Ctrl-C
     assert master.proc.wait(timeout=60) == 130, master.log.read_text()[-3000:]
     log = master.log.read_text()

@@ -28,6 +28,13 @@ log = logging.getLogger(__name__)
 
 JSON = "application/json"
 
+#: The selector parameters each of these queryables reads, by its key after the run's root; the
+#: others read none (and, like any queryable here, ignore what they do not read). A bad value of a
+#: parameter read gets one error reply that names it.
+PARAMETERS: dict[str, dict[str, str]] = {"history": {"since": "a generation number"}}
+#: The largest generation number a parameter may name: the store's integers are SQLite's (int64).
+MAX_GENERATION = 2**63 - 1
+
 StatusFn = Callable[[], EngineStatus]
 BestFn = Callable[[int], BestGenome | None]
 HistoryFn = Callable[[int], HistoryReport]
@@ -105,10 +112,12 @@ class RunQueries:
     def _answer_history(self, q: zenoh.Query) -> None:
         assert self._history_fn is not None  # declared only with one
         text = q.parameters.get("since")
-        if text is not None and not text.isdigit():
-            reply_err(q, f"since={text!r} is not a generation number: ask {keys.history(self.run_id)}?since=G")
+        since = 0 if text is None else generation_number(text)
+        if since is None:
+            reply_err(q, f"parameter since={text!r} is not {PARAMETERS['history']['since']} (0-{MAX_GENERATION}): "
+                         f"ask {keys.history(self.run_id)}?since=G")
             return
-        report = self._history_fn(int(text) if text is not None else 0)
+        report = self._history_fn(since)
         q.reply(keys.history(self.run_id), report.model_dump_json(), encoding=JSON)
 
     def _answer_best(self, q: zenoh.Query) -> None:
@@ -124,3 +133,14 @@ class RunQueries:
             reply_err(q, f"no best genome for deme {deme}")
             return
         q.reply(keys.best(self.run_id, deme), wire.encode(best), encoding=MSGPACK)
+
+
+def generation_number(text: str) -> int | None:
+    """text as a generation number, or None: ASCII digits only, at most MAX_GENERATION.
+
+    str.isdigit() alone is not the test: it holds for "²" and "١", which int() refuses or reads.
+    """
+    if not (text.isascii() and text.isdigit()):
+        return None
+    n = int(text)
+    return n if n <= MAX_GENERATION else None
