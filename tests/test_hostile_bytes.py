@@ -158,7 +158,8 @@ class Master:
             fh.seek(self.log_seen)
             new = fh.read()
         self.log_seen += len(new)
-        assert b"Traceback" not in new, new.decode(errors="replace")[-3000:]
+        at = new.find(b"Traceback")
+        assert at < 0, new[at:at + 3000].decode(errors="replace")
 
     def declared(self) -> list[str]:
         """The key expressions of the master's queryables, as its admin space lists them
