@@ -387,6 +387,11 @@ def test_the_master_lived_logged_and_its_run_is_unchanged(master: Master, tmp_pa
     master.alive()
     for key in master.declared():  # every queryable the master has, asked again now
         assert master.sent[key] >= MESSAGES, (key, master.sent)
+    # One of each kind the log must name, sent on purpose: whether the draws above held one is chance.
+    for key, payload in ((keys.jobs(RUN), b"\xc1"), (keys.results(RUN), b"\xc1"),
+                         (keys.results(RUN), _packb(_RESULTS))):
+        (reply,) = master.session.get(key, payload=payload, timeout=REPLY_TIMEOUT_S)
+        assert reply.ok is not None or _err_text(reply).startswith("demewalk: bad "), _err_text(reply)
     master.proc.send_signal(signal.SIGINT)  # the run stops between results, as after a Ctrl-C
     assert master.proc.wait(timeout=60) == 130, master.log.read_text()[-3000:]
     log = master.log.read_text()
