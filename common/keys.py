@@ -8,6 +8,8 @@ Layout, all under PREFIX = "demewalk":
     demewalk/<run>/status            master queryable: StatusReport as JSON (application/json)
     demewalk/<run>/history?since=G   master queryable: HistoryReport as JSON, generations G onwards
     demewalk/<run>/best/<deme>       master queryable: BestGenome of that deme
+    demewalk/<run>/prewalks          master queryable: a worker's PrewalkRequest -> PrewalkReply
+    demewalk/<run>/prewalks/offer    master queryable: a worker's PrewalkSnapshot -> PrewalkAck
     demewalk/runs/<run>              master queryable: RunInfo, for discovery (get demewalk/runs/*)
     demewalk/workers/<worker-id>     liveliness token of one evaluating process
 
@@ -86,6 +88,16 @@ def status(run_id: str) -> str:
 def history(run_id: str) -> str:
     """Queryable on the master answering per-generation statistics as JSON (parameter since=G)."""
     return f"{run_root(run_id)}/history"
+
+
+def prewalks(run_id: str) -> str:
+    """Queryable on the master; workers ask it for shared pre-walk snapshots."""
+    return f"{run_root(run_id)}/prewalks"
+
+
+def prewalk_offer(run_id: str) -> str:
+    """Queryable on the master; workers offer it the pre-walk snapshots they computed."""
+    return f"{run_root(run_id)}/prewalks/offer"
 
 
 def best(run_id: str, deme: int) -> str:

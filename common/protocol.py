@@ -8,17 +8,20 @@ Exchanges (keys in common/keys.py; all payloads msgpack via common/wire.py excep
     anyone -> status queryable    (no payload)       -> StatusReport as JSON
     anyone -> history?since=G     (no payload)       -> HistoryReport as JSON
     anyone -> best/<deme>         (no payload)       -> BestGenome
+    worker -> prewalks queryable  PrewalkRequest     -> PrewalkReply (shared pre-walks, worker/shared_prewalks.py)
+    worker -> prewalks/offer      PrewalkSnapshot    -> PrewalkAck
 """
 
 from __future__ import annotations
 
 import hashlib
+import zlib
 from typing import Literal
 
 from pydantic import Field
 
 from demewalk.common.config import RunConfig
-from demewalk.common.messages import EvalJob, EvalResult, Message
+from demewalk.common.messages import MAX_TRIAL_SEEDS, EvalJob, EvalResult, Message
 
 _ID = Field(min_length=1, max_length=200)
 _DIGEST = Field(min_length=64, max_length=64)
@@ -33,10 +36,17 @@ class JobRequest(Message):
 
 
 class JobBatch(Message):
-    """The jobs leased to the asking worker; empty means none are waiting."""
+    """The jobs leased to the asking worker; empty means none are waiting.
+
+    precompute: trial seeds (under the run's config, config_digest) whose pre-walks this worker is
+    asked to compute and offer while it has no job, claimed for it at the master: the conditions
+    of the next generation, done in this one's idle tail.
+    """
 
     run_id: str = _ID
     jobs: tuple[EvalJob, ...] = ()
+    precompute: tuple[int, ...] = Field(default=(), max_length=MAX_TRIAL_SEEDS)
+    config_digest: str = Field(default="", max_length=64)
 
 
 class JobFailure(Message):
@@ -179,3 +189,104 @@ class HistoryReport(Message):
     generations: tuple[GenerationStats, ...] = ()
     invasions: tuple[InvasionStats, ...] = ()
     next_since: int | None = None
+
+
+# -- shared pre-walks --------------------------------------------------------------------------
+#: The largest compressed .bullet file a snapshot may carry (bytes); a real one is about 10 kB.
+MAX_SNAPSHOT_BYTES = 4 * 1024 * 1024
+#: The largest .bullet file a snapshot may decompress to (bytes); a real one is about 50 kB.
+MAX_BULLET_BYTES = 16 * 1024 * 1024
+
+
+def snapshot_digest(config_digest: str, robot_sha256: str, seed: int, attempt: int, fell: bool,
+                    bullet: bytes, extra: bytes) -> str:
+    """sha256 (hex) that binds a pre-walk's bytes to its config, robot and condition.
+
+    Over the uncompressed .bullet bytes, so it does not depend on the compressor's version.
+    """
+    h = hashlib.sha256()
+    head = f"demewalk-prewalk-1:{config_digest}:{robot_sha256}:{seed}:{attempt}:{int(fell)}:{len(bullet)}:{len(extra)}:"
+    h.update(head.encode())
+    h.update(bullet)
+    h.update(extra)
+    return h.hexdigest()
+
+
+class PrewalkSnapshot(Message):
+    """The end of one trial condition's genome-independent phase (worker/trial.py TrialRunner.prewalk):
+    the world's .bullet file, zlib-compressed, and the state beside it (.npy bytes).
+
+    seed is the trial seed; attempt, which of its conditions was used (earlier ones fell before the
+    walk); fell, whether every attempt fell. digest is snapshot_digest over the uncompressed bytes:
+    a snapshot whose bytes, config, robot or condition differ from what it claims fails check().
+    """
+
+    run_id: str = _ID
+    config_digest: str = _DIGEST
+    robot_sha256: str = _DIGEST
+    seed: int = Field(ge=0)
+    attempt: int = Field(ge=0)
+    fell: bool
+    bullet_z: bytes = Field(max_length=MAX_SNAPSHOT_BYTES)
+    extra: bytes = Field(max_length=65536)
+    digest: str = _DIGEST
+    worker_id: str = Field(default="", max_length=200, description="who computed it (not digested)")
+
+    def check(self, config_digest: str, robot_sha256: str) -> bytes:
+        """The uncompressed .bullet bytes; ValueError naming what is wrong when the snapshot is not
+        one of this config and robot, or its bytes do not match its digest."""
+        if self.config_digest != config_digest:
+            raise ValueError(f"pre-walk of seed {self.seed} is for config {self.config_digest[:12]}, "
+                             f"not {config_digest[:12]}")
+        if self.robot_sha256 != robot_sha256:
+            raise ValueError(f"pre-walk of seed {self.seed} is of robot {self.robot_sha256[:12]}, "
+                             f"not {robot_sha256[:12]}")
+        try:
+            z = zlib.decompressobj()
+            bullet = z.decompress(self.bullet_z, MAX_BULLET_BYTES)
+            if z.unconsumed_tail or not z.eof:
+                raise zlib.error("truncated, or larger than a pre-walk can be")
+        except zlib.error as err:
+            raise ValueError(f"pre-walk of seed {self.seed}: its .bullet bytes do not decompress ({err})") from None
+        got = snapshot_digest(self.config_digest, self.robot_sha256, self.seed, self.attempt, self.fell,
+                              bullet, self.extra)
+        if got != self.digest:
+            raise ValueError(f"pre-walk of seed {self.seed}: its bytes have digest {got[:12]}, "
+                             f"it claims {self.digest[:12]} (damaged, or not this condition's)")
+        return bullet
+
+
+class PrewalkRequest(Message):
+    """A worker asks for the pre-walks of these trial seeds of the run's config config_digest.
+
+    With wait_s > 0 the master may hold the request until one of the seeds that another worker is
+    computing arrives (or that worker is lost), up to wait_s (s).
+    """
+
+    worker_id: str = _ID
+    config_digest: str = _DIGEST
+    seeds: tuple[int, ...] = Field(min_length=1, max_length=MAX_TRIAL_SEEDS)
+    wait_s: float = Field(default=0.0, ge=0.0, le=60.0)
+
+
+class PrewalkReply(Message):
+    """The master's answer: the snapshots it holds (ready), the seeds now claimed for the asker to
+    compute and offer (compute), and those another worker is computing (pending: ask again)."""
+
+    run_id: str = _ID
+    ready: tuple[PrewalkSnapshot, ...] = ()
+    compute: tuple[int, ...] = ()
+    pending: tuple[int, ...] = ()
+
+
+#: stored: kept and served from now on; known: the master already had it; rejected: refused (reason).
+PrewalkStatus = Literal["stored", "known", "rejected"]
+
+
+class PrewalkAck(Message):
+    """The master's answer to an offered snapshot."""
+
+    run_id: str = _ID
+    seed: int = 0
+    status: PrewalkStatus
+    reason: str = Field(default="", max_length=1000)

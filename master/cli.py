@@ -66,6 +66,9 @@ def _spot_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--on-mismatch", choices=POLICIES, default="warn",
                    help="when a spot check's two results differ: warn (log it, keep the first result, go on) "
                         "or stop the run (default warn)")
+    p.add_argument("--prewalks", choices=("shared", "local"), default="shared",
+                   help="shared (default): each trial condition's pre-walk is simulated once, by one worker, "
+                        "and served to the others; local: every worker process simulates its own (the same bits)")
 
 
 def _cmd_config(args: argparse.Namespace) -> int:
@@ -128,7 +131,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
                             allow_change=args.allow_config_change,
                             seed_from=[controller_path(p) for p in args.seed_from],
                             evaluations=args.evaluations, dashboard_port=args.dashboard,
-                            spot_check=args.spot_check, on_mismatch=args.on_mismatch)
+                            spot_check=args.spot_check, on_mismatch=args.on_mismatch,
+                            share_prewalks=args.prewalks == "shared")
     except DashboardError as err:
         print(f"demewalk run: {err}", file=sys.stderr)
         return 2
@@ -158,7 +162,8 @@ def _cmd_master(args: argparse.Namespace) -> int:
     outcome = run_master(Path(args.db), cfg, name=args.run, generations=args.generations, listen=args.listen,
                          connect=args.connect, overrides=overrides, lease_s=args.lease,
                          allow_change=args.allow_config_change, zenoh_config=args.zenoh_config,
-                         evaluations=args.evaluations, spot_check=args.spot_check, on_mismatch=args.on_mismatch)
+                         evaluations=args.evaluations, spot_check=args.spot_check, on_mismatch=args.on_mismatch,
+                         share_prewalks=args.prewalks == "shared")
     print(f"run {outcome.run_name!r} at generation {outcome.generation} in {outcome.db}")
     return INTERRUPTED if outcome.stopped else 0
 

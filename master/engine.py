@@ -137,6 +137,7 @@ class Engine:
         thresholds: Sequence[float] | None = None,
         allow_config_change: bool = False,
         on_generation: Callable[[GenerationReport], None] | None = None,
+        foresee: Callable[[Sequence[int]], None] | None = None,
     ) -> None:
         self.store = store
         self.run_id = run_id
@@ -144,6 +145,9 @@ class Engine:
         self.layout = layout
         self.evaluate_batch = evaluate_batch
         self.on_generation = on_generation
+        #: Told, once a generation's jobs are out, the trial seeds the next one will probably need
+        #: (the transport may prepare their pre-walks meanwhile); never changes what is computed.
+        self.foresee = foresee
         self.stop = threading.Event()
         run = store.run(run_id)
         if run.config_digest != cfg.digest():
@@ -161,6 +165,7 @@ class Engine:
         self.ladder = Ladder.from_config(
             cfg.evolution, resolve_thresholds(cfg) if thresholds is None else thresholds
         )
+        self._test_length_s = [t.length_s for t in ladder(cfg)]
 
     def request_stop(self) -> None:
         """Ask the engine to stop after the result being committed (safe from a signal handler)."""
@@ -189,10 +194,32 @@ class Engine:
         )
 
     def pending_jobs(self) -> list[EvalJob]:
-        """Jobs of the current generation that have no committed result, in id order."""
+        """Jobs of the current generation that have no committed result, longest expected work first:
+        by their deme's test length, then by individual id (the generation waits for its last job,
+        so the long ones must not be handed out last; the order changes nothing that is computed)."""
         g = self.generation
         done = {(e.individual_id, e.deme) for e in self.store.evaluations(self.run_id, g)}
-        return [self._job(g, r) for r in self.store.population(self.run_id, g) if (r.id, r.deme) not in done]
+        todo = [r for r in self.store.population(self.run_id, g) if (r.id, r.deme) not in done]
+        todo.sort(key=lambda r: (-self._test_length_s[r.deme], r.id))
+        return [self._job(g, r) for r in todo]
+
+    def next_conditions(self, jobs: Sequence[EvalJob]) -> tuple[int, ...]:
+        """The trial seeds the generation after these jobs' will probably meet, longest test first:
+        under common random numbers, those of every deme the jobs are in and of the deme above the
+        highest (which may be invaded); none otherwise (seeds are then each individual's own)."""
+        evo = self.cfg.evolution
+        if not jobs or not evo.common_random_numbers or evo.condition_pool_size > 0:
+            return ()
+        g = jobs[0].generation + 1
+        demes_now = {j.deme for j in jobs}
+        top = max(demes_now)
+        if top + 1 < evo.n_demes:
+            demes_now.add(top + 1)
+        out: dict[int, None] = {}
+        for d in sorted(demes_now, key=lambda d: (-self._test_length_s[d], d)):
+            for s in trial_seeds(self.root_seed, g, d, 0, common_random_numbers=True, n=_n_trials(self.cfg)):
+                out.setdefault(s, None)
+        return tuple(out)
 
     def _evaluate(self, generation: int) -> tuple[bool, int, int]:
         """Dispatch and commit the missing results; (complete, dispatched, ignored)."""
@@ -203,6 +230,8 @@ class Engine:
         ids = {j.job_id: int(j.job_id.rsplit(":", 1)[1]) for j in jobs}
         ignored = 0
         results = self.evaluate_batch(jobs)
+        if self.foresee is not None:
+            self.foresee(self.next_conditions(jobs))
         try:
             for res in results:
                 job = by_id.get(res.job_id)

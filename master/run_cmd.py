@@ -305,9 +305,10 @@ def _drive(
     evaluations: int | None = None,
     dashboard: socket.socket | None = None,
     spot: tuple[float, MismatchPolicy] = (0.0, "warn"),
+    share_prewalks: bool = True,
 ) -> RunOutcome:
     """Run the engine with its jobs dispatched over `session` while `workers` serve them; spot: the
-    dispatcher's spot-check fraction and mismatch policy."""
+    dispatcher's spot-check fraction and mismatch policy; share_prewalks: the dispatcher's."""
     layout = GenomeLayout.from_config(cfg.trajectory, cfg.network)
     run = store.run(run_id)
     home = run.config().evolution.n_demes - 1 if run.config().evolution.single_deme else 0
@@ -323,9 +324,11 @@ def _drive(
     with Store(store.path, create=False) as reader, Dispatcher(
             session, name, cfg, lease_s, status_fn=board.status, best_fn=_best_fn(reader, run_id, name),
             history_fn=HistorySource(Path(store.path), run_id, name), spot_fraction=spot[0], on_mismatch=spot[1],
+            share_prewalks=share_prewalks,
     ) as dispatcher, workers, _dashboard(session, dashboard, name, out):
         engine = Engine(store, run_id, cfg, layout, _with_ticker(dispatcher.evaluate_batch, out),
-                        allow_config_change=allow_change, on_generation=on_generation)
+                        allow_config_change=allow_change, on_generation=on_generation,
+                        foresee=dispatcher.foresee)
         # A Ctrl-C in a terminal reaches the local workers too; the engine must not wait for them.
         dispatcher.stop = engine.stop
         with stop_on_sigint(engine):
@@ -335,6 +338,10 @@ def _drive(
         odd = f" (workers {', '.join(st.spot_mismatch_workers)})" if st.spot_mismatch_workers else ""
         print(f"spot checks: {st.spot_checked} compared, {st.spot_mismatches} mismatched{odd}, "
               f"{st.spot_unchecked} unchecked", file=out)
+    pw = dispatcher.prewalk_stats()
+    if pw is not None and pw.claimed:
+        print(f"pre-walks: {pw.stored} simulated once and shared ({pw.hinted} ahead of their generation), "
+              f"{pw.served} served, {pw.claimed - pw.stored} claimed but not delivered, {pw.rejected} refused", file=out)
     if progress.stopped:
         print(f"stopped at generation {progress.generation}; run the same command again to resume", file=out)
     return RunOutcome(Path(store.path), name, run_id, progress.generation, progress.stopped)
@@ -369,6 +376,7 @@ def run_local(
     dashboard_port: int | None = None,
     spot_check: float = 0.0,
     on_mismatch: MismatchPolicy = "warn",
+    share_prewalks: bool = True,
     out: TextIO = sys.stdout,
 ) -> RunOutcome:
     """Start or resume run `name` in db and advance it until `generations` life cycles are done
@@ -377,7 +385,9 @@ def run_local(
     as open_or_start takes them. With dashboard_port, serve the dashboard on
     127.0.0.1:dashboard_port meanwhile (a port in use is a DashboardError, at once).
     spot_check: the fraction of jobs evaluated by a second worker process and compared (0: none),
-    on_mismatch what a difference does (master/dispatch/book.py); neither changes any result.
+    on_mismatch what a difference does (master/dispatch/book.py); share_prewalks: each condition's
+    pre-walk simulated once and served to every process (master/dispatch/prewalks.py); none of the
+    three changes any result.
 
     Jobs go through the Zenoh protocol either way: to local worker processes over loopback (no port
     beyond 127.0.0.1), or, with single_process, to a worker thread over an in-process session.
@@ -395,7 +405,7 @@ def run_local(
         return _run_local(db, cfg, name=name, generations=generations, processes=processes,
                           single_process=single_process, overrides=overrides, lease_s=lease_s,
                           allow_change=allow_change, seed_from=seed_from, evaluations=evaluations, dashboard=sock,
-                          spot=spot, out=out)
+                          spot=spot, share_prewalks=share_prewalks, out=out)
 
 
 def _run_local(
@@ -414,6 +424,7 @@ def _run_local(
     dashboard: socket.socket | None,
     spot: tuple[float, MismatchPolicy],
     out: TextIO,
+    share_prewalks: bool = True,
 ) -> RunOutcome:
     db.parent.mkdir(parents=True, exist_ok=True)
     with Store(db) as store:
@@ -428,12 +439,14 @@ def _run_local(
         if single_process:
             with zenoh.open(embedded_config()) as session:
                 return _drive(store, run_id, name, run_cfg, session, generations, lease_s, allow_change, out,
-                              InProcessWorker(session, trial_runner_factory), evaluations, dashboard, spot)
+                              InProcessWorker(session, trial_runner_factory), evaluations, dashboard, spot,
+                              share_prewalks)
         port = free_port()
         print(f"  live status: demewalk status --connect {loopback_endpoint(port)} [--watch]", file=out, flush=True)
         with zenoh.open(loopback_master_config(port)) as session:
             return _drive(store, run_id, name, run_cfg, session, generations, lease_s, allow_change, out,
-                          local_workers([loopback_endpoint(port)], n), evaluations, dashboard, spot)
+                          local_workers([loopback_endpoint(port)], n), evaluations, dashboard, spot,
+                          share_prewalks)
 
 
 def run_master(
@@ -451,6 +464,7 @@ def run_master(
     evaluations: int | None = None,
     spot_check: float = 0.0,
     on_mismatch: MismatchPolicy = "warn",
+    share_prewalks: bool = True,
     out: TextIO = sys.stdout,
 ) -> RunOutcome:
     """`demewalk master`: the same run loop, its jobs served to whatever workers reach the session
@@ -469,7 +483,7 @@ def run_master(
         _print_spot(spot, out)
         with open_session(session_cfg, retry_s=None) as session:
             return _drive(store, run_id, name, run_cfg, session, generations, lease_s, allow_change, out,
-                          contextlib.nullcontext(), evaluations, spot=spot)
+                          contextlib.nullcontext(), evaluations, spot=spot, share_prewalks=share_prewalks)
 
 
 def write_demo_pictures(outcome: RunOutcome, out: TextIO = sys.stdout) -> tuple[Path, Path]:

@@ -5,6 +5,9 @@ A job names its run and its config's digest; the cache asks that run's master fo
 process's factory, and keeps the few most recently used. A config that cannot be fetched is
 ConfigUnavailableError (the job is left to be issued again); one that fails to decode or to build
 an evaluator is BadConfigError (the job fails, and the config is not tried again for a minute).
+An evaluator with a share_prewalks(share) method (TrialRunner) is given the run's shared pre-walks
+(worker/shared_prewalks.py), and one with precompute(seeds) computes the pre-walks a master hands
+an idle worker.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ from demewalk.common.config import RunConfig
 from demewalk.common.messages import EvalJob, EvalResult
 from demewalk.common.protocol import ConfigReply
 from demewalk.common.wire import WireError
+from demewalk.worker.shared_prewalks import SharedPrewalks
 
 log = logging.getLogger(__name__)
 
@@ -60,9 +64,11 @@ class ConfigUnavailableError(Exception):
 class EvaluatorCache:
     """digest -> evaluator built from that run's config, fetched once; least recently used evicted."""
 
-    def __init__(self, session: zenoh.Session, factory: EvaluatorFactory, size: int, stop: threading.Event):
+    def __init__(self, session: zenoh.Session, factory: EvaluatorFactory, size: int, stop: threading.Event,
+                 worker_id: str = "") -> None:
         self.session, self.factory, self.size, self.stop = session, factory, max(1, size), stop
-        self._cache: collections.OrderedDict[str, tuple[EvaluateFn, Callable[[], Any] | None]] = (
+        self.worker_id = worker_id
+        self._cache: collections.OrderedDict[str, tuple[EvaluateFn, Callable[[], Any] | None, Any]] = (
             collections.OrderedDict()
         )
         self._bad: dict[str, tuple[float, str]] = {}  # digest -> (retry after, error)
@@ -94,9 +100,12 @@ class EvaluatorCache:
             raise BadConfigError(msg) from err
         fn = obj.evaluate if hasattr(obj, "evaluate") else obj
         closer = getattr(obj, "close", None)
-        self._cache[digest] = (fn, closer if callable(closer) else None)
+        attach = getattr(obj, "share_prewalks", None)
+        if callable(attach) and self.worker_id:
+            attach(SharedPrewalks(self.session, run_id, self.worker_id, self.stop))
+        self._cache[digest] = (fn, closer if callable(closer) else None, obj)
         while len(self._cache) > self.size:
-            _, (_, old_close) = self._cache.popitem(last=False)
+            _, (_, old_close, _) = self._cache.popitem(last=False)
             if old_close is not None:
                 old_close()
         log.info("built an evaluator for config %s of run %s", digest[:12], run_id)
@@ -120,8 +129,23 @@ class EvaluatorCache:
             delay *= 2
         raise ConfigUnavailableError(f"no master answered for config {digest[:12]} of run {run_id}")
 
+    def precompute(self, run_id: str, digest: str, seeds: tuple[int, ...]) -> bool:
+        """Compute and offer these pre-walks with the evaluator of this config; False when it has none
+        (or the config cannot be had: a hint is only a hint, nothing waits on it)."""
+        try:
+            self.get(run_id, digest)
+        except (BadConfigError, ConfigUnavailableError) as err:
+            log.info("skipped pre-walks %s: %s", seeds, err)
+            return False
+        obj = self._cache[digest][2]
+        fn = getattr(obj, "precompute", None)
+        if not callable(fn):
+            return False
+        fn(seeds)
+        return True
+
     def close(self) -> None:
-        for _, closer in self._cache.values():
+        for _, closer, _ in self._cache.values():
             if closer is not None:
                 try:
                     closer()

@@ -111,6 +111,7 @@ class _Pull:
     capacity: int
     prefetching: bool  # sent while an evaluation runs (no long poll)
     jobs: list[EvalJob] = field(default_factory=list)
+    hints: list[tuple[str, str, tuple[int, ...]]] = field(default_factory=list)
     answered: bool = False
     refused: bool = False
 
@@ -152,13 +153,15 @@ class WorkerLoop:
     def __post_init__(self) -> None:
         keys.check_id(self.worker_id, "worker id")
         self._evaluators = EvaluatorCache(self.session, resolve_factory(self.opts.factory),
-                                       self.opts.max_configs, self.stop)
+                                       self.opts.max_configs, self.stop, self.worker_id)
         self._runs: dict[str, _RunState] = {r: _RunState() for r in self.opts.runs}
         self._next_discovery = 0.0
         self._turn = 0
         self._empty_pulls = 0
         self._speed = EvalSpeed()
         self._held: collections.deque[EvalJob] = collections.deque()
+        #: Pre-walks a master asked this idle worker to compute: (run, config digest, seeds).
+        self._hints: collections.deque[tuple[str, str, tuple[int, ...]]] = collections.deque()
         self._pull: _Pull | None = None
         self._dry = False  # a prefetch found the queue empty: no more until this worker is idle
         self._pending: list[Outcome] = []  # outcomes not yet sent
@@ -176,6 +179,8 @@ class WorkerLoop:
             while not self.stop.is_set():
                 if self._held:
                     self._work_one()
+                elif self._hints:
+                    self._precompute_one()
                 else:
                     self._idle()
             self._flush()
@@ -193,6 +198,17 @@ class WorkerLoop:
             self._pending.append(out)
         self._poll_pull(block=False)
         self._send_pending(force=not self._held)
+        self._poll_deliveries(block=False)
+
+    def _precompute_one(self) -> None:
+        """Compute the pre-walks of one hint (jobs held or arriving meanwhile come first next turn)."""
+        run, digest, seeds = self._hints.popleft()
+        try:
+            self._evaluators.precompute(run, digest, seeds)
+        except Exception:
+            log.exception("computing pre-walks %s of run %s failed", seeds, run)
+        self._poll_pull(block=False)
+        self._send_pending(force=True)
         self._poll_deliveries(block=False)
 
     def _idle(self) -> None:
@@ -296,7 +312,10 @@ class WorkerLoop:
                 continue
             p.answered = True
             try:
-                p.jobs.extend(wire.decode(r.ok.payload, JobBatch).jobs)
+                batch = wire.decode(r.ok.payload, JobBatch)
+                p.jobs.extend(batch.jobs)
+                if batch.precompute and batch.config_digest:
+                    p.hints.append((p.run, batch.config_digest, batch.precompute))
             except WireError as err:
                 log.warning("dropped a job batch from run %s: %s", p.run, err)
         if done:
@@ -315,10 +334,11 @@ class WorkerLoop:
             else:
                 st.misses = 0
         self._held.extend(p.jobs)
+        self._hints.extend(p.hints)
         if p.prefetching:
             self._dry = not p.jobs
         else:
-            self._empty_pulls = 0 if p.jobs else self._empty_pulls + 1
+            self._empty_pulls = 0 if (p.jobs or p.hints) else self._empty_pulls + 1
 
     # -- evaluate and deliver -------------------------------------------------------------------
     def _evaluate(self, job: EvalJob) -> Outcome | None:

@@ -9,6 +9,11 @@ The phase before the walk does not depend on the genome. It ends with a snapshot
 bit for bit a world rebuilt from nothing); the cache keeps the file per trial condition, so the
 cached and uncached paths are the same computation (and a test holds them to identical scores).
 
+With shared pre-walks (worker/shared_prewalks.py, the master's rules in master/dispatch/prewalks.py)
+a job's snapshots come from the run's master when another worker has computed them, and the ones
+computed here are offered to it: the snapshot's bytes are the same wherever they were made, so the
+walk from them is too.
+
 The walk's control tick runs in compiled code when nothing needs Python between ticks
 (worker/native_binding.NativeTick: a whole trial in one call); the loop in run_trial() is the reference
 it reproduces bit for bit, and runs with an on_tick hook, in a GUI, or without a trusted C API.
@@ -16,14 +21,16 @@ it reproduces bit for bit, and runs with an on_tick hook, in a GUI, or without a
 
 from __future__ import annotations
 
+import logging
 import math
 import tempfile
 import time
+import zlib
 from collections import OrderedDict
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Literal, Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -33,6 +40,7 @@ from demewalk.common.deme_tests import DemeTest, ladder
 from demewalk.common.genome import GenomeLayout
 from demewalk.common.messages import EvalJob, EvalResult, TrialResult
 from demewalk.common.networks import TOPOLOGY_NAMES
+from demewalk.common.protocol import PrewalkReply, PrewalkSnapshot, snapshot_digest
 from demewalk.common.robot import joints_to_actuators
 from demewalk.common.schedule import BALANCE, Schedule
 from demewalk.common.trajectories import SuggestedWalk
@@ -51,6 +59,8 @@ from demewalk.worker.native_loop import (
 from demewalk.worker.scoring import ScoreAccumulator
 from demewalk.worker.world import Measurement, World
 
+log = logging.getLogger(__name__)
+
 Vec = npt.NDArray[np.float64]
 
 TickHook = Callable[[float, Measurement, Controller], None]
@@ -66,6 +76,18 @@ PREWALK_CACHE_SIZE = 64
 
 #: The snapshot is taken this long (s) before the walk starts, ahead of the first cross-fade.
 PREWALK_MARGIN_S = 0.05
+
+#: How long (s) a job waits, in all, for pre-walks that other workers are computing before it
+#: computes them itself.
+SHARED_WAIT_S = 20.0
+
+
+class PrewalkShare(Protocol):
+    """Where a runner gets the pre-walks other workers computed, and offers its own (SharedPrewalks)."""
+
+    def ask(self, config_digest: str, seeds: Sequence[int], wait_s: float = 0.0) -> PrewalkReply | None: ...
+
+    def offer(self, snap: PrewalkSnapshot) -> None: ...
 
 
 @dataclass(frozen=True, slots=True)
@@ -147,6 +169,12 @@ class TrialRunner:
         #: Of those, the walks the compiled tick took to their end or their fall with no hand-over:
         #: tests tell a tick that really ran from one that handed over at once.
         self.native_whole_walks = 0
+        self._digest = cfg.digest()
+        #: Shared pre-walks (share_prewalks); None: every pre-walk is computed here.
+        self.share: PrewalkShare | None = None
+        #: Snapshots taken from the share, and those refused (damaged, or not this condition's).
+        self.shared_used = 0
+        self.shared_refused = 0
 
     def close(self) -> None:
         self.world.close()
@@ -183,17 +211,90 @@ class TrialRunner:
             fell = self._simulate_prewalk(cond)
             if not fell:
                 break
-        path = self.cache_dir / f"prewalk-{seed}-{'c' if use_cache else 'u'}.bullet"
+        path = self._snapshot_path(seed, use_cache)
         self.world.save_snapshot(path)
         pre = Prewalk(path, fell, self.cfg.trial.walk_start_s, cond)
         if use_cache:
-            self._cache[seed] = pre
-            while len(self._cache) > self.cache_size:
-                _, old = self._cache.popitem(last=False)
-                old.snapshot.unlink(missing_ok=True)
-                old.snapshot.with_suffix(".npy").unlink(missing_ok=True)
+            self._remember(seed, pre)
         self.timing["prewalk_s"] += time.perf_counter() - t_start
         return pre
+
+    def _snapshot_path(self, seed: int, use_cache: bool) -> Path:
+        return self.cache_dir / f"prewalk-{seed}-{'c' if use_cache else 'u'}.bullet"
+
+    def _remember(self, seed: int, pre: Prewalk) -> None:
+        self._cache[seed] = pre
+        while len(self._cache) > self.cache_size:
+            _, old = self._cache.popitem(last=False)
+            old.snapshot.unlink(missing_ok=True)
+            old.snapshot.with_suffix(".npy").unlink(missing_ok=True)
+
+    # -- shared pre-walks ---------------------------------------------------------------------
+    def share_prewalks(self, share: PrewalkShare | None) -> None:
+        """Get pre-walks from `share` and offer it those computed here (None: compute every one here)."""
+        self.share = share
+
+    def snapshot(self, seed: int) -> PrewalkSnapshot:
+        """The cached pre-walk of this seed as a message (computing it first if need be)."""
+        pre = self.prewalk(seed)
+        bullet = pre.snapshot.read_bytes()
+        extra = pre.snapshot.with_suffix(".npy").read_bytes()
+        robot = self.cfg.world.urdf_sha256
+        return PrewalkSnapshot(
+            run_id="-", config_digest=self._digest, robot_sha256=robot, seed=seed, attempt=pre.cond.attempt,
+            fell=pre.fell, bullet_z=zlib.compress(bullet, 6), extra=extra,
+            digest=snapshot_digest(self._digest, robot, seed, pre.cond.attempt, pre.fell, bullet, extra),
+        )
+
+    def install(self, snap: PrewalkSnapshot) -> bool:
+        """Cache a pre-walk computed elsewhere; False (and nothing kept) when it is not one of this
+        config and robot or its bytes do not match its digest."""
+        try:
+            bullet = snap.check(self._digest, self.cfg.world.urdf_sha256)
+            cond = trial_condition(self.cfg, snap.seed, snap.attempt)
+            if snap.attempt >= PREWALK_ATTEMPTS:
+                raise ValueError(f"pre-walk of seed {snap.seed} claims attempt {snap.attempt}")
+        except ValueError as err:
+            self.shared_refused += 1
+            log.warning("refused a shared pre-walk: %s; computing it here", err)
+            return False
+        path = self._snapshot_path(snap.seed, True)
+        path.write_bytes(bullet)
+        path.with_suffix(".npy").write_bytes(snap.extra)
+        self._remember(snap.seed, Prewalk(path, snap.fell, self.cfg.trial.walk_start_s, cond))
+        self.shared_used += 1
+        return True
+
+    def gather(self, seeds: Sequence[int]) -> None:
+        """Have the pre-walks of these seeds cached before their trials: take what the share holds,
+        compute and offer what it asks this worker to, wait for what others compute. Whatever is
+        still missing after that (no answer, a refused snapshot, SHARED_WAIT_S passed) the trials
+        compute here."""
+        share = self.share
+        want = [s for s in dict.fromkeys(seeds) if s not in self._cache]
+        deadline = time.monotonic() + SHARED_WAIT_S
+        wait = 0.0
+        while want and share is not None:
+            reply = share.ask(self._digest, want, wait)
+            if reply is None:
+                return
+            for snap in reply.ready:
+                if snap.seed in want:
+                    self.install(snap)
+            for seed in reply.compute:
+                if seed in want:
+                    share.offer(self.snapshot(seed))
+            want = [s for s in reply.pending if s in want and s not in self._cache]
+            wait = min(SHARED_WAIT_S, deadline - time.monotonic())
+            if wait <= 0:
+                return
+
+    def precompute(self, seeds: Sequence[int]) -> None:
+        """Compute (or take from the cache) these seeds' pre-walks and offer them to the share."""
+        for seed in seeds:
+            snap = self.snapshot(seed)
+            if self.share is not None:
+                self.share.offer(snap)
 
     def _simulate_prewalk(self, cond: TrialCondition) -> bool:
         """Lower, balance and push under one condition; True if the robot fell before the walk."""
@@ -360,6 +461,8 @@ class TrialRunner:
             raise ValueError(f"job {job.job_id}: deme {job.deme} outside the ladder 0..{len(self.tests) - 1}")
         genome = self.layout.from_bytes(job.genome)
         test = self.tests[job.deme]
+        if self.share is not None and use_cache and self.cfg.trial.prewalk_cache:
+            self.gather(job.trial_seeds)
         trials = tuple(self.run_trial(genome, test, s, use_cache) for s in job.trial_seeds)
         score = float(np.mean([tr.total for tr in trials]))
         return EvalResult(run_id=job.run_id, job_id=job.job_id, score=score, trials=trials,

@@ -38,6 +38,8 @@ from demewalk.common.protocol import (
 )
 from demewalk.common.wire import MSGPACK, WireError
 from demewalk.master.dispatch.book import Batch, DispatchEvent, DispatchStats, JobBook, JobFailedError
+from demewalk.master.dispatch.prewalk_service import PrewalkService
+from demewalk.master.dispatch.prewalks import DEFAULT_CLAIM_S, PrewalkStats
 from demewalk.master.dispatch.queries import BestFn, HistoryFn, RunQueries, StatusFn
 from demewalk.master.dispatch.replies import drop, reply_err
 from demewalk.master.dispatch.spot import MismatchPolicy
@@ -45,6 +47,9 @@ from demewalk.master.dispatch.spot import MismatchPolicy
 log = logging.getLogger(__name__)
 
 Observer = Callable[[DispatchEvent], None]
+
+#: Inbox events that carry a zenoh Query, which must be dropped when the dispatcher stops.
+_QUERIES = frozenset({"jobs", "results", "prewalks", "offer"})
 
 
 @dataclass(slots=True)
@@ -60,7 +65,9 @@ class Dispatcher:
 
     One batch at a time: evaluate_batch replaces an unfinished batch. `observer` is called on the
     dispatcher's threads (and zenoh's, for config-served): it must be quick and thread-safe.
-    spot_fraction and on_mismatch: the book's spot checks (book.py), off at 0.
+    spot_fraction and on_mismatch: the book's spot checks (book.py), off at 0. share_prewalks:
+    serve the pre-walks workers compute to the other workers (prewalks.py), and hand idle workers
+    the next generation's (`foresee`); off, every process simulates its own.
     """
 
     def __init__(
@@ -81,6 +88,8 @@ class Dispatcher:
         early_hold_s: float = 30.0,
         spot_fraction: float = 0.0,
         on_mismatch: MismatchPolicy = "warn",
+        share_prewalks: bool = True,
+        claim_s: float = DEFAULT_CLAIM_S,
     ) -> None:
         if lease_s <= 0:
             raise ValueError(f"lease_s={lease_s} must be positive")
@@ -105,6 +114,8 @@ class Dispatcher:
                              rate_window_s=rate_window_s, spot_fraction=spot_fraction, on_mismatch=on_mismatch,
                              notify=self._notify)
         self._parked: collections.deque[_Parked] = collections.deque()
+        self._prewalks = (PrewalkService(self.run_id, self.digest, cfg.world.urdf_sha256, claim_s=claim_s,
+                                         max_wait_s=max_wait_s) if share_prewalks else None)
         self._stats = DispatchStats()
         self._closed = threading.Event()
         # Results that arrive before the first batch (a restarted master whose engine is still
@@ -137,6 +148,9 @@ class Dispatcher:
         add(s.declare_queryable(keys.results(run), lambda q: inbox.put(("results", q))))
         add(s.declare_queryable(keys.config(run, self.digest), self._on_config))
         add(s.declare_queryable(keys.run_info(run), self._on_info))
+        if self._prewalks is not None:
+            add(s.declare_queryable(keys.prewalks(run), lambda q: inbox.put(("prewalks", q))))
+            add(s.declare_queryable(keys.prewalk_offer(run), lambda q: inbox.put(("offer", q))))
         self._queries.declare(s, add)
         add(s.liveliness().declare_subscriber(
             keys.workers_all(),
@@ -187,9 +201,19 @@ class Dispatcher:
             if n < len(batch.entries):
                 self._inbox.put(("cancel", batch))
 
+    def foresee(self, seeds: Sequence[int]) -> None:
+        """Trial seeds the next generation will probably need: idle workers compute their pre-walks
+        while the current batch finishes (nothing without shared pre-walks)."""
+        if self._prewalks is not None and seeds:
+            self._inbox.put(("foresee", tuple(int(s) for s in seeds)))
+
     def stats(self) -> DispatchStats:
         """The latest snapshot of the dispatcher's state."""
         return self._stats
+
+    def prewalk_stats(self) -> PrewalkStats | None:
+        """Counts of the shared pre-walks (None when they are off); read after close, or as a rough live view."""
+        return self._prewalks.stats if self._prewalks is not None else None
 
     def close(self) -> None:
         """Undeclare everything and stop the threads; parked workers get empty batches."""
@@ -234,6 +258,7 @@ class Dispatcher:
                 + ([expiry - now] if expiry is not None else [])
                 + ([min(p.deadline for p in self._parked) - now] if self._parked else [])
                 + ([self._early[0][0] - now] if self._early else [])
+                + ([w - now] if self._prewalks is not None and (w := self._prewalks.next_wake()) is not None else [])
             )
             events: list[tuple[Any, ...]] = []
             try:
@@ -246,7 +271,7 @@ class Dispatcher:
             for i, ev in enumerate(events):
                 if ev[0] == "stop":
                     for later in events[i + 1:]:
-                        if later[0] in ("jobs", "results"):
+                        if later[0] in _QUERIES:
                             drop(later[1])
                     # the last snapshot, so that stats() after close counts everything handled
                     self._stats = self._book.stats(time.monotonic(), time.time() - self.started_at)
@@ -260,6 +285,8 @@ class Dispatcher:
                 now = time.monotonic()
                 self._expire(now)
                 self._serve_parked(now)
+                if self._prewalks is not None:
+                    self._prewalks.housekeeping(now)
                 self._stats = self._book.stats(now, time.time() - self.started_at)
             except Exception:
                 log.exception("dispatcher: error in housekeeping; continuing")
@@ -276,8 +303,18 @@ class Dispatcher:
             self._submit(ev[1])
         elif kind == "cancel":
             self._book.cancel(ev[1])
+        elif self._prewalks is None:
+            return
+        elif kind == "prewalks":
+            self._prewalks.on_request(ev[1], time.monotonic())
+        elif kind == "offer":
+            self._prewalks.on_offer(ev[1], time.monotonic())
+        elif kind == "foresee":
+            self._prewalks.foresee(ev[1])
 
     def _shutdown(self) -> None:
+        if self._prewalks is not None:
+            self._prewalks.shutdown()
         for p in self._parked:
             self._reply_batch(p.query, p.worker, [])
         self._parked.clear()
@@ -289,11 +326,13 @@ class Dispatcher:
                 ev = self._inbox.get_nowait()
             except queue.Empty:
                 break
-            if ev[0] in ("jobs", "results"):
+            if ev[0] in _QUERIES:
                 drop(ev[1])
 
     def _submit(self, batch: Batch) -> None:
         self._book.submit(batch)
+        if self._prewalks is not None:
+            self._prewalks.submit({s for e in batch.entries.values() for s in e.job.trial_seeds})
         while self._early:
             _, q, rb = self._early.popleft()
             self._answer_results(q, rb)
@@ -325,10 +364,12 @@ class Dispatcher:
                 keep.append(p)
         self._parked = keep
 
-    def _reply_batch(self, query: zenoh.Query, worker: str, jobs: list[EvalJob]) -> None:
+    def _reply_batch(self, query: zenoh.Query, worker: str, jobs: list[EvalJob],
+                     precompute: tuple[int, ...] = ()) -> None:
         try:
-            query.reply(keys.jobs(self.run_id), wire.encode(JobBatch(run_id=self.run_id, jobs=jobs)),
-                        encoding=MSGPACK)
+            batch = JobBatch(run_id=self.run_id, jobs=jobs, precompute=precompute,
+                             config_digest=self.digest if precompute else "")
+            query.reply(keys.jobs(self.run_id), wire.encode(batch), encoding=MSGPACK)
         except Exception as err:
             # The worker never got these jobs: put them back rather than wait for the lease.
             log.warning("job reply to %s failed (%s); re-queueing %d jobs", worker, err, len(jobs))
@@ -347,6 +388,12 @@ class Dispatcher:
             return
         now = time.monotonic()
         jobs = self._book.take(req.worker_id, req.capacity, now)
+        if not jobs and req.capacity > 0 and self._prewalks is not None and not self._book.available_to(req.worker_id):
+            # Nothing to evaluate: the idle tail of a generation computes the next one's pre-walks.
+            hint = self._prewalks.hint(req.worker_id, now)
+            if hint:
+                self._reply_batch(query, req.worker_id, [], hint)
+                return
         if jobs or req.wait_s <= 0 or req.capacity == 0:
             self._reply_batch(query, req.worker_id, jobs)
         else:
@@ -392,6 +439,8 @@ class Dispatcher:
             self._book.worker_joined(worker)
             return
         self._book.worker_left(worker)
+        if self._prewalks is not None:
+            self._prewalks.worker_left(worker, time.monotonic())
         keep: collections.deque[_Parked] = collections.deque()
         for p in self._parked:
             if p.worker == worker:
