@@ -1,0 +1,271 @@
+"""Shared pre-walks: the master's book as plain code, snapshots moved between worlds, and runs over
+real Zenoh with real physics in which a pre-walk's claimant is killed or its bytes are damaged.
+
+Whatever happens to a shared pre-walk, every result is the one a single process computes alone.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import signal
+import subprocess
+import sys
+import zlib
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from demewalk.common import keys, wire
+from demewalk.common.config import RunConfig, apply_overrides
+from demewalk.common.genome import GenomeLayout
+from demewalk.common.messages import EvalJob
+from demewalk.common.protocol import PrewalkAck, PrewalkReply, PrewalkRequest, PrewalkSnapshot, snapshot_digest
+from demewalk.common.seeding import trial_seeds
+from demewalk.common.zconf import free_port, loopback_endpoint, loopback_master_config, loopback_worker_config
+from demewalk.master.dispatch import Dispatcher
+from demewalk.master.dispatch.prewalks import PrewalkBook
+from demewalk.master.run_cmd import run_local
+from demewalk.worker.service import local_workers
+from demewalk.worker.trial import TrialRunner
+from tests.cluster_helpers import cheap_config, history
+
+ROOT = Path(__file__).resolve().parents[1]
+DIGEST = "d" * 64
+ROBOT = "r" * 64
+
+
+def _snap(seed: int, digest: str = DIGEST, robot: str = ROBOT, bullet: bytes = b"bullet", extra: bytes = b"npy",
+          worker: str = "w") -> PrewalkSnapshot:
+    return PrewalkSnapshot(run_id="r", config_digest=digest, robot_sha256=robot, seed=seed, attempt=0, fell=False,
+                           bullet_z=zlib.compress(bullet), extra=extra,
+                           digest=snapshot_digest(digest, robot, seed, 0, False, bullet, extra), worker_id=worker)
+
+
+# -- the book ------------------------------------------------------------------------------------
+def test_the_first_asker_computes_the_others_wait_and_then_get_the_bytes() -> None:
+    book = PrewalkBook(DIGEST, ROBOT, claim_s=5.0)
+    book.expect({1, 2})
+    a = book.ask("A", [1, 2], now=0.0)
+    assert a.compute == (1, 2) and not a.ready and not a.pending
+    b = book.ask("B", [2, 1], now=0.1)
+    assert b.pending == (2, 1) and not b.compute
+    assert book.offer("A", _snap(1)) == ("stored", "")
+    b = book.ask("B", [2, 1], now=0.2)
+    assert [s.seed for s in b.ready] == [1] and b.pending == (2,)
+    assert book.offer("B", _snap(1)) == ("known", "")  # a second copy is not kept twice
+    assert book.stats.stored == 1 and book.stats.claimed == 2 and book.stats.served == 1
+
+
+def test_a_claim_ends_when_its_worker_leaves_or_its_time_runs_out() -> None:
+    book = PrewalkBook(DIGEST, ROBOT, claim_s=5.0)
+    book.expect({1, 2})
+    book.ask("A", [1, 2], now=0.0)
+    assert book.worker_left("A") == (1, 2)
+    assert book.ask("B", [1], now=0.1).compute == (1,)
+    assert book.ask("C", [1], now=5.0).pending == (1,)  # B's claim holds until 5.1
+    assert book.ask("C", [1], now=5.2).compute == (1,)
+    assert book.claimed_by(1) == "C"
+
+
+@pytest.mark.parametrize("what", ["config", "robot", "bytes", "extra", "seed", "unexpected"])
+def test_a_foreign_or_damaged_snapshot_is_refused_and_never_served(what: str) -> None:
+    book = PrewalkBook(DIGEST, ROBOT)
+    book.expect({7})
+    good = _snap(7)
+    bad = {
+        "config": _snap(7, digest="e" * 64),
+        "robot": _snap(7, robot="f" * 64),
+        "bytes": good.model_copy(update={"bullet_z": zlib.compress(b"bullEt")}),
+        "extra": good.model_copy(update={"extra": b"npY"}),
+        "seed": good.model_copy(update={"seed": 8}),  # another condition's bytes under this seed's digest
+        "unexpected": _snap(99),
+    }[what]
+    book.expect({7, 8} if what == "seed" else {7})
+    status, reason = book.offer("evil", bad)
+    assert status == "rejected" and reason, reason
+    assert not book.has(bad.seed)
+    assert book.ask("A", [bad.seed], now=0.0).compute == (bad.seed,)
+
+
+def test_truncated_or_oversized_compressed_bytes_are_refused() -> None:
+    book = PrewalkBook(DIGEST, ROBOT)
+    book.expect({7})
+    good = _snap(7)
+    assert book.offer("x", good.model_copy(update={"bullet_z": good.bullet_z[:-3]}))[0] == "rejected"
+    bomb = zlib.compress(b"\0" * (17 * 1024 * 1024))
+    status, reason = book.offer("x", good.model_copy(update={"bullet_z": bomb}))
+    assert status == "rejected" and "decompress" in reason
+
+
+def test_idle_workers_are_handed_the_foreseen_seeds_once_each_and_a_new_batch_keeps_them() -> None:
+    book = PrewalkBook(DIGEST, ROBOT)
+    book.expect({1, 2})
+    book.expect([3, 4, 5], foreseen=True)
+    assert book.hint("A", 1, now=0.0) == (3,)
+    assert book.hint("B", 2, now=0.0) == (4, 5)
+    assert book.hint("C", 1, now=0.0) == ()
+    book.offer("A", _snap(3))
+    book.offer("x", _snap(1))
+    book.expect({3, 4})  # the next batch: 3 and 4 were foreseen right, 1 and 5 are not needed now
+    assert book.has(3) and not book.has(1)
+    assert book.claimed_by(4) == "B"
+    book.expect([6], foreseen=True)  # the generation after: 5 was a wrong guess
+    book.expect({3, 4})
+    assert book.claimed_by(5) is None and book.claimed_by(4) == "B"
+
+
+# -- snapshots between worlds --------------------------------------------------------------------
+def _jobs(cfg: RunConfig, deme: int, n: int, generation: int = 0) -> list[EvalJob]:
+    layout = GenomeLayout.from_config(cfg.trajectory, cfg.network)
+    import numpy as np
+
+    rng = np.random.default_rng(deme)
+    seeds = trial_seeds(cfg.seed, generation, deme, 0, common_random_numbers=True, n=cfg.trial.n_trials)
+    return [EvalJob(run_id="t", job_id=f"t:{generation}:{deme}:{i}", generation=generation, deme=deme,
+                    genome=layout.to_bytes(rng.normal(0, 0.2, layout.n_weights).astype(np.float32)),
+                    trial_seeds=seeds, config_digest=cfg.digest()) for i in range(n)]
+
+
+def _same(a, b) -> None:
+    """Two lists of results equal in everything but who made them and how long it took."""
+    assert [x.model_dump(exclude={"worker", "wall_time_s"}) for x in a] == \
+        [x.model_dump(exclude={"worker", "wall_time_s"}) for x in b]
+
+
+def test_a_snapshot_made_in_one_world_gives_another_world_the_same_trials_and_a_damaged_one_is_not_used() -> None:
+    cfg = cheap_config()
+    jobs = _jobs(cfg, deme=2, n=2)
+    seeds = jobs[0].trial_seeds
+    with TrialRunner(cfg) as maker, TrialRunner(cfg) as taker, TrialRunner(cfg) as alone:
+        snaps = [maker.snapshot(s) for s in seeds]
+        assert maker.prewalk_sims >= len(seeds)
+        damaged = snaps[0].model_copy(update={"extra": snaps[0].extra[:-1] + bytes([snaps[0].extra[-1] ^ 1])})
+        assert not taker.install(damaged) and taker.shared_refused == 1
+        for s in snaps[1:]:
+            assert taker.install(s)
+        got = [taker.evaluate(j) for j in jobs]
+        want = [alone.evaluate(j) for j in jobs]
+        _same(got, want)
+        assert taker.prewalk_sims == 1, "only the seed whose snapshot was damaged is simulated by the taker"
+        assert taker.shared_used == len(seeds) - 1
+
+
+# -- over Zenoh --------------------------------------------------------------------------------------
+def test_a_run_sharing_pre_walks_over_three_processes_is_the_single_process_run(tmp_path: Path) -> None:
+    ref, shared = tmp_path / "ref.db", tmp_path / "shared.db"
+    run_local(ref, cheap_config(), name="main", generations=3, processes=1, single_process=True,
+              share_prewalks=False, out=io.StringIO())
+    log = io.StringIO()
+    run_local(shared, cheap_config(), name="main", generations=3, processes=3, single_process=False, out=log)
+    assert history(shared) == history(ref)
+    line = next(ln for ln in log.getvalue().splitlines() if ln.startswith("pre-walks:"))
+    stored, served = int(line.split()[1]), int(line.split(", ")[1].split()[0])
+    # Three generations of demes 0-2 under common random numbers: at most 3 x 3 x 2 conditions,
+    # each simulated once; every job of the other processes was served the bytes.
+    assert 0 < stored <= 18 and served > 0, line
+
+
+_CLAIMER = r"""
+import sys, time, zenoh
+from demewalk.common import keys, wire
+from demewalk.common.protocol import PrewalkReply, PrewalkRequest
+from demewalk.common.zconf import loopback_worker_config
+run, port, digest, seeds = sys.argv[1], int(sys.argv[2]), sys.argv[3], [int(s) for s in sys.argv[4].split(",")]
+with zenoh.open(loopback_worker_config(port)) as s:
+    token = s.liveliness().declare_token(keys.worker_token("claimer"))
+    req = PrewalkRequest(worker_id="claimer", config_digest=digest, seeds=tuple(seeds))
+    reply = [wire.decode(r.ok.payload, PrewalkReply) for r in s.get(keys.prewalks(run), payload=wire.encode(req),
+             timeout=10) if r.ok is not None][0]
+    print("claimed", ",".join(map(str, reply.compute)), flush=True)
+    time.sleep(3600)  # holding the claims, computing nothing, until killed
+"""
+
+
+def test_a_worker_killed_while_it_holds_a_pre_walk_claim_leaves_it_to_the_others_and_the_results_stand() -> None:
+    """A process claims every pre-walk of a batch and is SIGKILLed without offering one: its token goes,
+    the claims end (claim_s is far longer than the test's waits, so only the kill explains it), a real
+    worker computes them, and every result equals the one a lone TrialRunner computes."""
+    cfg = apply_overrides(cheap_config(), ["trial.n_trials=3"])
+    jobs = _jobs(cfg, deme=1, n=4)
+    seeds = jobs[0].trial_seeds
+    port = free_port()
+    with zenoh.open(loopback_master_config(port)) as session, \
+            Dispatcher(session, "t", cfg, lease_s=120.0, claim_s=600.0) as disp:
+        results = disp.evaluate_batch(jobs)
+        env = dict(os.environ, PYTHONPATH=str(ROOT))
+        claimer = subprocess.Popen([sys.executable, "-c", _CLAIMER, "t", str(port), cfg.digest(),
+                                    ",".join(map(str, seeds))], stdout=subprocess.PIPE, env=env, cwd=ROOT)
+        try:
+            line = claimer.stdout.readline().decode()
+            assert line.split() == ["claimed", ",".join(map(str, seeds))], line
+            with local_workers([loopback_endpoint(port)], 1):
+                # The worker takes a job and waits on the claimed pre-walks; then the claimant dies.
+                first = _wait_for(disp, lambda st: st.jobs_in_flight > 0)
+                assert first
+                os.kill(claimer.pid, signal.SIGKILL)
+                got = sorted(results, key=lambda r: r.job_id)
+        finally:
+            claimer.kill()
+            claimer.wait()
+        stats = disp.prewalk_stats()
+    assert stats is not None and stats.stored == len(seeds) and stats.claimed == 2 * len(seeds)
+    with TrialRunner(cfg) as alone:
+        want = [alone.evaluate(j) for j in sorted(jobs, key=lambda j: j.job_id)]
+    _same(got, want)
+
+
+def _wait_for(disp: Dispatcher, cond, timeout_s: float = 120.0) -> bool:
+    import time
+
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if cond(disp.stats()):
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_bad_offers_over_zenoh_get_a_refusal_naming_why_and_the_job_is_still_done_right() -> None:
+    cfg = cheap_config()
+    jobs = _jobs(cfg, deme=0, n=2)
+    seeds = jobs[0].trial_seeds
+    with TrialRunner(cfg) as maker:
+        good = maker.snapshot(seeds[0]).model_copy(update={"run_id": "t", "worker_id": "evil"})
+    damaged = good.model_copy(update={"bullet_z": zlib.compress(zlib.decompress(good.bullet_z)[:-1] + b"x")})
+    foreign = good.model_copy(update={"config_digest": "0" * 64})
+    robot = good.model_copy(update={"robot_sha256": "1" * 64})
+    relabelled = good.model_copy(update={"seed": seeds[1]})  # another condition's bytes
+    raw = zlib.decompress(good.bullet_z)
+    other = good.model_copy(update={"seed": 12345, "digest": snapshot_digest(
+        good.config_digest, good.robot_sha256, 12345, good.attempt, good.fell, raw, good.extra)})
+    port = free_port()
+    with zenoh.open(loopback_master_config(port)) as session, \
+            Dispatcher(session, "t", cfg, lease_s=60.0, claim_s=2.0) as disp, \
+            zenoh.open(loopback_worker_config(port)) as client:
+        results = disp.evaluate_batch(jobs)
+        acks = {}
+        for name, snap in [("damaged", damaged), ("foreign", foreign), ("robot", robot),
+                           ("relabelled", relabelled), ("other", other)]:
+            replies = list(client.get(keys.prewalk_offer("t"), payload=wire.encode(snap), timeout=10))
+            acks[name] = wire.decode(replies[0].ok.payload, PrewalkAck)
+        junk = list(client.get(keys.prewalk_offer("t"), payload=b"\x93junk", timeout=10))
+        assert junk[0].err is not None and b"bad pre-walk offer" in junk[0].err.payload.to_bytes()
+        req = PrewalkRequest(worker_id="probe", config_digest=cfg.digest(), seeds=seeds)
+        reply = wire.decode(next(iter(client.get(keys.prewalks("t"), payload=wire.encode(req), timeout=10))).ok.payload,
+                            PrewalkReply)
+        assert not reply.ready, "nothing refused is ever served"
+        wrong = PrewalkRequest(worker_id="probe", config_digest="0" * 64, seeds=seeds)
+        err = next(iter(client.get(keys.prewalks("t"), payload=wire.encode(wrong), timeout=10))).err
+        assert err is not None and b"not served here" in err.payload.to_bytes()
+        # The probe never had a token: its claims run out after claim_s, and the worker computes them.
+        with local_workers([loopback_endpoint(port)], 1):
+            got = sorted(results, key=lambda r: r.job_id)
+    assert all(a.status == "rejected" for a in acks.values()), acks
+    assert "digest" in acks["damaged"].reason and "config" in acks["foreign"].reason
+    assert "robot" in acks["robot"].reason and "not a trial seed" in acks["other"].reason
+    assert "not this condition's" in acks["relabelled"].reason
+    with TrialRunner(cfg) as alone:
+        want = [alone.evaluate(j) for j in sorted(jobs, key=lambda j: j.job_id)]
+    _same(got, want)
