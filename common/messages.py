@@ -6,6 +6,7 @@ as msgpack (see common/wire.py). A genome travels as raw little-endian float32 b
 
 from __future__ import annotations
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 PROTOCOL_VERSION = 1
@@ -55,3 +56,9 @@ class EvalResult(Message):
     trials: tuple[TrialResult, ...]
     worker: str = ""
     wall_time_s: float = 0.0
+
+
+def mean_score(trials: tuple[TrialResult, ...]) -> float:
+    """An individual's score: the mean of its trials' totals, in their order (numpy's mean, as every
+    stored run was scored; a job split into one job per trial is put back together with this too)."""
+    return float(np.mean([tr.total for tr in trials]))

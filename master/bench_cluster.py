@@ -19,6 +19,7 @@ from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 import zenoh
 
 from demewalk.common.config import ConfigError, RunConfig
@@ -36,16 +37,22 @@ Evaluate = Callable[[Sequence[EvalJob]], Iterable[EvalResult]]
 WARM_ROUNDS = 10
 
 
-def _jobs(cfg: RunConfig, n: int, deme: int, tag: str) -> list[EvalJob]:
+def _jobs(cfg: RunConfig, n: int, demes: Sequence[int], tag: str, generation: int,
+          base: npt.NDArray[np.float32] | None = None) -> list[EvalJob]:
+    """n jobs spread evenly over `demes`, longest test first, on the common trial seeds of this
+    generation (a new generation meets new conditions, as in a run); genomes are `base` plus a
+    little noise (the shipped walker's: residents of a late ladder that walk), or random ones."""
     layout = GenomeLayout.from_config(cfg.trajectory, cfg.network)
-    rng = np.random.default_rng(7)
-    seeds = trial_seeds(cfg.seed, 0, deme, 0, common_random_numbers=True, n=cfg.trial.n_trials)
-    return [
-        EvalJob(run_id="bench", job_id=f"bench:{tag}:{i}", generation=0, deme=deme,
-                genome=layout.to_bytes(rng.normal(0, 0.2, layout.n_weights).astype(np.float32)),
-                trial_seeds=seeds, config_digest=cfg.digest())
-        for i in range(n)
-    ]
+    rng = np.random.default_rng(7 + generation)
+    out = []
+    for i in range(n):
+        deme = sorted(demes, reverse=True)[i * len(demes) // n]
+        seeds = trial_seeds(cfg.seed, generation, deme, 0, common_random_numbers=True, n=cfg.trial.n_trials)
+        g = (rng.normal(0, 0.2, layout.n_weights) if base is None
+             else base + rng.normal(0, 0.01, layout.n_weights)).astype(np.float32)
+        out.append(EvalJob(run_id="bench", job_id=f"bench:{tag}:{i}", generation=generation, deme=deme,
+                           genome=layout.to_bytes(g), trial_seeds=seeds, config_digest=cfg.digest()))
+    return out
 
 
 def _time_batch(evaluate: Evaluate, jobs: list[EvalJob]) -> tuple[float, dict[str, float], float]:
@@ -57,23 +64,27 @@ def _time_batch(evaluate: Evaluate, jobs: list[EvalJob]) -> tuple[float, dict[st
     return elapsed, {r.job_id: r.score for r in results}, sum(r.wall_time_s for r in results)
 
 
-def _warm(evaluate: Evaluate, cfg: RunConfig, workers: int, deme: int, side: str) -> None:
+def _warm(evaluate: Evaluate, cfg: RunConfig, workers: int, demes: Sequence[int], side: str) -> None:
     """Evaluate small batches until each of the side's `workers` processes has returned a result."""
     seen: set[str] = set()
     for k in range(WARM_ROUNDS):
-        seen |= {r.worker for r in evaluate(_jobs(cfg, 2 * workers, deme, f"warm{k}"))}
+        seen |= {r.worker for r in evaluate(_jobs(cfg, 2 * workers, demes, f"warm{k}", 100_000 + k))}
         if len(seen) >= workers:
             return
     raise RuntimeError(f"{side}: only {len(seen)} of {workers} worker processes answered while warming up")
 
 
 def bench_cluster(
-    cfg: RunConfig, workers: int, n_jobs: int = 200, deme: int = 8, batch: int = 100,
-    prefetch: int | None = None,
+    cfg: RunConfig, workers: int, n_jobs: int = 360, demes: Sequence[int] = (15, 16, 17, 18), batch: int = 120,
+    prefetch: int | None = None, walker: bool = True,
 ) -> dict[str, Any]:
-    """Evaluations per second through the protocol and through plain processes, and their ratio.
+    """Evaluations per second through plain processes, through the protocol with shared pre-walks,
+    and through the protocol with every process simulating its own, and their ratios.
 
-    n_jobs per side in batches of `batch` jobs (the last may be smaller), alternating sides;
+    n_jobs per side in batches of `batch` jobs (the last may be smaller): each batch is a new
+    generation, its jobs spread over `demes` on that generation's conditions, as a late ladder's are;
+    the sides take turns batch by batch, in a rotating order. walker: genomes near the shipped
+    walker's (they walk their tests, as late residents do), else random ones (they fall early).
     prefetch fixes the workers' prefetch (None: their default, sized to their speed).
     """
     if workers < 1:
@@ -82,46 +93,72 @@ def bench_cluster(
         raise ConfigError(f"--jobs {n_jobs}: give at least one per worker ({workers})")
     if batch < 1:
         raise ConfigError(f"batch {batch}: give at least 1")
-    if not 0 <= deme < cfg.evolution.n_demes:
-        raise ConfigError(f"--deme {deme}: this config has demes 0 to {cfg.evolution.n_demes - 1}")
-    jobs = _jobs(cfg, n_jobs, deme, "main")
-    batches = [jobs[i:i + batch] for i in range(0, n_jobs, batch)]
+    for deme in demes:
+        if not 0 <= deme < cfg.evolution.n_demes:
+            raise ConfigError(f"--deme {deme}: this config has demes 0 to {cfg.evolution.n_demes - 1}")
+    base = _walker_genome(cfg) if walker else None
+    rounds_jobs = [_jobs(cfg, min(batch, n_jobs - i), demes, f"g{i // batch}", 1 + i // batch, base)
+                   for i in range(0, n_jobs, batch)]
     extra = () if prefetch is None else ("--prefetch", str(prefetch))
-    port = free_port()
-    times = {"plain": 0.0, "protocol": 0.0}
-    busy = {"plain": 0.0, "protocol": 0.0}
-    scores: dict[str, dict[str, float]] = {"plain": {}, "protocol": {}}
-    rounds: list[float] = []
-    with LocalEvaluator(cfg, workers) as plain, zenoh.open(loopback_master_config(port)) as session, \
-            Dispatcher(session, "bench", cfg, 120.0) as disp, \
-            local_workers([loopback_endpoint(port)], workers, "demewalk.worker.service:trial_runner_factory", *extra):
-        sides: dict[str, Evaluate] = {"plain": plain, "protocol": disp.evaluate_batch}
+    factory = "demewalk.worker.service:trial_runner_factory"
+    names = ("plain", "shared", "local")
+    times = dict.fromkeys(names, 0.0)
+    busy = dict.fromkeys(names, 0.0)
+    scores: dict[str, dict[str, float]] = {n: {} for n in names}
+    by_round: list[dict[str, float]] = []
+    port_a, port_b = free_port(), free_port()
+    with LocalEvaluator(cfg, workers) as plain, zenoh.open(loopback_master_config(port_a)) as sa, \
+            zenoh.open(loopback_master_config(port_b)) as sb, \
+            Dispatcher(sa, "bench", cfg, 120.0) as shared, \
+            Dispatcher(sb, "bench", cfg, 120.0, share_prewalks=False) as local, \
+            local_workers([loopback_endpoint(port_a)], workers, factory, *extra), \
+            local_workers([loopback_endpoint(port_b)], workers, factory, *extra):
+        sides: dict[str, Evaluate] = {"plain": plain, "shared": shared.evaluate_batch,
+                                      "local": local.evaluate_batch}
         for name, evaluate in sides.items():
-            _warm(evaluate, cfg, workers, deme, name)
-        for i, chunk in enumerate(batches):
-            order = ["plain", "protocol"] if i % 2 == 0 else ["protocol", "plain"]
+            _warm(evaluate, cfg, workers, demes, name)
+        for i, chunk in enumerate(rounds_jobs):
             took: dict[str, float] = {}
-            for name in order:
+            for name in names[i % 3:] + names[:i % 3]:
                 took[name], got, busy_s = _time_batch(sides[name], chunk)
                 times[name] += took[name]
                 busy[name] += busy_s
                 scores[name].update(got)
-            rounds.append(took["plain"] / took["protocol"])
-    if scores["protocol"] != scores["plain"]:
-        raise RuntimeError("the protocol and plain processes gave different scores for the same jobs")
-    plain_rate, proto_rate = n_jobs / times["plain"], n_jobs / times["protocol"]
+            by_round.append(took)
+        pw = shared.prewalk_stats()
+    if not scores["shared"] == scores["local"] == scores["plain"]:
+        raise RuntimeError("the sides gave different scores for the same jobs")
+    rate = {n: n_jobs / times[n] for n in names}
     return {
         "workers": workers,
         "jobs": n_jobs,
-        "deme": deme,
+        "demes": list(demes),
         "batch": batch,
-        "plain_evals_per_s": round(plain_rate, 3),
-        "protocol_evals_per_s": round(proto_rate, 3),
-        "protocol_over_plain": round(proto_rate / plain_rate, 3),
-        "protocol_over_plain_by_batch": [round(r, 3) for r in rounds],
+        "genomes": "walker+noise" if walker else "random",
+        "plain_evals_per_s": round(rate["plain"], 3),
+        "shared_evals_per_s": round(rate["shared"], 3),
+        "local_evals_per_s": round(rate["local"], 3),
+        "protocol_evals_per_s": round(rate["shared"], 3),
+        "protocol_over_plain": round(rate["shared"] / rate["plain"], 3),
+        "shared_over_local": round(rate["shared"] / rate["local"], 3),
+        "shared_over_local_by_batch": [round(t["local"] / t["shared"], 3) for t in by_round],
+        "local_over_plain": round(rate["local"] / rate["plain"], 3),
         # The share of the workers' time spent in evaluations (the rest: waiting for a job or for
         # the batch's last results). Both of its terms stretch alike when other work takes the CPU.
-        "plain_busy_share": round(busy["plain"] / (workers * times["plain"]), 3),
-        "protocol_busy_share": round(busy["protocol"] / (workers * times["protocol"]), 3),
+        **{f"{n}_busy_share": round(busy[n] / (workers * times[n]), 3) for n in names},
+        "prewalks_shared": pw.stored if pw else 0,
+        "prewalks_served": pw.served if pw else 0,
+        "prewalk_bytes_per_generation": round(pw.bytes_out / len(rounds_jobs)) if pw else 0,
         "dispatch_jobs_per_s": round(measure_dispatch_jobs_per_s(workers=max(2, workers)), 1),
     }
+
+
+def _walker_genome(cfg: RunConfig) -> npt.NDArray[np.float32]:
+    """The shipped walker's genome, which this config's layout must hold."""
+    from demewalk.master.export import controller_path, load_controller
+
+    _, genome = load_controller(controller_path("walker"))
+    layout = GenomeLayout.from_config(cfg.trajectory, cfg.network)
+    if genome.size != layout.n_weights:
+        raise ConfigError(f"this config's genome has {layout.n_weights} weights, the walker's {genome.size}")
+    return genome.astype(np.float32)

@@ -69,6 +69,9 @@ def _spot_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--prewalks", choices=("shared", "local"), default="shared",
                    help="shared (default): each trial condition's pre-walk is simulated once, by one worker, "
                         "and served to the others; local: every worker process simulates its own (the same bits)")
+    p.add_argument("--trial-jobs", choices=("auto", "on", "off"), default="auto",
+                   help="on: one job per trial, five times the work units for a large cluster; auto (default): "
+                        "when a generation would give the workers fewer than 4 jobs each; off: never (the same bits)")
 
 
 def _cmd_config(args: argparse.Namespace) -> int:
@@ -89,13 +92,16 @@ def _bench_master(cfg: RunConfig, args: argparse.Namespace) -> dict[str, Any]:
 def _bench_cluster(cfg: RunConfig, args: argparse.Namespace) -> dict[str, Any]:
     from demewalk.master.bench_cluster import bench_cluster
 
-    return bench_cluster(cfg, args.workers, n_jobs=args.jobs, deme=args.deme)
+    return bench_cluster(cfg, args.workers, n_jobs=args.jobs, demes=args.demes, walker=args.genomes == "walker")
 
 
 def _bench_cluster_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=positive_int, default=2, help="cluster: worker processes")
-    p.add_argument("--jobs", type=positive_int, default=200, help="cluster: evaluations to time on each side")
-    p.add_argument("--deme", type=nonnegative_int, default=8, help="cluster: the deme whose test the jobs run")
+    p.add_argument("--jobs", type=positive_int, default=360, help="cluster: evaluations to time on each side")
+    p.add_argument("--demes", type=nonnegative_int, nargs="+", default=[15, 16, 17, 18],
+                   help="cluster: the demes whose tests the jobs run, spread evenly (default 15 16 17 18)")
+    p.add_argument("--genomes", choices=("walker", "random"), default="walker",
+                   help="cluster: genomes near the shipped walker's (they walk), or random ones (they fall early)")
 
 
 # -- runs ------------------------------------------------------------------------------------------
@@ -132,7 +138,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
                             seed_from=[controller_path(p) for p in args.seed_from],
                             evaluations=args.evaluations, dashboard_port=args.dashboard,
                             spot_check=args.spot_check, on_mismatch=args.on_mismatch,
-                            share_prewalks=args.prewalks == "shared")
+                            share_prewalks=args.prewalks == "shared", trial_jobs=args.trial_jobs)
     except DashboardError as err:
         print(f"demewalk run: {err}", file=sys.stderr)
         return 2
@@ -163,7 +169,7 @@ def _cmd_master(args: argparse.Namespace) -> int:
                          connect=args.connect, overrides=overrides, lease_s=args.lease,
                          allow_change=args.allow_config_change, zenoh_config=args.zenoh_config,
                          evaluations=args.evaluations, spot_check=args.spot_check, on_mismatch=args.on_mismatch,
-                         share_prewalks=args.prewalks == "shared")
+                         share_prewalks=args.prewalks == "shared", trial_jobs=args.trial_jobs)
     print(f"run {outcome.run_name!r} at generation {outcome.generation} in {outcome.db}")
     return INTERRUPTED if outcome.stopped else 0
 

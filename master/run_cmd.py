@@ -42,7 +42,15 @@ from demewalk.common.zconf import (
     open_session,
     zenoh_reason,
 )
-from demewalk.master.dispatch import POLICIES, Dispatcher, MismatchPolicy, StatusBoard, check_fraction
+from demewalk.master.dispatch import (
+    POLICIES,
+    Dispatcher,
+    DispatchOptions,
+    MismatchPolicy,
+    StatusBoard,
+    TrialJobs,
+    check_fraction,
+)
 from demewalk.master.engine import (
     Engine,
     EvaluateBatch,
@@ -232,24 +240,32 @@ def _check_name(name: str) -> None:
         raise ConfigError(f"--run: {err}") from None
 
 
-def _check_spot(spot_check: float, on_mismatch: str) -> tuple[float, MismatchPolicy]:
-    """The spot-check options, or ConfigError (one line, exit 2) for a fraction outside [0, 1] or an unknown policy."""
+_NO_OPTIONS = DispatchOptions()
+
+
+def _dispatch_options(spot_check: float, on_mismatch: str, share_prewalks: bool, trial_jobs: str) -> DispatchOptions:
+    """The dispatch options, or ConfigError (one line, exit 2) for a fraction outside [0, 1], an
+    unknown policy or an unknown trial-job mode."""
     try:
         fraction = check_fraction(spot_check)
     except ValueError as err:
         raise ConfigError(f"--spot-check: {err}") from None
     if on_mismatch not in POLICIES:
         raise ConfigError(f"--on-mismatch: {on_mismatch!r} is not one of {', '.join(POLICIES)}")
-    return fraction, on_mismatch  # type: ignore[return-value]
+    try:
+        return DispatchOptions(spot_fraction=fraction, on_mismatch=on_mismatch,  # type: ignore[arg-type]
+                               share_prewalks=share_prewalks, trial_jobs=trial_jobs)  # type: ignore[arg-type]
+    except ValueError as err:
+        raise ConfigError(f"--trial-jobs: {err}") from None
 
 
-def _print_spot(spot: tuple[float, MismatchPolicy], out: TextIO, alone: bool = False) -> None:
+def _print_spot(opts: DispatchOptions, out: TextIO, alone: bool = False) -> None:
     """The line that says spot checks are on (nothing when they are off)."""
-    if spot[0] <= 0:
+    if opts.spot_fraction <= 0:
         return
     note = "; one worker only, so every chosen job goes unchecked" if alone else ""
-    print(f"  spot checks: {100 * spot[0]:g} % of the jobs evaluated again by another worker and compared, "
-          f"on a mismatch {spot[1]}{note}", file=out, flush=True)
+    print(f"  spot checks: {100 * opts.spot_fraction:g} % of the jobs evaluated again by another worker and compared, "
+          f"on a mismatch {opts.on_mismatch}{note}", file=out, flush=True)
 
 
 def _session_config(listen: list[str], connect: list[str], zenoh_config: str | None) -> zenoh.Config:
@@ -304,11 +320,9 @@ def _drive(
     workers: contextlib.AbstractContextManager[object],
     evaluations: int | None = None,
     dashboard: socket.socket | None = None,
-    spot: tuple[float, MismatchPolicy] = (0.0, "warn"),
-    share_prewalks: bool = True,
+    dispatch: DispatchOptions = _NO_OPTIONS,
 ) -> RunOutcome:
-    """Run the engine with its jobs dispatched over `session` while `workers` serve them; spot: the
-    dispatcher's spot-check fraction and mismatch policy; share_prewalks: the dispatcher's."""
+    """Run the engine with its jobs dispatched over `session` while `workers` serve them, as `dispatch` says."""
     layout = GenomeLayout.from_config(cfg.trajectory, cfg.network)
     run = store.run(run_id)
     home = run.config().evolution.n_demes - 1 if run.config().evolution.single_deme else 0
@@ -323,8 +337,7 @@ def _drive(
     # The queryable reads through a Store of its own, opened once rather than once per query.
     with Store(store.path, create=False) as reader, Dispatcher(
             session, name, cfg, lease_s, status_fn=board.status, best_fn=_best_fn(reader, run_id, name),
-            history_fn=HistorySource(Path(store.path), run_id, name), spot_fraction=spot[0], on_mismatch=spot[1],
-            share_prewalks=share_prewalks,
+            history_fn=HistorySource(Path(store.path), run_id, name), **dispatch.dispatcher_kwargs(),  # type: ignore[arg-type]
     ) as dispatcher, workers, _dashboard(session, dashboard, name, out):
         engine = Engine(store, run_id, cfg, layout, _with_ticker(dispatcher.evaluate_batch, out),
                         allow_config_change=allow_change, on_generation=on_generation,
@@ -341,7 +354,8 @@ def _drive(
     pw = dispatcher.prewalk_stats()
     if pw is not None and pw.claimed:
         print(f"pre-walks: {pw.stored} simulated once and shared ({pw.hinted} ahead of their generation), "
-              f"{pw.served} served, {pw.claimed - pw.stored} claimed but not delivered, {pw.rejected} refused", file=out)
+              f"{pw.served} served, {pw.claimed - pw.stored} claimed but not delivered, {pw.rejected} refused",
+              file=out)
     if progress.stopped:
         print(f"stopped at generation {progress.generation}; run the same command again to resume", file=out)
     return RunOutcome(Path(store.path), name, run_id, progress.generation, progress.stopped)
@@ -377,6 +391,7 @@ def run_local(
     spot_check: float = 0.0,
     on_mismatch: MismatchPolicy = "warn",
     share_prewalks: bool = True,
+    trial_jobs: TrialJobs = "auto",
     out: TextIO = sys.stdout,
 ) -> RunOutcome:
     """Start or resume run `name` in db and advance it until `generations` life cycles are done
@@ -386,15 +401,15 @@ def run_local(
     127.0.0.1:dashboard_port meanwhile (a port in use is a DashboardError, at once).
     spot_check: the fraction of jobs evaluated by a second worker process and compared (0: none),
     on_mismatch what a difference does (master/dispatch/book.py); share_prewalks: each condition's
-    pre-walk simulated once and served to every process (master/dispatch/prewalks.py); none of the
-    three changes any result.
+    pre-walk simulated once and served to every process (master/dispatch/prewalks.py); trial_jobs:
+    one job per trial (master/dispatch/split.py); none of these changes any result.
 
     Jobs go through the Zenoh protocol either way: to local worker processes over loopback (no port
     beyond 127.0.0.1), or, with single_process, to a worker thread over an in-process session.
     """
     if name is not None:
         _check_name(name)
-    spot = _check_spot(spot_check, on_mismatch)
+    dispatch = _dispatch_options(spot_check, on_mismatch, share_prewalks, trial_jobs)
     cfg, overrides = _new_file_config(db, cfg, overrides)
     with contextlib.ExitStack() as stack:
         sock = None
@@ -405,7 +420,7 @@ def run_local(
         return _run_local(db, cfg, name=name, generations=generations, processes=processes,
                           single_process=single_process, overrides=overrides, lease_s=lease_s,
                           allow_change=allow_change, seed_from=seed_from, evaluations=evaluations, dashboard=sock,
-                          spot=spot, share_prewalks=share_prewalks, out=out)
+                          dispatch=dispatch, out=out)
 
 
 def _run_local(
@@ -422,9 +437,8 @@ def _run_local(
     seed_from: Sequence[Path],
     evaluations: int | None,
     dashboard: socket.socket | None,
-    spot: tuple[float, MismatchPolicy],
+    dispatch: DispatchOptions,
     out: TextIO,
-    share_prewalks: bool = True,
 ) -> RunOutcome:
     db.parent.mkdir(parents=True, exist_ok=True)
     with Store(db) as store:
@@ -435,18 +449,16 @@ def _run_local(
         mode = "in this process" if single_process else f"{n} local worker process(es) over loopback"
         print(f"run {name!r} (id {run_id}) in {db}: generation {store.run(run_id).generation}, target "
               f"{generations}, config {run_cfg.digest()[:12]}, evaluating {mode}", file=out, flush=True)
-        _print_spot(spot, out, alone=single_process or n == 1)
+        _print_spot(dispatch, out, alone=single_process or n == 1)
         if single_process:
             with zenoh.open(embedded_config()) as session:
                 return _drive(store, run_id, name, run_cfg, session, generations, lease_s, allow_change, out,
-                              InProcessWorker(session, trial_runner_factory), evaluations, dashboard, spot,
-                              share_prewalks)
+                              InProcessWorker(session, trial_runner_factory), evaluations, dashboard, dispatch)
         port = free_port()
         print(f"  live status: demewalk status --connect {loopback_endpoint(port)} [--watch]", file=out, flush=True)
         with zenoh.open(loopback_master_config(port)) as session:
             return _drive(store, run_id, name, run_cfg, session, generations, lease_s, allow_change, out,
-                          local_workers([loopback_endpoint(port)], n), evaluations, dashboard, spot,
-                          share_prewalks)
+                          local_workers([loopback_endpoint(port)], n), evaluations, dashboard, dispatch)
 
 
 def run_master(
@@ -465,13 +477,14 @@ def run_master(
     spot_check: float = 0.0,
     on_mismatch: MismatchPolicy = "warn",
     share_prewalks: bool = True,
+    trial_jobs: TrialJobs = "auto",
     out: TextIO = sys.stdout,
 ) -> RunOutcome:
     """`demewalk master`: the same run loop, its jobs served to whatever workers reach the session
     (name, cfg, overrides, spot_check, on_mismatch: as for run_local; spot checks between any two of them)."""
     if name is not None:
         _check_name(name)
-    spot = _check_spot(spot_check, on_mismatch)
+    dispatch = _dispatch_options(spot_check, on_mismatch, share_prewalks, trial_jobs)
     session_cfg = _session_config(listen, connect, zenoh_config)  # before the file is made
     cfg, overrides = _new_file_config(db, cfg, overrides)
     db.parent.mkdir(parents=True, exist_ok=True)
@@ -480,10 +493,10 @@ def run_master(
         run_id, run_cfg = open_or_start(store, cfg, name, allow_change, overrides=overrides, out=out)
         print(f"master for run {name!r} (id {run_id}) in {db}: generation {store.run(run_id).generation}, "
               f"target {generations}, listen {listen or '-'}, connect {connect or '-'}", file=out, flush=True)
-        _print_spot(spot, out)
+        _print_spot(dispatch, out)
         with open_session(session_cfg, retry_s=None) as session:
             return _drive(store, run_id, name, run_cfg, session, generations, lease_s, allow_change, out,
-                          contextlib.nullcontext(), evaluations, spot=spot, share_prewalks=share_prewalks)
+                          contextlib.nullcontext(), evaluations, dispatch=dispatch)
 
 
 def write_demo_pictures(outcome: RunOutcome, out: TextIO = sys.stdout) -> tuple[Path, Path]:

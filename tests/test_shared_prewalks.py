@@ -44,16 +44,18 @@ def _snap(seed: int, digest: str = DIGEST, robot: str = ROBOT, bullet: bytes = b
 
 
 # -- the book ------------------------------------------------------------------------------------
-def test_the_first_asker_computes_the_others_wait_and_then_get_the_bytes() -> None:
+def test_askers_share_out_the_claims_one_at_a_time_and_then_get_the_bytes() -> None:
     book = PrewalkBook(DIGEST, ROBOT, claim_s=5.0)
-    book.expect({1, 2})
-    a = book.ask("A", [1, 2], now=0.0)
-    assert a.compute == (1, 2) and not a.ready and not a.pending
-    b = book.ask("B", [2, 1], now=0.1)
-    assert b.pending == (2, 1) and not b.compute
+    book.expect({1, 2, 3})
+    a = book.ask("A", [1, 2, 3], now=0.0)
+    assert a.compute == (1,) and a.pending == (2, 3) and not a.ready
+    b = book.ask("B", [1, 2, 3], now=0.1)
+    assert b.compute == (2,) and b.pending == (1, 3)
+    again = book.ask("A", [1, 3], now=0.2)
+    assert again.compute == (1,) and again.pending == (3,), "a claim is kept by its holder, and is its one"
     assert book.offer("A", _snap(1)) == ("stored", "")
-    b = book.ask("B", [2, 1], now=0.2)
-    assert [s.seed for s in b.ready] == [1] and b.pending == (2,)
+    b = book.ask("B", [1, 2, 3], now=0.3)
+    assert [s.seed for s in b.ready] == [1] and b.compute == (2,) and b.pending == (3,)
     assert book.offer("B", _snap(1)) == ("known", "")  # a second copy is not kept twice
     assert book.stats.stored == 1 and book.stats.claimed == 2 and book.stats.served == 1
 
@@ -61,7 +63,8 @@ def test_the_first_asker_computes_the_others_wait_and_then_get_the_bytes() -> No
 def test_a_claim_ends_when_its_worker_leaves_or_its_time_runs_out() -> None:
     book = PrewalkBook(DIGEST, ROBOT, claim_s=5.0)
     book.expect({1, 2})
-    book.ask("A", [1, 2], now=0.0)
+    book.ask("A", [1], now=0.0)
+    book.ask("A", [2], now=0.0)
     assert book.worker_left("A") == (1, 2)
     assert book.ask("B", [1], now=0.1).compute == (1,)
     assert book.ask("C", [1], now=5.0).pending == (1,)  # B's claim holds until 5.1
@@ -175,10 +178,13 @@ from demewalk.common.zconf import loopback_worker_config
 run, port, digest, seeds = sys.argv[1], int(sys.argv[2]), sys.argv[3], [int(s) for s in sys.argv[4].split(",")]
 with zenoh.open(loopback_worker_config(port)) as s:
     token = s.liveliness().declare_token(keys.worker_token("claimer"))
-    req = PrewalkRequest(worker_id="claimer", config_digest=digest, seeds=tuple(seeds))
-    reply = [wire.decode(r.ok.payload, PrewalkReply) for r in s.get(keys.prewalks(run), payload=wire.encode(req),
-             timeout=10) if r.ok is not None][0]
-    print("claimed", ",".join(map(str, reply.compute)), flush=True)
+    claimed = []
+    for seed in seeds:  # one claim per request: ask for each seed alone
+        req = PrewalkRequest(worker_id="claimer", config_digest=digest, seeds=(seed,))
+        reply = [wire.decode(r.ok.payload, PrewalkReply) for r in s.get(keys.prewalks(run),
+                 payload=wire.encode(req), timeout=10) if r.ok is not None][0]
+        claimed += reply.compute
+    print("claimed", ",".join(map(str, claimed)), flush=True)
     time.sleep(3600)  # holding the claims, computing nothing, until killed
 """
 

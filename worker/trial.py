@@ -38,7 +38,7 @@ import numpy.typing as npt
 from demewalk.common.config import RunConfig
 from demewalk.common.deme_tests import DemeTest, ladder
 from demewalk.common.genome import GenomeLayout
-from demewalk.common.messages import EvalJob, EvalResult, TrialResult
+from demewalk.common.messages import EvalJob, EvalResult, TrialResult, mean_score
 from demewalk.common.networks import TOPOLOGY_NAMES
 from demewalk.common.protocol import PrewalkReply, PrewalkSnapshot, snapshot_digest
 from demewalk.common.robot import joints_to_actuators
@@ -464,6 +464,6 @@ class TrialRunner:
         if self.share is not None and use_cache and self.cfg.trial.prewalk_cache:
             self.gather(job.trial_seeds)
         trials = tuple(self.run_trial(genome, test, s, use_cache) for s in job.trial_seeds)
-        score = float(np.mean([tr.total for tr in trials]))
+        score = mean_score(trials)
         return EvalResult(run_id=job.run_id, job_id=job.job_id, score=score, trials=trials,
                           worker=worker, wall_time_s=time.perf_counter() - t0)

@@ -55,14 +55,18 @@ from demewalk.master.dispatch.book import (
     JobFailedError,
     SpotCheckMismatch,
 )
+from demewalk.master.dispatch.options import DispatchOptions
 from demewalk.master.dispatch.server import Dispatcher
+from demewalk.master.dispatch.split import TRIAL_JOB_MODES, TrialJobs
 from demewalk.master.dispatch.spot import POLICIES, MismatchPolicy, check_fraction
 from demewalk.master.dispatch.status import StatusBoard
 
 __all__ = [
     "POLICIES",
+    "TRIAL_JOB_MODES",
     "Batch",
     "DispatchEvent",
+    "DispatchOptions",
     "DispatchStats",
     "Dispatcher",
     "JobBook",
@@ -70,6 +74,7 @@ __all__ = [
     "MismatchPolicy",
     "SpotCheckMismatch",
     "StatusBoard",
+    "TrialJobs",
     "check_fraction",
     "measure_dispatch_jobs_per_s",
 ]

@@ -11,10 +11,10 @@ the snapshot back, and every other worker is served those bytes. The rules:
   foresees for the next generation (`expect`); a snapshot offered for any other seed, for another
   config or robot, or whose bytes do not match its digest is refused, and nothing it carried is
   kept or served;
-* asked for a seed, the book answers with the snapshot it holds (ready), or claims the seed for the
-  asker until now + claim_s (compute), or says another worker holds the claim (pending); a claim
-  ends when its snapshot arrives, when its worker leaves, or when claim_s passes, and the seed can
-  then be claimed again;
+* asked for seeds, the book answers with the snapshots it holds (ready), claims one seed that
+  nobody holds or claims for the asker until now + claim_s (compute), and calls the rest pending
+  (another worker's claim, or left for the next request); a claim ends when its snapshot arrives,
+  when its worker leaves, or when claim_s passes, and the seed can then be claimed again;
 * a worker that has no job may be handed the foreseen seeds nobody holds or claims (`hint`): the
   next generation's pre-walks, done in this generation's idle tail;
 * the snapshots of seeds no longer expected are forgotten when a new batch comes, and at most
@@ -115,10 +115,12 @@ class PrewalkBook:
 
     # -- requests -------------------------------------------------------------------------------
     def ask(self, worker: str, seeds: Sequence[int], now: float) -> Answer:
-        """What `worker` gets for these seeds now: snapshots held, seeds claimed for it, seeds
-        another worker is computing. A seed that is not expected is claimed for the asker too (it
-        computes it itself, and its offer will be refused): the book never makes a worker wait on
-        a pre-walk nobody else will compute."""
+        """What `worker` gets for these seeds now: the snapshots held, one seed claimed for it to
+        compute (the first nobody holds or claims), and the rest as pending (claimed by others, or
+        left for whoever asks next). One claim at a time spreads a deme's five pre-walks over the
+        workers that need them at once, instead of one worker computing all five while the others
+        wait. A seed that is not expected is claimed too (its offer will be refused): the book never
+        makes a worker wait on a pre-walk nobody else will compute."""
         self.expire(now)
         ready: list[PrewalkSnapshot] = []
         compute: list[int] = []
@@ -132,13 +134,14 @@ class PrewalkBook:
                 self.stats.bytes_out += len(snap.bullet_z) + len(snap.extra)
                 continue
             claim = self._claims.get(seed)
-            if claim is not None and claim.worker != worker:
+            mine = claim is not None and claim.worker == worker
+            if mine or (claim is None and not compute):
+                if claim is None and self.expected(seed):
+                    self._claims[seed] = _Claim(worker, now + self.claim_s)
+                    self.stats.claimed += 1
+                compute.append(seed)
+            else:
                 pending.append(seed)
-                continue
-            if self.expected(seed):
-                self._claims[seed] = _Claim(worker, now + self.claim_s)
-                self.stats.claimed += 1
-            compute.append(seed)
         return Answer(tuple(ready), tuple(compute), tuple(pending))
 
     def hint(self, worker: str, n: int, now: float) -> tuple[int, ...]:

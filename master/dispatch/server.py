@@ -42,6 +42,7 @@ from demewalk.master.dispatch.prewalk_service import PrewalkService
 from demewalk.master.dispatch.prewalks import DEFAULT_CLAIM_S, PrewalkStats
 from demewalk.master.dispatch.queries import BestFn, HistoryFn, RunQueries, StatusFn
 from demewalk.master.dispatch.replies import drop, reply_err
+from demewalk.master.dispatch.split import TRIAL_JOB_MODES, Merger, TrialJobs, should_split, split
 from demewalk.master.dispatch.spot import MismatchPolicy
 
 log = logging.getLogger(__name__)
@@ -67,7 +68,9 @@ class Dispatcher:
     dispatcher's threads (and zenoh's, for config-served): it must be quick and thread-safe.
     spot_fraction and on_mismatch: the book's spot checks (book.py), off at 0. share_prewalks:
     serve the pre-walks workers compute to the other workers (prewalks.py), and hand idle workers
-    the next generation's (`foresee`); off, every process simulates its own.
+    the next generation's (`foresee`); off, every process simulates its own. trial_jobs: split
+    each individual's job into one job per trial (split.py): "on", "off", or "auto" when a batch
+    would give the workers alive fewer than a few jobs each. None of these changes a result.
     """
 
     def __init__(
@@ -90,6 +93,7 @@ class Dispatcher:
         on_mismatch: MismatchPolicy = "warn",
         share_prewalks: bool = True,
         claim_s: float = DEFAULT_CLAIM_S,
+        trial_jobs: TrialJobs = "auto",
     ) -> None:
         if lease_s <= 0:
             raise ValueError(f"lease_s={lease_s} must be positive")
@@ -103,6 +107,11 @@ class Dispatcher:
         self.max_failures = max_failures
         self.rate_window_s = rate_window_s
         self.early_hold_s = early_hold_s
+        if trial_jobs not in TRIAL_JOB_MODES:
+            raise ValueError(f"trial_jobs={trial_jobs!r} is not one of {', '.join(TRIAL_JOB_MODES)}")
+        self.trial_jobs: TrialJobs = trial_jobs
+        #: Whether the latest batch went out as one job per trial.
+        self.last_split = False
         #: When set (e.g. to the engine's stop event), a waiting result iterator ends early.
         self.stop: threading.Event | None = None
         self._observer = observer
@@ -177,11 +186,17 @@ class Dispatcher:
         """
         if self._closed.is_set():
             raise RuntimeError("dispatcher is closed")
+        Batch.of(jobs, self.run_id, self.digest)  # the checks apply to the jobs as given
+        merger = None
+        self.last_split = should_split(self.trial_jobs, len(jobs), len(self._stats.workers))
+        if self.last_split:
+            merger = Merger.of(jobs)
+            jobs = split(jobs)
         batch = Batch.of(jobs, self.run_id, self.digest)
         self._inbox.put(("submit", batch))
-        return self._results(batch)
+        return self._results(batch, merger)
 
-    def _results(self, batch: Batch) -> Iterator[EvalResult]:
+    def _results(self, batch: Batch, merger: Merger | None = None) -> Iterator[EvalResult]:
         n = 0
         try:
             while n < len(batch.entries):
@@ -196,7 +211,10 @@ class Dispatcher:
                 if isinstance(item, JobFailedError):
                     raise item
                 n += 1
-                yield item
+                if merger is None:
+                    yield item
+                elif (whole := merger.add(item)) is not None:
+                    yield whole
         finally:
             if n < len(batch.entries):
                 self._inbox.put(("cancel", batch))
