@@ -92,11 +92,31 @@ def _bench_master(cfg: RunConfig, args: argparse.Namespace) -> dict[str, Any]:
 def _bench_cluster(cfg: RunConfig, args: argparse.Namespace) -> dict[str, Any]:
     from demewalk.master.bench_cluster import bench_cluster
 
-    return bench_cluster(cfg, args.workers, n_jobs=args.jobs, demes=args.demes, walker=args.genomes == "walker")
+    if len(args.workers) != 1:
+        raise ConfigError("bench cluster: give one --workers N")
+    return bench_cluster(cfg, args.workers[0], n_jobs=args.jobs, demes=args.demes, walker=args.genomes == "walker")
+
+
+def _bench_scale(cfg: RunConfig, args: argparse.Namespace) -> dict[str, Any]:
+    from pathlib import Path
+
+    from demewalk.master.bench_scale import bench_scale
+
+    first, _, last = args.generations.partition("-")
+    try:
+        g0, g1 = int(first), int(last or first)
+    except ValueError:
+        raise ConfigError(f"--generations {args.generations!r}: give FIRST-LAST, e.g. 600-750") from None
+    return bench_scale(Path(args.from_archive), args.workers, g0, g1, args.every, today=not args.no_today)
 
 
 def _bench_cluster_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--workers", type=positive_int, default=2, help="cluster: worker processes")
+    p.add_argument("--workers", type=positive_int, nargs="+", default=[2],
+                   help="cluster: worker processes; scale: the numbers of stand-in workers to replay with")
+    p.add_argument("--from-archive", default="runs/ladder-r6.dwa", help="scale: the run whose generations to replay")
+    p.add_argument("--generations", default="600-750", metavar="FIRST-LAST", help="scale: which generations")
+    p.add_argument("--every", type=positive_int, default=10, help="scale: replay every N-th of those generations")
+    p.add_argument("--no-today", action="store_true", help="scale: skip the replay with every new option off")
     p.add_argument("--jobs", type=positive_int, default=360, help="cluster: evaluations to time on each side")
     p.add_argument("--demes", type=nonnegative_int, nargs="+", default=[15, 16, 17, 18],
                    help="cluster: the demes whose tests the jobs run, spread evenly (default 15 16 17 18)")
@@ -316,7 +336,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("config", help="print the effective config as JSON")
     config_args(p)
     p.set_defaults(func=_cmd_config)
-    worker_cli.add_bench(sub, {"master": _bench_master, "cluster": _bench_cluster}, _bench_cluster_args)
+    worker_cli.add_bench(sub, {"master": _bench_master, "cluster": _bench_cluster, "scale": _bench_scale},
+                         _bench_cluster_args)
     _add_run_commands(sub)
     worker_cli.add_worker(sub)
     _add_router_and_clients(sub)

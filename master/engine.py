@@ -37,6 +37,16 @@ from demewalk.master.store import IndividualRecord, RunRecord, Store
 
 EvaluateBatch = Callable[[list[EvalJob]], Iterator[EvalResult]]
 
+#: Results are committed in one transaction per this many seconds of arrivals (s) ...
+COMMIT_EVERY_S = 0.05
+#: ... or per this many results, whichever comes first.
+COMMIT_MAX = 512
+
+
+def job_id_individual(job_id: str) -> int:
+    """The individual id in an engine job id ("run:generation:individual")."""
+    return int(job_id.rsplit(":", 1)[1])
+
 
 class EngineError(RuntimeError):
     """The run cannot go on as asked (config mismatch, missing results, unresolvable thresholds)."""
@@ -222,29 +232,52 @@ class Engine:
         return tuple(out)
 
     def _evaluate(self, generation: int) -> tuple[bool, int, int]:
-        """Dispatch and commit the missing results; (complete, dispatched, ignored)."""
+        """Dispatch and commit the missing results; (complete, dispatched, ignored).
+
+        Results are committed in groups: whatever arrived within COMMIT_EVERY_S of the last commit
+        (at most COMMIT_MAX) goes in one transaction, so a slow stream commits each result at once
+        and a fast one (a large cluster's) costs one commit per group. A result not yet committed
+        when the master dies is evaluated again after the restart, with the same bits.
+        """
         jobs = self.pending_jobs()
         if not jobs:
             return True, 0, 0
         by_id = {j.job_id: j for j in jobs}
-        ids = {j.job_id: int(j.job_id.rsplit(":", 1)[1]) for j in jobs}
+        arrived: set[str] = set()
         ignored = 0
+        buffer: list[tuple[int, int, EvalResult]] = []
+        last_commit = time.monotonic()
+
+        def commit() -> None:
+            nonlocal ignored, last_commit
+            if buffer:
+                for (_, _, res), new in zip(buffer, self.store.add_evaluations(self.run_id, generation, buffer),
+                                            strict=True):
+                    if new:
+                        del by_id[res.job_id]
+                    else:
+                        ignored += 1
+                buffer.clear()
+            last_commit = time.monotonic()
+
         results = self.evaluate_batch(jobs)
         if self.foresee is not None:
             self.foresee(self.next_conditions(jobs))
         try:
             for res in results:
                 job = by_id.get(res.job_id)
-                if job is None or res.run_id != self.name:
+                if job is None or res.run_id != self.name or res.job_id in arrived:
                     ignored += 1  # a duplicate, or a result for someone else's job
                     continue
-                if self.store.add_evaluation(self.run_id, ids[res.job_id], job.deme, generation, res):
-                    del by_id[res.job_id]
-                else:
-                    ignored += 1
-                if not by_id or self.stop.is_set():
+                arrived.add(res.job_id)
+                buffer.append((job_id_individual(res.job_id), job.deme, res))
+                everything = len(arrived) == len(jobs)
+                if everything or len(buffer) >= COMMIT_MAX or time.monotonic() - last_commit >= COMMIT_EVERY_S:
+                    commit()
+                if everything or self.stop.is_set():
                     break
         finally:
+            commit()
             close = getattr(results, "close", None)
             if callable(close):
                 close()  # lets a generator-based transport cancel its leases

@@ -11,8 +11,8 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Sequence
-from typing import Any
+from collections.abc import Callable, Sequence
+from typing import Any, Protocol
 
 import zenoh
 
@@ -28,6 +28,43 @@ REPLY_MARGIN_S = 3.0
 SILENT_BACKOFF_S = 60.0
 #: Offers whose acks are not yet read, at most (older ones are let go unread).
 MAX_OPEN_OFFERS = 64
+#: How long (s) a job waits, in all, for pre-walks that other workers are computing before it
+#: computes them itself.
+SHARED_WAIT_S = 20.0
+
+
+class PrewalkShare(Protocol):
+    """Where an evaluator gets the pre-walks other workers computed, and offers its own (SharedPrewalks)."""
+
+    def ask(self, config_digest: str, seeds: Sequence[int], wait_s: float = 0.0) -> PrewalkReply | None: ...
+
+    def offer(self, snap: PrewalkSnapshot) -> None: ...
+
+
+def gather(share: PrewalkShare, config_digest: str, seeds: Sequence[int], *, have: Callable[[int], bool],
+           install: Callable[[PrewalkSnapshot], bool], make: Callable[[int], PrewalkSnapshot],
+           wait_s: float = SHARED_WAIT_S) -> None:
+    """Get the pre-walks of these seeds before their trials: install what the share holds, make
+    (compute) and offer the one it claims for this worker, and wait for those others compute, until
+    every seed is had or wait_s (s) has passed. Whatever is still missing then (no answer, a refused
+    snapshot, the time up) the evaluator computes itself when its trial comes."""
+    want = [s for s in dict.fromkeys(seeds) if not have(s)]
+    deadline = time.monotonic() + wait_s
+    wait = 0.0
+    while want:
+        reply = share.ask(config_digest, want, wait)
+        if reply is None:
+            return
+        for snap in reply.ready:
+            if snap.seed in want:
+                install(snap)
+        for seed in reply.compute:
+            if seed in want:
+                share.offer(make(seed))
+        want = [s for s in reply.pending if s in want and not have(s)]
+        wait = min(wait_s, deadline - time.monotonic())
+        if wait <= 0:
+            return
 
 
 class SharedPrewalks:

@@ -30,7 +30,7 @@ from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, Protocol
+from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -40,7 +40,7 @@ from demewalk.common.deme_tests import DemeTest, ladder
 from demewalk.common.genome import GenomeLayout
 from demewalk.common.messages import EvalJob, EvalResult, TrialResult, mean_score
 from demewalk.common.networks import TOPOLOGY_NAMES
-from demewalk.common.protocol import PrewalkReply, PrewalkSnapshot, snapshot_digest
+from demewalk.common.protocol import PrewalkSnapshot, snapshot_digest
 from demewalk.common.robot import joints_to_actuators
 from demewalk.common.schedule import BALANCE, Schedule
 from demewalk.common.trajectories import SuggestedWalk
@@ -57,6 +57,7 @@ from demewalk.worker.native_loop import (
     W_HANDOFF,
 )
 from demewalk.worker.scoring import ScoreAccumulator
+from demewalk.worker.shared_prewalks import PrewalkShare, gather
 from demewalk.worker.world import Measurement, World
 
 log = logging.getLogger(__name__)
@@ -76,19 +77,6 @@ PREWALK_CACHE_SIZE = 64
 
 #: The snapshot is taken this long (s) before the walk starts, ahead of the first cross-fade.
 PREWALK_MARGIN_S = 0.05
-
-#: How long (s) a job waits, in all, for pre-walks that other workers are computing before it
-#: computes them itself.
-SHARED_WAIT_S = 20.0
-
-
-class PrewalkShare(Protocol):
-    """Where a runner gets the pre-walks other workers computed, and offers its own (SharedPrewalks)."""
-
-    def ask(self, config_digest: str, seeds: Sequence[int], wait_s: float = 0.0) -> PrewalkReply | None: ...
-
-    def offer(self, snap: PrewalkSnapshot) -> None: ...
-
 
 @dataclass(frozen=True, slots=True)
 class TrialCondition:
@@ -266,28 +254,11 @@ class TrialRunner:
         return True
 
     def gather(self, seeds: Sequence[int]) -> None:
-        """Have the pre-walks of these seeds cached before their trials: take what the share holds,
-        compute and offer what it asks this worker to, wait for what others compute. Whatever is
-        still missing after that (no answer, a refused snapshot, SHARED_WAIT_S passed) the trials
-        compute here."""
-        share = self.share
-        want = [s for s in dict.fromkeys(seeds) if s not in self._cache]
-        deadline = time.monotonic() + SHARED_WAIT_S
-        wait = 0.0
-        while want and share is not None:
-            reply = share.ask(self._digest, want, wait)
-            if reply is None:
-                return
-            for snap in reply.ready:
-                if snap.seed in want:
-                    self.install(snap)
-            for seed in reply.compute:
-                if seed in want:
-                    share.offer(self.snapshot(seed))
-            want = [s for s in reply.pending if s in want and s not in self._cache]
-            wait = min(SHARED_WAIT_S, deadline - time.monotonic())
-            if wait <= 0:
-                return
+        """Have the pre-walks of these seeds cached before their trials, from the share where it can
+        (worker/shared_prewalks.gather); what is still missing, the trials compute here."""
+        if self.share is not None:
+            gather(self.share, self._digest, seeds, have=self._cache.__contains__, install=self.install,
+                   make=self.snapshot)
 
     def precompute(self, seeds: Sequence[int]) -> None:
         """Compute (or take from the cache) these seeds' pre-walks and offer them to the share."""

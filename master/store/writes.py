@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from typing import Final
 
 from sqlalchemy import delete, select, update
@@ -120,24 +121,44 @@ class Store(StoreReads):
         self, run_id: int, individual_id: int, deme: int, generation: int, result: EvalResult
     ) -> bool:
         """Commit one result; False (and nothing written) if that evaluation is already stored."""
-        stmt = (
-            sqlite_insert(EvaluationRow)
-            .values(
-                run_id=run_id,
-                individual_id=individual_id,
-                deme=deme,
-                generation=generation,
-                job_id=result.job_id,
-                score=_finite_or_none(result.score),
-                trials=[t.model_dump(exclude={"protocol"}) for t in result.trials],
-                worker=result.worker,
-                wall_time_s=float(result.wall_time_s),
-                created_at=time.time(),
-            )
-            .on_conflict_do_nothing()
-        )
+        return self.add_evaluations(run_id, generation, [(individual_id, deme, result)])[0]
+
+    def add_evaluations(
+        self, run_id: int, generation: int, items: Sequence[tuple[int, int, EvalResult]]
+    ) -> list[bool]:
+        """Commit results (individual id, deme, result) of one generation in one transaction; for
+        each, False (and nothing written for it) if that evaluation is already stored. One commit
+        for many results is what lets the master keep up with a large cluster."""
+        now = time.time()
+        out: list[bool] = []
         with self._tx() as s:
-            return bool(s.execute(stmt).rowcount)  # type: ignore[attr-defined]
+            for individual_id, deme, result in items:
+                stmt = (
+                    sqlite_insert(EvaluationRow)
+                    .values(
+                        run_id=run_id,
+                        individual_id=individual_id,
+                        deme=deme,
+                        generation=generation,
+                        job_id=result.job_id,
+                        score=_finite_or_none(result.score),
+                        trials=[t.model_dump(exclude={"protocol"}) for t in result.trials],
+                        worker=result.worker,
+                        wall_time_s=float(result.wall_time_s),
+                        created_at=now,
+                    )
+                    .on_conflict_do_nothing()
+                )
+                out.append(bool(s.execute(stmt).rowcount))  # type: ignore[attr-defined]
+        return out
+
+    def forget_evaluations(self, run_id: int, generations: Sequence[int]) -> int:
+        """Delete the evaluations of these generations (for a scratch copy that replays them, as
+        `demewalk bench scale` does); how many were deleted. Never used on a run that goes on."""
+        with self._tx() as s:
+            res = s.execute(delete(EvaluationRow).where(EvaluationRow.run_id == run_id,
+                                                        EvaluationRow.generation.in_(list(generations))))
+            return int(res.rowcount)  # type: ignore[attr-defined]
 
     # --- a generation's life cycle ----------------------------------------------------------------
 
