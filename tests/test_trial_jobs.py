@@ -82,6 +82,7 @@ def test_the_merger_puts_an_individual_back_in_seed_order_whatever_order_its_tri
 def test_auto_splits_only_when_the_workers_would_have_few_jobs_each() -> None:
     assert not should_split("auto", 120, 2) and not should_split("auto", 120, 30)
     assert should_split("auto", 120, 31) and should_split("auto", 120, 256)
+    assert not should_split("auto", 3, 2) and not should_split("auto", 60, 15), "a few workers keep whole jobs"
     assert should_split("on", 120, 1) and not should_split("off", 120, 256)
 
 

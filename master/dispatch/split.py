@@ -18,18 +18,20 @@ from typing import Literal
 
 from demewalk.common.messages import EvalJob, EvalResult, mean_score
 
-#: "on": always split; "off": never; "auto": split a batch when it would give the workers alive
-#: fewer than AUTO_JOBS_PER_WORKER jobs each.
+#: "on": always split; "off": never; "auto": split a batch when at least AUTO_MIN_WORKERS workers
+#: are alive and it would give them fewer than AUTO_JOBS_PER_WORKER jobs each (a few workers are
+#: kept busy by whole jobs, and five times the messages would only cost them).
 TrialJobs = Literal["auto", "on", "off"]
 TRIAL_JOB_MODES: tuple[TrialJobs, ...] = ("auto", "on", "off")
 AUTO_JOBS_PER_WORKER = 4
+AUTO_MIN_WORKERS = 16
 SEP = "#"
 
 
 def should_split(mode: TrialJobs, n_jobs: int, n_workers: int) -> bool:
     """Whether a batch of n_jobs is split, with n_workers alive."""
     if mode == "auto":
-        return n_workers * AUTO_JOBS_PER_WORKER > n_jobs
+        return n_workers >= AUTO_MIN_WORKERS and n_workers * AUTO_JOBS_PER_WORKER > n_jobs
     return mode == "on"
 
 
