@@ -8,6 +8,11 @@ batch, replies that fail, the workers' liveliness tokens, and queries always dro
 their gets end. Bad input (malformed bytes, another protocol version, unknown job or run) is
 logged and dropped with an error reply; it never stops the dispatcher. The keys and their
 replies are listed in the package's docstring.
+
+Longer than this project's 400 lines: one class whose thread owns every piece of job state, and
+the network's side of each rule sits next to the others it must agree with (a parked request, a
+re-issued lease, a held result, a claim on a pre-walk); the rules themselves live in book.py,
+prewalks.py and split.py.
 """
 
 from __future__ import annotations
