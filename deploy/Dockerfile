@@ -9,8 +9,6 @@
 ARG BASE=python:3.11-slim
 
 FROM ${BASE} AS build
-# The classic builder keeps this stage as an untagged image; build-image.sh removes it by this label.
-LABEL demewalk.stage=build
 # The dependencies first, demewalk's own wheel after: a rebuild after a change of demewalk alone
 # reuses the dependencies' layer. --no-index: nothing is fetched, so a missing wheel fails here.
 COPY build/wheelhouse /wheelhouse

@@ -80,9 +80,19 @@ if [ "$LOCAL_BASE" = 1 ]; then
 fi
 
 # 3. The image. The classic builder never pulls a base it already has, and its context is only
-# what .dockerignore lets through (the wheelhouse and the entrypoint).
+# what .dockerignore lets through (the wheels and the entrypoint). The build stage is tagged too
+# (TAG's name with :build-stage): its layers are the cache of the next build, which an untagged
+# stage image would lose to the first `docker image prune`.
 t0=$SECONDS
-DOCKER_BUILDKIT=0 docker build --quiet -f deploy/Dockerfile --build-arg "BASE=$BASE" -t "$TAG" . >/dev/null
-docker image prune -f --filter label=demewalk.stage=build >/dev/null
+build=(env DOCKER_BUILDKIT=0 docker build --quiet -f deploy/Dockerfile --build-arg "BASE=$BASE")
+# The images these tags named before are removed once replaced (each is most of a GB); one still
+# in use (a container, or another image built on it) stays.
+previous=$(docker image inspect -f '{{.Id}}' "${TAG%:*}:build-stage" "$TAG" 2>/dev/null || true)
+"${build[@]}" --target build -t "${TAG%:*}:build-stage" . >/dev/null
+"${build[@]}" -t "$TAG" . >/dev/null
+current=$(docker image inspect -f '{{.Id}}' "${TAG%:*}:build-stage" "$TAG")
+for id in $previous; do
+  case "$current" in *"$id"*) ;; *) docker rmi "$id" >/dev/null 2>&1 || true ;; esac
+done
 size=$(docker image inspect -f '{{.Size}}' "$TAG")
 echo "build-image: $TAG on $BASE built in $((SECONDS - t0)) s, $((size / 1000000)) MB"
