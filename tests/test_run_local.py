@@ -31,17 +31,39 @@ def reference(tmp_path_factory):
     return history(db)
 
 
-@pytest.mark.parametrize("processes", [1, 2])
-def test_worker_processes_do_not_change_the_run(tmp_path, reference, processes):
+@pytest.mark.parametrize(("processes", "share"), [(1, False), (2, True)])
+def test_worker_processes_do_not_change_the_run(tmp_path, reference, processes, share):
+    """One process simulating its own pre-walks, or two sharing them (each condition simulated once,
+    by one of them, and served to the other), give the single-process run."""
     db = tmp_path / "run.db"
     log = io.StringIO()
     run_local(db, cheap_config(), name="main", generations=GENERATIONS, processes=processes, single_process=False,
-              out=log)
+              share_prewalks=share, out=log)
     got = history(db)
     assert got["evaluations"] == reference["evaluations"]
     assert got == reference
     assert len(got["evaluations"]) == 30 * GENERATIONS
     assert "gen     2" in log.getvalue(), "progress is printed per generation"
+    shared = [ln for ln in log.getvalue().splitlines() if ln.startswith("pre-walks:")]
+    if not share:
+        assert shared == []
+        return
+    stored, served = int(shared[0].split()[1]), int(shared[0].split(", ")[1].split()[0])
+    # Three generations of demes 0-2 under common random numbers: at most 3 x 3 x 2 conditions,
+    # each simulated once; the other process was served the bytes.
+    assert 0 < stored <= 18 and served > 0, shared
+
+
+def test_trial_jobs_with_spot_checks_over_two_processes_give_the_single_process_run(tmp_path, reference):
+    """Every individual's job split into one job per trial, a quarter of them checked by the other
+    process: the merged results are the five-trial jobs' (master/dispatch/split.py)."""
+    db = tmp_path / "split.db"
+    log = io.StringIO()
+    run_local(db, cheap_config(), name="main", generations=GENERATIONS, processes=2, single_process=False,
+              trial_jobs="on", spot_check=0.25, on_mismatch="stop", out=log)
+    assert history(db) == reference
+    summary = next(ln for ln in log.getvalue().splitlines() if ln.startswith("spot checks:"))
+    assert " 0 mismatched" in summary and int(summary.split()[2]) > 0, summary
 
 
 def test_two_worker_processes_checking_every_job_agree_bit_for_bit(tmp_path, reference):

@@ -6,7 +6,6 @@ Whatever happens to a shared pre-walk, every result is the one a single process 
 
 from __future__ import annotations
 
-import io
 import os
 import signal
 import subprocess
@@ -26,10 +25,9 @@ from demewalk.common.seeding import trial_seeds
 from demewalk.common.zconf import free_port, loopback_endpoint, loopback_master_config, loopback_worker_config
 from demewalk.master.dispatch import Dispatcher
 from demewalk.master.dispatch.prewalks import PrewalkBook
-from demewalk.master.run_cmd import run_local
 from demewalk.worker.service import local_workers
 from demewalk.worker.trial import TrialRunner
-from tests.cluster_helpers import cheap_config, history
+from tests.cluster_helpers import cheap_config
 
 ROOT = Path(__file__).resolve().parents[1]
 DIGEST = "d" * 64
@@ -156,20 +154,6 @@ def test_a_snapshot_made_in_one_world_gives_another_world_the_same_trials_and_a_
 
 
 # -- over Zenoh --------------------------------------------------------------------------------------
-def test_a_run_sharing_pre_walks_over_three_processes_is_the_single_process_run(tmp_path: Path) -> None:
-    ref, shared = tmp_path / "ref.db", tmp_path / "shared.db"
-    run_local(ref, cheap_config(), name="main", generations=3, processes=1, single_process=True,
-              share_prewalks=False, out=io.StringIO())
-    log = io.StringIO()
-    run_local(shared, cheap_config(), name="main", generations=3, processes=3, single_process=False, out=log)
-    assert history(shared) == history(ref)
-    line = next(ln for ln in log.getvalue().splitlines() if ln.startswith("pre-walks:"))
-    stored, served = int(line.split()[1]), int(line.split(", ")[1].split()[0])
-    # Three generations of demes 0-2 under common random numbers: at most 3 x 3 x 2 conditions,
-    # each simulated once; every job of the other processes was served the bytes.
-    assert 0 < stored <= 18 and served > 0, line
-
-
 _CLAIMER = r"""
 import sys, time, zenoh
 from demewalk.common import keys, wire

@@ -1,11 +1,8 @@
-"""Trial-size jobs: a trial run alone is the same trial inside a five-trial job, on every deme; the
-merger puts an individual back together whatever order its trials come in; and a run split into
-trial jobs over two processes, with spot checks, is the single-process run."""
+"""Trial-size jobs: a trial run alone is the same trial inside a five-trial job, on every deme, and
+the merger puts an individual back together whatever order its trials come in (a run split into
+trial jobs is held to the single-process run in tests/test_run_local.py)."""
 
 from __future__ import annotations
-
-import io
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,9 +13,7 @@ from demewalk.common.messages import EvalJob, EvalResult, TrialResult, mean_scor
 from demewalk.common.seeding import trial_seeds
 from demewalk.master.dispatch.split import Merger, should_split, split
 from demewalk.master.export import controller_path, load_controller
-from demewalk.master.run_cmd import run_local
 from demewalk.worker.trial import TrialRunner
-from tests.cluster_helpers import cheap_config, history
 
 
 def _dump(results: list[EvalResult]) -> list[dict[str, object]]:
@@ -84,15 +79,3 @@ def test_auto_splits_only_when_the_workers_would_have_few_jobs_each() -> None:
     assert should_split("auto", 120, 31) and should_split("auto", 120, 256)
     assert not should_split("auto", 3, 2) and not should_split("auto", 60, 15), "a few workers keep whole jobs"
     assert should_split("on", 120, 1) and not should_split("off", 120, 256)
-
-
-def test_a_run_split_into_trial_jobs_with_spot_checks_over_two_processes_is_the_single_process_run(
-        tmp_path: Path) -> None:
-    ref, split_db = tmp_path / "ref.db", tmp_path / "split.db"
-    run_local(ref, cheap_config(), name="main", generations=2, processes=1, single_process=True, out=io.StringIO())
-    log = io.StringIO()
-    run_local(split_db, cheap_config(), name="main", generations=2, processes=2, single_process=False,
-              trial_jobs="on", spot_check=0.25, on_mismatch="stop", out=log)
-    assert history(split_db) == history(ref)
-    summary = next(ln for ln in log.getvalue().splitlines() if ln.startswith("spot checks:"))
-    assert " 0 mismatched" in summary and int(summary.split()[2]) > 0, summary
