@@ -50,11 +50,14 @@ class JobBatch(Message):
 
 
 class JobFailure(Message):
-    """A job the worker could not evaluate (an exception, or a config it cannot build)."""
+    """A job the worker could not evaluate: the job failed (an exception in its evaluation), or, with
+    incompatible, this worker cannot evaluate any job of the run (it cannot build the run's config:
+    another robot, genome layout or demewalk version), which says nothing about the job."""
 
     run_id: str = _ID
     job_id: str = _ID
     error: str = Field(max_length=4000)
+    incompatible: bool = False
 
 
 class ResultBatch(Message):

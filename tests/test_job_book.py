@@ -545,3 +545,28 @@ def test_random_traffic_with_spot_checks_keeps_the_books_and_delivers_every_job_
     st = b.book.stats(now, now)
     assert st.spot_mismatches == 0 and st.spot_checked + st.spot_unchecked == len(
         {j for j in by_id if selected(RUN, j, 0.5)})
+
+
+def test_a_worker_that_cannot_build_the_config_is_excluded_and_its_failure_does_not_count_once_others_can() -> None:
+    """A worker of another robot or version reports its jobs as incompatible: it gets no more jobs of
+    the run (one event, one reason), and once another worker has delivered a result its reports
+    requeue the job without counting; before that they count, so that a config nobody can build
+    still ends the run."""
+    b = Book(3, max_failures=2)
+    [j0] = b.book.take("good", 1, now=0.0)
+    assert b.book.accept(result(j0, "good"), "good", now=0.1) == "accepted"
+    [j1] = b.book.take("odd", 1, now=0.2)
+    why = "config 1234: the robot file differs"
+    assert b.book.fail(JobFailure(run_id=RUN, job_id=j1.job_id, error=why, incompatible=True), "odd") == "accepted"
+    assert b.book.excluded("odd") == why and b.book.excluded("good") is None
+    assert [e.worker for e in b.kinds("worker-excluded")] == ["odd"]
+    assert b.ids("odd", 5, now=0.3) == [] and not b.book.available_to("odd")
+    assert b.ids("good", 5, now=0.3) == [j1.job_id, b.jobs[2].job_id], "the job is queued again, first"
+    assert not any(isinstance(x, JobFailedError) for x in b.delivered())
+
+    early = Book(1, max_failures=2)
+    for w in ("odd1", "odd2"):
+        [j] = early.book.take(w, 1, now=0.0)
+        early.book.fail(JobFailure(run_id=RUN, job_id=j.job_id, error=why, incompatible=True), w)
+    [failed] = early.delivered()
+    assert isinstance(failed, JobFailedError) and len(failed.errors) == 2

@@ -352,7 +352,7 @@ class WorkerLoop:
             st = self._runs.get(job.run_id)
             if st is not None:  # don't keep taking this run's jobs only to fail them
                 st.cooldown_until = time.monotonic() + 60.0
-            return JobFailure(run_id=job.run_id, job_id=job.job_id, error=str(err)[:4000])
+            return JobFailure(run_id=job.run_id, job_id=job.job_id, error=str(err)[:4000], incompatible=True)
         t0 = time.perf_counter()
         try:
             res = fn(job, self.worker_id)

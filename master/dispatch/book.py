@@ -17,6 +17,11 @@ calling methods (tests/test_job_book.py). The rules:
   a result for the batch before, is acked "duplicate" and dropped. A result whose trial seeds are
   not its job's is "rejected", one of another run "unknown-run", one of a job never issued
   "unknown-job"; only the worker holding a job can fail it;
+* a failure reported as incompatible (the worker cannot build the run's config: another robot,
+  genome layout or version) excludes that worker from the run, with one log line: it is leased no
+  more jobs, and once any worker has delivered a result of the run (so the config can be built)
+  the job is queued again without counting as a failure; before that it counts, so that a config
+  no worker can build still ends the run after max_failures;
 * spot checks (spot_fraction > 0): a job chosen by spot.selected (the run and job id alone) is
   evaluated twice. Its first valid result, from worker A, is held (the batch's reader does not
   get it yet) and the job is queued again, at the front, as a check that only a worker other than
@@ -80,9 +85,10 @@ class SpotCheckMismatch(JobFailedError):
 class DispatchEvent:
     """What the dispatcher did, for observers (tests, logs): kind and its subject.
 
-    kinds: leased, reissued (detail: worker-lost, lease-expired, failed, reply-failed), accepted,
+    kinds: leased, reissued (detail: worker-lost, lease-expired, failed, reply-failed,
+    incompatible-worker), accepted,
     duplicate, dropped (detail: the reason), held (results before the first batch), worker-joined,
-    worker-left, config-served, submitted, cancelled, parked (the dispatcher's: a job request left
+    worker-left, worker-excluded (detail: its error), config-served, submitted, cancelled, parked (the dispatcher's: a job request left
     waiting for work); spot checks: spot-check-queued (worker: the
     first, A), spot-check-ok (worker: the checker B, detail: A), spot-check-mismatch (worker: B,
     detail: "A vs B: field (value vs value)"), spot-unchecked (worker: A, detail: no-other-worker
@@ -207,6 +213,7 @@ class JobBook:
         self._checks_of: collections.Counter[str] = collections.Counter()
         self._check_waits: list[tuple[float, int, str]] = []
         self._askers: set[str] = set()  # workers that asked this book for jobs
+        self._excluded: dict[str, str] = {}  # workers that cannot evaluate this run: their error
         self._clock = float("-inf")  # the latest `now` given: times a check re-queued by a leaving worker
         self._spot_checked = 0
         self._spot_mismatches = 0
@@ -238,7 +245,11 @@ class JobBook:
 
     def available_to(self, worker: str) -> bool:
         """Whether a request from `worker` now would get a job (queued checks of its own results do not count)."""
-        return self._n_queued - self._checks_of[worker] > 0
+        return worker not in self._excluded and self._n_queued - self._checks_of[worker] > 0
+
+    def excluded(self, worker: str) -> str | None:
+        """Why `worker` gets no jobs of this run (it reported it cannot evaluate them), or None."""
+        return self._excluded.get(worker)
 
     def next_expiry(self) -> float | None:
         """When the soonest lease (or wait of a queued check) may run out (monotonic s; it may since
@@ -306,7 +317,7 @@ class JobBook:
         self._askers.add(worker)
         batch = self._batch
         taken: list[EvalJob] = []
-        if batch is None:
+        if batch is None or worker in self._excluded:
             return taken
         n = min(capacity, self.max_batch)
         if self._checks and n > 0:
@@ -438,7 +449,7 @@ class JobBook:
     # -- spot checks --------------------------------------------------------------------------
     def _has_checker(self, first: str) -> bool:
         """Whether a worker other than `first` is alive and has asked for jobs (so could take a check)."""
-        return any(w != first and w in self._askers for w in self._alive)
+        return any(w != first and w in self._askers and w not in self._excluded for w in self._alive)
 
     def _hold(self, e: _Entry, res: EvalResult, worker: str) -> None:
         """The first result of a job chosen for a spot check: held, and the job queued as a check."""
@@ -507,6 +518,15 @@ class JobBook:
             log.warning("ignored a failure of job %s from %s, which does not hold it", fail.job_id, worker)
             self._emit("dropped", fail.job_id, worker, "not-holder")
             return "rejected"
+        if fail.incompatible:
+            if worker not in self._excluded:
+                self._excluded[worker] = fail.error
+                log.warning("worker %s cannot evaluate run %s and gets none of its jobs: %s", worker, self.run_id,
+                            fail.error)
+                self._emit("worker-excluded", fail.job_id, worker, fail.error[:200])
+            if self._accepted > 0:  # others build this config: the job is not at fault
+                self._requeue(e, "incompatible-worker")
+                return "accepted"
         log.warning("job %s failed on worker %s: %s", fail.job_id, worker, fail.error)
         e.errors.append(f"{worker}: {fail.error}")
         if len(e.errors) >= self.max_failures:

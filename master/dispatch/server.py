@@ -410,6 +410,11 @@ class Dispatcher:
             reply_err(query, f"bad job request: {err}")
             return
         now = time.monotonic()
+        why = self._book.excluded(req.worker_id)
+        if why is not None:
+            reply_err(query, f"worker {req.worker_id} cannot evaluate run {self.run_id} ({why[:300]}); "
+                             "it is given none of its jobs")
+            return
         jobs = self._book.take(req.worker_id, req.capacity, now)
         if not jobs and req.capacity > 0 and self._prewalks is not None and not self._book.available_to(req.worker_id):
             # Nothing to evaluate: the idle tail of a generation computes the next one's pre-walks.
