@@ -9,13 +9,14 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
+from functools import cached_property
 from typing import TYPE_CHECKING, Final
 
 import numpy as np
 import numpy.typing as npt
 
-from demewalk.common.networks import Topology, deviation, make_topologies
-from demewalk.common.robot import N_ACTUATORS
+from demewalk.common.networks import TOPOLOGY_NAMES, Topology, blend, make_topologies, topology_tables
+from demewalk.common.robot import CONTROLLER_INPUTS, N_ACTUATORS
 from demewalk.common.schedule import BALANCE, BlendPart, Schedule
 
 if TYPE_CHECKING:
@@ -82,6 +83,17 @@ class GenomeLayout:
         off = self.offsets[i]
         return genome[off: off + self.sizes[i]]
 
+    @cached_property
+    def tables(self) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]:
+        """networks.topology_tables() of every topology, in TOPOLOGY_NAMES order (a name this
+        layout lacks keeps a row of zeros)."""
+        return topology_tables([self.topologies.get(n) for n in TOPOLOGY_NAMES])
+
+    @cached_property
+    def offset_array(self) -> npt.NDArray[np.int64]:
+        """The chromosomes' offsets and, last, the genome's length (int64), for compiled code."""
+        return np.array([*self.offsets, self.n_weights], dtype=np.int64)
+
     def chromosome_of_weight(self) -> npt.NDArray[np.int64]:
         """(n_weights,) the chromosome index of every weight."""
         return np.repeat(np.arange(self.n_chromosomes), self.sizes)
@@ -107,8 +119,21 @@ def blended_deviation(
     inputs: npt.NDArray[np.float64],
 ) -> npt.NDArray[np.float64]:
     """(12,) actuator deviation (rad): the weighted sum of the networks of a Schedule.blend."""
-    total = np.zeros(N_ACTUATORS)
+    if inputs.shape != (len(CONTROLLER_INPUTS),):
+        raise ValueError(f"network inputs must have shape ({len(CONTROLLER_INPUTS)},), got {inputs.shape}")
+    chroms, topos, weights = [], [], []
     for chrom, topo, weight in parts:
+        # The kernel reads the weights through offsets: each network's must be there, of its size.
         w = balance_weights if chrom == BALANCE else layout.chromosome(genome, chrom)
-        total += weight * deviation(layout.topologies[topo], w, inputs)
+        if w.shape != (layout.topologies[topo].n_weights,):
+            raise ValueError(f"{topo} network needs {layout.topologies[topo].n_weights} weights, "
+                             f"got an array of shape {w.shape}")
+        chroms.append(chrom)
+        topos.append(TOPOLOGY_NAMES.index(topo))
+        weights.append(weight)
+    topo_i, topo_f = layout.tables
+    total = np.zeros(N_ACTUATORS)
+    blend(genome, layout.offset_array, np.asarray(balance_weights, dtype=np.float64), topo_i, topo_f,
+          np.array(chroms, dtype=np.int64), np.array(topos, dtype=np.int64), np.array(weights, dtype=np.float64),
+          np.asarray(inputs, dtype=np.float64), total)
     return total

@@ -1,4 +1,7 @@
-"""The four network topologies (paper 2.5) as data, their forward pass, and network files.
+"""The four network topologies (paper 2.5) as data, their forward pass and blend, and network files.
+
+The forward pass (_forward) and the blend of scheduled networks (blend) are compiled kernels, the
+only ones: the Python controller and the compiled walk (worker/native_loop.py) both call them.
 
 A network maps some of the controller inputs (common.robot.CONTROLLER_INPUTS) through one hidden
 tanh layer to a few outputs; each output drives one or more actuators with a sign, and is bounded
@@ -30,6 +33,7 @@ ankle's inner and outer cylinders map onto the other ankle's inner and outer one
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final
@@ -241,6 +245,62 @@ def _forward(
     for c in range(conn_out.shape[0]):
         dev[conn_act[c]] += conn_sign[c] * out[conn_out[c]]
     return dev
+
+
+#: The topologies as padded arrays for compiled code, one row per topology (topology_tables()):
+#: int64 the numbers of inputs, hidden neurons, outputs and output connections, the input indices
+#: (up to 5), each connection's output and actuator (up to 12 each); float64 the output scale (rad),
+#: the input signs, the connections' signs. What _forward reads of a Topology.
+TT_NIN, TT_NHID, TT_NOUT, TT_NCONN, TT_IN, TT_CONN_OUT, TT_CONN_ACT, N_TT = 0, 1, 2, 3, 4, 9, 21, 33
+TF_SCALE, TF_IN_SIGN, TF_CONN_SIGN, N_TF = 0, 1, 6, 18
+
+
+def topology_tables(topologies: Sequence[Topology | None]) -> tuple[npt.NDArray[np.int64], FloatArray]:
+    """The (int64, float64) tables (TT_*, TF_* columns) of these topologies, in this order (None: a
+    row of zeros)."""
+    ints, floats = np.zeros((len(topologies), N_TT), dtype=np.int64), np.zeros((len(topologies), N_TF))
+    for ti, tf, topo in zip(ints, floats, topologies, strict=True):
+        if topo is None:
+            continue
+        n_in, n_conn = topo._in_idx.shape[0], topo._conn_out.shape[0]
+        ti[TT_NIN], ti[TT_NHID], ti[TT_NOUT], ti[TT_NCONN] = n_in, topo.n_hidden, topo.n_outputs, n_conn
+        ti[TT_IN:TT_IN + n_in], tf[TF_IN_SIGN:TF_IN_SIGN + n_in] = topo._in_idx, topo._in_sign
+        ti[TT_CONN_OUT:TT_CONN_OUT + n_conn], ti[TT_CONN_ACT:TT_CONN_ACT + n_conn] = topo._conn_out, topo._conn_act
+        tf[TF_CONN_SIGN:TF_CONN_SIGN + n_conn], tf[TF_SCALE] = topo._conn_sign, topo.output_scale_rad
+    return ints, floats
+
+
+@numba.njit(cache=True, nogil=True)
+def blend(
+    genome: npt.NDArray[Any],
+    offsets: npt.NDArray[np.int64],
+    balancer: FloatArray,
+    topo_i: npt.NDArray[np.int64],
+    topo_f: FloatArray,
+    chromosomes: npt.NDArray[np.int64],
+    topology_ids: npt.NDArray[np.int64],
+    weights: FloatArray,
+    inputs: FloatArray,
+    total: FloatArray,
+) -> None:
+    """total (12,) = the weighted sum of the parts' deviations (rad) on the inputs: part p runs
+    chromosome chromosomes[p] (weights genome[offsets[c]:offsets[c + 1]]; -1 is the balancer's) as
+    the topology of row topology_ids[p] of the tables (topology_tables), with weight weights[p]."""
+    total[:] = 0.0
+    for p in range(chromosomes.shape[0]):
+        chrom, ti, tf = chromosomes[p], topo_i[topology_ids[p]], topo_f[topology_ids[p]]
+        n_in, n_conn = ti[TT_NIN], ti[TT_NCONN]
+        in_idx, in_sign = ti[TT_IN:TT_IN + n_in], tf[TF_IN_SIGN:TF_IN_SIGN + n_in]
+        conn_out, conn_act = ti[TT_CONN_OUT:TT_CONN_OUT + n_conn], ti[TT_CONN_ACT:TT_CONN_ACT + n_conn]
+        conn_sign = tf[TF_CONN_SIGN:TF_CONN_SIGN + n_conn]
+        if chrom < 0:
+            dev = _forward(balancer, inputs, in_idx, in_sign, ti[TT_NHID], ti[TT_NOUT], conn_out, conn_act,
+                           conn_sign, tf[TF_SCALE])
+        else:
+            dev = _forward(genome[offsets[chrom]:offsets[chrom + 1]], inputs, in_idx, in_sign, ti[TT_NHID],
+                           ti[TT_NOUT], conn_out, conn_act, conn_sign, tf[TF_SCALE])
+        for j in range(12):
+            total[j] += weights[p] * dev[j]
 
 
 def deviation(topology: Topology, weights: npt.NDArray[Any], inputs: npt.NDArray[Any]) -> FloatArray:

@@ -4,7 +4,7 @@ Every trial result (time survived, each score term, the total) must be identical
 over all 19 deme tests, with sensor noise on and off, for the zero genome and random genomes with
 weights from 0.01 to 10 in size, through hand-overs to Python mid-walk and through a divergence.
 The pieces that reproduce numpy's own arithmetic (its BLAS calls, its pairwise sums, Python's
-min and max, the network forward pass) are held to numpy directly. Nothing asserts on timings.
+min and max) are held to numpy directly. Nothing asserts on timings.
 """
 
 import math
@@ -19,9 +19,7 @@ import pytest
 
 from demewalk.common.config import RunConfig
 from demewalk.common.messages import TrialResult
-from demewalk.common.networks import _forward as reference_forward
-from demewalk.common.networks import make_topologies
-from demewalk.worker import c_symbols, native_binding
+from demewalk.worker import c_calls, c_symbols, native_binding, tick_kernels
 from demewalk.worker import native_loop as nl
 from demewalk.worker.trial import TrialRunner
 from tests.helpers import require
@@ -182,38 +180,22 @@ def test_the_blas_calls_and_the_pairwise_sum_are_numpys():
         scale = 10.0 ** rng.uniform(-4.0, 4.0)
         masses = rng.uniform(0.1, 30.0, 13)
         buf = rng.normal(0.0, scale, 5 + 36)
-        nl.com_blas(fns, masses, buf.ctypes.data + 40, y)
+        c_calls.com_blas(fns, masses, buf.ctypes.data + 40, y)
         assert np.array_equal(y, masses[1:] @ buf[5:].reshape(12, 3))
         for n in (3, 12):
             v = rng.normal(0.0, scale, n)
-            assert nl.dot_blas(fns, v) == float(np.dot(v, v))
+            assert c_calls.dot_blas(fns, v) == float(np.dot(v, v))
         v = rng.normal(0.0, scale, 3)
-        assert math.sqrt(nl.dot_blas(fns, v)) == float(np.linalg.norm(v))
+        assert math.sqrt(c_calls.dot_blas(fns, v)) == float(np.linalg.norm(v))
         for n in range(1, 30):
             a = rng.normal(0.0, scale, n) * rng.choice([1.0, 1e8, 1e-8], n)
-            assert nl._pairwise_sum(a) == float(a.sum()), n
-            assert nl._pairwise_sum(np.abs(a)) == float(np.abs(a).sum()), n
+            assert tick_kernels.pairwise_sum(a) == float(a.sum()), n
+            assert tick_kernels.pairwise_sum(np.abs(a)) == float(np.abs(a).sum()), n
 
 
 def test_clipping_follows_pythons_min_and_max():
     for x in (-2.0, -1.0, -0.5, -0.0, 0.0, 0.3, 1.0, 1.5, math.inf, -math.inf, math.nan):
         want = max(-1.0, min(1.0, x))
-        got = nl._clip_unit(x)
+        got = tick_kernels.clip_unit(x)
         assert (got == want and math.copysign(1.0, got) == math.copysign(1.0, want)) or (got != got and want != want)
 
-
-def test_the_forward_pass_is_the_networks_own():
-    rng = np.random.default_rng(5)
-    dev = np.empty(12)
-    for topo in make_topologies(CFG.network).values():
-        n_conn = topo._conn_out.shape[0]
-        conn = np.stack([topo._conn_out, topo._conn_act], axis=1)
-        for scale in SCALES[1:]:
-            for dtype in (np.float32, np.float64):
-                w = rng.normal(0.0, scale, topo.n_weights).astype(dtype)
-                x = rng.normal(0.0, 0.5, 5)
-                ref = reference_forward(w, x, topo._in_idx, topo._in_sign, topo.n_hidden, topo.n_outputs,
-                                        topo._conn_out, topo._conn_act, topo._conn_sign, topo.output_scale_rad)
-                nl._forward(w, x, topo._in_idx, topo._in_sign, topo._in_idx.shape[0], topo.n_hidden,
-                            topo.n_outputs, conn, topo._conn_sign, n_conn, topo.output_scale_rad, dev)
-                assert np.array_equal(dev, ref), (topo.name, scale, dtype)

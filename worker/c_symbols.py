@@ -1,10 +1,10 @@
 """Where pybullet's and numpy's C functions are in this process, for the compiled loop to call them.
 
-The C functions the loop calls (worker/native_loop.C_FUNCTIONS) are exported by pybullet's
+The C functions the loop calls (worker/c_calls.C_FUNCTIONS) are exported by pybullet's
 extension module, but the table that maps a physicsClientId to its client handle
 (`sPhysicsClients1` in pybullet.c) is a static variable: it is found through the ELF symbol table
 (.symtab) of the extension file, read here without nm or any ELF library, and addressed from the
-load base of an exported function. numpy's BLAS functions (worker/native_loop.BLAS_FUNCTIONS) are
+load base of an exported function. numpy's BLAS functions (worker/c_calls.BLAS_FUNCTIONS) are
 found in the scipy-openblas library it loaded. Nothing here is trusted yet: worker/native_binding.py
 checks these addresses against pybullet's and numpy's Python functions before any World uses them.
 Every lookup answers None where it fails (another build or platform, a stripped file, the
@@ -23,7 +23,7 @@ import numpy as np
 import numpy.typing as npt
 import pybullet as pb
 
-from demewalk.worker.native_loop import BLAS_FUNCTIONS, C_FUNCTIONS
+from demewalk.worker.c_calls import BLAS_FUNCTIONS, C_FUNCTIONS
 
 #: Setting this environment variable to 1 keeps every World on the Python path.
 DISABLE_ENV = "DEMEWALK_NO_NATIVE_LOOP"

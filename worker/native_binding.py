@@ -1,7 +1,7 @@
 """The compiled loop's Python side: trust pybullet's C API and numpy's BLAS once, then bind to a World.
 
 Once per process (and robot description), validated_api() runs two scratch DIRECT clients with the
-same torques, one through the compiled helpers of worker/native_loop.py and one through pybullet's
+same torques, one through the compiled helpers of worker/c_calls.py and one through pybullet's
 Python functions; only if joints, base, links and contacts agree bit for bit is the C API used.
 Likewise blas_api() holds the compiled BLAS calls to numpy's results before the tick may use
 them. Where either fails, native_loop_for() returns None (World keeps its Python path) or
@@ -9,7 +9,8 @@ World.native_tick() does (the trial keeps its Python tick).
 
 NativeLoop binds the compiled physics block to one client, robot, plane and actuator bank: it
 packs their addresses and sizes into the two vectors the compiled code reads (the I_* and D_*
-layouts of worker/native_loop.py) and exposes views of its results. NativeTick binds the
+layouts of worker/native_loop.py) and exposes views of its results. The compiled helpers it
+checks and calls are those of worker/c_calls.py. NativeTick binds the
 compiled control tick to one controller layout: networks, score forms, fall checks.
 """
 
@@ -17,25 +18,33 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 import pybullet as pb
 import pybullet_data
 
+from demewalk.common.networks import Topology, topology_tables
 from demewalk.common.robot import FOOT_LINK_INDICES, N_JOINTS
 from demewalk.worker import pneumatics as pn
 from demewalk.worker.actuators import ActuatorBank
-from demewalk.worker.c_symbols import CApi, client_handle, find_c_api, find_openblas
-from demewalk.worker.native_loop import (
-    D_ACCEL,
-    D_DT,
-    D_FEET,
+from demewalk.worker.c_calls import (
     ERR_CONTACTS,
     ERR_NOT_CONNECTED,
     ERR_STATE,
     ERR_STEP,
+    MAX_CONTACTS,
+    SENSE_LINKS,
+    SENSOR_DOUBLES,
+    com_blas,
+    dot_blas,
+    probe,
+    read_probe,
+)
+from demewalk.worker.c_symbols import CApi, client_handle, find_c_api, find_openblas
+from demewalk.worker.native_loop import (
+    D_ACCEL,
+    D_DT,
     I_ARRAYS,
     I_BODY,
     I_CLINKS,
@@ -51,11 +60,12 @@ from demewalk.worker.native_loop import (
     I_SLOT,
     I_TIMING,
     I_UIDX,
-    MAX_CONTACTS,
     N_FNS,
+    N_PARAMS,
     N_RESULTS_F,
     N_RESULTS_I,
     N_SETTINGS,
+    P_INV_MASS,
     P_TIME,
     Q_FOOT_A,
     Q_FOOT_B,
@@ -75,15 +85,9 @@ from demewalk.worker.native_loop import (
     RF_COM0,
     RF_SUMS,
     RF_TIME,
-    SENSE_LINKS,
-    SENSOR_DOUBLES,
     SUM_SENSE,
-    com_blas,
-    dot_blas,
     layout,
     packed_block,
-    probe,
-    read_probe,
     walk_ticks,
 )
 
@@ -193,7 +197,7 @@ def validated_api(urdf: str, n_joints: int) -> _Validated | None:
 class NativeLoop:
     """The compiled physics loop bound to one client, robot, plane and actuator bank.
 
-    After steps(), the views q, qdot (rad, rad/s), tau (N·m), accel, feet_centre, summary (SUM_*
+    After steps(), the views q, qdot (rad, rad/s), tau (N·m), accel, summary (SUM_*
     layout) with sense (SENSE_* layout) in it, link_com ((n_links, 3) m) and contact_links hold the
     results until the next call; callers copy what they keep.
     """
@@ -226,8 +230,6 @@ class NativeLoop:
         self.q, self.qdot, self.tau = flt[d_q:d_q + n], flt[d_qdot:d_qdot + n], flt[d_tau:d_tau + n]
         #: Base acceleration (m/s^2, world frame) over the last steps() call.
         self.accel = flt[D_ACCEL:D_ACCEL + 3]
-        #: The mean of the two foot COMs (m, world frame), as World.measure() computes it.
-        self.feet_centre = flt[D_FEET:D_FEET + 3]
         #: The summary after the last steps() call (SUM_* layout), and the sensing vector in it.
         self.summary = flt[d_summary:d_end]
         self.sense = self.summary[SUM_SENSE:]
@@ -335,33 +337,19 @@ class NativeTick:
     Built once per TrialRunner; walk() runs one trial's walk from a freshly restored world.
     """
 
-    def __init__(self, blas: npt.NDArray[np.int64], topologies: list[Any], chromosome_offsets: list[int],
+    def __init__(self, blas: npt.NDArray[np.int64], topologies: list[Topology], chromosome_offsets: list[int],
                  balancer: Vec, masses: Vec, inv_mass: float, orientation: Vec, nominal_column: int,
                  error_square: tuple[bool, ...], params: Vec, steps_per_control: int, noisy: bool) -> None:
         """topologies: common.networks.Topology in the order plan topology indices refer to;
         chromosome_offsets: the genome offset of each chromosome and, last, the genome length;
-        params: the P_* vector (its P_TIME entry is set per walk)."""
-        nt = len(topologies)
+        params: the first N_PARAMS entries of the P_* vector (its P_TIME entry is set per walk)."""
         self.blas = blas
-        self.topo_dims = np.zeros((nt, 4), dtype=np.int64)
-        self.topo_in = np.zeros((nt, 5), dtype=np.int64)
-        self.topo_sign = np.zeros((nt, 5))
-        self.topo_conn = np.zeros((nt, 12, 2), dtype=np.int64)
-        self.topo_conn_sign = np.zeros((nt, 12))
-        self.topo_scale = np.zeros(nt)
-        for k, topo in enumerate(topologies):
-            n_in, n_conn = topo._in_idx.shape[0], topo._conn_out.shape[0]
-            self.topo_dims[k] = (n_in, topo.n_hidden, topo.n_outputs, n_conn)
-            self.topo_in[k, :n_in], self.topo_sign[k, :n_in] = topo._in_idx, topo._in_sign
-            self.topo_conn[k, :n_conn, 0], self.topo_conn[k, :n_conn, 1] = topo._conn_out, topo._conn_act
-            self.topo_conn_sign[k, :n_conn] = topo._conn_sign
-            self.topo_scale[k] = topo.output_scale_rad
+        self.topo_i, self.topo_f = topology_tables(topologies)
         self.offsets = np.array(chromosome_offsets, dtype=np.int64)
         self.balancer = np.ascontiguousarray(balancer, dtype=np.float64)
-        self.masses = np.ascontiguousarray(masses, dtype=np.float64)
-        self.inv_mass = float(inv_mass)
-        self.orientation = np.ascontiguousarray(orientation, dtype=np.float64)
-        self.params = np.array(params, dtype=np.float64)
+        self.params = np.concatenate([np.asarray(params, dtype=np.float64)[:N_PARAMS],
+                                      np.asarray(masses, dtype=np.float64), np.asarray(orientation, dtype=np.float64)])
+        self.params[P_INV_MASS] = float(inv_mass)
         settings = np.zeros(N_SETTINGS, dtype=np.int64)
         settings[Q_STEPS], settings[Q_NOISY], settings[Q_NOMINAL] = steps_per_control, noisy, nominal_column
         settings[Q_FORMS:Q_FORMS + 6] = error_square
@@ -383,10 +371,8 @@ class NativeTick:
         res_f = np.zeros(N_RESULTS_F)
         walk_q, walk_a, walk_com = tables
         rc = walk_ticks(first_tick, n_ticks, native._ints, native._flt, native.bank.kernel_arrays[0], plan_i, plan_f,
-                   genome, self.balancer, self.offsets, self.topo_dims, self.topo_in, self.topo_sign,
-                   self.topo_conn, self.topo_conn_sign, self.topo_scale, self.masses, self.inv_mass,
-                   walk_q, walk_a, walk_com, self.orientation, self.blas, params, self.settings, noise,
-                   res_i, res_f)
+                        genome, self.balancer, self.offsets, self.topo_i, self.topo_f, walk_q, walk_a, walk_com,
+                        self.blas, params, self.settings, noise, res_i, res_f)
         if rc < 0:
             what = {ERR_NOT_CONNECTED: "Not connected to physics server.", ERR_STEP: "stepSimulation failed.",
                     ERR_STATE: "getJointStates failed.", ERR_CONTACTS: "getContactPoints failed."}

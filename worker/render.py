@@ -126,9 +126,8 @@ class WalkRecorder:
         running = self.score.finish(round(t_s, 9))[1]
         self.poses.append(_pose_of(self.world, t_s, network_label(self.schedule, self.test, t_s), running))
         if not m.fallen and t_s < self.test.end_s - 1e-9:
-            com_err = float(np.linalg.norm(m.com - (self._com0 + ctrl.walk.com(t_s))))
-            support = float(np.hypot(*(m.torso_pos[:2] - m.feet_centre[:2])))
-            self.score.add(m.torso_rpy, com_err, m.q - ctrl.walk.joints(t_s), support)
+            self.score.add_tick(m.torso_rpy, m.com, self._com0, ctrl.walk.com(t_s), m.torso_pos, m.feet_centre, m.q,
+                                ctrl.walk.joints(t_s))
 
 
 def record_walk(

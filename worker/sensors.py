@@ -1,5 +1,8 @@
 """What the robot senses, and what the controller reads: pure functions of raw physics readings.
 
+The arithmetic of a tick's sensing is tick_kernels.read_tick (shared with the compiled walk); this
+module gives it a Python face for callers outside the tick, and adds the IMU, which no trial reads.
+
 The robot has 12 joint angle sensors and a 6-DOF IMU on the torso (paper 2.1): three specific
 accelerations (gravity included, torso frame, m/s^2) and three angular rates (torso frame, rad/s).
 The networks read processed values (common.robot.CONTROLLER_INPUTS): torso lean about both
@@ -8,46 +11,42 @@ horizontal axes, the torso's horizontal velocity in its heading frame, and its y
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
 
 from demewalk.common.robot import CONTROLLER_INPUTS
+from demewalk.worker.tick_kernels import N_READING, RD_INPUTS, RD_ROWS, RD_RPY, RD_TILT, read_attitude
 
 Vec = npt.NDArray[np.float64]
 
 
-Rows = tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
+@dataclass(frozen=True, slots=True)
+class Attitude:
+    """The torso's attitude and what the networks read of it (tick_kernels.read_attitude)."""
+
+    rot: Vec  # rotation body to world (3, 3)
+    rpy: tuple[float, float, float]  # roll, pitch, yaw (rad), R = Rz(yaw) Ry(pitch) Rx(roll)
+    inputs: Vec  # controller inputs, CONTROLLER_INPUTS order
+    tilt_rad: float  # angle between the torso's up axis and the world's
 
 
-def quat_to_rows(q: tuple[float, float, float, float] | Vec) -> Rows:
-    """Rotation matrix of a unit quaternion (x, y, z, w), body to world, as three row tuples."""
-    x, y, z, w = q
-    return (
-        (1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)),
-        (2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)),
-        (2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)),
-    )
+def attitude(orn: tuple[float, float, float, float] | Vec, vel_world_m_s: tuple[float, ...] | Vec = (0.0, 0.0, 0.0),
+             ) -> Attitude:
+    """The attitude of a torso of orientation orn (unit quaternion x y z w) moving at vel_world_m_s:
+    lean is pitch and roll of the torso; velocity is rotated into the heading (yaw) frame so that
+    'forward' follows the robot's heading. The same kernel as World.measure()'s."""
+    out = np.empty(N_READING)
+    read_attitude(np.asarray(orn, dtype=np.float64), np.asarray(vel_world_m_s, dtype=np.float64), out)
+    rpy = out[RD_RPY:RD_RPY + 3].tolist()
+    return Attitude(out[RD_ROWS:RD_ROWS + 9].reshape(3, 3), (rpy[0], rpy[1], rpy[2]),
+                    out[RD_INPUTS:RD_INPUTS + 5].copy(), float(out[RD_TILT]))
 
 
 def quat_to_matrix(q: tuple[float, float, float, float] | Vec) -> Vec:
     """Rotation matrix (3x3) of a unit quaternion (x, y, z, w), body to world."""
-    return np.array(quat_to_rows(q))
-
-
-def euler_zyx(rot: Vec | Rows) -> tuple[float, float, float]:
-    """(roll, pitch, yaw) in rad of a body-to-world rotation R = Rz(yaw) Ry(pitch) Rx(roll)."""
-    r0, r1, r2 = rot.tolist() if isinstance(rot, np.ndarray) else rot
-    pitch = math.asin(max(-1.0, min(1.0, -r2[0])))
-    return math.atan2(r2[1], r2[2]), pitch, math.atan2(r1[0], r0[0])
-
-
-def tilt_rad(rot: Vec | Rows) -> float:
-    """Angle (rad) between the torso's up axis and the world's up axis."""
-    r22 = rot[2, 2] if isinstance(rot, np.ndarray) else rot[2][2]
-    return math.acos(max(-1.0, min(1.0, float(r22))))
+    return attitude(q).rot
 
 
 @dataclass(frozen=True, slots=True)
@@ -67,21 +66,4 @@ def imu_reading(
     return Imu(accel_m_s2=specific @ rot, gyro_rad_s=np.asarray(omega_world_rad_s) @ rot)
 
 
-def controller_inputs(
-    rot: Vec | Rows,
-    vel_world_m_s: Vec | tuple[float, float, float],
-    rpy: tuple[float, float, float] | None = None,
-) -> Vec:
-    """The networks' inputs in CONTROLLER_INPUTS order from the torso's attitude and velocity.
-
-    Lean is pitch and roll of the torso; velocity is rotated into the heading (yaw) frame so that
-    'forward' follows the robot's heading. rpy, if given, is euler_zyx(rot), computed already.
-    """
-    roll, pitch, yaw = euler_zyx(rot) if rpy is None else rpy
-    c, s = math.cos(yaw), math.sin(yaw)
-    v_fwd = c * vel_world_m_s[0] + s * vel_world_m_s[1]
-    v_lat = -s * vel_world_m_s[0] + c * vel_world_m_s[1]
-    return np.array((pitch, roll, v_fwd, v_lat, yaw))
-
-
-assert len(CONTROLLER_INPUTS) == 5, "controller_inputs() builds exactly these five values"
+assert len(CONTROLLER_INPUTS) == 5, "read_attitude() builds exactly these five values"

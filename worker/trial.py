@@ -357,9 +357,8 @@ class TrialRunner:
                     break
                 if i == n_ticks:
                     break
-                com_err = float(np.linalg.norm(m.com - (com0 + ctrl.walk.com(t))))
-                support = float(np.hypot(*(m.torso_pos[:2] - m.feet_centre[:2])))
-                score.add(m.torso_rpy, com_err, m.q - ctrl.walk.joints(t), support)
+                score.add_tick(m.torso_rpy, m.com, com0, ctrl.walk.com(t), m.torso_pos, m.feet_centre, m.q,
+                               ctrl.walk.joints(t))
             world.set_command(ctrl.command(t, m.inputs, inhibit=t >= test.control_end_s - 1e-9))
             world.step_control()
         terms, total = score.finish(round(survived, 9))

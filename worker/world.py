@@ -29,30 +29,39 @@ from demewalk.common.networks import Topology
 from demewalk.common.robot import FOOT_LINK_INDICES, LINKS, N_JOINTS, joints_to_actuators
 from demewalk.worker import pneumatics as pn
 from demewalk.worker.actuators import ActuatorBank
+from demewalk.worker.c_calls import MAX_CONTACTS, SENSE_ORN, SENSE_POS, SENSE_VEL
 from demewalk.worker.native_binding import NativeLoop, NativeTick, WalkOutcome, blas_api, native_loop_for
 from demewalk.worker.native_loop import (
-    MAX_CONTACTS,
     N_PARAMS,
     P_DT,
     P_INPUT_NOISE,
-    SENSE_ORN,
-    SENSE_POS,
-    SENSE_VEL,
+    P_LIMITS,
+    P_NOISE,
     SUM_BOUND,
     SUM_QDOT_MAX,
     SUM_SENSE,
     SUM_TOUCH,
 )
-from demewalk.worker.sensors import Imu, Rows, controller_inputs, euler_zyx, imu_reading, quat_to_rows, tilt_rad
+from demewalk.worker.sensors import Imu, imu_reading
+from demewalk.worker.tick_kernels import (
+    N_READING,
+    RD_COM,
+    RD_FEET,
+    RD_INPUTS,
+    RD_ROWS,
+    RD_RPY,
+    RD_TILT,
+    add_noise,
+    fall_test,
+    read_tick,
+    touches,
+)
 
 Vec = npt.NDArray[np.float64]
 _FOOT_SET = frozenset(FOOT_LINK_INDICES)
 _FOOT_A, _FOOT_B = FOOT_LINK_INDICES
 _ALL_LINKS = list(range(len(LINKS)))
 _JOINTS = list(range(N_JOINTS))
-#: Below this bound on |q|, |qdot| and |torso position| no sum in measure()'s finiteness check can
-#: overflow: 27 terms stay far below the largest double.
-_SAFE_BOUND = 1e300
 
 
 @dataclass(frozen=True, slots=True)
@@ -72,7 +81,7 @@ class Measurement:
     diverged: bool
     # The IMU reading, or what makes it: nothing in a trial reads it, so without sensor noise (whose
     # draws must keep their order) it is only computed when asked for.
-    _imu: Imu | tuple[Rows, Vec, Vec, float] = field(repr=False)
+    _imu: Imu | tuple[Vec, Vec, tuple[float, ...], float] = field(repr=False)
 
     @property
     def imu(self) -> Imu:
@@ -80,8 +89,8 @@ class Measurement:
         src = self._imu
         if isinstance(src, Imu):
             return src
-        rows, accel, omega, g = src
-        imu = imu_reading(np.array(rows), accel, np.array(omega), g)
+        rot, accel, omega, g = src
+        imu = imu_reading(rot, accel, np.array(omega), g)
         object.__setattr__(self, "_imu", imu)
         return imu
 
@@ -109,6 +118,16 @@ class World:
         self._step_sim = pb.stepSimulation
         self._noisy = (world_cfg.imu_accel_noise_m_s2 > 0 or world_cfg.imu_gyro_noise_rad_s > 0
                        or world_cfg.joint_angle_noise_rad > 0)
+        # Sensor noise sizes (tick_kernels.add_noise): the IMU's and the encoders', then one control
+        # tick's integrated IMU error on the processed inputs (rates integrate to lean and yaw,
+        # accelerations to velocity); and the fall limits (tick_kernels.LIM_* layout).
+        dt = world_cfg.control_dt_s
+        g, a = world_cfg.imu_gyro_noise_rad_s * dt, world_cfg.imu_accel_noise_m_s2 * dt
+        self._noise_sd = np.array((world_cfg.imu_accel_noise_m_s2, world_cfg.imu_gyro_noise_rad_s,
+                                   world_cfg.joint_angle_noise_rad))
+        self._input_noise_sd = np.array((g, g, a, a, g))
+        self._limits = np.array((world_cfg.fall_torso_height_m, world_cfg.fall_tilt_rad,
+                                 world_cfg.max_joint_speed_rad_s))
         self.actuators = ActuatorBank(pneu_cfg, world_cfg.physics_dt_s)
         self._noise = np.random.default_rng(seed)
         self._masses = np.zeros(0)
@@ -305,7 +324,7 @@ class World:
             q = np.array([s[0] for s in states])
             qdot = np.array([s[1] for s in states])
         self._finish_step(n_steps, q, qdot, tau, vel_before, self._read_base_vel()[0])
-        self._pose = self._link_com = self._touch = self._feet = self._bounds = None
+        self._pose = self._link_com = self._touch = self._bounds = None
 
     def _native_step(self, native: NativeLoop, q: Vec, qdot: Vec, vel_before: tuple[float, ...],
                      n_steps: int) -> None:
@@ -339,12 +358,9 @@ class World:
         if blas is None or not self.native_loop:
             return None
         cfg = self.cfg
-        dt = cfg.control_dt_s
-        g, a = cfg.imu_gyro_noise_rad_s * dt, cfg.imu_accel_noise_m_s2 * dt
         params = np.zeros(N_PARAMS)
-        params[:P_INPUT_NOISE] = (cfg.fall_torso_height_m, cfg.fall_tilt_rad, cfg.max_joint_speed_rad_s,
-                                  cfg.imu_accel_noise_m_s2, cfg.imu_gyro_noise_rad_s, cfg.joint_angle_noise_rad)
-        params[P_INPUT_NOISE:P_INPUT_NOISE + 5] = (g, g, a, a, g)
+        params[P_LIMITS:P_LIMITS + 3], params[P_NOISE:P_NOISE + 3] = self._limits, self._noise_sd
+        params[P_INPUT_NOISE:P_INPUT_NOISE + 5] = self._input_noise_sd
         params[P_DT] = cfg.physics_dt_s
         return NativeTick(blas, topologies, chromosome_offsets, balancer, self._masses, self._inv_mass,
                           self.actuators.orientation, pn.S_NOMINAL, error_square, params, cfg.steps_per_control,
@@ -378,7 +394,6 @@ class World:
         self._last_vel = np.array(self._base_vel[0])
         self._pose = (tuple(s[SENSE_POS:SENSE_POS + 3]), tuple(s[SENSE_ORN:SENSE_ORN + 4]))
         self._link_com = native.link_com.copy()
-        self._feet = native.feet_centre.copy()
         self._bounds = (summary[SUM_BOUND], summary[SUM_QDOT_MAX])
         # With more points than the loop reports, measure() asks getContactPoints itself.
         t = SUM_TOUCH
@@ -415,9 +430,8 @@ class World:
         self._link_com: Vec | None = None
         # (foot A touches, foot B touches, another link touches)
         self._touch: tuple[bool, bool, bool] | None = None
-        # Also the mean foot COM, and the largest |q|, |qdot|, |base position| (inf with a NaN) and
-        # largest |qdot| after the block, which decide measure()'s finite and diverged cheaply.
-        self._feet: Vec | None = None
+        # Also tick_kernels.reading_bounds() of the readings after the block, which decide
+        # measure()'s finite and diverged cheaply.
         self._bounds: tuple[float, float] | None = None
 
     def step_control(self) -> None:
@@ -439,8 +453,9 @@ class World:
         return joints_to_actuators(self.joint_state()[0])
 
     def measure(self) -> Measurement:
-        """Everything the controller and the task read at a control tick."""
-        cid, robot, cfg = self._cid, self.robot, self.cfg
+        """Everything the controller and the task read at a control tick (worker/tick_kernels.py
+        computes it, as the compiled walk does)."""
+        cid, robot = self._cid, self.robot
         q, qdot = self._joints if self._joints is not None else self._read_joints()
         # The native loop keeps the pose, link COMs and contacts it read after its last step; the
         # Python path reads them here. Both are the same numbers.
@@ -450,51 +465,29 @@ class World:
         link_com = self._link_com
         if link_com is None:
             link_com = np.array([ls[0] for ls in pb.getLinkStates(robot, _ALL_LINKS, physicsClientId=cid)])
-        torso_pos = np.array(pos)
-        com = (self._masses[0] * torso_pos + self._masses[1:] @ link_com) * self._inv_mass
-        feet = self._feet
-        if feet is not None:
-            self._feet = None  # handed out once: no two Measurements share an array
-            feet_centre = feet
-        else:
-            feet_centre = 0.5 * (link_com[_FOOT_A] + link_com[_FOOT_B])
         touch = self._touch
         if touch is None:
-            touching = {pt[3] for pt in pb.getContactPoints(bodyA=robot, bodyB=self.plane, physicsClientId=cid)}
-            touch = (_FOOT_A in touching, _FOOT_B in touching, not touching <= _FOOT_SET)
-        rot = quat_to_rows(orn)
-        imu: Imu | tuple[Rows, Vec, Vec, float] = (rot, self._accel, omega, cfg.gravity_m_s2)
-        rpy_true = euler_zyx(rot)
-        inputs = controller_inputs(rot, vel, rpy_true)
+            points = pb.getContactPoints(bodyA=robot, bodyB=self.plane, physicsClientId=cid)
+            touch = touches(np.array([pt[3] for pt in points], dtype=np.int64), _FOOT_A, _FOOT_B)
+        torso_pos = np.array(pos)
+        rd = np.empty(N_READING)
+        read_tick(torso_pos, orn, vel, self._masses[1:] @ link_com, self._masses[0], self._inv_mass,
+                  link_com[_FOOT_A], link_com[_FOOT_B], rd)
+        rot = rd[RD_ROWS:RD_ROWS + 9].reshape(3, 3)
+        inputs = rd[RD_INPUTS:RD_INPUTS + 5].copy()
+        imu: Imu | tuple[Vec, Vec, tuple[float, ...], float] = (rot, self._accel, omega, self.cfg.gravity_m_s2)
         if self._noisy:
-            noise = self._noise
-            imu = imu_reading(np.array(rot), self._accel, np.array(omega), cfg.gravity_m_s2)
-            imu = Imu(
-                imu.accel_m_s2 + noise.normal(0, cfg.imu_accel_noise_m_s2, 3),
-                imu.gyro_rad_s + noise.normal(0, cfg.imu_gyro_noise_rad_s, 3),
-            )
-            q = q + noise.normal(0, cfg.joint_angle_noise_rad, N_JOINTS)
-            # The processed inputs carry one control tick's worth of integrated IMU error: rates
-            # integrate to lean and yaw, accelerations to velocity.
-            dt = cfg.control_dt_s
-            g, a = cfg.imu_gyro_noise_rad_s * dt, cfg.imu_accel_noise_m_s2 * dt
-            inputs = inputs + noise.normal(0.0, 1.0, 5) * np.array((g, g, a, a, g))
+            q, drawn = q.copy(), np.empty(6)
+            add_noise(self._noise, self._noise_sd, self._input_noise_sd, q, inputs, drawn)
+            clean = imu_reading(rot, self._accel, np.array(omega), self.cfg.gravity_m_s2)
+            imu = Imu(clean.accel_m_s2 + drawn[:3], clean.gyro_rad_s + drawn[3:])
+        # Every term finite and none large enough for a sum to overflow (known from the compiled
+        # loop's bounds, without noise) spares the sums.
         bounds = self._bounds
-        if bounds is not None and not self._noisy and bounds[0] < _SAFE_BOUND:
-            # Every term finite and none large enough for a sum to overflow: the check below would
-            # give True, and its max |qdot| is the loop's, so both flags come out the same.
-            finite = True
-            diverged = bounds[1] > cfg.max_joint_speed_rad_s
-        else:
-            finite = math.isfinite(float(qdot.sum() + q.sum() + torso_pos.sum()))
-            diverged = (not finite) or float(np.abs(qdot).max()) > cfg.max_joint_speed_rad_s
-        fallen = (
-            diverged
-            or pos[2] < cfg.fall_torso_height_m
-            or tilt_rad(rot) > cfg.fall_tilt_rad
-            or touch[2]
-        )
-        rpy = rpy_true if finite else (math.nan, math.nan, math.nan)
+        bound, qdot_max = bounds if bounds is not None and not self._noisy else (math.inf, math.inf)
+        finite, diverged, fallen = fall_test(q, qdot, torso_pos, rd[RD_TILT], touch[2], bound, qdot_max,
+                                             self._limits)
+        rpy = (rd[RD_RPY], rd[RD_RPY + 1], rd[RD_RPY + 2]) if finite else (math.nan, math.nan, math.nan)
         if diverged:
             self._bodies_clean = False
         return Measurement(
@@ -502,13 +495,13 @@ class World:
             q=q,
             qdot=qdot,
             torso_pos=torso_pos,
-            torso_rpy=rpy,
-            com=com,
-            feet_centre=feet_centre,
-            foot_contacts=(touch[0], touch[1]),
+            torso_rpy=(float(rpy[0]), float(rpy[1]), float(rpy[2])),
+            com=rd[RD_COM:RD_COM + 3].copy(),
+            feet_centre=rd[RD_FEET:RD_FEET + 3].copy(),
+            foot_contacts=(bool(touch[0]), bool(touch[1])),
             inputs=inputs,
-            fallen=fallen,
-            diverged=diverged,
+            fallen=bool(fallen),
+            diverged=bool(diverged),
             _imu=imu,
         )
 
