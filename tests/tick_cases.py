@@ -1,9 +1,14 @@
 """Shared cases of the control-tick tests: configs with and without sensor noise, genomes of every size.
 
-The pinned results in tests/data/tick_pins.json were recorded with the Python control tick of the
-code before the compiled tick existed (main at dcc231c); tests/test_tick_pins.py holds both paths to
-them. `python tests/tick_cases.py` writes the file again (only ever from a checkout whose results are
-known to be the reference ones).
+The pinned results were recorded with the Python control tick of the code before the compiled tick
+existed (main at dcc231c); tests/test_tick_pins.py holds both paths to them. Their last bits depend on
+the numeric platform: numpy dispatches its loops to the widest SIMD level the CPU has, and OpenBLAS
+its kernels to the CPU's core type, and each rounds its own way (an AMD EPYC with AVX2, numpy at
+X86_V3 and OpenBLAS's Haswell kernels, differs in the last bits from the machine the first pins were
+made on). So there is one pin file per platform (PLATFORM_KEY), each written by that commit's code on
+such a machine: `python tests/tick_cases.py` in a checkout of dcc231c writes tests/data/tick_pins.json,
+which is then copied to pin_file(). tests/data/tick_pins.json itself holds the pins of the project's
+first machine, whose platform was not recorded then.
 """
 
 from __future__ import annotations
@@ -28,7 +33,42 @@ NOISY = apply_overrides(CFG, ["world.imu_accel_noise_m_s2=0.05", "world.imu_gyro
 CONFIGS = {"quiet": CFG, "noisy": NOISY}
 #: Random genomes' weight sizes (standard deviation of a normal draw); 0.0 is the zero genome.
 SCALES = (0.0, 0.01, 0.1, 1.0, 10.0)
-PIN_FILE = Path(__file__).resolve().parent / "data" / "tick_pins.json"
+def platform_key() -> str:
+    """The numeric platform: the machine, numpy's widest SIMD level found, OpenBLAS's core type."""
+    import ctypes
+    import glob
+    import platform
+
+    simd = _numpy_simd()
+    core = "unknown"
+    for lib in glob.glob(str(Path(np.__file__).parent) + ".libs/libscipy_openblas*.so"):
+        try:
+            fn = ctypes.CDLL(lib).scipy_openblas_get_corename64_
+        except (OSError, AttributeError):
+            continue
+        fn.restype = ctypes.c_char_p
+        core = fn().decode()
+    return f"{platform.machine()}-numpy_{simd}-openblas_{core}"
+
+
+def _numpy_simd() -> str:
+    from numpy._core._multiarray_umath import __cpu_baseline__, __cpu_dispatch__, __cpu_features__
+
+    levels = [f for f in __cpu_dispatch__ if f.startswith("X86_V") and __cpu_features__.get(f)]
+    return max([*levels, *[b for b in __cpu_baseline__ if b.startswith("X86_V")]] or ["none"])
+
+
+PLATFORM_KEY = platform_key()
+DATA = Path(__file__).resolve().parent / "data"
+
+
+def pin_file(key: str = PLATFORM_KEY) -> Path:
+    """This platform's pins, or the first machine's where this platform has none."""
+    own = DATA / f"tick_pins-{key}.json"
+    return own if own.is_file() else DATA / "tick_pins.json"
+
+
+PIN_FILE = pin_file()
 #: (config, genome scale, deme, trial seed) of the pinned trials.
 PIN_CASES = tuple((c, s, d, seed) for c in CONFIGS for s, d in ((0.0, 18), (0.1, 6), (1.0, 12), (10.0, 3))
                   for seed in (101, 202))
