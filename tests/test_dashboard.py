@@ -273,3 +273,22 @@ def test_the_demo_ends_with_figure6_and_the_report(tiny_db: Path, tmp_path: Path
     assert fig == tmp_path / "demo-fig6.png" and Image.open(fig).size == (900, 700)
     assert index == tmp_path / "demo-report" / "index.html" and "<img" in index.read_text()
     assert "writing Figure 6 and the HTML report" in out.getvalue()
+
+
+def test_a_bad_since_gets_400_naming_it_and_unicode_digits_are_not_numbers(master: LiveMaster) -> None:
+    import json
+    import urllib.error
+    import urllib.parse
+    import urllib.request
+
+    sock = bind(free_port())
+    with zenoh.open(make_config("peer", connect=[loopback_endpoint(master.port)])) as s, \
+            Dashboard(s, sock, default_run=RUN, poll_s=0.3, animate_every=0, renderer=None) as dash:
+        for bad in ("²", "-1", "x", "1" * 40):
+            url = f"{dash.url.rstrip('/')}/api/run/{RUN}?since={urllib.parse.quote(bad)}"
+            try:
+                urllib.request.urlopen(url, timeout=10)
+                raise AssertionError(f"since={bad!r} was accepted")
+            except urllib.error.HTTPError as err:
+                assert err.code == 400, bad
+                assert "since=" in json.loads(err.read())["error"], bad

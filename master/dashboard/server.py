@@ -87,7 +87,7 @@ def make_app(follower: Follower, default_run: str | None = None) -> web.Applicat
     async def run(request: web.Request) -> web.Response:
         run_id = request.match_info["run"]
         text = request.query.get("since", "0")
-        if not text.isdigit():
+        if not (text.isascii() and text.isdigit() and len(text) <= 18):  # "²".isdigit(), but int("²") fails
             return web.json_response({"error": f"since={text!r} is not a generation number"}, status=400)
         state = follower.run(run_id, int(text))
         if state is None:
