@@ -63,9 +63,11 @@ def test_a_full_disk_stops_the_master_with_one_line_and_the_same_command_resumes
     reference = tables(ref)
     cfg_file = tmp_path / "cfg.json"
     cfg_file.write_text(cheap_config().canonical_json())
-    # Ballast leaves about 3 MB: the run's file and its write-ahead log outgrow that in a few generations.
+    # Ballast leaves about 1.5 MB: the run's file and its write-ahead log outgrow that in a few
+    # generations (the whole run's file is about 2.4 MB; results are committed in groups, so its
+    # write-ahead log stays small).
     ballast = small_disk / "ballast"
-    ballast.write_bytes(b"\0" * (13 * MB))
+    ballast.write_bytes(b"\0" * (16 * MB - 3 * MB // 2))
     db = small_disk / "run.db"
     port = free_port()
     cmd = _master(db, cfg_file, port)
