@@ -183,7 +183,8 @@ def test_master_refuses_a_missing_or_read_only_volume(image: str) -> None:
 
 
 @pytest.mark.skipif(os.environ.get("DW_CHECK_OTHER_VERSION") != "1",
-                    reason="opt-in (DW_CHECK_OTHER_VERSION=1): it builds a second image; not yet run against the master's refusal of such workers")
+                    reason="opt-in (DW_CHECK_OTHER_VERSION=1): it builds a second image; not yet run against "
+                           "the master's refusal of such workers")
 def test_a_worker_of_another_version_is_refused_and_the_run_goes_on(cluster: Cluster, other_image: str,
                                                                     reference: Reference, tmp_path: Path) -> None:
     """What the issue asks, not what the master does today: today each of the other version's jobs

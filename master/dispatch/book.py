@@ -88,8 +88,8 @@ class DispatchEvent:
     kinds: leased, reissued (detail: worker-lost, lease-expired, failed, reply-failed,
     incompatible-worker), accepted,
     duplicate, dropped (detail: the reason), held (results before the first batch), worker-joined,
-    worker-left, worker-excluded (detail: its error), config-served, submitted, cancelled, parked (the dispatcher's: a job request left
-    waiting for work); spot checks: spot-check-queued (worker: the
+    worker-left, worker-excluded (detail: its error), config-served, submitted, cancelled, parked
+    (the dispatcher's: a job request left waiting for work); spot checks: spot-check-queued (worker: the
     first, A), spot-check-ok (worker: the checker B, detail: A), spot-check-mismatch (worker: B,
     detail: "A vs B: field (value vs value)"), spot-unchecked (worker: A, detail: no-other-worker
     or no-taker).
