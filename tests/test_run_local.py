@@ -286,7 +286,8 @@ def test_a_killed_run_takes_its_local_workers_with_it(tmp_path):
         tree += _worker_tree(proc, 2)
         proc.kill()
         assert proc.wait(timeout=30) == -signal.SIGKILL
-        assert wait_gone(tree, 60) == [], "processes of the run's workers outlived it"
+        left = wait_gone(tree, 60)
+        assert left == [], ("processes of the run's workers outlived it", (tmp_path / "run.err").read_text()[-3000:])
 
 
 def test_a_run_whose_terminal_goes_away_stops_cleanly_and_resumes(tmp_path, reference):

@@ -123,15 +123,34 @@ def _die_with_parent(parent: int) -> bool:
     return os.getppid() == parent
 
 
+def _watch_parent(parent: int, period_s: float = 1.0) -> None:
+    """Send this process SIGTERM once process `parent` is no longer its parent, checked every period_s.
+
+    The kernel's death signal should do this at once; the watch is there for when it does not
+    arrive (a CI run once left a service alive 60 s after its master's SIGKILL, cause unknown), so a
+    dead master's workers stop within about a second either way.
+    """
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(period_s)
+        log.warning("parent process %d is gone; stopping", parent)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
 def _child_main(opts: WorkerOptions, parent: int, level: int) -> None:
     logging.basicConfig(level=level, format=f"%(asctime)s worker[{os.getpid()}] %(levelname)s %(message)s")
     if not _die_with_parent(parent):
         return
+    _watch_parent(parent)
     sys.exit(serve_process(opts))
 
 
-def _supervise(opts: WorkerOptions, processes: int) -> int:
-    """Start `processes` evaluating processes, restart those that die, stop all on a signal."""
+def _supervise(opts: WorkerOptions, processes: int, parent: int | None = None) -> int:
+    """Start `processes` evaluating processes, restart those that die, stop all on a signal or, given
+    `parent`, once that process is no longer this one's parent (checked each second, as a second
+    line behind the kernel's death signal)."""
     from demewalk.worker import service as this  # picklable by module name even when run as __main__
 
     ctx = multiprocessing.get_context("spawn")  # no fork after zenoh's threads exist
@@ -150,6 +169,9 @@ def _supervise(opts: WorkerOptions, processes: int) -> int:
     delay = [1.0] * processes
     while not stop.is_set():
         multiprocessing.connection.wait([c.sentinel for c in children], timeout=1.0)
+        if parent is not None and os.getppid() != parent:
+            log.warning("parent process %d is gone; stopping the evaluating processes", parent)
+            break
         for i, c in enumerate(children):
             if c.is_alive() or stop.is_set():
                 continue
@@ -160,6 +182,7 @@ def _supervise(opts: WorkerOptions, processes: int) -> int:
             if stop.wait(delay[i]):
                 break
             children[i], started[i] = start(), time.monotonic()
+    log.info("stopping %d evaluating process(es)", len(children))
     for c in children:
         if c.is_alive() and c.pid is not None:
             os.kill(c.pid, signal.SIGTERM)
@@ -176,12 +199,14 @@ def run_worker(
     connect: Sequence[str],
     processes: int = 1,
     evaluate_factory: str | EvaluatorFactory = DEFAULT_FACTORY,
+    parent: int | None = None,
     **options: Any,
 ) -> int:
     """`demewalk worker`: N evaluating processes, each with its own session; returns the exit code.
 
     options are WorkerOptions fields (mode, listen, runs, prefetch, wait_s, lease_s, ...). With
     processes > 1 the factory must be importable by a fresh process ("module:function" is safest).
+    Given `parent` (a process id), the workers stop once that process is no longer this one's parent.
     """
     if processes < 1:
         raise ValueError(f"processes={processes} must be at least 1")
@@ -190,8 +215,10 @@ def run_worker(
     opts = WorkerOptions(connect=tuple(connect), factory=evaluate_factory, **options)
     opts = replace(opts, listen=tuple(opts.listen), runs=tuple(opts.runs))
     if processes == 1:
+        if parent is not None:
+            _watch_parent(parent)
         return serve_process(opts)
-    return _supervise(opts, processes)
+    return _supervise(opts, processes, parent)
 
 
 # -- local runs ----------------------------------------------------------------------------------
@@ -282,8 +309,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                     args.parent, os.getppid())
         return 0
     return run_worker(
-        args.connect, args.processes, args.factory, mode=args.mode, listen=args.listen, runs=args.runs,
-        prefetch=args.prefetch, wait_s=args.wait, lease_s=args.lease, config_file=args.zenoh_config,
+        args.connect, args.processes, args.factory, parent=args.parent, mode=args.mode, listen=args.listen,
+        runs=args.runs, prefetch=args.prefetch, wait_s=args.wait, lease_s=args.lease, config_file=args.zenoh_config,
     )
 
 
