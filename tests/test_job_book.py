@@ -291,30 +291,40 @@ def test_the_jobs_checked_do_not_depend_on_workers_or_arrival_order() -> None:
     assert 0 < len(first) < 20
 
 
-def test_a_checked_result_is_held_and_its_check_never_leased_to_the_first_worker() -> None:
+def test_a_checked_job_goes_to_two_workers_at_once_and_never_twice_to_one() -> None:
+    """Spot checks beside the work: a checked job's two copies are out before either result is in,
+    each on another worker; the first result is held until the other comes."""
     b = spot_book(3)
     ids = [j.job_id for j in b.jobs]
-    (job,) = b.book.take("wA", 1, now=1.0)
+    assert b.book.n_queued == 6
+    assert b.ids("wA", 5, now=1.0) == ids  # one copy of each; the others keep their places
+    assert b.book.n_queued == 3 and not b.book.available_to("wA") and b.book.available_to("wB")
+    assert b.ids("wA", 5, now=1.0) == []
+    assert b.ids("wB", 5, now=1.5) == ids  # the checks run beside the first copies
+    st = b.book.stats(now=1.5, elapsed_s=1.5)
+    assert (st.jobs_queued, st.jobs_in_flight, st.jobs_done) == (0, 3, 0)
+    job = b.jobs[0]
     assert b.book.accept(result(job, "wA"), "wA", now=2.0) == "accepted"
-    assert b.delivered() == []  # held until the check
-    assert b.batch.remaining == 3
-    assert b.book.available_to("wA") and b.book.n_queued == 3
-    assert b.ids("wA", 5, now=3.0) == ids[1:]  # everything but the check of its own result
-    assert b.ids("wA", 5, now=3.0) == [] and not b.book.available_to("wA")
-    assert b.book.available_to("wB")
-    assert b.ids("wB", 5, now=4.0) == [job.job_id]
+    assert b.delivered() == [] and b.batch.remaining == 3  # held until the check's result
+    assert b.book.accept(result(job, "wB"), "wB", now=2.5) == "accepted"
+    assert b.delivered() == [result(job, "wA")]
     assert [(e.job_id, e.worker) for e in b.kinds("spot-check-queued")] == [(job.job_id, "wA")]
 
+    side = spot_book(2, workers=("wA", "wB", "wC"))
+    first = [side.ids(w, 1, now=0.0) for w in ("wA", "wB", "wC")]
+    assert first == [[ids[0]], [ids[0]], [ids[1]]]  # the two copies side by side in the queue
 
-def test_a_check_goes_before_the_jobs_and_reissues_waiting_in_the_queue() -> None:
-    b = spot_book(4)
+
+def test_a_held_results_check_goes_first_and_reissues_before_the_rest() -> None:
+    b = spot_book(4, workers=("wA", "wB", "wC"))
     ids = [j.job_id for j in b.jobs]
-    b.ids("wB", 2, now=1.0)  # ids 0, 1
-    b.book.expire(now=1.0 + LEASE_S)  # both issued again, at the front
-    (job,) = b.book.take("wA", 1, now=12.0)
-    (other,) = {ids[0], ids[1]} - {job.job_id}
-    assert b.book.accept(result(job, "wA"), "wA", now=13.0) == "accepted"
-    assert b.ids("wB", 3, now=14.0) == [job.job_id, other, ids[2]]  # the check, the re-issued job, the rest
+    assert b.ids("wA", 3, now=1.0) == ids[:3]
+    assert b.book.accept(result(b.jobs[2], "wA"), "wA", now=2.0) == "accepted"
+    assert b.ids("wB", 4, now=3.0) == [ids[2], ids[0], ids[1], ids[3]]  # the check first, then in order
+    b.book.expire(now=1.0 + LEASE_S)  # wA's leases of jobs 0 and 1 run out: their copies go first
+    assert [(e.job_id, e.detail) for e in b.kinds("reissued")] == [(ids[0], "lease-expired"),
+                                                                    (ids[1], "lease-expired")]
+    assert b.ids("wC", 3, now=11.5) == [ids[1], ids[0], ids[3]]
 
 
 def test_equal_results_are_delivered_once_as_the_first_worker_sent_it() -> None:

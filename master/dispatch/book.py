@@ -23,18 +23,20 @@ calling methods (tests/test_job_book.py). The rules:
   the job is queued again without counting as a failure; before that it counts, so that a config
   no worker can build still ends the run after max_failures;
 * spot checks (spot_fraction > 0): a job chosen by spot.selected (the run and job id alone) is
-  evaluated twice. Its first valid result, from worker A, is held (the batch's reader does not
-  get it yet) and the job is queued again, at the front, as a check that only a worker other than
-  A may lease; if another worker already holds a lease of it (A's copy came late), that lease is
-  the check. Leases, expiry, failures and leaving workers apply to a check as to any job, and a
-  later copy from A is a "duplicate". The first result from any other worker B is compared with
-  A's bit for bit (spot.first_difference): equal, A's result is delivered ("spot-check-ok");
-  different ("spot-check-mismatch", logged with the job, A, B and the field), policy "warn"
-  delivers A's result and policy "stop" gives the reader a SpotCheckMismatch instead. A check is
-  given up and A's result delivered unchecked ("spot-unchecked") when no other worker could take
-  it: none is alive that has asked for jobs, when it would be queued or, later, when workers
-  leave; or none has taken it lease_s after it was queued (a hung worker that keeps its token).
-  A single worker's run never waits on a check.
+  evaluated twice, by two different workers, at the same time: it is queued as two copies, side by
+  side, and no worker leases both (a worker skips a copy it may not take, which keeps its place
+  for the next one). The first valid result, from worker A, is held (the batch's reader does not
+  get it yet); a copy of the job still queued then goes to the front, and only a worker other
+  than A may lease it. Leases, expiry, failures and leaving workers apply to each copy as to any
+  job, and a later copy from A is a "duplicate". The first result from any other worker B is
+  compared with A's bit for bit (spot.first_difference): equal, A's result is delivered
+  ("spot-check-ok"); different ("spot-check-mismatch", logged with the job, A, B and the field),
+  policy "warn" delivers A's result and policy "stop" gives the reader a SpotCheckMismatch
+  instead. A check is given up and A's result delivered unchecked ("spot-unchecked") when no
+  other worker could take it: none holds a copy and none is alive that has asked for jobs, when
+  A's result arrives or, later, when workers leave; or no copy is in flight and none has been
+  taken lease_s after it was queued (a hung worker that keeps its token). A single worker's run
+  never waits on a check.
 
 The book never changes a job or a result, so the run's outcome does not depend on it. It is not
 thread-safe: one thread (the dispatcher's) owns it. What it does is told to `notify` as a
@@ -123,18 +125,17 @@ class DispatchStats:
     spot_mismatch_workers: tuple[str, ...] = ()  # every worker on either side of a mismatch
 
 
-_QUEUED, _LEASED, _DONE = "queued", "leased", "done"
-
-
 @dataclass(slots=True)
 class _Entry:
     job: EvalJob
-    state: str = _QUEUED
-    worker: str = ""
-    seq: int = 0  # lease number: a stale heap entry has an older one
+    needed: int = 1  # results wanted, each from another worker: 2 for a spot-checked job
+    queued: int = 0  # copies waiting to be leased
+    leases: dict[str, int] = field(default_factory=dict)  # worker -> its lease's number
+    done: bool = False
     errors: list[str] = field(default_factory=list)
     held: EvalResult | None = None  # a spot check's first result, waiting for the check's
     first: str = ""  # the worker that sent `held`, which may not take the check
+    wait_seq: int = 0  # the number of the held result's wait for a taker
 
 
 @dataclass(slots=True)
@@ -196,25 +197,28 @@ class JobBook:
         self._notify = notify
         self._batch: Batch | None = None
         self._previous: frozenset[str] = frozenset()  # ids of the batch before, for "duplicate"
-        self._queue: collections.deque[str] = collections.deque()  # may hold stale ids: see take
-        self._n_queued = 0
-        self._leases: list[tuple[float, int, str]] = []  # heap of (deadline, seq, job id)
+        # The queue holds job ids, one per queued copy, and may hold more (stale ones, skipped):
+        # an entry's `queued` says how many of its copies are really waiting.
+        self._queue: collections.deque[str] = collections.deque()
+        self._n_queued = 0  # queued copies of open jobs
+        self._n_open = 0  # jobs of the batch without an outcome
+        self._n_leased = 0  # of those, the ones with a copy in flight
+        self._leases: list[tuple[float, int, str, str]] = []  # heap of (deadline, seq, job id, worker)
         self._by_worker: dict[str, set[str]] = collections.defaultdict(set)
+        # Open jobs with a queued copy that some worker may not take (it holds a copy, or sent the
+        # held result): the few that availability must look at. Held: open jobs with a held result.
+        self._restricted: set[str] = set()
+        self._held: set[str] = set()
+        self._check_waits: list[tuple[float, int, str]] = []  # heap of (deadline, seq, job id)
         self._alive: set[str] = set()
         self._seq = itertools.count(1)
         self._accept_times: collections.deque[float] = collections.deque()
         self._reissued = 0
         self._accepted = 0
         self._ever_submitted = False
-        # Spot checks. A queued check waits in _checks (not _queue: its first worker may not take
-        # it), counted in _n_queued and, by its first worker, in _checks_of; _check_waits holds
-        # when each queued check is given up untaken, as (deadline, seq, job id).
-        self._checks: collections.deque[str] = collections.deque()  # may hold stale ids, like _queue
-        self._checks_of: collections.Counter[str] = collections.Counter()
-        self._check_waits: list[tuple[float, int, str]] = []
         self._askers: set[str] = set()  # workers that asked this book for jobs
         self._excluded: dict[str, str] = {}  # workers that cannot evaluate this run: their error
-        self._clock = float("-inf")  # the latest `now` given: times a check re-queued by a leaving worker
+        self._clock = float("-inf")  # the latest `now` given: times a wait begun by a leaving worker
         self._spot_checked = 0
         self._spot_mismatches = 0
         self._spot_unchecked = 0
@@ -240,20 +244,24 @@ class JobBook:
 
     @property
     def n_queued(self) -> int:
-        """Jobs of the current batch waiting to be leased (spot checks included)."""
+        """Copies of the current batch's jobs waiting to be leased (a spot-checked job has two)."""
         return self._n_queued
 
     def available_to(self, worker: str) -> bool:
-        """Whether a request from `worker` now would get a job (queued checks of its own results do not count)."""
-        return worker not in self._excluded and self._n_queued - self._checks_of[worker] > 0
+        """Whether a request from `worker` now would get a job (copies it may not take do not count)."""
+        if worker in self._excluded or self._n_queued == 0 or self._batch is None:
+            return False
+        entries = self._batch.entries
+        barred = sum(entries[j].queued for j in self._restricted if self._barred(entries[j], worker))
+        return self._n_queued > barred
 
     def excluded(self, worker: str) -> str | None:
         """Why `worker` gets no jobs of this run (it reported it cannot evaluate them), or None."""
         return self._excluded.get(worker)
 
     def next_expiry(self) -> float | None:
-        """When the soonest lease (or wait of a queued check) may run out (monotonic s; it may since
-        have ended), None with none."""
+        """When the soonest lease (or wait of a held result for its check) may run out (monotonic s;
+        it may since have ended), None with none."""
         soonest = [h[0][0] for h in (self._leases, self._check_waits) if h]
         return min(soonest) if soonest else None
 
@@ -267,8 +275,8 @@ class JobBook:
             workers=tuple(sorted(self._alive)),
             jobs_total=len(b.entries) if b else 0,
             jobs_done=len(b.entries) - b.remaining if b else 0,
-            jobs_queued=self._n_queued,
-            jobs_in_flight=sum(len(v) for v in self._by_worker.values()),
+            jobs_queued=self._n_open - self._n_leased,
+            jobs_in_flight=self._n_leased,
             reissued_total=self._reissued,
             accepted_total=self._accepted,
             evals_per_s=len(self._accept_times) / span,
@@ -281,11 +289,16 @@ class JobBook:
 
     # -- batches ------------------------------------------------------------------------------
     def submit(self, batch: Batch) -> None:
-        """Make `batch` the current one, its jobs queued in order; the batch before is retired."""
+        """Make `batch` the current one, its jobs queued in order (a spot-checked job's two copies side
+        by side); the batch before is retired."""
         self._retire()
         self._batch = batch
-        self._queue.extend(batch.entries)
-        self._n_queued = len(batch.entries)
+        for job_id, e in batch.entries.items():
+            e.needed = 2 if selected(self.run_id, job_id, self.spot_fraction) else 1
+            e.queued = e.needed
+            self._queue.extend([job_id] * e.needed)
+            self._n_queued += e.needed
+        self._n_open = len(batch.entries)
         self._emit("submitted", detail=str(len(batch.entries)))
         self._ever_submitted = True
 
@@ -302,17 +315,53 @@ class JobBook:
             self._previous = frozenset(self._batch.entries)
         self._batch = None
         self._queue.clear()
-        self._n_queued = 0
+        self._n_queued = self._n_open = self._n_leased = 0
         self._leases.clear()
         self._by_worker.clear()
-        self._checks.clear()
-        self._checks_of.clear()
+        self._restricted.clear()
+        self._held.clear()
         self._check_waits.clear()
+
+    # -- copies -------------------------------------------------------------------------------
+    @staticmethod
+    def _barred(e: _Entry, worker: str) -> bool:
+        """Whether `worker` may not lease a copy of e: it holds one, or sent e's held result."""
+        return worker in e.leases or worker == e.first
+
+    def _mark(self, e: _Entry) -> None:
+        """Keep e's place in `_restricted` true after a change to its copies."""
+        job_id = e.job.job_id
+        if not e.done and e.queued > 0 and (e.leases or e.first):
+            self._restricted.add(job_id)
+        else:
+            self._restricted.discard(job_id)
+
+    def _want(self, e: _Entry, front: bool) -> None:
+        """Queue as many copies of open entry e as it still needs (results wanted, less the held one
+        and the copies in flight); with `front`, its queued copies go to the front."""
+        want = max(0, e.needed - (e.held is not None) - len(e.leases))
+        if front:  # every queued copy moves up; its old places in the deque go stale
+            self._queue.extendleft([e.job.job_id] * want)
+        elif want > e.queued:
+            self._queue.extend([e.job.job_id] * (want - e.queued))
+        self._n_queued += want - e.queued
+        e.queued = want
+        self._mark(e)
+        if e.held is not None and e.queued > 0 and not e.leases:
+            # The check waits for a taker, for lease_s at most (a hung worker may keep its token).
+            e.wait_seq = next(self._seq)
+            heapq.heappush(self._check_waits, (self._clock + self.lease_s, e.wait_seq, e.job.job_id))
+
+    def _drop_lease(self, e: _Entry, worker: str) -> None:
+        if e.leases.pop(worker, None) is not None:
+            self._by_worker[worker].discard(e.job.job_id)
+            if not e.leases:
+                self._n_leased -= 1
 
     # -- leases -------------------------------------------------------------------------------
     def take(self, worker: str, capacity: int, now: float) -> list[EvalJob]:
-        """Lease up to min(capacity, max_batch) queued jobs to `worker` until now + lease_s, front first
-        (spot checks first, except those of its own results)."""
+        """Lease up to min(capacity, max_batch) queued jobs to `worker` until now + lease_s, front first;
+        a copy it may not take (of a job it holds, or the check of its own result) keeps its place."""
         self._tick(now)
         self._askers.add(worker)
         batch = self._batch
@@ -320,30 +369,30 @@ class JobBook:
         if batch is None or worker in self._excluded:
             return taken
         n = min(capacity, self.max_batch)
-        if self._checks and n > 0:
-            kept: list[str] = []  # checks of this worker's own results, left in their order
-            while self._checks and len(taken) < n:
-                job_id = self._checks.popleft()
-                e = batch.entries.get(job_id)
-                if e is None or e.state != _QUEUED or e.held is None:
-                    continue  # stale
-                if e.first == worker:
-                    kept.append(job_id)
-                    continue
-                self._checks_of[e.first] -= 1
-                taken.append(self._lease(e, worker, now))
-            self._checks.extendleft(reversed(kept))
+        kept: dict[str, None] = {}  # ids of copies it may not take, in their order
         while self._queue and len(taken) < n:
-            e = batch.entries.get(self._queue.popleft())
-            if e is None or e.state != _QUEUED or e.held is not None:
-                continue  # stale: this id was leased or done since it was queued, or is a check now
+            job_id = self._queue.popleft()
+            e = batch.entries.get(job_id)
+            if e is None or e.done or e.queued == 0:
+                continue  # stale: leased or done since it was queued
+            if self._barred(e, worker):
+                kept[job_id] = None
+                continue
             taken.append(self._lease(e, worker, now))
+        for job_id in reversed(kept):
+            e = batch.entries[job_id]
+            self._queue.extendleft([job_id] * e.queued)
         return taken
 
     def _lease(self, e: _Entry, worker: str, now: float) -> EvalJob:
-        e.state, e.worker, e.seq = _LEASED, worker, next(self._seq)
+        seq = next(self._seq)
+        if not e.leases:
+            self._n_leased += 1
+        e.leases[worker] = seq
+        e.queued -= 1
         self._n_queued -= 1
-        heapq.heappush(self._leases, (now + self.lease_s, e.seq, e.job.job_id))
+        self._mark(e)
+        heapq.heappush(self._leases, (now + self.lease_s, seq, e.job.job_id, worker))
         self._by_worker[worker].add(e.job.job_id)
         self._emit("leased", e.job.job_id, worker)
         return e.job
@@ -352,39 +401,35 @@ class JobBook:
         """Queue again the jobs leased to `worker` by a reply that never reached it."""
         for job in jobs:
             e = self._batch.entries.get(job.job_id) if self._batch else None
-            if e is not None and e.state == _LEASED and e.worker == worker:
-                self._requeue(e, "reply-failed")
+            if e is not None and not e.done and worker in e.leases:
+                self._requeue(e, worker, "reply-failed")
 
     def expire(self, now: float) -> None:
-        """Issue again every job whose lease has run out by `now`; give up the checks nobody took."""
+        """Issue again every copy whose lease has run out by `now`; give up the checks nobody took."""
         self._tick(now)
         batch = self._batch
         while self._leases and self._leases[0][0] <= now:
-            _, seq, job_id = heapq.heappop(self._leases)
+            _, seq, job_id, worker = heapq.heappop(self._leases)
             e = batch.entries.get(job_id) if batch else None
-            if e is not None and e.state == _LEASED and e.seq == seq:
-                log.warning("lease of job %s on worker %s expired; issuing it again", job_id, e.worker)
-                self._requeue(e, "lease-expired")
+            if e is not None and not e.done and e.leases.get(worker) == seq:
+                log.warning("lease of job %s on worker %s expired; issuing it again", job_id, worker)
+                self._requeue(e, worker, "lease-expired")
         while self._check_waits and self._check_waits[0][0] <= now:
             _, seq, job_id = heapq.heappop(self._check_waits)
             e = batch.entries.get(job_id) if batch else None
-            if e is not None and e.state == _QUEUED and e.held is not None and e.seq == seq:
+            if e is not None and not e.done and e.held is not None and not e.leases and e.wait_seq == seq:
                 self._unchecked(e, "no-taker")
 
-    def _requeue(self, e: _Entry, reason: str) -> None:
-        """Issue a leased job again (a check as a check, unless no other worker could take it)."""
+    def _requeue(self, e: _Entry, worker: str, reason: str) -> None:
+        """Issue again the copy of open entry e leased to `worker` (first out: re-issued jobs hold up
+        the generation), unless it was a check that no other worker could take now."""
         self._reissued += 1
         self._emit("reissued", e.job.job_id, detail=reason)
-        if e.held is not None and not self._has_checker(e.first):
+        self._drop_lease(e, worker)
+        if e.held is not None and not e.leases and not self._has_checker(e.first):
             self._unchecked(e, "no-other-worker")
             return
-        self._by_worker[e.worker].discard(e.job.job_id)
-        e.state, e.worker = _QUEUED, ""
-        self._n_queued += 1
-        if e.held is not None:
-            self._queue_check(e)
-        else:
-            self._queue.appendleft(e.job.job_id)  # re-issued jobs hold up the generation: first out
+        self._want(e, front=True)
 
     # -- workers ------------------------------------------------------------------------------
     def worker_joined(self, worker: str) -> None:
@@ -395,20 +440,21 @@ class JobBook:
             self._emit("worker-joined", worker=worker)
 
     def worker_left(self, worker: str) -> None:
-        """A worker's token went: every job it holds is issued again; checks left without a taker are given up."""
+        """A worker's token went: every copy it holds is issued again; checks left without a taker are given up."""
         self._alive.discard(worker)
         log.info("worker %s left", worker)
         self._emit("worker-left", worker=worker)
         batch = self._batch
-        for job_id in sorted(self._by_worker.pop(worker, set())):
+        for job_id in sorted(self._by_worker.get(worker, set())):
             e = batch.entries.get(job_id) if batch else None
-            if e is not None and e.state == _LEASED and e.worker == worker:
+            if e is not None and not e.done and worker in e.leases:
                 log.warning("worker %s left holding job %s; issuing it again", worker, job_id)
-                self._requeue(e, "worker-lost")
-        if batch is not None and self._checks:
-            for job_id in dict.fromkeys(self._checks):
-                e = batch.entries.get(job_id)
-                if e is not None and e.state == _QUEUED and e.held is not None and not self._has_checker(e.first):
+                self._requeue(e, worker, "worker-lost")
+        self._by_worker.pop(worker, None)
+        if batch is not None:
+            for job_id in sorted(self._held):
+                e = batch.entries[job_id]
+                if not e.done and not e.leases and not self._has_checker(e.first):
                     self._unchecked(e, "no-other-worker")
 
     # -- outcomes -----------------------------------------------------------------------------
@@ -425,12 +471,13 @@ class JobBook:
                         res.job_id, worker, seeds, e.job.trial_seeds)
             self._emit("dropped", res.job_id, worker, "rejected")
             return "rejected"
+        if e.held is not None and worker == e.first:
+            self._emit("duplicate", res.job_id, worker)  # the first worker's copy again
+            return "duplicate"
+        self._drop_lease(e, worker)
         if e.held is not None:
-            if worker == e.first:
-                self._emit("duplicate", res.job_id, worker)  # the first worker's copy again
-                return "duplicate"
             self._compare(e, res, worker)
-        elif selected(self.run_id, res.job_id, self.spot_fraction):
+        elif e.needed > 1:
             self._hold(e, res, worker)
         else:
             self._deliver(e, res, worker)
@@ -452,29 +499,16 @@ class JobBook:
         return any(w != first and w in self._askers and w not in self._excluded for w in self._alive)
 
     def _hold(self, e: _Entry, res: EvalResult, worker: str) -> None:
-        """The first result of a job chosen for a spot check: held, and the job queued as a check."""
-        if not self._has_checker(worker):
+        """The first result of a job chosen for a spot check: held until another worker's copy comes."""
+        if not e.leases and not self._has_checker(worker):
             self._spot_unchecked += 1
             self._emit("spot-unchecked", res.job_id, worker, "no-other-worker")
             self._deliver(e, res, worker)
             return
         e.held, e.first = res, worker
+        self._held.add(e.job.job_id)
         self._emit("spot-check-queued", res.job_id, worker)
-        if e.state == _LEASED and e.worker != worker:
-            return  # another worker holds a lease of it (this copy came late): its result is the check
-        if e.state == _LEASED:
-            self._by_worker[worker].discard(e.job.job_id)
-            e.state, e.worker = _QUEUED, ""
-            self._n_queued += 1
-        # else queued (issued again, waiting): its id in _queue is now stale, it waits as a check
-        self._queue_check(e)
-
-    def _queue_check(self, e: _Entry) -> None:
-        """A queued entry with a held result: at the front of the checks, given up if untaken by lease_s."""
-        e.seq = next(self._seq)
-        self._checks.appendleft(e.job.job_id)
-        self._checks_of[e.first] += 1
-        heapq.heappush(self._check_waits, (self._clock + self.lease_s, e.seq, e.job.job_id))
+        self._want(e, front=True)  # a copy not yet taken is now what the generation waits on
 
     def _unchecked(self, e: _Entry, reason: str) -> None:
         """Give up the check of e: its held result is delivered as it is."""
@@ -508,12 +542,12 @@ class JobBook:
         self._batch.out.put(SpotCheckMismatch(res.job_id, first, worker, diff.path))
 
     def fail(self, fail: JobFailure, worker: str) -> AckStatus:
-        """A failure report from `worker`: the job is issued again, or given up after max_failures."""
+        """A failure report from `worker`: its copy is issued again, or the job given up after max_failures."""
         e = self._lookup(fail.run_id, fail.job_id, worker, "a failure")
         if isinstance(e, str):
             return e
-        if e.state != _LEASED or e.worker != worker:
-            # Only the worker holding a job can fail it: a failure from anyone else (a copy whose
+        if worker not in e.leases:
+            # Only a worker holding a copy can fail it: a failure from anyone else (a copy whose
             # lease ran out, or forged bytes naming a guessable job id) must not stop the run.
             log.warning("ignored a failure of job %s from %s, which does not hold it", fail.job_id, worker)
             self._emit("dropped", fail.job_id, worker, "not-holder")
@@ -525,7 +559,7 @@ class JobBook:
                             fail.error)
                 self._emit("worker-excluded", fail.job_id, worker, fail.error[:200])
             if self._accepted > 0:  # others build this config: the job is not at fault
-                self._requeue(e, "incompatible-worker")
+                self._requeue(e, worker, "incompatible-worker")
                 return "accepted"
         log.warning("job %s failed on worker %s: %s", fail.job_id, worker, fail.error)
         e.errors.append(f"{worker}: {fail.error}")
@@ -534,7 +568,7 @@ class JobBook:
             assert self._batch is not None
             self._batch.out.put(JobFailedError(fail.job_id, e.errors))
         else:
-            self._requeue(e, "failed")
+            self._requeue(e, worker, "failed")
         return "accepted"
 
     def _lookup(self, run_id: str, job_id: str, worker: str, what: str) -> _Entry | AckStatus:
@@ -550,17 +584,18 @@ class JobBook:
             log.warning("dropped %s for unknown job %s (worker %s)", what, job_id, worker)
             self._emit("dropped", job_id, worker, "unknown-job")
             return "unknown-job"
-        if e.state == _DONE:
+        if e.done:
             self._emit("duplicate", job_id, worker)
             return "duplicate"
         return e
 
     def _settle(self, e: _Entry) -> None:
-        """Take a job out of the queue and its lease: it has an outcome."""
-        if e.state == _LEASED:
-            self._by_worker[e.worker].discard(e.job.job_id)
-        elif e.state == _QUEUED:
-            self._n_queued -= 1  # its id stays in the deque, stale
-            if e.held is not None:
-                self._checks_of[e.first] -= 1
-        e.state = _DONE
+        """Take a job out of the queue and its leases: it has an outcome."""
+        for worker in list(e.leases):
+            self._drop_lease(e, worker)
+        self._n_queued -= e.queued  # its ids stay in the deque, stale
+        e.queued = 0
+        e.done = True
+        self._n_open -= 1
+        self._restricted.discard(e.job.job_id)
+        self._held.discard(e.job.job_id)
