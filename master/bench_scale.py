@@ -14,7 +14,8 @@ generations' evaluations were deleted, then waits the life cycle's measured time
 itself is not replayed: its outcome is the stored next generation). Efficiency is one process's
 work (every trial's walk, and each generation's conditions' pre-walks once) divided by N times the
 replay's wall time; `efficiency_today` is the same replay with every option of the cluster work off
-(pre-walks simulated by every worker, five-trial jobs, jobs in id order, no look-ahead).
+(pre-walks simulated by every worker, five-trial jobs, jobs in id order, no look-ahead, a spot
+check's second evaluation issued only after its first result).
 """
 
 from __future__ import annotations
@@ -262,7 +263,7 @@ def bench_scale(archive: Path, workers: Sequence[int], first: int = 600, last: i
             "lifecycle_s": round(lifecycle_s, 4), "by_workers": {},
         }
         new = DispatchOptions(spot_fraction=0.02, share_prewalks=True, trial_jobs="auto")
-        old = DispatchOptions(spot_fraction=0.02, share_prewalks=False, trial_jobs="off")
+        old = DispatchOptions(spot_fraction=0.02, spot_beside=False, share_prewalks=False, trial_jobs="off")
         for n in workers:
             row = replay_once(replay, n, costs, new, longest_first=True, foresee=True, lifecycle_s=lifecycle_s)
             if today:

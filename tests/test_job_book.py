@@ -315,6 +315,21 @@ def test_a_checked_job_goes_to_two_workers_at_once_and_never_twice_to_one() -> N
     assert first == [[ids[0]], [ids[0]], [ids[1]]]  # the two copies side by side in the queue
 
 
+def test_with_checks_after_the_work_the_check_is_queued_only_once_the_first_result_is_in() -> None:
+    """spot_beside off (the dispatch before checks went beside the work, for `bench scale`'s today)."""
+    b = spot_book(3, spot_beside=False)
+    ids = [j.job_id for j in b.jobs]
+    assert b.book.n_queued == 3
+    (job,) = b.book.take("wA", 1, now=1.0)
+    assert b.ids("wB", 1, now=1.0) == [ids[1]]  # no copy of job 0 beside it
+    assert b.book.accept(result(job, "wA"), "wA", now=2.0) == "accepted"
+    assert b.delivered() == [] and b.book.n_queued == 2
+    assert b.ids("wA", 5, now=3.0) == [ids[2]]  # everything but the check of its own result
+    assert b.ids("wB", 5, now=4.0) == [job.job_id]
+    assert b.book.accept(result(job, "wB"), "wB", now=5.0) == "accepted"
+    assert b.delivered() == [result(job, "wA")]
+
+
 def test_a_held_results_check_goes_first_and_reissues_before_the_rest() -> None:
     b = spot_book(4, workers=("wA", "wB", "wC"))
     ids = [j.job_id for j in b.jobs]

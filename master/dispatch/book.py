@@ -168,7 +168,8 @@ class JobBook:
     lease_s: how long a worker may hold a job (s); max_batch: the most jobs one request takes;
     max_failures: failures of one job before it is given up; rate_window_s: the window of
     evals_per_s (s); spot_fraction: the fraction of jobs spot-checked, in [0, 1] (0: none);
-    on_mismatch: what a spot check's mismatch does ("warn" or "stop").
+    on_mismatch: what a spot check's mismatch does ("warn" or "stop"); spot_beside: a check's copy
+    goes out with the first (off: only once the first result is in, as before it was beside).
     """
 
     def __init__(
@@ -181,6 +182,7 @@ class JobBook:
         rate_window_s: float = 30.0,
         spot_fraction: float = 0.0,
         on_mismatch: MismatchPolicy = "warn",
+        spot_beside: bool = True,
         notify: Notify | None = None,
     ) -> None:
         if lease_s <= 0:
@@ -194,6 +196,7 @@ class JobBook:
         self.rate_window_s = rate_window_s
         self.spot_fraction = check_fraction(spot_fraction)
         self.on_mismatch = on_mismatch
+        self.spot_beside = spot_beside
         self._notify = notify
         self._batch: Batch | None = None
         self._previous: frozenset[str] = frozenset()  # ids of the batch before, for "duplicate"
@@ -294,7 +297,7 @@ class JobBook:
         self._retire()
         self._batch = batch
         for job_id, e in batch.entries.items():
-            e.needed = 2 if selected(self.run_id, job_id, self.spot_fraction) else 1
+            e.needed = 2 if self.spot_beside and selected(self.run_id, job_id, self.spot_fraction) else 1
             e.queued = e.needed
             self._queue.extend([job_id] * e.needed)
             self._n_queued += e.needed
@@ -477,7 +480,8 @@ class JobBook:
         self._drop_lease(e, worker)
         if e.held is not None:
             self._compare(e, res, worker)
-        elif e.needed > 1:
+        elif e.needed > 1 or (not self.spot_beside and selected(self.run_id, res.job_id, self.spot_fraction)):
+            e.needed = 2
             self._hold(e, res, worker)
         else:
             self._deliver(e, res, worker)

@@ -13,12 +13,14 @@ from demewalk.master.dispatch.spot import POLICIES, MismatchPolicy, check_fracti
 @dataclass(frozen=True, slots=True)
 class DispatchOptions:
     """spot_fraction and on_mismatch: the share of jobs evaluated twice and compared, and what a
-    difference does (book.py); share_prewalks: each trial condition's pre-walk simulated once and
-    served (prewalks.py), claim_s how long a claim on one holds (s); trial_jobs: one job per trial
-    (split.py). ValueError for a value out of range."""
+    difference does; spot_beside: the second evaluation issued with the first (book.py);
+    share_prewalks: each trial condition's pre-walk simulated once and served (prewalks.py), claim_s
+    how long a claim on one holds (s); trial_jobs: one job per trial (split.py). ValueError for a
+    value out of range."""
 
     spot_fraction: float = 0.0
     on_mismatch: MismatchPolicy = "warn"
+    spot_beside: bool = True
     share_prewalks: bool = True
     claim_s: float = DEFAULT_CLAIM_S
     trial_jobs: TrialJobs = "auto"
@@ -35,4 +37,5 @@ class DispatchOptions:
     def dispatcher_kwargs(self) -> dict[str, object]:
         """The Dispatcher's keyword arguments for these options."""
         return {"spot_fraction": self.spot_fraction, "on_mismatch": self.on_mismatch,
+                "spot_beside": self.spot_beside,
                 "share_prewalks": self.share_prewalks, "claim_s": self.claim_s, "trial_jobs": self.trial_jobs}

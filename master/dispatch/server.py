@@ -71,7 +71,7 @@ class Dispatcher:
 
     One batch at a time: evaluate_batch replaces an unfinished batch. `observer` is called on the
     dispatcher's threads (and zenoh's, for config-served): it must be quick and thread-safe.
-    spot_fraction and on_mismatch: the book's spot checks (book.py), off at 0. share_prewalks:
+    spot_fraction, on_mismatch, spot_beside: the book's spot checks (book.py), off at 0. share_prewalks:
     serve the pre-walks workers compute to the other workers (prewalks.py), and hand idle workers
     the next generation's (`foresee`); off, every process simulates its own. trial_jobs: split
     each individual's job into one job per trial (split.py): "on", "off", or "auto" when a batch
@@ -96,6 +96,7 @@ class Dispatcher:
         early_hold_s: float = 30.0,
         spot_fraction: float = 0.0,
         on_mismatch: MismatchPolicy = "warn",
+        spot_beside: bool = True,
         share_prewalks: bool = True,
         claim_s: float = DEFAULT_CLAIM_S,
         trial_jobs: TrialJobs = "auto",
@@ -126,7 +127,7 @@ class Dispatcher:
         self._inbox: queue.Queue[tuple[Any, ...]] = queue.Queue()
         self._book = JobBook(self.run_id, self.lease_s, max_batch=max_batch, max_failures=max_failures,
                              rate_window_s=rate_window_s, spot_fraction=spot_fraction, on_mismatch=on_mismatch,
-                             notify=self._notify)
+                             spot_beside=spot_beside, notify=self._notify)
         self._parked: collections.deque[_Parked] = collections.deque()
         self._prewalks = (PrewalkService(self.run_id, self.digest, cfg.world.urdf_sha256, claim_s=claim_s,
                                          max_wait_s=max_wait_s) if share_prewalks else None)
