@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Final
 import numpy as np
 import numpy.typing as npt
 
+from demewalk.common.errors import CliError
 from demewalk.common.networks import TOPOLOGY_NAMES, Topology, blend, make_topologies, topology_tables
 from demewalk.common.robot import CONTROLLER_INPUTS, N_ACTUATORS
 from demewalk.common.schedule import BALANCE, BlendPart, Schedule
@@ -27,7 +28,7 @@ GENOME_DTYPE: Final = np.dtype(np.float32)
 _WIRE_DTYPE: Final = np.dtype("<f4")
 
 
-class GenomeError(ValueError):
+class GenomeError(CliError, ValueError):
     """A genome of the wrong shape, dtype or byte length for its layout."""
 
 

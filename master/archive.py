@@ -67,6 +67,7 @@ from sqlalchemy.orm import Session
 
 from demewalk.common.config import ConfigError, RunConfig
 from demewalk.common.config.world import DEFAULT_URDF, urdf_sha256
+from demewalk.common.errors import CliError
 from demewalk.common.genome import GenomeLayout
 from demewalk.master.store import (
     ConfigChangeRow,
@@ -90,7 +91,7 @@ DEFAULT_KEEP_EVERY: Final = 25
 _NONE_ID: Final = -1  # an absent id (no parent, no best) in an integer column
 
 
-class ArchiveError(RuntimeError):
+class ArchiveError(CliError, RuntimeError):
     """An archive cannot be written or read as asked: damaged, newer, foreign, or unfit for this code."""
 
 

@@ -1,7 +1,8 @@
 """The commands that move a run between machines: `demewalk archive` and `demewalk restore`.
 
 `register(subparsers)` adds them to the `demewalk` parser. A bad archive, a foreign file or a name
-already taken prints one line on stderr and exits with 2 (cli_support); nothing is created.
+already taken is an ArchiveError (a CliError): one line on stderr and exit code 2 (the guard of
+master/cli_support.py); nothing is created.
 """
 
 from __future__ import annotations
@@ -11,7 +12,6 @@ from pathlib import Path
 
 from demewalk.common.argtypes import positive_int
 from demewalk.master.archive import DEFAULT_KEEP_EVERY, ArchiveError, ArchiveSummary
-from demewalk.master.cli_support import guarded
 
 
 def _show(verb: str, s: ArchiveSummary) -> None:
@@ -54,10 +54,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--out", required=True, metavar="FILE", help="archive to write (replaced atomically)")
     p.add_argument("--keep-every", type=positive_int, default=DEFAULT_KEEP_EVERY, metavar="N",
                    help=f"keep each deme's best genome every N generations (default {DEFAULT_KEEP_EVERY})")
-    p.set_defaults(func=guarded(cmd_archive))
+    p.set_defaults(func=cmd_archive)
     p = sub.add_parser("restore", help="put an archived run into a SQLite file, ready to continue")
     p.add_argument("archive", help="archive written by `demewalk archive`")
     p.add_argument("--db", metavar="PATH", help="SQLite file to restore into (new, or without a run of that name)")
     p.add_argument("--run", metavar="NAME", help="name of the restored run (default: the archived name)")
     p.add_argument("--check", action="store_true", help="only check the archive and say what it holds")
-    p.set_defaults(func=guarded(cmd_restore))
+    p.set_defaults(func=cmd_restore)

@@ -5,10 +5,12 @@ master, router, status, dashboard, best and the master's benchmarks are here; be
 balance are the worker's (worker/cli.py); evaluate and ladder-check evaluate one genome
 (master/genome_cli.py); the commands that show a run are in master/viz_cli.py, the run archives
 in master/archive_cli.py. Each subcommand's work lives in the module that owns it; the handlers
-only parse arguments. main() turns the expected failures (bad config, missing files) into one
-clear line on stderr and exit code 2. In `run` and `master`, SIGTERM and SIGHUP (`kill`, systemd,
-`docker stop`, a batch scheduler, a closed terminal) stop the run as Ctrl-C does; the exit code is
-then 128 + the signal's number (143 for SIGTERM), as for a process the signal had ended.
+only parse arguments. main() runs each through the one guard of the command line
+(master/cli_support.py run_command): an expected failure (a CliError: bad config, a foreign or
+missing file, no such run) is one clear line on stderr and exit code 2. In `run` and `master`,
+SIGTERM and SIGHUP (`kill`, systemd, `docker stop`, a batch scheduler, a closed terminal) stop the
+run as Ctrl-C does; the exit code is then 128 + the signal's number (143 for SIGTERM), as for a
+process the signal had ended.
 """
 
 from __future__ import annotations
@@ -28,12 +30,11 @@ from typing import TYPE_CHECKING, Any, Final
 from demewalk.common.argtypes import fraction, nonnegative_int, positive_float, positive_int
 from demewalk.common.cli_args import OneLineParser, config_args, config_from_args, endpoints_arg, zenoh_config_arg
 from demewalk.common.config import ConfigError, RunConfig
-from demewalk.common.genome import GenomeError
+from demewalk.common.errors import CliError
 from demewalk.master import archive_cli, genome_cli, viz_cli
-from demewalk.master.archive import ArchiveError
-from demewalk.master.dispatch import POLICIES, JobFailedError, SpotCheckMismatch
+from demewalk.master.cli_support import run_command
+from demewalk.master.dispatch import POLICIES
 from demewalk.master.dispatch.spot import DEFAULT_SPOT_FRACTION
-from demewalk.master.store import StoreError
 from demewalk.worker import cli as worker_cli
 
 if TYPE_CHECKING:
@@ -137,7 +138,6 @@ def _config_request(args: argparse.Namespace) -> tuple[RunConfig | None, list[st
 def _cmd_run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from demewalk.master.dashboard.server import DashboardError
     from demewalk.master.export import controller_path
     from demewalk.master.run_cmd import DEMO_GENERATIONS, run_local, write_demo_pictures
 
@@ -151,17 +151,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
         name, restored = restore_for_run(args.from_archive, db, args.run)
         print(f"run {name!r} restored from {args.from_archive} into {db}" if restored else
               f"run {name!r} is already in {db}: resuming it, --from-archive is not used")
-    try:
-        outcome = run_local(db, cfg, name=name, generations=generations, processes=args.processes,
-                            single_process=args.single_process, overrides=overrides, lease_s=args.lease,
-                            allow_change=args.allow_config_change,
-                            seed_from=[controller_path(p) for p in args.seed_from],
-                            evaluations=args.evaluations, dashboard_port=args.dashboard,
-                            spot_check=args.spot_check, on_mismatch=args.on_mismatch,
-                            share_prewalks=args.prewalks == "shared", trial_jobs=args.trial_jobs)
-    except DashboardError as err:
-        print(f"demewalk run: {err}", file=sys.stderr)
-        return 2
+    outcome = run_local(db, cfg, name=name, generations=generations, processes=args.processes,
+                        single_process=args.single_process, overrides=overrides, lease_s=args.lease,
+                        allow_change=args.allow_config_change,
+                        seed_from=[controller_path(p) for p in args.seed_from],
+                        evaluations=args.evaluations, dashboard_port=args.dashboard,
+                        spot_check=args.spot_check, on_mismatch=args.on_mismatch,
+                        share_prewalks=args.prewalks == "shared", trial_jobs=args.trial_jobs)
     prog = os.path.relpath(sys.argv[0]) if os.sep in sys.argv[0] else "demewalk"
     if args.demo and not outcome.stopped:
         fig, index = write_demo_pictures(outcome)
@@ -201,13 +197,17 @@ def _cmd_router(args: argparse.Namespace) -> int:
 
 
 # -- asking a running master -----------------------------------------------------------------------
-def _unreachable(args: argparse.Namespace, err: Exception) -> int:
+class Unreachable(CliError):
+    """No master or router answered at the endpoints a client command was given."""
+
+
+def _unreachable(args: argparse.Namespace, err: Exception) -> Unreachable:
+    """The error that says where a client command looked for a master, and why it found none."""
     from demewalk.common.zconf import zenoh_reason
 
     where = ", ".join(args.connect) or "tcp/127.0.0.1:7447"
-    print(f"demewalk {args.command}: cannot reach {where} ({zenoh_reason(err)}); is a master or router "
-          "running there? (`demewalk run` prints its own endpoint)", file=sys.stderr)
-    return 2
+    return Unreachable(f"cannot reach {where} ({zenoh_reason(err)}); is a master or router running there? "
+                       "(`demewalk run` prints its own endpoint)")
 
 
 def _cmd_status(args: argparse.Namespace) -> int:
@@ -218,7 +218,7 @@ def _cmd_status(args: argparse.Namespace) -> int:
     try:
         return status_main(args.connect, args.run, args.json, args.watch or 0.0, config_file=args.zenoh_config)
     except zenoh.ZError as err:
-        return _unreachable(args, err)
+        raise _unreachable(args, err) from None
 
 
 def _cmd_best(args: argparse.Namespace) -> int:
@@ -229,21 +229,18 @@ def _cmd_best(args: argparse.Namespace) -> int:
     try:
         return best_main(args.connect, args.deme, args.out, args.run, config_file=args.zenoh_config)
     except zenoh.ZError as err:
-        return _unreachable(args, err)
+        raise _unreachable(args, err) from None
 
 
 def _cmd_dashboard(args: argparse.Namespace) -> int:
     import zenoh
 
-    from demewalk.master.dashboard.server import DashboardError, dashboard_main
+    from demewalk.master.dashboard.server import dashboard_main
 
     try:
         return dashboard_main(args.connect, args.run, args.port, args.host, config_file=args.zenoh_config)
-    except DashboardError as err:
-        print(f"demewalk dashboard: {err}", file=sys.stderr)
-        return 2
     except zenoh.ZError as err:
-        return _unreachable(args, err)
+        raise _unreachable(args, err) from None
 
 
 # -- the parser ------------------------------------------------------------------------------------
@@ -393,7 +390,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     with signals_as_ctrl_c(_STOP_SIGNALS if args.command in _STOPPABLE else ()) as received:
         try:
             try:
-                code = _guarded(args)
+                code = run_command(args)
             except KeyboardInterrupt:
                 code = INTERRUPTED
                 if received:
@@ -422,30 +419,6 @@ def _silence_output() -> None:
         with contextlib.suppress(OSError, ValueError):
             os.dup2(null, stream.fileno())
     os.close(null)
-
-
-def _guarded(args: argparse.Namespace) -> int:
-    """args' command; its expected failures as one line on stderr and exit code 2."""
-    try:
-        return int(args.func(args))
-    except ConfigError as err:
-        print(f"demewalk: {err}", file=sys.stderr)
-        return 2
-    except (StoreError, GenomeError, ArchiveError) as err:
-        print(f"demewalk: {err}", file=sys.stderr)
-        return 2
-    except SpotCheckMismatch as err:
-        print(f"demewalk: {err}; the run stopped (--on-mismatch stop), its committed results are kept (find "
-              "the worker that computes other numbers, take it out, and run the same command to resume)",
-              file=sys.stderr)
-        return 2
-    except JobFailedError as err:
-        print(f"demewalk: {err}; the run stopped, its committed results are kept (fix the cause and run the "
-              "same command to resume)", file=sys.stderr)
-        return 2
-    except FileNotFoundError as err:
-        print(f"demewalk: {err}", file=sys.stderr)
-        return 2
 
 
 if __name__ == "__main__":

@@ -1,56 +1,77 @@
-"""What the results commands share (viz_cli, walk_cli, archive_cli): the guard of their expected errors,
-the run they read, the arguments that name it, and a progress line on stderr.
+"""What every `demewalk` command shares: the one guard of its expected errors, the run it reads, the
+arguments that name it, and a progress line on stderr.
 
-Expected failures (no such run, deme or generation; a foreign or damaged file; a format that
-cannot be written; a bad archive) print one line on stderr and exit with 2. Heavy modules are
-imported inside the handlers, so that registering the commands costs nothing.
+The guard (run_command) is the command line's contract for failures. An expected failure is a
+CliError (demewalk/common/errors.py: ConfigError, GenomeError, StoreError, ArchiveError,
+VizError, DashboardError derive from it) or one of the few errors raised below the command line
+that do not derive from it (_OTHERS); either becomes one line on stderr, "demewalk COMMAND: what
+is wrong", and its exit code (2). Anything else is a bug and keeps its traceback. Ctrl-C and the
+stop signals are main's (master/cli.py), around this guard.
+
+The run: every command that reads a database names its run with --run NAME, or leaves it out for
+the file's only run; a file of several runs is refused with their names (export.pick_run), so that
+no command shows a run the user did not mean. Heavy modules are imported inside the handlers, so
+that registering the commands costs nothing.
 """
 
 from __future__ import annotations
 
 import argparse
-import functools
 import sys
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Final, TextIO
+
+from demewalk.common.errors import BAD_INPUT, CliError
 
 if TYPE_CHECKING:
     from demewalk.master.store import RunRecord, Store
 
 Handler = Callable[[argparse.Namespace], int]
 
-#: The expected errors, as (module, class). Each is caught once its module is loaded: an error of a
-#: module never imported cannot have been raised, and the guard must not import the renderer (a
-#: second of PyBullet) to find that out.
-_EXPECTED: Final = (
-    ("demewalk.master.archive", "ArchiveError"),
-    ("demewalk.common.config", "ConfigError"),
-    ("demewalk.worker.render", "RenderError"),
-    ("demewalk.master.store", "StoreError"),
-    ("demewalk.master.export", "VizError"),
+#: The expected errors that are not CliErrors, as (module, class, what the line adds), most derived
+#: first. Each is caught once its module is loaded: an error of a module never imported cannot have
+#: been raised, and the guard must not import the renderer (a second of PyBullet) or the dispatcher
+#: to find that out. They are raised where the command line is not the only caller (a worker's
+#: render, a dispatcher's job book), which is why they do not derive from CliError.
+_OTHERS: Final = (
+    ("builtins", "FileNotFoundError", ""),
+    ("demewalk.worker.render", "RenderError", ""),
+    ("demewalk.master.dispatch.book", "SpotCheckMismatch",
+     "; the run stopped (--on-mismatch stop), its committed results are kept (find the worker that computes "
+     "other numbers, take it out, and run the same command to resume)"),
+    ("demewalk.master.dispatch.book", "JobFailedError",
+     "; the run stopped, its committed results are kept (fix the cause and run the same command to resume)"),
 )
 
 
-def _expected_errors() -> tuple[type[BaseException], ...]:
-    return tuple(getattr(sys.modules[module], name) for module, name in _EXPECTED if module in sys.modules)
+def _advice(err: BaseException) -> str | None:
+    """What the line of an expected error that is not a CliError adds to its message; None for a bug."""
+    for module, name, advice in _OTHERS:
+        found = sys.modules.get(module)
+        if found is not None and isinstance(err, getattr(found, name)):
+            return advice
+    return None
 
 
-def guarded(handler: Handler) -> Handler:
-    """The handler with its expected errors turned into one line on stderr and exit code 2."""
-    @functools.wraps(handler)
-    def run(args: argparse.Namespace) -> int:
-        try:
-            return handler(args)
-        except Exception as err:
-            if not isinstance(err, _expected_errors()):
-                raise
-            print(f"demewalk {args.command}: {err}", file=sys.stderr)
-            return 2
-    return run
+def run_command(args: argparse.Namespace) -> int:
+    """Run args' command (args.func); its exit code. An expected failure is one line on stderr that
+    names the command, and the error's exit code; any other error propagates."""
+    try:
+        return int(args.func(args))
+    except CliError as err:
+        print(f"demewalk {args.command}: {err}", file=sys.stderr)
+        return err.exit_code
+    except Exception as err:
+        advice = _advice(err)
+        if advice is None:
+            raise
+        print(f"demewalk {args.command}: {err}{advice}", file=sys.stderr)
+        return BAD_INPUT
 
 
 def open_run(args: argparse.Namespace) -> tuple[Store, RunRecord]:
-    """The store named by args.db and its run args.run (default: the file's first); close the store."""
+    """The store named by args.db and its run: args.run, or the file's only run (export.pick_run);
+    the caller closes the store."""
     from demewalk.master.export import open_store, pick_run
 
     store = open_store(args.db)
@@ -64,7 +85,7 @@ def open_run(args: argparse.Namespace) -> tuple[Store, RunRecord]:
 def add_run_args(p: argparse.ArgumentParser) -> None:
     """The run's database and --run NAME."""
     p.add_argument("db", metavar="DB", help="the run's SQLite database")
-    p.add_argument("--run", metavar="NAME", help="run name inside the file (default: its first run)")
+    p.add_argument("--run", metavar="NAME", help="run name inside the file (default: its only run)")
 
 
 def add_deme_generation_args(p: argparse.ArgumentParser, required: bool = True) -> None:

@@ -43,6 +43,7 @@ import numpy as np
 import numpy.typing as npt
 
 from demewalk.common.config import ConfigError, RunConfig
+from demewalk.common.errors import CliError
 from demewalk.common.genome import GenomeLayout
 from demewalk.common.networks import TOPO_BALANCE, make_topologies
 from demewalk.common.resources import WALKER_FILE
@@ -55,7 +56,7 @@ VERSION: Final = 1
 Genome = npt.NDArray[np.float32]
 
 
-class VizError(ValueError):
+class VizError(CliError, ValueError):
     """What was asked to be shown or exported is not in the store; the message says what is."""
 
 

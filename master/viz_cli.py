@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING
 
 from demewalk.common.argtypes import nonnegative_int, positive_int
 from demewalk.master import walk_cli
-from demewalk.master.cli_support import StderrProgress, add_deme_generation_args, add_run_args, guarded, open_run
+from demewalk.master.cli_support import StderrProgress, add_deme_generation_args, add_run_args, open_run, run_command
 
 if TYPE_CHECKING:
     from demewalk.master.export import Best
@@ -34,7 +34,6 @@ DEFAULT_FINAL_CONDITIONS = 100
 # Handlers
 
 
-@guarded
 def cmd_plot(args: argparse.Namespace) -> int:
     from demewalk.master.plots import check_figure_path, plot_run
 
@@ -47,7 +46,6 @@ def cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
-@guarded
 def cmd_export(args: argparse.Namespace) -> int:
     from demewalk.master import selection as sel
     from demewalk.master.export import VizError, export_controller, number_ranges, pick_best
@@ -134,7 +132,6 @@ def _select(bests: list[Best], seeds: tuple[int, ...], seed: int, processes: int
     return chosen
 
 
-@guarded
 def cmd_report(args: argparse.Namespace) -> int:
     from demewalk.master.report import build_report
 
@@ -148,7 +145,6 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
-@guarded
 def cmd_progress(args: argparse.Namespace) -> int:
     from demewalk.master.export import open_store, pick_run
     from demewalk.master.plots import check_figure_path
@@ -184,7 +180,6 @@ def cmd_progress(args: argparse.Namespace) -> int:
     return 0
 
 
-@guarded
 def cmd_verify(args: argparse.Namespace) -> int:
     from demewalk.master.verify import Check, verify_run
 
@@ -203,7 +198,6 @@ def cmd_verify(args: argparse.Namespace) -> int:
     return 1 if bad else 0
 
 
-@guarded
 def cmd_config_history(args: argparse.Namespace) -> int:
     from demewalk.master import config_history as ch
     from demewalk.master.export import open_store, pick_run
@@ -307,8 +301,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run one of these commands alone: python -m demewalk.master.viz_cli plot DB ..."""
     parser = argparse.ArgumentParser(prog="demewalk", description="Show a demewalk run.")
     register(parser.add_subparsers(dest="command", required=True, metavar="COMMAND"))
-    args = parser.parse_args(argv)
-    return int(args.func(args))
+    return run_command(parser.parse_args(argv))
 
 
 if __name__ == "__main__":

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Final
 
 from demewalk.common.argtypes import positive_float, positive_int
-from demewalk.master.cli_support import StderrProgress, add_deme_generation_args, guarded, open_run
+from demewalk.master.cli_support import StderrProgress, add_deme_generation_args, open_run
 
 if TYPE_CHECKING:
     from demewalk.master.export import Best
@@ -115,7 +115,6 @@ def _stored_best(args: argparse.Namespace) -> Best:
 # Handlers
 
 
-@guarded
 def cmd_filmstrip(args: argparse.Namespace) -> int:
     from demewalk.master.export import pick_best
     from demewalk.master.report import differences, record_bests
@@ -148,7 +147,6 @@ def cmd_filmstrip(args: argparse.Namespace) -> int:
     return 0
 
 
-@guarded
 def cmd_animate(args: argparse.Namespace) -> int:
     from demewalk.master.report import differences, record_bests
     from demewalk.worker.render import animation_frames, check_animation_path, write_animation
@@ -177,7 +175,6 @@ def cmd_animate(args: argparse.Namespace) -> int:
     return 0
 
 
-@guarded
 def cmd_replay(args: argparse.Namespace) -> int:
     from demewalk.master.report import differences, record_bests
     from demewalk.worker.render import replay_gui, require_display

@@ -574,7 +574,7 @@ def test_a_bad_run_name_gets_one_line_and_exit_2_from_the_command(tmp_path: Path
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 2, out.stderr
     assert out.stderr.strip().splitlines() == [out.stderr.strip()] and "Traceback" not in out.stderr, out.stderr
-    assert out.stderr.startswith("demewalk: --run: run id 'bad/name' is not a valid key chunk"), out.stderr
+    assert out.stderr.startswith("demewalk run: --run: run id 'bad/name' is not a valid key chunk"), out.stderr
     assert not db.exists(), "a refused command made no database"
 
 
@@ -588,5 +588,5 @@ def test_bad_arguments_of_run_and_master_get_one_line_and_exit_2(tmp_path: Path,
     assert main([*args, "--db", str(db), "--listen", loopback_endpoint(free_port())]) == 2
     err = capsys.readouterr().err
     lines = err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("demewalk: "), err
+    assert len(lines) == 1 and lines[0].startswith(f"demewalk {args[0]}: "), err
     assert not db.exists(), "a refused command made no database"

@@ -159,7 +159,7 @@ def test_an_altering_worker_stops_the_run_under_stop_and_the_same_command_then_f
         assert rc == 2, m.output()
         assert "Traceback" not in m.stderr, m.output()
         last = lines[-1]
-        assert last.startswith("demewalk: spot check of job main:"), m.output()
+        assert last.startswith("demewalk master: spot check of job main:"), m.output()
         assert pid_tag(odd) in last and pid_tag(honest) in last and "trials[0].total" in last, last
         assert "--on-mismatch stop" in last and "committed results are kept" in last
         warned = [ln for ln in lines if ln.startswith("spot check mismatch")]

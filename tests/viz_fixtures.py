@@ -20,6 +20,7 @@ from demewalk.common.cli_args import OneLineParser
 from demewalk.common.config import RunConfig, apply_overrides
 from demewalk.common.genome import GenomeLayout
 from demewalk.master import viz_cli
+from demewalk.master.cli_support import run_command
 from demewalk.master.engine import start_run
 from demewalk.master.run_cmd import run_local
 from demewalk.master.store import Store
@@ -97,14 +98,15 @@ class CliResult:
 
 
 def run_cli(*argv: Any) -> CliResult:
-    """Run a visualisation command through a parser built like demewalk's, capturing its output."""
+    """Run a visualisation command through a parser built like demewalk's and its one guard, capturing
+    its output."""
     parser = OneLineParser(prog="demewalk")
     viz_cli.register(parser.add_subparsers(dest="command", required=True))
     out, err = io.StringIO(), io.StringIO()
     with redirect_stdout(out), redirect_stderr(err):
         try:
             args = parser.parse_args([str(a) for a in argv])
-            code = int(args.func(args))
+            code = run_command(args)
         except SystemExit as stop:  # a usage error: the parser's one line and exit code
             code = int(stop.code or 0)
     return CliResult(code, out.getvalue(), err.getvalue())

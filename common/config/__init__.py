@@ -20,6 +20,7 @@ from demewalk.common.config.evolution import EvolutionConfig
 from demewalk.common.config.pneumatics import PneumaticConfig
 from demewalk.common.config.world import WorldConfig
 from demewalk.common.deme_tests import deme_tests
+from demewalk.common.errors import CliError
 
 __all__ = [
     "ConfigError",
@@ -47,7 +48,7 @@ LEGACY_VALUES: dict[tuple[str, str], Any] = {
 }
 
 
-class ConfigError(ValueError):
+class ConfigError(CliError, ValueError):
     """A config that fails validation; the message names each bad field."""
 
 

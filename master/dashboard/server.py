@@ -28,6 +28,7 @@ from typing import Final
 import zenoh
 from aiohttp import web
 
+from demewalk.common.errors import CliError
 from demewalk.common.messages import PROTOCOL_VERSION
 from demewalk.common.resources import dashboard_file
 from demewalk.master.dashboard.follower import Follower, Renderer
@@ -39,7 +40,7 @@ STARTUP_POLLS: Final = 4
 _STATIC: Final = {"dashboard.js": "text/javascript", "dashboard.css": "text/css"}
 
 
-class DashboardError(RuntimeError):
+class DashboardError(CliError, RuntimeError):
     """A dashboard that cannot start as asked (port in use, unknown run, foreign master)."""
 
 

@@ -17,10 +17,12 @@ import numpy.typing as npt
 from sqlalchemy import JSON, Float, ForeignKey, ForeignKeyConstraint, Index, Integer, LargeBinary, String, Text
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
+from demewalk.common.errors import CliError
+
 SCHEMA_VERSION: Final = 3
 
 
-class StoreError(RuntimeError):
+class StoreError(CliError, RuntimeError):
     """The store cannot do what was asked: wrong file, newer schema, unknown run, stale write."""
 
 
