@@ -22,10 +22,11 @@ def _show(verb: str, s: ArchiveSummary) -> None:
 
 def cmd_archive(args: argparse.Namespace) -> int:
     from demewalk.master.archive import write_archive
-    from demewalk.master.export import open_store
+    from demewalk.master.export import open_store, pick_run
 
     with open_store(args.db) as store:
-        summary = write_archive(store, args.run, Path(args.out), keep_every=args.keep_every)
+        run = pick_run(store, args.run)  # the run every command picks: a file of several needs --run
+        summary = write_archive(store, run.name, Path(args.out), keep_every=args.keep_every)
     _show(f"{summary.path}:", summary)
     print(f"  continue it anywhere: demewalk run --db NEW.db --from-archive {summary.path} "
           f"--run {summary.run_name} --generations G")

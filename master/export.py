@@ -1,6 +1,6 @@
 """Which stored controller to show, and the controller file: export and import.
 
-Picking: a run in a store (by name, default the first), then the best individual of a deme whose
+Picking: a run in a store (by name; without one, the file's only run), then the best individual of a deme whose
 genome is still stored, at a given generation or the latest one with such a best. Every failure
 is a VizError whose message names what exists instead.
 
@@ -85,12 +85,19 @@ def open_store(db: str | Path) -> Store:
 
 
 def pick_run(store: Store, name: str | None) -> RunRecord:
-    """The run called name, or the file's first run when name is None."""
+    """The run called name; without a name, the file's only run.
+
+    A file of several runs and no name is a VizError that lists them: shown the first run, the user
+    could take another run's figures, exports or checks for those of the run meant.
+    """
     runs = store.runs()
     if not runs:
         raise VizError(f"{str(store.path)!r} holds no runs yet; start one with demewalk run --db {store.path}")
     if name is None:
-        return runs[0]
+        if len(runs) == 1:
+            return runs[0]
+        raise VizError(f"{str(store.path)!r} holds {len(runs)} runs ({', '.join(repr(r.name) for r in runs)}); "
+                       "name the one meant with --run NAME")
     for r in runs:
         if r.name == name:
             return r

@@ -1,7 +1,8 @@
 """The commands that show a run: plot, filmstrip, animate, replay, export, report, progress, verify, config-history.
 
 `register(subparsers)` adds them to the `demewalk` parser; `python -m demewalk.master.viz_cli ...` runs them
-alone. Each reads a run's SQLite database (`--run NAME` picks a run, default the file's first).
+alone. Each reads a run's SQLite database (`--run NAME` picks a run; without it, the file's only run, and
+a file of several runs is refused with their names).
 This module holds the commands that read the run's records (plot, export, report, progress,
 verify, config-history, whose --supply is the one that writes: an old config the store lost;
 `export --select` also tries the deme's bests again, master/selection.py); the ones that walk
@@ -271,7 +272,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
     p = sub.add_parser("progress", help="the best individual's time survived in the whole task, over evaluations")
     p.add_argument("db", nargs="+", metavar="DB", help="run databases (one curve each)")
-    p.add_argument("--run", metavar="NAME", help="run name inside each file (default: its first run)")
+    p.add_argument("--run", metavar="NAME", help="run name inside each file (default: its only run)")
     p.add_argument("--every", type=positive_int, default=10, metavar="N", help="try every N-th generation (default 10)")
     p.add_argument("--trials", type=positive_int, default=5, metavar="N", help="held-out trials per try (default 5)")
     p.add_argument("--seed", type=int, default=0, help="seed of the held-out trial conditions (default 0)")

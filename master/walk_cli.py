@@ -204,7 +204,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 def _walk_source(p: argparse.ArgumentParser) -> None:
     """A database's bests, or exported controller files with no database."""
     p.add_argument("db", nargs="?", metavar="DB", help="the run's SQLite database (or give --controller)")
-    p.add_argument("--run", metavar="NAME", help="run name inside the file (default: its first run)")
+    p.add_argument("--run", metavar="NAME", help="run name inside the file (default: its only run)")
     p.add_argument("--controller", action="append", default=[], metavar="FILE",
                    help="an exported controller (demewalk export), or 'walker' for the shipped walker, instead of "
                         "a database")

@@ -44,6 +44,9 @@ def files(tmp_path_factory: pytest.TempPathFactory) -> Path:
     cfg = RunConfig()
     with Store(d / "fresh.db") as store:
         start_run(store, cfg, GenomeLayout.from_config(cfg.trajectory, cfg.network), "main")
+    with Store(d / "two.db") as store:
+        for name in ("main", "other"):
+            start_run(store, cfg, GenomeLayout.from_config(cfg.trajectory, cfg.network), name)
     np.zeros(7, dtype="<f4").tofile(d / "short.f32")
     (d / "cfg.json").write_text('{"pneumatics": {"hip_pitch": {"bore_m": -0.01}}}')
     (d / "notes.dwa").write_text("an archive? no\n")
@@ -119,6 +122,7 @@ CASES: list[tuple[tuple[str, ...], str, str | None]] = [
     (("animate", "fresh.db", "--deme", "0", "--out", "walk.txt"), "walk.txt", "walk.txt"),
     (("replay", "fresh.db"), "", None),  # no display here, or no --deme: either way one line
     (("export", "fresh.db", "--deme", "0", "--out", "best.json"), "no stored best", "best.json"),
+    (("export", "two.db", "--deme", "0", "--out", "best.json"), "holds 2 runs ('main', 'other')", "best.json"),
     (("export", "fresh.db", "--deme", "0", "--select", "5", "--generation", "3", "--out", "best.json"),
      "cannot be combined with --generation", "best.json"),
     (("report", "fresh.db", "--out", "rep"), "no completed generation", "rep"),
