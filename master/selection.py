@@ -26,7 +26,8 @@ conditions of the same seed (the M after the first N, so disjoint from them), an
 does best on all N + M is chosen: an estimate on N + M conditions of a few, for the cost of N of
 many.
 
-rank() is a pure function of the trial outcomes; try_candidates() is the one place trials run,
+rank() is a pure function of the trial outcomes; select() is the protocol, its rounds asked for
+by a SelectOptions; try_candidates() is the one place trials run,
 through master/local's LocalEvaluator, in this process or in spawned worker processes (the results
 are the same: a trial is a pure function of genome, test, seed and config); the command line is
 master/viz_cli's export.
@@ -214,6 +215,74 @@ def try_candidates(
 
 # --------------------------------------------------------------------------------------------
 # The selection
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class SelectOptions:
+    """A selection as asked for (`export --select`): the first round tries the deme's n_candidates
+    most recent stored bests (from since_generation on) under n_conditions held-out conditions of
+    seed; with n_finalists, a second round tries the first round's n_finalists best under the
+    n_final_conditions after those. Trials run in `processes` worker processes (1: this one).
+
+    Checked when made, before anything is read or run: a bad value is a VizError naming its option.
+    """
+
+    n_conditions: int
+    seed: int = DEFAULT_SEED
+    since_generation: int | None = None
+    n_candidates: int = DEFAULT_CANDIDATES
+    processes: int = 1
+    n_finalists: int | None = None
+    n_final_conditions: int = 0
+
+    def __post_init__(self) -> None:
+        self.seeds()
+        if self.n_candidates < 1:
+            raise VizError(f"--candidates must be at least 1, got {self.n_candidates}")
+        if self.processes < 1:
+            raise VizError(f"--processes must be at least 1, got {self.processes}")
+        if self.n_finalists is not None:
+            if self.n_finalists < 1:
+                raise VizError(f"--finalists must be at least 1, got {self.n_finalists}")
+            self.final_seeds()
+
+    def seeds(self) -> tuple[int, ...]:
+        """The first round's condition seeds."""
+        return selection_seeds(self.n_conditions, self.seed)
+
+    def final_seeds(self) -> tuple[int, ...]:
+        """The second round's condition seeds (none without finalists)."""
+        if self.n_finalists is None:
+            return ()
+        return final_seeds(self.n_conditions, self.n_final_conditions, self.seed)
+
+
+def select(
+    bests: Sequence[Best],
+    opts: SelectOptions,
+    on_round: Callable[[int, Sequence[Best]], None] | None = None,
+    on_outcome: Callable[[Outcome], None] | None = None,
+) -> Selection:
+    """The chosen one of the candidates `bests` (candidates(), oldest first) by the protocol of the
+    module's docstring: every candidate tried under the first round's conditions and ranked; with
+    opts.n_finalists, the first round's best few tried again under the second round's conditions
+    and the choice made on the trials of both rounds.
+
+    on_round(round, candidates) is told as each round (1, 2) starts, on_outcome each candidate's
+    outcome in it as it comes.
+    """
+    seeds = opts.seeds()
+    if on_round is not None:
+        on_round(1, bests)
+    first = choose(bests, try_candidates(bests, seeds, opts.processes, on_outcome), len(seeds), opts.seed)
+    if opts.n_finalists is None:
+        return first
+    by_generation = {b.evaluation.generation: b for b in bests}
+    again = [by_generation[o.generation] for o in finalists(first, opts.n_finalists)]
+    more = opts.final_seeds()
+    if on_round is not None:
+        on_round(2, again)
+    return choose_finalist(first, bests, try_candidates(again, more, opts.processes, on_outcome), len(more))
 
 
 @dataclass(frozen=True, slots=True)

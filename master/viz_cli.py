@@ -15,6 +15,7 @@ so that registering the commands costs nothing.
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -26,7 +27,7 @@ from demewalk.master.cli_support import StderrProgress, add_deme_generation_args
 
 if TYPE_CHECKING:
     from demewalk.master.export import Best
-    from demewalk.master.selection import Outcome, Selection
+    from demewalk.master.selection import Outcome, SelectOptions
 
 #: How many more held-out conditions the finalists of `export --select N --finalists K` meet, by default.
 DEFAULT_FINAL_CONDITIONS = 100
@@ -51,6 +52,33 @@ def cmd_export(args: argparse.Namespace) -> int:
     from demewalk.master import selection as sel
     from demewalk.master.export import VizError, export_controller, number_ranges, pick_best
 
+    opts = _select_options(args)
+    store, run = open_run(args)
+    unknown: list[tuple[int, VizError]] = []  # (generation, why): bests evaluated under a config the store lost
+    with store:
+        extra = _archive_provenance(args.archive, run.name) if args.archive else {}
+        bests = [pick_best(store, run, args.deme, args.generation)] if opts is None else sel.candidates(
+            store, run, args.deme, opts.since_generation, opts.n_candidates,
+            on_unknown_config=lambda g, err: unknown.append((g, err)))
+    if unknown:
+        print(f"demewalk export: skipped the bests of {len(unknown)} generation(s) "
+              f"({number_ranges([g for g, _ in unknown])}): {unknown[-1][1]}", file=sys.stderr, flush=True)
+    best = bests[0]
+    if opts is not None:
+        chosen = sel.select(bests, opts, on_round=functools.partial(_show_round, opts), on_outcome=_show_outcome)
+        print("\n".join(sel.format_table(chosen)))
+        best = chosen.chosen
+        extra.update(chosen.provenance())
+    out = export_controller(best, args.out, provenance=extra)
+    print(f"wrote {out}: {best.label}, individual {best.individual.id} of run {run.name!r}")
+    return 0
+
+
+def _select_options(args: argparse.Namespace) -> SelectOptions | None:
+    """export's --select and the options that go with it, checked; None without --select."""
+    from demewalk.master import selection as sel
+    from demewalk.master.export import VizError
+
     if args.select is None:
         given = [f for f, v in (("--select-seed", args.select_seed), ("--since-generation", args.since_generation),
                                 ("--candidates", args.candidates), ("--processes", args.processes),
@@ -61,29 +89,36 @@ def cmd_export(args: argparse.Namespace) -> int:
         raise VizError("--select chooses among the deme's generations; it cannot be combined with --generation")
     if args.final_conditions is not None and args.finalists is None:
         raise VizError("--final-conditions needs --finalists K")
-    seed = sel.DEFAULT_SEED if args.select_seed is None else args.select_seed
-    seeds = sel.selection_seeds(args.select, seed) if args.select is not None else ()
-    n_final = DEFAULT_FINAL_CONDITIONS if args.final_conditions is None else args.final_conditions
-    more = sel.final_seeds(args.select, n_final, seed) if args.finalists is not None else ()
-    store, run = open_run(args)
-    unknown: list[tuple[int, VizError]] = []  # (generation, why): bests evaluated under a config the store lost
-    with store:
-        extra = _archive_provenance(args.archive, run.name) if args.archive else {}
-        bests = [pick_best(store, run, args.deme, args.generation)] if args.select is None else sel.candidates(
-            store, run, args.deme, args.since_generation,
-            sel.DEFAULT_CANDIDATES if args.candidates is None else args.candidates,
-            on_unknown_config=lambda g, err: unknown.append((g, err)))
-    if unknown:
-        print(f"demewalk export: skipped the bests of {len(unknown)} generation(s) "
-              f"({number_ranges([g for g, _ in unknown])}): {unknown[-1][1]}", file=sys.stderr, flush=True)
-    best = bests[0]
-    if args.select is not None:
-        chosen = _select(bests, seeds, seed, args.processes or 1, args.finalists, more)
-        best = chosen.chosen
-        extra.update(chosen.provenance())
-    out = export_controller(best, args.out, provenance=extra)
-    print(f"wrote {out}: {best.label}, individual {best.individual.id} of run {run.name!r}")
-    return 0
+    if args.select is None:
+        return None
+    return sel.SelectOptions(
+        n_conditions=args.select, seed=sel.DEFAULT_SEED if args.select_seed is None else args.select_seed,
+        since_generation=args.since_generation,
+        n_candidates=sel.DEFAULT_CANDIDATES if args.candidates is None else args.candidates,
+        processes=args.processes or 1, n_finalists=args.finalists,
+        n_final_conditions=DEFAULT_FINAL_CONDITIONS if args.final_conditions is None else args.final_conditions)
+
+
+def _show_round(opts: SelectOptions, round_: int, bests: Sequence[Best]) -> None:
+    """The line that opens a round of export --select: who is tried, on what."""
+    from demewalk.common.deme_tests import ladder
+    from demewalk.master.export import number_ranges
+
+    if round_ == 1:
+        deme = bests[-1].evaluation.deme
+        test_s = ladder(bests[-1].config)[deme].end_s
+        print(f"deme {deme}: {len(bests)} stored best(s), generations "
+              f"{number_ranges([b.evaluation.generation for b in bests])}, each tried on the deme's {test_s:g} s "
+              f"test under {opts.n_conditions} held-out conditions (seed {opts.seed})", flush=True)
+    else:
+        n, m = opts.n_conditions, opts.n_final_conditions
+        print(f"finalists: the first round's {len(bests)} best, each tried again under {m} more held-out "
+              f"conditions (numbers {n + 1} to {n + m} of seed {opts.seed})", flush=True)
+
+
+def _show_outcome(o: Outcome) -> None:
+    print(f"  generation {o.generation}: survived {o.n_survived} of {len(o.times_s)}, "
+          f"mean time {o.mean_time_s:.2f} s", file=sys.stderr, flush=True)
 
 
 def _archive_provenance(archive: str, run_name: str) -> dict[str, object]:
@@ -96,41 +131,6 @@ def _archive_provenance(archive: str, run_name: str) -> dict[str, object]:
     if info.run_name != run_name:
         raise VizError(f"{archive!r} holds run {info.run_name!r}, not {run_name!r}")
     return {"archive": Path(archive).name, "archive_sha256": info.sha256, "archive_generation": info.generation}
-
-
-def _select(bests: list[Best], seeds: tuple[int, ...], seed: int, processes: int,
-            n_finalists: int | None = None, more: tuple[int, ...] = ()) -> Selection:
-    """export --select: try the candidates, print them ranked, and say which one was chosen.
-
-    With n_finalists, the first round's n_finalists best are tried again under the seeds `more`
-    and the choice is made on both rounds' trials.
-    """
-    from demewalk.common.deme_tests import ladder
-    from demewalk.master import selection as sel
-    from demewalk.master.export import number_ranges
-
-    deme = bests[-1].evaluation.deme
-    test_s = ladder(bests[-1].config)[deme].end_s
-    print(f"deme {deme}: {len(bests)} stored best(s), generations "
-          f"{number_ranges([b.evaluation.generation for b in bests])}, each tried on the deme's {test_s:g} s "
-          f"test under {len(seeds)} held-out conditions (seed {seed})", flush=True)
-
-    def show(o: Outcome) -> None:
-        print(f"  generation {o.generation}: survived {o.n_survived} of {len(o.times_s)}, "
-              f"mean time {o.mean_time_s:.2f} s", file=sys.stderr, flush=True)
-
-    outcomes = sel.try_candidates(bests, seeds, processes=processes, on_outcome=show)
-    chosen = sel.choose(bests, outcomes, len(seeds), seed)
-    if n_finalists is not None:
-        final = sel.finalists(chosen, n_finalists)
-        by_generation = {b.evaluation.generation: b for b in bests}
-        print(f"finalists: the first round's {len(final)} best, each tried again under {len(more)} more held-out "
-              f"conditions (numbers {len(seeds) + 1} to {len(seeds) + len(more)} of seed {seed})", flush=True)
-        again = sel.try_candidates([by_generation[o.generation] for o in final], more, processes=processes,
-                                   on_outcome=show)
-        chosen = sel.choose_finalist(chosen, bests, again, len(more))
-    print("\n".join(sel.format_table(chosen)))
-    return chosen
 
 
 def cmd_report(args: argparse.Namespace) -> int:
