@@ -307,27 +307,49 @@ def _with_ticker(evaluate_batch: EvaluateBatch, out: TextIO) -> EvaluateBatch:
     return ticking
 
 
+@dataclass(frozen=True, slots=True)
+class OpenRun:
+    """A run open in its store, ready to be driven: its id, name and config (the stored one, or the
+    change open_or_start allowed)."""
+
+    store: Store
+    run_id: int
+    name: str
+    cfg: RunConfig
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class LoopOptions:
+    """How far a run's loop goes, and how its jobs are handed out: until `generations` life cycles
+    are done in total (or `evaluations` evaluations, when given); a silent worker's job re-issued
+    after lease_s (s); allow_change lets the engine record a config change; dispatch: spot checks,
+    shared pre-walks, trial jobs. None of these changes any result."""
+
+    generations: int
+    lease_s: float = DEFAULT_LEASE_S
+    allow_change: bool = False
+    evaluations: int | None = None
+    dispatch: DispatchOptions = _NO_OPTIONS
+
+
 def _drive(
-    store: Store,
-    run_id: int,
-    name: str,
-    cfg: RunConfig,
+    run: OpenRun,
+    loop: LoopOptions,
     session: zenoh.Session,
-    generations: int,
-    lease_s: float,
-    allow_change: bool,
-    out: TextIO,
     workers: contextlib.AbstractContextManager[object],
-    evaluations: int | None = None,
+    out: TextIO,
     dashboard: socket.socket | None = None,
-    dispatch: DispatchOptions = _NO_OPTIONS,
 ) -> RunOutcome:
-    """Run the engine with its jobs dispatched over `session` while `workers` serve them, as `dispatch` says."""
+    """Run the engine on `run` as `loop` says, its jobs dispatched over `session` while `workers` serve
+    them; with a dashboard socket, serve the dashboard meanwhile."""
+    store, run_id, name, cfg = run.store, run.run_id, run.name, run.cfg
+    generations, lease_s, allow_change = loop.generations, loop.lease_s, loop.allow_change
+    evaluations, dispatch = loop.evaluations, loop.dispatch
     layout = GenomeLayout.from_config(cfg.trajectory, cfg.network)
-    run = store.run(run_id)
-    home = run.config().evolution.n_demes - 1 if run.config().evolution.single_deme else 0
+    record = store.run(run_id)
+    home = record.config().evolution.n_demes - 1 if record.config().evolution.single_deme else 0
     highest = max([home, *(i.deme for i in store.invasions(run_id))])
-    board = StatusBoard(run.generation, highest)
+    board = StatusBoard(record.generation, highest)
     printer = ProgressPrinter(out, highest)
 
     def on_generation(rep: GenerationReport) -> None:
@@ -450,15 +472,16 @@ def _run_local(
         print(f"run {name!r} (id {run_id}) in {db}: generation {store.run(run_id).generation}, target "
               f"{generations}, config {run_cfg.digest()[:12]}, evaluating {mode}", file=out, flush=True)
         _print_spot(dispatch, out, alone=single_process or n == 1)
+        opened = OpenRun(store, run_id, name, run_cfg)
+        loop = LoopOptions(generations=generations, lease_s=lease_s, allow_change=allow_change,
+                           evaluations=evaluations, dispatch=dispatch)
         if single_process:
             with zenoh.open(embedded_config()) as session:
-                return _drive(store, run_id, name, run_cfg, session, generations, lease_s, allow_change, out,
-                              InProcessWorker(session, trial_runner_factory), evaluations, dashboard, dispatch)
+                return _drive(opened, loop, session, InProcessWorker(session, trial_runner_factory), out, dashboard)
         port = free_port()
         print(f"  live status: demewalk status --connect {loopback_endpoint(port)} [--watch]", file=out, flush=True)
         with zenoh.open(loopback_master_config(port)) as session:
-            return _drive(store, run_id, name, run_cfg, session, generations, lease_s, allow_change, out,
-                          local_workers([loopback_endpoint(port)], n), evaluations, dashboard, dispatch)
+            return _drive(opened, loop, session, local_workers([loopback_endpoint(port)], n), out, dashboard)
 
 
 def run_master(
@@ -494,9 +517,10 @@ def run_master(
         print(f"master for run {name!r} (id {run_id}) in {db}: generation {store.run(run_id).generation}, "
               f"target {generations}, listen {listen or '-'}, connect {connect or '-'}", file=out, flush=True)
         _print_spot(dispatch, out)
+        loop = LoopOptions(generations=generations, lease_s=lease_s, allow_change=allow_change,
+                           evaluations=evaluations, dispatch=dispatch)
         with open_session(session_cfg, retry_s=None) as session:
-            return _drive(store, run_id, name, run_cfg, session, generations, lease_s, allow_change, out,
-                          contextlib.nullcontext(), evaluations, dispatch=dispatch)
+            return _drive(OpenRun(store, run_id, name, run_cfg), loop, session, contextlib.nullcontext(), out)
 
 
 def write_demo_pictures(outcome: RunOutcome, out: TextIO = sys.stdout) -> tuple[Path, Path]:
