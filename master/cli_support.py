@@ -18,15 +18,12 @@ from __future__ import annotations
 
 import argparse
 import sys
-from collections.abc import Callable
 from typing import TYPE_CHECKING, Final, TextIO
 
 from demewalk.common.errors import BAD_INPUT, CliError
 
 if TYPE_CHECKING:
     from demewalk.master.store import RunRecord, Store
-
-Handler = Callable[[argparse.Namespace], int]
 
 #: The expected errors that are not CliErrors, as (module, class, what the line adds), most derived
 #: first. Each is caught once its module is loaded: an error of a module never imported cannot have

@@ -4,6 +4,7 @@ code; any other error propagates with its traceback."""
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 import pytest
 
@@ -71,3 +72,18 @@ def test_any_other_error_propagates() -> None:
 def test_a_handler_that_succeeds_returns_its_code(capsys: pytest.CaptureFixture[str]) -> None:
     assert run_command(argparse.Namespace(command="verify", func=lambda a: 1)) == 1
     assert capsys.readouterr().err == ""
+
+
+@pytest.mark.parametrize("argv", [["status"], ["best", "--deme", "0", "--out", "b.npy"]])
+def test_a_client_that_finds_no_master_says_where_it_looked(
+    argv: list[str], tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from demewalk.common.zconf import free_port
+    from demewalk.master.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    where = f"tcp/127.0.0.1:{free_port()}"  # nothing listens there
+    assert main([*argv, "--connect", where]) == 2
+    (line,) = capsys.readouterr().err.splitlines()
+    assert line.startswith(f"demewalk {argv[0]}: cannot reach {where} (") and "is a master or router" in line
+    assert not (tmp_path / "b.npy").exists()
