@@ -1,7 +1,8 @@
 """The commands that show a run: plot, filmstrip, animate, replay, export, report, progress, verify, config-history.
 
 `register(subparsers)` adds them to the `demewalk` parser; `python -m demewalk.master.viz_cli ...` runs them
-alone. Each reads a run's SQLite database (`--run NAME` picks a run, default the file's first).
+alone. Each reads a run's SQLite database (`--run NAME` picks a run; without it, the file's only run, and
+a file of several runs is refused with their names).
 This module holds the commands that read the run's records (plot, export, report, progress,
 verify, config-history, whose --supply is the one that writes: an old config the store lost;
 `export --select` also tries the deme's bests again, master/selection.py); the ones that walk
@@ -14,6 +15,7 @@ so that registering the commands costs nothing.
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -21,11 +23,11 @@ from typing import TYPE_CHECKING
 
 from demewalk.common.argtypes import nonnegative_int, positive_int
 from demewalk.master import walk_cli
-from demewalk.master.cli_support import StderrProgress, add_deme_generation_args, add_run_args, guarded, open_run
+from demewalk.master.cli_support import StderrProgress, add_deme_generation_args, add_run_args, open_run, run_command
 
 if TYPE_CHECKING:
     from demewalk.master.export import Best
-    from demewalk.master.selection import Outcome, Selection
+    from demewalk.master.selection import Outcome, SelectOptions
 
 #: How many more held-out conditions the finalists of `export --select N --finalists K` meet, by default.
 DEFAULT_FINAL_CONDITIONS = 100
@@ -34,7 +36,6 @@ DEFAULT_FINAL_CONDITIONS = 100
 # Handlers
 
 
-@guarded
 def cmd_plot(args: argparse.Namespace) -> int:
     from demewalk.master.plots import check_figure_path, plot_run
 
@@ -47,10 +48,36 @@ def cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
-@guarded
 def cmd_export(args: argparse.Namespace) -> int:
     from demewalk.master import selection as sel
     from demewalk.master.export import VizError, export_controller, number_ranges, pick_best
+
+    opts = _select_options(args)
+    store, run = open_run(args)
+    unknown: list[tuple[int, VizError]] = []  # (generation, why): bests evaluated under a config the store lost
+    with store:
+        extra = _archive_provenance(args.archive, run.name) if args.archive else {}
+        bests = [pick_best(store, run, args.deme, args.generation)] if opts is None else sel.candidates(
+            store, run, args.deme, opts.since_generation, opts.n_candidates,
+            on_unknown_config=lambda g, err: unknown.append((g, err)))
+    if unknown:
+        print(f"demewalk export: skipped the bests of {len(unknown)} generation(s) "
+              f"({number_ranges([g for g, _ in unknown])}): {unknown[-1][1]}", file=sys.stderr, flush=True)
+    best = bests[0]
+    if opts is not None:
+        chosen = sel.select(bests, opts, on_round=functools.partial(_show_round, opts), on_outcome=_show_outcome)
+        print("\n".join(sel.format_table(chosen)))
+        best = chosen.chosen
+        extra.update(chosen.provenance())
+    out = export_controller(best, args.out, provenance=extra)
+    print(f"wrote {out}: {best.label}, individual {best.individual.id} of run {run.name!r}")
+    return 0
+
+
+def _select_options(args: argparse.Namespace) -> SelectOptions | None:
+    """export's --select and the options that go with it, checked; None without --select."""
+    from demewalk.master import selection as sel
+    from demewalk.master.export import VizError
 
     if args.select is None:
         given = [f for f, v in (("--select-seed", args.select_seed), ("--since-generation", args.since_generation),
@@ -62,29 +89,36 @@ def cmd_export(args: argparse.Namespace) -> int:
         raise VizError("--select chooses among the deme's generations; it cannot be combined with --generation")
     if args.final_conditions is not None and args.finalists is None:
         raise VizError("--final-conditions needs --finalists K")
-    seed = sel.DEFAULT_SEED if args.select_seed is None else args.select_seed
-    seeds = sel.selection_seeds(args.select, seed) if args.select is not None else ()
-    n_final = DEFAULT_FINAL_CONDITIONS if args.final_conditions is None else args.final_conditions
-    more = sel.final_seeds(args.select, n_final, seed) if args.finalists is not None else ()
-    store, run = open_run(args)
-    unknown: list[tuple[int, VizError]] = []  # (generation, why): bests evaluated under a config the store lost
-    with store:
-        extra = _archive_provenance(args.archive, run.name) if args.archive else {}
-        bests = [pick_best(store, run, args.deme, args.generation)] if args.select is None else sel.candidates(
-            store, run, args.deme, args.since_generation,
-            sel.DEFAULT_CANDIDATES if args.candidates is None else args.candidates,
-            on_unknown_config=lambda g, err: unknown.append((g, err)))
-    if unknown:
-        print(f"demewalk export: skipped the bests of {len(unknown)} generation(s) "
-              f"({number_ranges([g for g, _ in unknown])}): {unknown[-1][1]}", file=sys.stderr, flush=True)
-    best = bests[0]
-    if args.select is not None:
-        chosen = _select(bests, seeds, seed, args.processes or 1, args.finalists, more)
-        best = chosen.chosen
-        extra.update(chosen.provenance())
-    out = export_controller(best, args.out, provenance=extra)
-    print(f"wrote {out}: {best.label}, individual {best.individual.id} of run {run.name!r}")
-    return 0
+    if args.select is None:
+        return None
+    return sel.SelectOptions(
+        n_conditions=args.select, seed=sel.DEFAULT_SEED if args.select_seed is None else args.select_seed,
+        since_generation=args.since_generation,
+        n_candidates=sel.DEFAULT_CANDIDATES if args.candidates is None else args.candidates,
+        processes=args.processes or 1, n_finalists=args.finalists,
+        n_final_conditions=DEFAULT_FINAL_CONDITIONS if args.final_conditions is None else args.final_conditions)
+
+
+def _show_round(opts: SelectOptions, round_: int, bests: Sequence[Best]) -> None:
+    """The line that opens a round of export --select: who is tried, on what."""
+    from demewalk.common.deme_tests import ladder
+    from demewalk.master.export import number_ranges
+
+    if round_ == 1:
+        deme = bests[-1].evaluation.deme
+        test_s = ladder(bests[-1].config)[deme].end_s
+        print(f"deme {deme}: {len(bests)} stored best(s), generations "
+              f"{number_ranges([b.evaluation.generation for b in bests])}, each tried on the deme's {test_s:g} s "
+              f"test under {opts.n_conditions} held-out conditions (seed {opts.seed})", flush=True)
+    else:
+        n, m = opts.n_conditions, opts.n_final_conditions
+        print(f"finalists: the first round's {len(bests)} best, each tried again under {m} more held-out "
+              f"conditions (numbers {n + 1} to {n + m} of seed {opts.seed})", flush=True)
+
+
+def _show_outcome(o: Outcome) -> None:
+    print(f"  generation {o.generation}: survived {o.n_survived} of {len(o.times_s)}, "
+          f"mean time {o.mean_time_s:.2f} s", file=sys.stderr, flush=True)
 
 
 def _archive_provenance(archive: str, run_name: str) -> dict[str, object]:
@@ -99,42 +133,6 @@ def _archive_provenance(archive: str, run_name: str) -> dict[str, object]:
     return {"archive": Path(archive).name, "archive_sha256": info.sha256, "archive_generation": info.generation}
 
 
-def _select(bests: list[Best], seeds: tuple[int, ...], seed: int, processes: int,
-            n_finalists: int | None = None, more: tuple[int, ...] = ()) -> Selection:
-    """export --select: try the candidates, print them ranked, and say which one was chosen.
-
-    With n_finalists, the first round's n_finalists best are tried again under the seeds `more`
-    and the choice is made on both rounds' trials.
-    """
-    from demewalk.common.deme_tests import ladder
-    from demewalk.master import selection as sel
-    from demewalk.master.export import number_ranges
-
-    deme = bests[-1].evaluation.deme
-    test_s = ladder(bests[-1].config)[deme].end_s
-    print(f"deme {deme}: {len(bests)} stored best(s), generations "
-          f"{number_ranges([b.evaluation.generation for b in bests])}, each tried on the deme's {test_s:g} s "
-          f"test under {len(seeds)} held-out conditions (seed {seed})", flush=True)
-
-    def show(o: Outcome) -> None:
-        print(f"  generation {o.generation}: survived {o.n_survived} of {len(o.times_s)}, "
-              f"mean time {o.mean_time_s:.2f} s", file=sys.stderr, flush=True)
-
-    outcomes = sel.try_candidates(bests, seeds, processes=processes, on_outcome=show)
-    chosen = sel.choose(bests, outcomes, len(seeds), seed)
-    if n_finalists is not None:
-        final = sel.finalists(chosen, n_finalists)
-        by_generation = {b.evaluation.generation: b for b in bests}
-        print(f"finalists: the first round's {len(final)} best, each tried again under {len(more)} more held-out "
-              f"conditions (numbers {len(seeds) + 1} to {len(seeds) + len(more)} of seed {seed})", flush=True)
-        again = sel.try_candidates([by_generation[o.generation] for o in final], more, processes=processes,
-                                   on_outcome=show)
-        chosen = sel.choose_finalist(chosen, bests, again, len(more))
-    print("\n".join(sel.format_table(chosen)))
-    return chosen
-
-
-@guarded
 def cmd_report(args: argparse.Namespace) -> int:
     from demewalk.master.report import build_report
 
@@ -148,7 +146,6 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
-@guarded
 def cmd_progress(args: argparse.Namespace) -> int:
     from demewalk.master.export import open_store, pick_run
     from demewalk.master.plots import check_figure_path
@@ -184,7 +181,6 @@ def cmd_progress(args: argparse.Namespace) -> int:
     return 0
 
 
-@guarded
 def cmd_verify(args: argparse.Namespace) -> int:
     from demewalk.master.verify import Check, verify_run
 
@@ -203,7 +199,6 @@ def cmd_verify(args: argparse.Namespace) -> int:
     return 1 if bad else 0
 
 
-@guarded
 def cmd_config_history(args: argparse.Namespace) -> int:
     from demewalk.master import config_history as ch
     from demewalk.master.export import open_store, pick_run
@@ -277,7 +272,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
     p = sub.add_parser("progress", help="the best individual's time survived in the whole task, over evaluations")
     p.add_argument("db", nargs="+", metavar="DB", help="run databases (one curve each)")
-    p.add_argument("--run", metavar="NAME", help="run name inside each file (default: its first run)")
+    p.add_argument("--run", metavar="NAME", help="run name inside each file (default: its only run)")
     p.add_argument("--every", type=positive_int, default=10, metavar="N", help="try every N-th generation (default 10)")
     p.add_argument("--trials", type=positive_int, default=5, metavar="N", help="held-out trials per try (default 5)")
     p.add_argument("--seed", type=int, default=0, help="seed of the held-out trial conditions (default 0)")
@@ -307,8 +302,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run one of these commands alone: python -m demewalk.master.viz_cli plot DB ..."""
     parser = argparse.ArgumentParser(prog="demewalk", description="Show a demewalk run.")
     register(parser.add_subparsers(dest="command", required=True, metavar="COMMAND"))
-    args = parser.parse_args(argv)
-    return int(args.func(args))
+    return run_command(parser.parse_args(argv))
 
 
 if __name__ == "__main__":
