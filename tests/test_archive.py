@@ -196,10 +196,8 @@ def _demewalk(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
 
 
 @pytest.mark.slow
-def test_commands_move_a_real_run_and_every_viewer_reads_it(tmp_path: Path) -> None:
-    ref = tmp_path / "ref.db"
-    run_local(ref, cheap_config("population_and_best"), name="main", generations=3, processes=1,
-              single_process=True, out=io.StringIO())
+def test_commands_move_a_real_run_and_every_viewer_reads_it(tmp_path: Path, cheap_run) -> None:
+    ref = cheap_run("population_and_best", 3)
     here = tmp_path / "here.db"
     run_local(here, cheap_config("population_and_best"), name="main", generations=2, processes=1,
               single_process=True, out=io.StringIO())

@@ -10,7 +10,6 @@ the same run.
 
 from __future__ import annotations
 
-import io
 import os
 import signal
 import subprocess
@@ -24,7 +23,6 @@ import zenoh
 
 from demewalk.common import keys
 from demewalk.common.zconf import free_port, make_config
-from demewalk.master.run_cmd import run_local
 from demewalk.master.store import Store, StoreError
 from tests.cluster_helpers import cheap_config, default_stop_signals, fake_reference, history, tables
 from tests.fake_eval import WorkerProcs
@@ -82,11 +80,9 @@ def _wait_for(pred, timeout_s: float, what: str, logs: Path | None = None) -> No
         time.sleep(0.2)  # polling the database file, not synchronising on elapsed time
 
 
-def test_cluster_survives_killed_hung_and_joining_workers(tmp_path):
+def test_cluster_survives_killed_hung_and_joining_workers(tmp_path, cheap_run):
     cfg = cheap_config()
-    ref_db = tmp_path / "ref.db"
-    run_local(ref_db, cfg, name="main", generations=GENERATIONS, processes=1, single_process=True, out=io.StringIO())
-    reference = history(ref_db)
+    reference = history(cheap_run("all", GENERATIONS))
 
     cfg_file = tmp_path / "cfg.json"
     cfg_file.write_text(cfg.canonical_json())
@@ -217,12 +213,13 @@ def test_a_killed_master_started_again_with_the_same_command_finishes_the_same_r
     assert got == want
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
-def test_a_master_stopped_by_sigterm_or_sighup_stops_cleanly_and_resumes(tmp_path, sig):
-    """`demewalk master` given SIGTERM (systemd, docker stop, kill) or SIGHUP (a closed terminal)
-    mid-generation while (fake-evaluating) workers are live: the Ctrl-C stop, exit code 128 + the
-    signal, one line on how to resume; the same command finishes the run every table of which
-    equals a single-process run's."""
+@pytest.mark.parametrize("sig", [signal.SIGTERM])
+def test_a_master_stopped_by_sigterm_stops_cleanly_and_resumes(tmp_path, sig):
+    """`demewalk master` given SIGTERM (systemd, docker stop, kill) mid-generation while
+    (fake-evaluating) workers are live: the Ctrl-C stop, exit code 128 + the signal, one line on
+    how to resume; the same command finishes the run every table of which equals a single-process
+    run's. SIGHUP takes the same handler (cli.py's _STOP_SIGNALS, for run and master alike): it is
+    sent to `demewalk run` in test_run_local's closed-terminal test."""
     generations = 3
     cfg = cheap_config()
     fake_reference(tmp_path / "ref.db", cfg, generations)

@@ -8,7 +8,6 @@ while holding one ends identical to a single-process run, each evaluation stored
 from __future__ import annotations
 
 import contextlib
-import io
 import os
 import signal
 import subprocess
@@ -25,7 +24,7 @@ from demewalk.common.genome import GenomeLayout
 from demewalk.common.zconf import free_port, loopback_endpoint, loopback_master_config
 from demewalk.master.dispatch import Dispatcher, DispatchEvent
 from demewalk.master.engine import Engine
-from demewalk.master.run_cmd import open_or_start, run_local
+from demewalk.master.run_cmd import open_or_start
 from demewalk.master.store import Store
 from demewalk.worker.prefetch import MAX_PREFETCH, prefetch_for
 from tests.cluster_helpers import cheap_config, history
@@ -140,12 +139,10 @@ def _real_worker(endpoint: str, log: Path) -> subprocess.Popen[bytes]:
         return subprocess.Popen(cmd, cwd=ROOT, env=worker_env(), stdout=subprocess.DEVNULL, stderr=fh)
 
 
-def test_worker_killed_holding_a_prefetched_job_the_run_equals_a_single_process_run(tmp_path) -> None:
+def test_worker_killed_holding_a_prefetched_job_the_run_equals_a_single_process_run(tmp_path, cheap_run) -> None:
     generations = 2
     cfg = cheap_config()
-    run_local(tmp_path / "ref.db", cfg, name="main", generations=generations, processes=1, single_process=True,
-              out=io.StringIO())
-    reference = history(tmp_path / "ref.db")
+    reference = history(cheap_run("all", generations))
 
     port = free_port()
     ep = loopback_endpoint(port)

@@ -23,31 +23,23 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
-def reference(tmp_path_factory):
-    db = tmp_path_factory.mktemp("ref") / "ref.db"
-    out = run_local(db, cheap_config(), name="main", generations=GENERATIONS, processes=1, single_process=True,
-                    out=io.StringIO())
-    assert out.generation == GENERATIONS and not out.stopped
-    return history(db)
+def reference(cheap_run):
+    return history(cheap_run("all", GENERATIONS))
 
 
-@pytest.mark.parametrize(("processes", "share"), [(1, False), (2, True)])
-def test_worker_processes_do_not_change_the_run(tmp_path, reference, processes, share):
-    """One process simulating its own pre-walks, or two sharing them (each condition simulated once,
-    by one of them, and served to the other), give the single-process run."""
+def test_two_worker_processes_sharing_pre_walks_give_the_single_process_run(tmp_path, reference):
+    """Two processes sharing pre-walks (each condition simulated once, by one of them, and served to
+    the other) give the single-process run; two simulating their own: the 100 % check below."""
     db = tmp_path / "run.db"
     log = io.StringIO()
-    run_local(db, cheap_config(), name="main", generations=GENERATIONS, processes=processes, single_process=False,
-              share_prewalks=share, out=log)
+    run_local(db, cheap_config(), name="main", generations=GENERATIONS, processes=2, single_process=False,
+              share_prewalks=True, out=log)
     got = history(db)
     assert got["evaluations"] == reference["evaluations"]
     assert got == reference
     assert len(got["evaluations"]) == 30 * GENERATIONS
     assert "gen     2" in log.getvalue(), "progress is printed per generation"
     shared = [ln for ln in log.getvalue().splitlines() if ln.startswith("pre-walks:")]
-    if not share:
-        assert shared == []
-        return
     stored, served = int(shared[0].split()[1]), int(shared[0].split(", ")[1].split()[0])
     # Three generations of demes 0-2 under common random numbers: at most 3 x 3 x 2 conditions,
     # each simulated once; the other process was served the bytes.
@@ -67,12 +59,13 @@ def test_trial_jobs_with_spot_checks_over_two_processes_give_the_single_process_
 
 
 def test_two_worker_processes_checking_every_job_agree_bit_for_bit(tmp_path, reference):
-    """Every result of real physics computed by both local processes and compared: none differs
-    (policy stop would end the run), and the run is the single-process one."""
+    """Every result of real physics computed by both local processes, each simulating its own
+    pre-walks, and compared: none differs (policy stop would end the run), and the run is the
+    single-process one."""
     db = tmp_path / "spot.db"
     log = io.StringIO()
     out = run_local(db, cheap_config(), name="main", generations=GENERATIONS, processes=2, single_process=False,
-                    spot_check=1.0, on_mismatch="stop", out=log)
+                    spot_check=1.0, on_mismatch="stop", share_prewalks=False, out=log)
     assert out.generation == GENERATIONS and not out.stopped
     assert history(db) == reference
     text = log.getvalue()
@@ -80,22 +73,18 @@ def test_two_worker_processes_checking_every_job_agree_bit_for_bit(tmp_path, ref
     summary = next(ln for ln in text.splitlines() if ln.startswith("spot checks:"))
     compared, unchecked = int(summary.split()[2]), int(summary.split(", ")[-1].split()[0])
     assert " 0 mismatched" in summary and compared + unchecked == 30 * GENERATIONS and compared > 0, summary
+    assert not any(ln.startswith("pre-walks:") for ln in text.splitlines()), "each simulated its own"
 
 
-def test_one_process_cannot_check_itself_and_does_not_wait_for_a_second(tmp_path, reference):
+def test_one_process_cannot_check_itself_and_resuming_continues_the_same_run(tmp_path, reference):
+    """Spot checks asked of one process: every chosen job goes unchecked at once, nothing waits.
+    Then resuming without a config (the stored one) finishes the run as if never stopped."""
     db = tmp_path / "alone.db"
     log = io.StringIO()
-    run_local(db, cheap_config(), name="main", generations=GENERATIONS, processes=1, single_process=True,
+    run_local(db, cheap_config(), name="main", generations=1, processes=1, single_process=True,
               spot_check=1.0, on_mismatch="stop", out=log)
-    assert history(db) == reference
     assert "one worker only, so every chosen job goes unchecked" in log.getvalue()
-    assert f"spot checks: 0 compared, 0 mismatched, {30 * GENERATIONS} unchecked" in log.getvalue()
-
-
-def test_resume_continues_to_the_same_run(tmp_path, reference):
-    db = tmp_path / "resume.db"
-    run_local(db, cheap_config(), name="main", generations=1, processes=1, single_process=True, out=io.StringIO())
-    # Resuming without a config uses the stored one.
+    assert "spot checks: 0 compared, 0 mismatched, 30 unchecked" in log.getvalue()
     run_local(db, None, name="main", generations=GENERATIONS, processes=1, single_process=True, out=io.StringIO())
     assert history(db) == reference
 
@@ -128,17 +117,15 @@ def _committed(db) -> int:
 
 
 @pytest.fixture(scope="module")
-def reference_pruned(tmp_path_factory):
-    db = tmp_path_factory.mktemp("ref") / "pruned.db"
-    run_local(db, cheap_config("population_and_best"), name="main", generations=GENERATIONS, processes=1,
-              single_process=True, out=io.StringIO())
-    return history(db)
+def reference_pruned(cheap_run):
+    return history(cheap_run("population_and_best", GENERATIONS))
 
 
 @pytest.mark.parametrize(
     ("sig", "mode", "retention"),
-    [(signal.SIGKILL, "--single-process", "all"), (signal.SIGINT, "--single-process", "all"),
-     (signal.SIGINT, "terminal", "all"), (signal.SIGKILL, "--single-process", "population_and_best")],
+    # SIGINT to the run alone is the SIGTERM test's path below; SIGKILL with everything kept is the
+    # pruned case's with more kept.
+    [(signal.SIGINT, "terminal", "all"), (signal.SIGKILL, "--single-process", "population_and_best")],
 )
 def test_a_real_run_process_stopped_mid_generation_resumes_identically(
     tmp_path, request, sig, mode, retention

@@ -10,9 +10,8 @@ from demewalk.master.store import Store
 from tests.cluster_helpers import cheap_config
 
 
-def test_a_run_seeded_from_an_export_starts_from_that_genome(tmp_path):
-    src = tmp_path / "src.db"
-    run_local(src, cheap_config(), name="main", generations=2, processes=1, single_process=True, out=io.StringIO())
+def test_a_run_seeded_from_an_export_starts_from_that_genome(tmp_path, cheap_run):
+    src = cheap_run("all", 2)
     with open_store(src) as store:
         best = pick_best(store, pick_run(store, "main"), 0)
     path = export_controller(best, tmp_path / "best.json")
