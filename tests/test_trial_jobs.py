@@ -22,8 +22,10 @@ def _dump(results: list[EvalResult]) -> list[dict[str, object]]:
 
 def test_a_trial_alone_is_the_same_trial_inside_a_five_trial_job_on_every_deme() -> None:
     """The shipped walker (it walks every test to its end, so the longest walks are compared) and a
-    random genome (it falls), on each of the 19 demes: one five-trial job in one world, against the
-    five trials as single jobs in another world, in reverse order, after the other genome's."""
+    random genome (it falls), on each of the 19 demes: one five-trial job in one world, against
+    one of its trials as a single job in another world (trial d mod 5 on deme d, so each place in
+    the job is taken), in reverse order, after the other genome's. Merging whole split jobs: below,
+    and the split run against the single-process run in test_run_local."""
     cfg = RunConfig()
     layout = GenomeLayout.from_config(cfg.trajectory, cfg.network)
     _, walker = load_controller(controller_path("walker"))
@@ -34,14 +36,17 @@ def test_a_trial_alone_is_the_same_trial_inside_a_five_trial_job_on_every_deme()
     jobs = [EvalJob(run_id="t", job_id=f"t:{d}:{i}", generation=3, deme=d, genome=layout.to_bytes(g),
                     trial_seeds=seeds, config_digest=cfg.digest())
             for d in range(cfg.evolution.n_demes) for i, g in enumerate(genomes)]
+    alone = [p for p in split(jobs) if p.job_id.endswith(f"#{p.deme % len(seeds)}")]
+    assert len(alone) == len(jobs) and {p.deme for p in alone} == set(range(cfg.evolution.n_demes))
     with TrialRunner(cfg) as whole_world, TrialRunner(cfg) as trial_world:
-        whole = [whole_world.evaluate(j) for j in jobs]
-        pieces = {p.job_id: trial_world.evaluate(p) for p in reversed(split(jobs))}
+        whole = {j.job_id: whole_world.evaluate(j) for j in jobs}
+        pieces = {p.job_id: trial_world.evaluate(p) for p in reversed(alone)}
         assert trial_world.native_walks > 0, "the compiled walk is what is compared"
-    merger = Merger.of(jobs)
-    merged = [m for p in split(jobs) if (m := merger.add(pieces[p.job_id])) is not None]
-    assert _dump(merged) == _dump(whole)
-    assert {r.trials[0].time_survived_s for r in whole if r.job_id.endswith(":0")} != {0.0}
+    for p in alone:
+        job_id, k = p.job_id.split("#")
+        (trial,) = pieces[p.job_id].trials
+        assert trial.model_dump() == whole[job_id].trials[int(k)].model_dump(), p.job_id
+    assert {r.trials[0].time_survived_s for j, r in whole.items() if j.endswith(":0")} != {0.0}
 
 
 def _result(job_id: str, seed: int, total: float, worker: str = "w") -> EvalResult:
