@@ -282,8 +282,9 @@ class PrewalkReply(Message):
     pending: tuple[int, ...] = ()
 
 
-#: stored: kept and served from now on; known: the master already had it; rejected: refused (reason).
-PrewalkStatus = Literal["stored", "known", "rejected"]
+#: stored: kept and served from now on; known: the master already had it; late: sound, but of a batch
+#: that has ended, so dropped; rejected: refused (reason).
+PrewalkStatus = Literal["stored", "known", "late", "rejected"]
 
 
 class PrewalkAck(Message):

@@ -90,6 +90,19 @@ def test_a_foreign_or_damaged_snapshot_is_refused_and_never_served(what: str) ->
     assert book.ask("A", [bad.seed], now=0.0).compute == (bad.seed,)
 
 
+def test_a_sound_snapshot_of_the_batch_before_is_dropped_as_late_not_refused() -> None:
+    """A worker may finish a pre-walk after its batch ended (its lease ran out, or a check's other
+    copy settled the job): dropped without a warning; a seed of no batch is still refused."""
+    book = PrewalkBook(DIGEST, ROBOT)
+    book.expect({7})
+    book.expect({8})
+    assert book.offer("slow", _snap(7))[0] == "late" and not book.has(7)
+    assert (book.stats.late, book.stats.rejected) == (1, 0)
+    assert book.offer("evil", _snap(99))[0] == "rejected"
+    book.expect({9})  # two batches on, a seed of the first is no batch's
+    assert book.offer("slow", _snap(7))[0] == "rejected"
+
+
 def test_truncated_or_oversized_compressed_bytes_are_refused() -> None:
     book = PrewalkBook(DIGEST, ROBOT)
     book.expect({7})

@@ -66,6 +66,7 @@ class PrewalkStats:
     stored: int = 0
     known: int = 0
     rejected: int = 0
+    late: int = 0  # sound snapshots of a batch that has passed: dropped, no fault of the worker
     served: int = 0  # snapshots sent to a worker
     claimed: int = 0  # claims made (seeds a worker was told to compute)
     hinted: int = 0  # of those, seeds handed to an idle worker ahead of their generation
@@ -88,6 +89,7 @@ class PrewalkBook:
         self._ready: collections.OrderedDict[int, PrewalkSnapshot] = collections.OrderedDict()
         self._claims: dict[int, _Claim] = {}
         self._current: set[int] = set()  # seeds of the current batch
+        self._past: set[int] = set()  # seeds of the batch before, whose snapshots may still come in
         self._foreseen: dict[int, None] = {}  # seeds of the next generation, in the engine's order
         self.stats = PrewalkStats()
 
@@ -99,7 +101,8 @@ class PrewalkBook:
         if foreseen:
             self._foreseen = dict.fromkeys(int(s) for s in seeds)
             return
-        self._current = {int(s) for s in seeds}
+        new = {int(s) for s in seeds}
+        self._past, self._current = self._current - new, new
         for s in [s for s in self._ready if not self.expected(s)]:
             del self._ready[s]
         for s in [s for s in self._claims if not self.expected(s)]:
@@ -168,6 +171,12 @@ class PrewalkBook:
         except ValueError as err:
             reason = str(err)
         if not reason and not self.expected(snap.seed):
+            if snap.seed in self._past:
+                # A worker finished a pre-walk of the batch before after that batch ended (a lease
+                # or a check the other copy settled): expected in a busy cluster, so not a warning.
+                self.stats.late += 1
+                log.debug("dropped a late pre-walk of seed %d from worker %s", snap.seed, worker)
+                return "late", f"seed {snap.seed} is of a batch that has ended"
             reason = (f"seed {snap.seed} is not a trial seed of this run's current generation, "
                       "nor of the next one foreseen")
         if reason:
