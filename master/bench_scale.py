@@ -8,9 +8,10 @@ per simulated second is fitted to the archive's stored wall times: the median of
 seconds walked, over the jobs that walked at least a second (most jobs pay no pre-walk, so the
 median is the walking cost). The stand-ins run many workers per process, on threads.
 
-Each replayed generation submits that generation's stored individuals (deme, trial seeds, times
-survived) as jobs, commits their results into a scratch copy of the store from which those
-generations' evaluations were deleted, then waits the life cycle's measured time (the life cycle
+Each replayed generation submits its individuals as jobs (deme, trial seeds, times survived: as
+stored, or modelled from the deme statistics where the archive pruned them; see load_replay),
+commits their results into a scratch copy of the store from which those generations' evaluations
+were deleted, then waits the life cycle's measured time (the life cycle
 itself is not replayed: its outcome is the stored next generation). Efficiency is one process's
 work (every trial's walk, and each generation's conditions' pre-walks once) divided by N times the
 replay's wall time; `efficiency_today` is the same replay with every option of the cluster work off
@@ -42,6 +43,7 @@ from demewalk.common.config import ConfigError, RunConfig
 from demewalk.common.deme_tests import ladder
 from demewalk.common.genome import GenomeLayout
 from demewalk.common.messages import EvalJob
+from demewalk.common.seeding import trial_seeds
 from demewalk.common.zconf import free_port, loopback_endpoint, master_config
 from demewalk.master.dispatch import Dispatcher, DispatchOptions
 from demewalk.master.engine import COMMIT_EVERY_S, COMMIT_MAX, job_id_individual, measure_lifecycle_ms
@@ -73,33 +75,77 @@ class Replay:
 
 
 def load_replay(archive: Path, first: int, last: int, every: int, workdir: Path) -> Replay:
-    """The generations first..last (every `every`-th) of an archived run, restored into workdir."""
+    """The generations first..last (every `every`-th) of an archived run, restored into workdir.
+
+    An archive keeps the evaluations of few past individuals (each deme's best, now and then), so a
+    generation's jobs are modelled from what it does keep for all: the population (each
+    individual's id and deme, hence its trial seeds) and each deme's statistics. The k residents of
+    a deme get the scores min, max and, for the rest, the value that gives the deme's mean (within
+    [min, max]); each trial of a job survives min(test length, score x s), s the median of seconds
+    survived per point of score over the kept evaluations (about 1/9 for ladder-r6). A generation
+    whose evaluations were all kept is replayed as stored.
+    """
     from demewalk.master.archive import restore_archive
 
     db = workdir / "replay.db"
     restored = restore_archive(archive, db)
     wanted = list(range(first, last + 1, every))
     gens = []
-    ratios = []
+    ratios: list[float] = []
+    per_point: list[float] = []
     with Store(db, create=False) as store:
         run = store.run(restored.run_id)
         cfg = run.config()
+        lengths = [t.length_s for t in ladder(cfg)]
+        for e in store.evaluations(restored.run_id):
+            walked = sum(t.time_survived_s for t in e.trials)
+            if walked >= 1.0 and e.wall_time_s > 0:
+                ratios.append(e.wall_time_s / walked)
+            if e.score > 0 and e.trials:
+                per_point.append(walked / len(e.trials) / e.score)
+        if not ratios:
+            raise ConfigError(f"{archive}: no stored wall times to fit the walking cost to")
+        s_per_point = statistics.median(per_point)
         for g in wanted:
+            pop = store.population(restored.run_id, g)
+            stats = {st.deme: st for st in store.deme_stats(restored.run_id, g)}
+            if not pop or not stats:
+                raise ConfigError(f"{archive}: generation {g} has no stored population and deme statistics "
+                                  f"(the run has {run.generation} generations)")
             evals = store.evaluations(restored.run_id, g)
-            if not evals:
-                raise ConfigError(f"{archive}: generation {g} has no stored evaluations (the run has "
-                                  f"{run.generation} generations)")
-            jobs = tuple(ReplayJob(e.individual_id, e.deme, tuple(t.seed for t in e.trials),
-                                   tuple(float(t.time_survived_s) for t in e.trials)) for e in evals)
+            if len(evals) == len(pop):
+                jobs = tuple(ReplayJob(e.individual_id, e.deme, tuple(t.seed for t in e.trials),
+                                       tuple(float(t.time_survived_s) for t in e.trials)) for e in evals)
+            else:
+                jobs = _modelled_jobs(cfg, run.root_seed, g, pop, stats, lengths, s_per_point)
             gens.append((g, jobs))
-            for e in evals:
-                walked = sum(t.time_survived_s for t in e.trials)
-                if walked >= 1.0 and e.wall_time_s > 0:
-                    ratios.append(e.wall_time_s / walked)
         store.forget_evaluations(restored.run_id, wanted)  # a scratch copy: the replay writes them again
-    if not ratios:
-        raise ConfigError(f"{archive}: no stored wall times to fit the walking cost to")
     return Replay(restored.run_name, cfg, tuple(gens), statistics.median(ratios), db, restored.run_id)
+
+
+def _modelled_jobs(cfg: RunConfig, root_seed: int, g: int, pop: Sequence[Any], stats: dict[int, Any],
+                   lengths: Sequence[float], s_per_point: float) -> tuple[ReplayJob, ...]:
+    """Generation g's jobs from its population and deme statistics (load_replay says how)."""
+    by_deme: dict[int, list[Any]] = {}
+    for rec in pop:
+        by_deme.setdefault(rec.deme, []).append(rec)
+    evo = cfg.evolution
+    n = int(getattr(cfg.trial, "n_trials", 5))
+    jobs = []
+    for deme, recs in sorted(by_deme.items()):
+        st = stats.get(deme)
+        k = len(recs)
+        if st is None or k == 1:
+            scores = [st.mean if st is not None else 0.0] * k
+        else:
+            rest = (k * st.mean - st.min - st.max) / (k - 2) if k > 2 else st.mean
+            scores = [st.min, st.max] + [min(st.max, max(st.min, rest))] * (k - 2)
+        for rec, score in zip(recs, scores, strict=True):
+            seeds = trial_seeds(root_seed, g, deme, rec.id, common_random_numbers=evo.common_random_numbers, n=n,
+                                condition_pool_size=evo.condition_pool_size)
+            survived = min(lengths[deme], max(0.0, score * s_per_point))
+            jobs.append(ReplayJob(rec.id, deme, seeds, (survived,) * n))
+    return tuple(jobs)
 
 
 def one_process_s(replay: Replay, costs: Costs) -> float:

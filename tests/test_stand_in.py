@@ -59,3 +59,26 @@ def test_stand_ins_sharing_a_book_make_each_pre_walk_once_and_their_snapshots_ar
     assert a.prewalks_made == 3 and b.prewalks_made == 0
     assert book.stats.stored == 3 and book.stats.served == 3 and book.stats.rejected == 0
     assert book.stats.bytes_in >= 3 * COSTS.prewalk_bytes * 0.9, "the snapshots carry the modelled bytes"
+
+
+def test_a_pruned_generation_is_modelled_from_its_population_and_deme_statistics() -> None:
+    """bench scale's jobs where an archive kept few evaluations: one per resident, on the engine's
+    trial seeds, scores that keep each deme's min, max and mean, trials capped at the test's length."""
+    from types import SimpleNamespace
+
+    from demewalk.common.deme_tests import ladder
+    from demewalk.common.seeding import trial_seeds
+    from demewalk.master.bench_scale import _modelled_jobs
+
+    cfg = RunConfig()
+    lengths = [t.length_s for t in ladder(cfg)]
+    pop = [SimpleNamespace(id=i, deme=d) for i, d in [(10, 17), (11, 17), (12, 17), (13, 17), (14, 18)]]
+    stats = {17: SimpleNamespace(mean=40.0, min=20.0, max=50.0), 18: SimpleNamespace(mean=90.0, min=90.0, max=90.0)}
+    jobs = _modelled_jobs(cfg, 7, 600, pop, stats, lengths, s_per_point=0.1)
+    assert [(j.individual_id, j.deme) for j in jobs] == [(10, 17), (11, 17), (12, 17), (13, 17), (14, 18)]
+    deme17 = [j.survived_s[0] * 10 for j in jobs if j.deme == 17]  # back to scores
+    assert abs(sum(deme17) / 4 - 40.0) < 1e-9 and min(deme17) == 20.0 and max(deme17) == 50.0
+    assert jobs[-1].survived_s == (lengths[18],) * 5  # 9 s of score-seconds, capped at deme 18's test
+    assert jobs[0].seeds == trial_seeds(7, 600, 17, 10, common_random_numbers=cfg.evolution.common_random_numbers,
+                                        n=5, condition_pool_size=cfg.evolution.condition_pool_size)
+    assert all(len(set(j.survived_s)) == 1 and len(j.seeds) == 5 for j in jobs)
