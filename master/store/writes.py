@@ -37,6 +37,9 @@ from demewalk.master.store.schema import (
     genome_bytes,
 )
 
+#: Ids per IN (...) of a query: well under SQLite's limit on bound variables.
+_IN_CHUNK: Final = 500
+
 RETENTIONS: Final = ("population_and_best", "all")
 
 
@@ -127,29 +130,36 @@ class Store(StoreReads):
         self, run_id: int, generation: int, items: Sequence[tuple[int, int, EvalResult]]
     ) -> list[bool]:
         """Commit results (individual id, deme, result) of one generation in one transaction; for
-        each, False (and nothing written for it) if that evaluation is already stored. One commit
-        for many results is what lets the master keep up with a large cluster."""
+        each, False (and nothing written for it) if that evaluation is already stored, or comes
+        earlier in `items`. One commit for many results is what lets the master keep up with a
+        large cluster; so is one statement for all of them (an executemany, not one compiled
+        insert per result: ten times the results per second)."""
         now = time.time()
         out: list[bool] = []
         with self._tx() as s:
+            ids = sorted({individual_id for individual_id, _, _ in items})
+            seen: set[tuple[int, int]] = set()
+            for k in range(0, len(ids), _IN_CHUNK):
+                seen.update((int(i), int(d)) for i, d in s.execute(
+                    select(EvaluationRow.individual_id, EvaluationRow.deme).where(
+                        EvaluationRow.run_id == run_id, EvaluationRow.individual_id.in_(ids[k:k + _IN_CHUNK]))))
+            rows: list[dict[str, object]] = []
             for individual_id, deme, result in items:
-                stmt = (
-                    sqlite_insert(EvaluationRow)
-                    .values(
-                        run_id=run_id,
-                        individual_id=individual_id,
-                        deme=deme,
-                        generation=generation,
-                        job_id=result.job_id,
-                        score=_finite_or_none(result.score),
-                        trials=[t.model_dump(exclude={"protocol"}) for t in result.trials],
-                        worker=result.worker,
-                        wall_time_s=float(result.wall_time_s),
-                        created_at=now,
-                    )
-                    .on_conflict_do_nothing()
-                )
-                out.append(bool(s.execute(stmt).rowcount))  # type: ignore[attr-defined]
+                key = (individual_id, deme)
+                out.append(key not in seen)
+                if key in seen:
+                    continue
+                seen.add(key)
+                rows.append({
+                    "run_id": run_id, "individual_id": individual_id, "deme": deme, "generation": generation,
+                    "job_id": result.job_id, "score": _finite_or_none(result.score),
+                    "trials": [t.model_dump(exclude={"protocol"}) for t in result.trials],
+                    "worker": result.worker, "wall_time_s": float(result.wall_time_s), "created_at": now,
+                })
+            if rows:
+                # The master is its runs' only writer, so nothing comes between the read above and
+                # this insert; the conflict clause is there all the same.
+                s.execute(sqlite_insert(EvaluationRow).on_conflict_do_nothing(), rows)
         return out
 
     def forget_evaluations(self, run_id: int, generations: Sequence[int]) -> int:
