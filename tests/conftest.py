@@ -1,4 +1,5 @@
-"""What every test file may share: cheap real runs, each computed once per session.
+"""What every test file may share: a master's Zenoh session, fake worker processes, and cheap real
+runs, each computed once per session.
 
 A single-process run of the cheap config (tests/cluster_helpers.cheap_config) costs seconds of
 real physics per generation, and several files compare against the same one. `cheap_run` hands
@@ -8,12 +9,30 @@ out the finished file; a test reads it (tables, history) or copies it before cha
 from __future__ import annotations
 
 import io
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
+import zenoh
+from fake_eval import WorkerProcs
 
+from demewalk.common.zconf import free_port, loopback_endpoint, loopback_master_config
 from tests.cluster_helpers import cheap_config
+
+
+@pytest.fixture
+def master() -> Iterator[tuple[zenoh.Session, str, int]]:
+    """A master's session listening on a free loopback port: (session, its endpoint, the port)."""
+    port = free_port()
+    with zenoh.open(loopback_master_config(port)) as s:
+        yield s, loopback_endpoint(port), port
+
+
+@pytest.fixture
+def procs() -> Iterator[WorkerProcs]:
+    """Worker processes started by the test, every one stopped at its end."""
+    with WorkerProcs() as wp:
+        yield wp
 
 
 @pytest.fixture(scope="session")

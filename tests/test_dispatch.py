@@ -10,7 +10,6 @@ import json
 import os
 import signal
 import time
-from collections.abc import Iterator
 
 import msgpack
 import pytest
@@ -20,7 +19,6 @@ from fake_eval import (
     Collector,
     Events,
     FakeEvaluator,
-    WorkerProcs,
     check_results,
     kind,
     make_jobs,
@@ -39,24 +37,11 @@ from demewalk.common.protocol import (
     ResultAck,
     ResultBatch,
 )
-from demewalk.common.zconf import free_port, loopback_endpoint, loopback_master_config, loopback_worker_config
+from demewalk.common.zconf import loopback_worker_config
 from demewalk.master.dispatch import Dispatcher, JobFailedError, StatusBoard
 from demewalk.master.status_client import QueryError, fetch_best, fetch_status, list_runs
 
 RUN = "t-run"
-
-
-@pytest.fixture
-def master() -> Iterator[tuple[zenoh.Session, str, int]]:
-    port = free_port()
-    with zenoh.open(loopback_master_config(port)) as s:
-        yield s, loopback_endpoint(port), port
-
-
-@pytest.fixture
-def procs() -> Iterator[WorkerProcs]:
-    with WorkerProcs() as wp:
-        yield wp
 
 
 def _get(session: zenoh.Session, key: str, payload: bytes | None = None) -> list[zenoh.Reply]:

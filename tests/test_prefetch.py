@@ -13,12 +13,10 @@ import signal
 import subprocess
 import sys
 import threading
-from collections.abc import Iterator
 from pathlib import Path
 
-import pytest
 import zenoh
-from fake_eval import CFG, ROOT, Collector, Events, WorkerProcs, check_results, kind, make_jobs, pid_tag, worker_env
+from fake_eval import CFG, ROOT, Collector, Events, check_results, kind, make_jobs, pid_tag, worker_env
 
 from demewalk.common.genome import GenomeLayout
 from demewalk.common.zconf import free_port, loopback_endpoint, loopback_master_config
@@ -30,19 +28,6 @@ from demewalk.worker.prefetch import MAX_PREFETCH, prefetch_for
 from tests.cluster_helpers import cheap_config, history
 
 RUN = "pf-run"
-
-
-@pytest.fixture
-def master() -> Iterator[tuple[zenoh.Session, str]]:
-    port = free_port()
-    with zenoh.open(loopback_master_config(port)) as s:
-        yield s, loopback_endpoint(port)
-
-
-@pytest.fixture
-def procs() -> Iterator[WorkerProcs]:
-    with WorkerProcs() as wp:
-        yield wp
 
 
 class Holdings:
@@ -77,7 +62,7 @@ def test_prefetch_is_one_job_at_least_and_covers_a_pull_for_fast_evaluations() -
 
 
 def test_a_worker_is_leased_its_next_job_while_it_evaluates_one(master, procs) -> None:
-    s, ep = master
+    s, ep, _ = master
     ev = Events()
     with Dispatcher(s, RUN, CFG, lease_s=600, observer=ev) as d:
         w = procs.start(ep, 0.2)
@@ -98,7 +83,7 @@ def test_a_worker_is_leased_its_next_job_while_it_evaluates_one(master, procs) -
 
 
 def test_a_held_job_past_its_lease_is_issued_again_and_its_late_result_dropped(master, procs) -> None:
-    s, ep = master
+    s, ep, _ = master
     ev = Events()
     stopped: list[int] = []
     box: dict[str, subprocess.Popen[bytes]] = {}

@@ -9,7 +9,6 @@ import select
 import signal
 import subprocess
 import sys
-from collections.abc import Iterator
 
 import pytest
 import zenoh
@@ -18,7 +17,6 @@ from fake_eval import (
     ROOT,
     Collector,
     Events,
-    WorkerProcs,
     check_results,
     kind,
     make,
@@ -36,19 +34,6 @@ RUN = "svc-run"
 #: What worker.service and master.router return after SIGTERM or SIGINT (their handlers close the session
 #: and return); death by the signal's default action (-15, 143, 130) is not a clean exit.
 EXIT_CLEAN = 0
-
-
-@pytest.fixture
-def procs() -> Iterator[WorkerProcs]:
-    with WorkerProcs() as wp:
-        yield wp
-
-
-@pytest.fixture
-def master() -> Iterator[tuple[zenoh.Session, str, int]]:
-    port = free_port()
-    with zenoh.open(loopback_master_config(port)) as s:
-        yield s, loopback_endpoint(port), port
 
 
 def _exit_code(p: subprocess.Popen[bytes], timeout_s: float = 15.0) -> int:
