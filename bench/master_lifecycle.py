@@ -2,7 +2,7 @@
 
     .venv/bin/python bench/master_lifecycle.py [--individuals 150] [--generations 9]
 
-Runs master.engine.measure_lifecycle_ms on the configured full-size genome layout (a stand-in of
+Runs master.bench_master.measure_lifecycle_ms on the configured full-size genome layout (a stand-in of
 22 chromosomes x 150 weights if the layout cannot be built) in a temporary SQLite file, prints
 the median milliseconds of each phase, and ends with one JSON line holding at least lifecycle_ms.
 Target: lifecycle_ms under 50 for 150 individuals.
@@ -19,7 +19,7 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from demewalk.common.config import RunConfig
-from demewalk.master.engine import measure_lifecycle_ms
+from demewalk.master.bench_master import measure_lifecycle_ms
 
 TARGET_MS = 50.0
 

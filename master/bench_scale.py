@@ -45,8 +45,9 @@ from demewalk.common.genome import GenomeLayout
 from demewalk.common.messages import EvalJob
 from demewalk.common.seeding import trial_seeds
 from demewalk.common.zconf import free_port, loopback_endpoint, master_config
+from demewalk.master.bench_master import measure_lifecycle_ms
 from demewalk.master.dispatch import Dispatcher, DispatchOptions
-from demewalk.master.engine import COMMIT_EVERY_S, COMMIT_MAX, job_id_individual, measure_lifecycle_ms
+from demewalk.master.engine import COMMIT_EVERY_S, COMMIT_MAX, job_id_individual
 from demewalk.master.store import Store
 from demewalk.worker.stand_in import Costs, encode_times
 

@@ -85,8 +85,7 @@ def _cmd_config(args: argparse.Namespace) -> int:
 # -- the master's benchmarks, run by `demewalk bench` (worker/cli.py) ---------------------------------
 def _bench_master(cfg: RunConfig, args: argparse.Namespace) -> dict[str, Any]:
     from demewalk.common.genome import GenomeLayout
-    from demewalk.master.bench_commits import measure_commit_results_per_s
-    from demewalk.master.engine import measure_lifecycle_ms
+    from demewalk.master.bench_master import measure_commit_results_per_s, measure_lifecycle_ms
 
     return {**measure_lifecycle_ms(GenomeLayout.from_config(cfg.trajectory, cfg.network)),
             **measure_commit_results_per_s(cfg)}

@@ -15,13 +15,10 @@ from __future__ import annotations
 
 import contextlib
 import signal
-import statistics
-import tempfile
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -366,65 +363,3 @@ def stop_on_sigint(engine: Engine) -> Iterator[None]:
         yield
     finally:
         signal.signal(signal.SIGINT, previous)
-
-
-# ------------------------------------------------------------------------------------------------
-# Benchmark: the life cycle and its commit, without evaluation
-
-
-def _norm_scores(jobs: list[EvalJob]) -> Iterator[EvalResult]:
-    # A cheap stand-in evaluation: the score is the genome's L1 norm.
-    for job in jobs:
-        g = np.frombuffer(job.genome, dtype="<f4")
-        yield EvalResult(run_id=job.run_id, job_id=job.job_id, score=float(np.abs(g).sum()), trials=())
-
-
-def measure_lifecycle_ms(
-    layout: Any,
-    *,
-    n_individuals: int = 150,
-    deme_size: int = 30,
-    generations: int = 9,
-    directory: str | Path | None = None,
-) -> dict[str, float]:
-    """Median ms per generation of load + life cycle + commit for n_individuals, evaluation excluded."""
-    if n_individuals % deme_size:
-        raise ValueError("n_individuals must be a multiple of deme_size")
-    n_active = n_individuals // deme_size
-    n_demes = max(19, n_active + 1)
-    cfg = RunConfig.model_validate({
-        "evolution": {
-            "n_demes": n_demes, "deme_size": deme_size, "max_alive": n_individuals,
-            "thresholds": [None] * n_demes,
-        }
-    })
-    rng = np.random.default_rng(0)
-    people = []
-    for i in range(n_individuals):
-        genome = rng.normal(0.0, 0.3, size=layout.n_weights).astype(np.float32)
-        genome.flags.writeable = False
-        pos = float(i // deme_size + rng.random())
-        people.append(Individual(i, genome, int(pos), pos, 0, None))
-    founders = Population(0, tuple(people), n_individuals, frozenset({0}))
-    reports: list[GenerationReport] = []
-    with tempfile.TemporaryDirectory(dir=directory) as tmp, Store(Path(tmp) / "bench.sqlite") as store:
-        run_id = store.create_run("bench", cfg, founders)
-        engine = Engine(store, run_id, cfg, layout, _norm_scores, on_generation=reports.append)
-        engine.run(generations)
-
-    def median_ms(xs: list[float]) -> float:
-        return 1000.0 * statistics.median(xs)
-
-    load = [r.load_s for r in reports]
-    life = [r.lifecycle_s for r in reports]
-    commit = [r.commit_s for r in reports]
-    total = [a + b + c for a, b, c in zip(load, life, commit, strict=True)]
-    return {
-        "lifecycle_ms": median_ms(total),
-        "load_ms": median_ms(load),
-        "advance_ms": median_ms(life),
-        "commit_ms": median_ms(commit),
-        "n_individuals": float(statistics.median(r.n_individuals for r in reports)),
-        "n_weights": float(layout.n_weights),
-        "generations": float(len(reports)),
-    }

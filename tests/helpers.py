@@ -28,3 +28,11 @@ def require(ok: bool, what: str, ci_provides: bool = True) -> None:
     if ci_provides and os.environ.get("CI"):
         pytest.fail(f"{what} is missing, and CI is set: the CI image must provide it", pytrace=False)
     pytest.skip(f"{what} is missing")
+
+
+def pinned_pybullet() -> bool:
+    """The installed pybullet is one pyproject.toml pins (>=3.2.6,<3.3), whose client table the C API reads."""
+    from importlib.metadata import version
+
+    v = tuple(int(x) for x in version("pybullet").split(".")[:3])
+    return (3, 2, 6) <= v < (3, 3)

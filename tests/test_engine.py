@@ -25,7 +25,8 @@ from demewalk.common.config import RunConfig
 from demewalk.common.genome import GenomeLayout
 from demewalk.common.messages import EvalJob, EvalResult, TrialResult
 from demewalk.common.seeding import condition_pool
-from demewalk.master.engine import Engine, EngineError, measure_lifecycle_ms, start_run, stop_on_sigint
+from demewalk.master.bench_master import measure_lifecycle_ms
+from demewalk.master.engine import Engine, EngineError, start_run, stop_on_sigint
 from demewalk.master.store import Store
 from tests.helpers import small_ladder
 

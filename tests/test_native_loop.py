@@ -18,25 +18,17 @@ from demewalk.worker import c_symbols, native_binding
 from demewalk.worker.actuators import ActuatorBank
 from demewalk.worker.trial import TrialRunner
 from demewalk.worker.world import World
-from tests.helpers import require
+from tests.helpers import pinned_pybullet, require
 
 CFG = RunConfig()
 Q0 = standing_pose(CFG.trajectory)
-
-def _pinned_pybullet() -> bool:
-    """The installed pybullet is one pyproject.toml pins (>=3.2.6,<3.3), whose client table the C API reads."""
-    from importlib.metadata import version
-
-    v = tuple(int(x) for x in version("pybullet").split(".")[:3])
-    return (3, 2, 6) <= v < (3, 3)
-
 
 @pytest.fixture(scope="module")
 def c_api() -> None:
     """For the compiled-versus-Python tests: skip where the C API is not found (this pybullet build hides
     its client table, or DEMEWALK_NO_NATIVE_LOOP=1); in CI with the pinned pybullet, fail instead."""
     require(c_symbols.find_c_api() is not None, "pybullet's C API (client table) for the compiled loop",
-            _pinned_pybullet())
+            pinned_pybullet())
 
 
 #: Every test but the fallback ones, which need no C API, compares or drives the compiled path.

@@ -22,28 +22,20 @@ from demewalk.common.messages import TrialResult
 from demewalk.worker import c_calls, c_symbols, native_binding, tick_kernels
 from demewalk.worker import native_loop as nl
 from demewalk.worker.trial import TrialRunner
-from tests.helpers import require
+from tests.helpers import pinned_pybullet, require
 from tests.tick_cases import CFG, CONFIGS, SCALES, as_record, genome
 
 ROOT = Path(__file__).resolve().parents[1]
 SEEDS = (11, 22)
-
-def _pinned_pybullet() -> bool:
-    """The installed pybullet is one pyproject.toml pins (>=3.2.6,<3.3), whose client table the C API reads."""
-    from importlib.metadata import version
-
-    v = tuple(int(x) for x in version("pybullet").split(".")[:3])
-    return (3, 2, 6) <= v < (3, 3)
-
 
 @pytest.fixture(scope="module")
 def c_api() -> None:
     """For the compiled-versus-Python tests: skip where pybullet's client table or numpy's BLAS is not
     found (or DEMEWALK_NO_NATIVE_LOOP=1); in CI with the pinned pybullet, fail instead."""
     require(c_symbols.find_c_api() is not None, "pybullet's C API (client table) for the compiled tick",
-            _pinned_pybullet())
+            pinned_pybullet())
     require(native_binding.blas_api() is not None, "numpy's OpenBLAS dgemv/ddot for the compiled tick",
-            _pinned_pybullet())
+            pinned_pybullet())
 
 
 #: The tests that compare or drive the compiled tick; the pure pieces and the disable variable need neither.
