@@ -12,7 +12,6 @@ import tempfile
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -32,7 +31,7 @@ def _norm_scores(jobs: list[EvalJob]) -> Iterator[EvalResult]:
 
 
 def measure_lifecycle_ms(
-    layout: Any,
+    layout: GenomeLayout,
     *,
     n_individuals: int = 150,
     deme_size: int = 30,

@@ -19,12 +19,12 @@ import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
 from demewalk.common.config import RunConfig
 from demewalk.common.deme_tests import ladder
+from demewalk.common.genome import GenomeLayout
 from demewalk.common.messages import N_TRIALS, EvalJob, EvalResult
 from demewalk.common.seeding import founders_rng, lifecycle_rng, trial_seeds
 from demewalk.master import demes
@@ -86,7 +86,7 @@ def _n_trials(cfg: RunConfig) -> int:
 def start_run(
     store: Store,
     cfg: RunConfig,
-    layout: Any,
+    layout: GenomeLayout,
     name: str,
     *,
     thresholds: Sequence[float] | None = None,
@@ -138,7 +138,7 @@ class Engine:
         store: Store,
         run_id: int,
         cfg: RunConfig,
-        layout: Any,
+        layout: GenomeLayout,
         evaluate_batch: EvaluateBatch,
         *,
         thresholds: Sequence[float] | None = None,

@@ -31,13 +31,13 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
 from demewalk.common import ga_ops
 from demewalk.common.config import EvolutionConfig
+from demewalk.common.genome import GenomeLayout
 from demewalk.master.demes import Ladder, allot, deme_of, walk
 
 Genome = npt.NDArray[np.float32]
@@ -120,7 +120,7 @@ class Advance:
     invasions: tuple[Invasion, ...]
 
 
-def found(ladder: Ladder, layout: Any, cfg: EvolutionConfig, rng: np.random.Generator) -> Population:
+def found(ladder: Ladder, layout: GenomeLayout, cfg: EvolutionConfig, rng: np.random.Generator) -> Population:
     """Generation 0: deme_size founders in the founding deme (all-zero genomes, mutated)."""
     n = ladder.deme_size
     positions = ladder.home + rng.random(n)
@@ -137,7 +137,7 @@ def found(ladder: Ladder, layout: Any, cfg: EvolutionConfig, rng: np.random.Gene
 
 def found_from(
     ladder: Ladder,
-    layout: Any,
+    layout: GenomeLayout,
     cfg: EvolutionConfig,
     rng: np.random.Generator,
     seeds: Sequence[tuple[Genome, int]],
@@ -202,7 +202,7 @@ def advance(
     pop: Population,
     scores: Mapping[int, float | None],
     ladder: Ladder,
-    layout: Any,
+    layout: GenomeLayout,
     cfg: EvolutionConfig,
     rng: np.random.Generator,
 ) -> Advance:
