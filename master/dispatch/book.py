@@ -41,6 +41,10 @@ calling methods (tests/test_job_book.py). The rules:
 The book never changes a job or a result, so the run's outcome does not depend on it. It is not
 thread-safe: one thread (the dispatcher's) owns it. What it does is told to `notify` as a
 DispatchEvent, on that thread; `notify` must not raise.
+
+One module, though near 600 lines: the rules above are one state machine over the same entries
+(queued copies, leases, held results, outcomes); each rule's code changes counters the others
+read, and side by side a change to one shows what the others need.
 """
 
 from __future__ import annotations
