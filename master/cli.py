@@ -1,14 +1,15 @@
 """The `demewalk` command: one entry point, a subcommand per job.
 
 build_parser() mounts every package's commands in the order the help lists them: config, run,
-master, router, status, dashboard, best and the master's benchmarks are here; bench, worker and
-balance are the worker's (worker/cli.py); evaluate and ladder-check evaluate one genome
-(master/genome_cli.py); the commands that show a run are in master/viz_cli.py, the run archives
-in master/archive_cli.py. Each subcommand's work lives in the module that owns it; the handlers
-only parse arguments. main() turns the expected failures (bad config, missing files) into one
-clear line on stderr and exit code 2. In `run` and `master`, SIGTERM and SIGHUP (`kill`, systemd,
-`docker stop`, a batch scheduler, a closed terminal) stop the run as Ctrl-C does; the exit code is
-then 128 + the signal's number (143 for SIGTERM), as for a process the signal had ended.
+master, router, status, dashboard, best and the master's benchmarks are here; campaign is in
+master/campaign_cli.py; bench, worker and balance are the worker's (worker/cli.py); evaluate and
+ladder-check evaluate one genome (master/genome_cli.py); the commands that show a run are in
+master/viz_cli.py, the run archives in master/archive_cli.py. Each subcommand's work lives in the
+module that owns it; the handlers only parse arguments. main() turns the expected failures (bad
+config, missing files) into one clear line on stderr and exit code 2. In `run`, `master` and
+`campaign`, SIGTERM and SIGHUP (`kill`, systemd, `docker stop`, a batch scheduler, a closed
+terminal) stop the run as Ctrl-C does; the exit code is then 128 + the signal's number (143 for
+SIGTERM), as for a process the signal had ended.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ from demewalk.common.argtypes import fraction, nonnegative_int, positive_float, 
 from demewalk.common.cli_args import OneLineParser, config_args, config_from_args, endpoints_arg, zenoh_config_arg
 from demewalk.common.config import ConfigError, RunConfig
 from demewalk.common.genome import GenomeError
-from demewalk.master import archive_cli, genome_cli, viz_cli
+from demewalk.master import archive_cli, campaign_cli, genome_cli, viz_cli
 from demewalk.master.archive import ArchiveError
 from demewalk.master.dispatch import POLICIES, JobFailedError, SpotCheckMismatch
 from demewalk.master.dispatch.spot import DEFAULT_SPOT_FRACTION
@@ -42,7 +43,7 @@ if TYPE_CHECKING:
 #: The exit code of a command stopped by Ctrl-C: 128 + SIGINT, what a shell reports for it.
 INTERRUPTED: Final = 130
 #: The commands that evolve a run, and the signals that stop them as Ctrl-C does.
-_STOPPABLE: Final = frozenset({"run", "master"})
+_STOPPABLE: Final = frozenset({"run", "master", "campaign"})
 _STOP_SIGNALS: Final = tuple(getattr(signal, n) for n in ("SIGTERM", "SIGHUP") if hasattr(signal, n))
 
 
@@ -339,6 +340,7 @@ def build_parser() -> argparse.ArgumentParser:
     worker_cli.add_bench(sub, {"master": _bench_master, "cluster": _bench_cluster, "scale": _bench_scale},
                          _bench_cluster_args)
     _add_run_commands(sub)
+    campaign_cli.register(sub, _spot_args)
     worker_cli.add_worker(sub)
     _add_router_and_clients(sub)
     worker_cli.add_balance(sub)

@@ -22,7 +22,7 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -349,8 +349,14 @@ class Engine:
         return RunProgress(self.generation, steps, False)
 
 
+class Stoppable(Protocol):
+    """Anything a Ctrl-C can ask to stop: an Engine, or every run of a campaign (master/campaign_run.py)."""
+
+    def request_stop(self) -> None: ...
+
+
 @contextlib.contextmanager
-def stop_on_sigint(engine: Engine) -> Iterator[None]:
+def stop_on_sigint(engine: Stoppable) -> Iterator[None]:
     """While active, a first Ctrl-C asks the engine to stop between results; a second one interrupts."""
     if threading.current_thread() is not threading.main_thread():
         yield  # signal handlers can only be installed from the main thread

@@ -89,6 +89,32 @@ def format_status(rep: StatusReport) -> str:
     return "\n".join(lines)
 
 
+def format_runs(reps: Sequence[StatusReport]) -> str:
+    """Several runs' status side by side, a line each: generation, highest deme invaded, the best
+    score in the highest occupied deme (which deme, in parentheses), evaluations per second, the
+    workers alive (a pool the runs share, so each run sees all of them), and its jobs."""
+    lines = [f"{'run':<20} {'generation':>10} {'highest':>7} {'best (deme)':>14} {'evals/s':>8} {'workers':>7} "
+             f"{'jobs done':>11} {'in flight':>9} {'queued':>6}"]
+    for r in reps:
+        top = max(r.demes, key=lambda d: d.deme) if r.demes else None
+        best = "-" if top is None or top.best is None else f"{top.best:.3f} ({top.deme})"
+        highest = "-" if r.highest_deme is None else str(r.highest_deme)
+        lines.append(f"{r.run_id:<20} {r.generation:>10d} {highest:>7} {best:>14} {r.evals_per_s:>8.2f} "
+                     f"{r.workers_alive:>7d} {f'{r.jobs_done}/{r.jobs_total}':>11} {r.jobs_in_flight:>9d} "
+                     f"{r.jobs_queued:>6d}")
+    return "\n".join(lines)
+
+
+def _resolve_runs(session: zenoh.Session, run_id: str | None) -> list[str]:
+    """The runs to show: the one named, else every run on the network (QueryError if none)."""
+    if run_id:
+        return [run_id]
+    runs = list_runs(session)
+    if not runs:
+        raise QueryError("no run found on the network; is a master running there?")
+    return [r.run_id for r in runs]
+
+
 def _resolve_run(session: zenoh.Session, run_id: str | None) -> str:
     if run_id:
         return run_id
@@ -103,16 +129,22 @@ def status_main(
     connect: Sequence[str], run_id: str | None = None, as_json: bool = False, watch_s: float = 0.0,
     config_file: str | Path | None = None,
 ) -> int:
-    """`demewalk status`: print one run's status (every watch_s seconds if > 0) until Ctrl-C."""
+    """`demewalk status`: print the status of run_id, or of the network's only run, or of its runs
+    side by side (format_runs; with as_json a JSON list), every watch_s seconds if > 0, until Ctrl-C."""
     from demewalk.common.zconf import DEFAULT_CONNECT, make_config
 
     endpoints = list(connect) or ([] if config_file else list(DEFAULT_CONNECT))
     with zenoh.open(make_config("client", connect=endpoints, config_file=config_file)) as s:
         try:
-            run = _resolve_run(s, run_id)
             while True:
-                rep = fetch_status(s, run)
-                print(rep.model_dump_json() if as_json else format_status(rep), flush=True)
+                # found again each time: a campaign's runs leave the network as they reach their budgets
+                reps = [fetch_status(s, run) for run in _resolve_runs(s, run_id)]
+                if len(reps) == 1:
+                    print(reps[0].model_dump_json() if as_json else format_status(reps[0]), flush=True)
+                elif as_json:
+                    print(json.dumps([r.model_dump(mode="json") for r in reps]), flush=True)
+                else:
+                    print(format_runs(reps), flush=True)
                 if watch_s <= 0:
                     return 0
                 time.sleep(watch_s)  # the watch period, not synchronisation
