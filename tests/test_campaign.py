@@ -156,3 +156,32 @@ def test_a_bad_campaign_file_is_one_line_and_exit_code_2(tmp_path, capsys, monke
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and says in err, err
     assert not (tmp_path / "s").exists(), "nothing is made from a bad file"
+
+
+def test_workers_share_themselves_between_a_run_with_many_jobs_and_one_with_few(monkeypatch):
+    """Two runs on one session, 200 jobs and 20: the two (in-process, fake) workers take their pulls
+    in turn, so the small run's jobs are all done while the large run has done about as many, not
+    after it; and both batches come back whole and right."""
+    import zenoh
+
+    from demewalk.common.zconf import embedded_config
+    from demewalk.master.dispatch import Dispatcher
+    from demewalk.worker.service import InProcessWorker
+    from tests.fake_eval import CFG, Collector, check_results, make_jobs
+
+    monkeypatch.setenv("DEMEWALK_FAKE_DELAY_S", "0.01")
+    many, few = make_jobs("big", 200), make_jobs("small", 20)
+    with zenoh.open(embedded_config()) as s, Dispatcher(s, "big", CFG, 60) as big, \
+            Dispatcher(s, "small", CFG, 60) as small:
+        big_c, small_c = Collector(big, many), Collector(small, few)
+        workers = [InProcessWorker(s, "fake_eval:make") for _ in range(2)]
+        try:
+            small_results = small_c.join(60)
+            big_done_then = len(big_c.results)
+            big_results = big_c.join(60)
+        finally:
+            for w in workers:
+                w.stop()
+    check_results(few, small_results)
+    check_results(many, big_results)
+    assert big_done_then <= 3 * len(few), f"the small run waited for the big one: {big_done_then} of its jobs first"

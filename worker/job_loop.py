@@ -163,7 +163,8 @@ class WorkerLoop:
         #: Pre-walks a master asked this idle worker to compute: (run, config digest, seeds).
         self._hints: collections.deque[tuple[str, str, tuple[int, ...]]] = collections.deque()
         self._pull: _Pull | None = None
-        self._dry = False  # a prefetch found the queue empty: no more until this worker is idle
+        #: Runs a prefetch found empty: not asked again until this worker is idle (the others still are).
+        self._dry: set[str] = set()
         self._pending: list[Outcome] = []  # outcomes not yet sent
         self._deliveries: list[_Delivery] = []
         self._last_delivery = 0.0
@@ -212,7 +213,7 @@ class WorkerLoop:
         self._poll_deliveries(block=False)
 
     def _idle(self) -> None:
-        self._dry = False
+        self._dry.clear()
         self._send_pending(force=True)
         # Acks first: the master may be waiting for these results to close its generation, and the
         # jobs of the next one come only then.
@@ -255,11 +256,12 @@ class WorkerLoop:
                 del self._runs[run]  # gone from discovery and not answering
         self._next_discovery = now + (10.0 if self._runs else 1.0)
 
-    def _next_run(self) -> str | None:
+    def _next_run(self, skip: set[str] | frozenset[str] = frozenset()) -> str | None:
+        """The next run to ask, in turn among those not cooling down and not in skip (None: none)."""
         now = time.monotonic()
         if now >= self._next_discovery:
             self._discover(now)
-        ready = sorted(r for r, st in self._runs.items() if st.cooldown_until <= now)
+        ready = sorted(r for r, st in self._runs.items() if st.cooldown_until <= now and r not in skip)
         if not ready:
             return None
         self._turn = (self._turn + 1) % len(ready)
@@ -268,13 +270,13 @@ class WorkerLoop:
     # -- pull -----------------------------------------------------------------------------------
     def _top_up(self, evaluating: bool) -> None:
         """Send a pull if the jobs held (with the one being evaluated) have fallen to half the target."""
-        if self._pull is not None or (evaluating and self._dry):
+        if self._pull is not None:
             return
         target = 1 + self.prefetch()
         have = len(self._held) + int(evaluating)
         if have >= target or have > target - max(1, target // 2):
             return  # half full or more: one larger pull later, not one per job
-        run = self._next_run()
+        run = self._next_run(self._dry if evaluating else frozenset())
         if run is None:
             return
         if have == 0:
@@ -336,7 +338,10 @@ class WorkerLoop:
         self._held.extend(p.jobs)
         self._hints.extend(p.hints)
         if p.prefetching:
-            self._dry = not p.jobs
+            if p.jobs:
+                self._dry.discard(p.run)
+            else:
+                self._dry.add(p.run)
         else:
             self._empty_pulls = 0 if (p.jobs or p.hints) else self._empty_pulls + 1
 
