@@ -35,7 +35,7 @@ ROOT = Path(__file__).resolve().parents[1]
 #: The cheap config of tests/cluster_helpers.py without its seed: each run gives its own.
 SHARED = [s for s in CHEAP if not s.startswith("seed=")]
 #: (name, seed, budget line of the file, generations, evaluations) of the two runs.
-RUNS = [("ra", 11, "generations = 3", 3, None), ("rb", 12, "evaluations = 150", 10**9, 150)]
+RUNS = [("ra", 11, "generations = 3", 3, None), ("rb", 12, "evaluations = 120", 10**9, 120)]
 
 
 def _campaign_file(path: Path, store: Path) -> Path:
@@ -109,11 +109,11 @@ def test_a_campaign_serves_its_runs_as_each_alone_through_a_killed_worker_and_a_
 
             w1.send_signal(signal.SIGKILL)  # its leased jobs come back when its liveliness token goes
             assert w1.wait(timeout=10) == -signal.SIGKILL
-            _wait_for(lambda: _count(dbs["rb"], "rb") >= 90, 60, "run rb well on", log1)
+            _wait_for(lambda: _count(dbs["rb"], "rb") >= 60, 60, "run rb well on", log1)
             master.send_signal(signal.SIGTERM)
             assert master.wait(timeout=60) == 128 + signal.SIGTERM, log1.read_text()[-3000:]
             assert "campaign stopped; run the same command again to resume" in log1.read_text()
-            assert _count(dbs["rb"], "rb") < 150, "it was stopped before the end"
+            assert _count(dbs["rb"], "rb") < 120, "it was stopped before the end"
 
             log2 = tmp_path / "master2.log"
             master = _spawn(cmd, log2)  # the same command resumes both; w2 finds them again
@@ -131,7 +131,7 @@ def test_a_campaign_serves_its_runs_as_each_alone_through_a_killed_worker_and_a_
         assert any(f"-{w2.pid}-" in w for w in _workers_of(dbs[name], name)), name
     assert any(f"-{w1.pid}-" in w for name in dbs for w in _workers_of(dbs[name], name))
     assert history(dbs["ra"], "ra")["generation"] == 3
-    assert history(dbs["rb"], "rb")["generation"] == 5  # the first generation boundary at 150 evaluations
+    assert history(dbs["rb"], "rb")["generation"] == 4  # the first generation boundary at 120 evaluations
 
 
 _RUN = '[[run]]\nname = "a"\nseed = 1\ngenerations = 2\n'
@@ -185,3 +185,16 @@ def test_workers_share_themselves_between_a_run_with_many_jobs_and_one_with_few(
     check_results(few, small_results)
     check_results(many, big_results)
     assert big_done_then <= 3 * len(few), f"the small run waited for the big one: {big_done_then} of its jobs first"
+
+
+def test_the_example_campaign_is_issue_27s_runs_at_the_default_config():
+    from demewalk.master.campaign import load_campaign
+
+    spec = load_campaign(ROOT / "docs" / "campaign-example.toml")
+    got = {r.name: apply_overrides(RunConfig(), list(spec.overrides(r))) for r in spec.runs}
+    seeds = {"ladder-d1": 20261218, "ladder-d2": 20261219, "ladder-d3": 20261220}
+    for name, seed in seeds.items():
+        assert got[name] == RunConfig(seed=seed), name  # the default config, nothing but the seed
+    assert got["control-d1"] == apply_overrides(RunConfig(seed=20261218), ["evolution.single_deme=true"])
+    assert set(got) == {*seeds, "control-d1"}
+    assert spec.store is not None and Path(spec.store).resolve() != (ROOT / "runs").resolve()
