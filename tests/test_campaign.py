@@ -198,3 +198,29 @@ def test_the_example_campaign_is_issue_27s_runs_at_the_default_config():
     assert got["control-d1"] == apply_overrides(RunConfig(seed=20261218), ["evolution.single_deme=true"])
     assert set(got) == {*seeds, "control-d1"}
     assert spec.store is not None and Path(spec.store).resolve() != (ROOT / "runs").resolve()
+
+
+def _done_campaign(tmp_path: Path) -> tuple[Path, Path]:
+    """A campaign file of the two runs and their files, each already at its budget (done alone)."""
+    store = tmp_path / "campaign"
+    store.mkdir()
+    for name, seed, _, gens, evals in RUNS:
+        _reference(store / f"{name}.db", name, seed, gens, evals)
+    return _campaign_file(tmp_path / "c.toml", store), store
+
+
+def test_a_finished_campaign_run_again_is_done_at_once(tmp_path, capsys):
+    path, store = _done_campaign(tmp_path)
+    before = {name: history(store / f"{name}.db", name) for name, *_ in RUNS}
+    assert main(["campaign", str(path), "--listen", f"tcp/127.0.0.1:{free_port()}"]) == 0
+    out = capsys.readouterr().out
+    assert "[ra] done at generation 3" in out and "[rb] done at generation 4" in out, out
+    assert {name: history(store / f"{name}.db", name) for name, *_ in RUNS} == before
+
+
+def test_a_changed_set_is_refused_on_resume_naming_the_field(tmp_path, capsys):
+    path, _ = _done_campaign(tmp_path)
+    path.write_text(path.read_text().replace('seed = 12', 'seed = 12\nset = ["trial.n_trials=3"]'))
+    assert main(["campaign", str(path), "--listen", f"tcp/127.0.0.1:{free_port()}"]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "trial.n_trials: 2 -> 3" in err, err
