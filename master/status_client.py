@@ -115,6 +115,20 @@ def _resolve_runs(session: zenoh.Session, run_id: str | None) -> list[str]:
     return [r.run_id for r in runs]
 
 
+def _fetch_all(session: zenoh.Session, runs: Sequence[str]) -> list[StatusReport]:
+    """The status of each run; of several, a run gone since it was found (its budget reached) is
+    left out; QueryError when none answers."""
+    reps, errors = [], []
+    for run in runs:
+        try:
+            reps.append(fetch_status(session, run))
+        except QueryError as err:
+            errors.append(err)
+    if errors and (len(runs) == 1 or not reps):
+        raise errors[0]
+    return reps
+
+
 def _resolve_run(session: zenoh.Session, run_id: str | None) -> str:
     if run_id:
         return run_id
@@ -138,7 +152,7 @@ def status_main(
         try:
             while True:
                 # found again each time: a campaign's runs leave the network as they reach their budgets
-                reps = [fetch_status(s, run) for run in _resolve_runs(s, run_id)]
+                reps = _fetch_all(s, _resolve_runs(s, run_id))
                 if len(reps) == 1:
                     print(reps[0].model_dump_json() if as_json else format_status(reps[0]), flush=True)
                 elif as_json:
