@@ -44,6 +44,12 @@ __all__ = [
 LEGACY_VALUES: dict[tuple[str, str], Any] = {
     ("evolution", "condition_pool_size"): 0,
     ("world", "foot_spinning_friction_m"): 0.0,
+    ("trial", "friction_min"): None,
+    ("trial", "friction_max"): None,
+    ("trial", "payload_kg_min"): 0.0,
+    ("trial", "payload_kg_max"): 0.0,
+    ("trial", "latency_s_min"): 0.0,
+    ("trial", "latency_s_max"): 0.0,
 }
 
 
@@ -82,6 +88,15 @@ class RunConfig(Section):
                 f"evolution.condition_pool_size={pool} is smaller than trial.n_trials={n}: a job draws "
                 f"its trials distinct from the pool"
             )
+        return self
+
+    @model_validator(mode="after")
+    def _floor_settable(self) -> RunConfig:
+        # The combined friction is set through the ground's (mu / foot friction): a frictionless
+        # foot leaves nothing to set it with.
+        if self.trial.draws_floor and self.world.foot_friction <= 0.0:
+            raise ValueError("trial.friction_min/max set the floor friction through world.foot_friction, "
+                             "which is 0")
         return self
 
     def canonical_json(self) -> str:

@@ -43,6 +43,47 @@ class TrialConfig(Section):
         default=True, description="simulate the genome-independent phase once per trial condition"
     )
 
+    # Floors, payloads and latencies drawn per trial (issue 28: the paper's next step, robustness to
+    # floor friction). Each is drawn uniformly from [min, max] by trial_condition() from the trial's
+    # seed, after the push and the stance, so residents of a deme share them under common random
+    # numbers. At their defaults nothing is drawn into the world and a trial is the one before them
+    # (the fields are then left out of the config digest: common/config LEGACY_VALUES).
+    friction_min: float | None = Field(
+        default=None,
+        gt=0.0,
+        le=10.0,
+        description=(
+            "least combined floor friction coefficient mu (ground x foot, as Bullet combines them) drawn per "
+            "trial; None (with friction_max): world.ground_friction x world.foot_friction in every trial. "
+            "Set as the ground's lateral friction mu / world.foot_friction, so the soles' torsional friction "
+            "(world.foot_spinning_friction_m x the ground's) scales with mu too. Bullet caps mu at 10"
+        ),
+    )
+    friction_max: float | None = Field(
+        default=None, gt=0.0, le=10.0, description="greatest combined floor friction mu drawn per trial"
+    )
+    payload_kg_min: float = Field(
+        default=0.0,
+        ge=-10.0,
+        le=50.0,
+        description=(
+            "least mass (kg) added to the 21 kg torso per trial, negative for a lighter one; spread as the "
+            "torso's own mass is (its inertia scales with it). Unknown to the controller and the score, "
+            "which read the robot's own masses"
+        ),
+    )
+    payload_kg_max: float = Field(default=0.0, ge=-10.0, le=50.0, description="greatest torso payload (kg)")
+    latency_s_min: float = Field(
+        default=0.0,
+        ge=0.0,
+        le=0.2,
+        description=(
+            "least control latency (s) drawn per trial: a command computed at a control tick reaches the "
+            "valves this much later (rounded to whole physics steps), in the balance and the walk alike"
+        ),
+    )
+    latency_s_max: float = Field(default=0.0, ge=0.0, le=0.2, description="greatest control latency (s)")
+
     # The ladder of deme tests (paper 2.7), derived from the walk by common/deme_tests.py.
     first_control_s: float = Field(default=0.4, gt=0.0, description="neural control in deme 0")
     control_step_s: float = Field(default=0.2, gt=0.0, description="added per deme")
@@ -54,6 +95,14 @@ class TrialConfig(Section):
     def _ordered(self) -> TrialConfig:
         if self.push_impulse_max_n_s < self.push_impulse_min_n_s:
             raise ValueError("push_impulse_max_n_s must be at least push_impulse_min_n_s")
+        if (self.friction_min is None) != (self.friction_max is None):
+            raise ValueError("friction_min and friction_max are set together (both None: the world's fixed "
+                             "friction)")
+        for lo, hi, name in ((self.friction_min, self.friction_max, "friction"),
+                             (self.payload_kg_min, self.payload_kg_max, "payload_kg"),
+                             (self.latency_s_min, self.latency_s_max, "latency_s")):
+            if lo is not None and hi is not None and hi < lo:
+                raise ValueError(f"{name}_max={hi} must be at least {name}_min={lo}")
         # The crane must have let go before the push, and the push be over before the walk.
         on_ground_s = self.drop_height_m / self.lower_speed_m_s + self.release_s
         if on_ground_s >= self.push_time_s:
@@ -68,6 +117,21 @@ class TrialConfig(Section):
     @property
     def walk_start_s(self) -> float:
         return self.push_time_s + self.recover_s
+
+    @property
+    def draws_floor(self) -> bool:
+        """Whether a trial's floor friction is drawn (else the world's fixed friction holds)."""
+        return self.friction_min is not None
+
+    @property
+    def draws_payload(self) -> bool:
+        """Whether a trial may carry a torso payload."""
+        return self.payload_kg_min != 0.0 or self.payload_kg_max != 0.0
+
+    @property
+    def draws_latency(self) -> bool:
+        """Whether a trial's control may be delayed."""
+        return self.latency_s_max > 0.0
 
 
 ErrorForm = Literal["abs", "square"]
