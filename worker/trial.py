@@ -87,19 +87,41 @@ class TrialCondition:
     push_direction_rad: float
     width_offset_m: float
     attempt: int = 0
+    #: Combined floor friction coefficient (ground x foot); None: the world's fixed friction.
+    friction: float | None = None
+    payload_kg: float = 0.0  # added to the torso, kg
+    latency_steps: int = 0  # control latency, whole physics steps
 
 
 def trial_condition(cfg: RunConfig, seed: int, attempt: int = 0) -> TrialCondition:
-    """The conditions of the trial with this seed: push size and direction, stance width offset.
+    """The conditions of the trial with this seed: push size and direction, stance width offset,
+    and (trial.friction_*, payload_kg_*, latency_s_*) the floor friction, torso payload and latency.
 
-    attempt > 0 draws a fresh condition from the same seed (see PREWALK_ATTEMPTS).
+    attempt > 0 draws a fresh condition from the same seed (see PREWALK_ATTEMPTS). The floor, payload
+    and latency come from three uniforms drawn after the others, always, so neither the older draws
+    nor each other depend on which ranges are set; each is uniform on its [min, max].
     """
     t = cfg.trial
     rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(attempt,)))
     impulse = float(rng.uniform(t.push_impulse_min_n_s, t.push_impulse_max_n_s))
     direction = float(rng.uniform(-math.pi, math.pi))
     width = float(rng.uniform(-t.foot_spacing_range_m, t.foot_spacing_range_m))
-    return TrialCondition(seed, impulse, direction, width, attempt)
+    u_floor, u_payload, u_latency = (float(u) for u in rng.random(3))
+    friction = None
+    if t.friction_min is not None and t.friction_max is not None:
+        friction = t.friction_min + (t.friction_max - t.friction_min) * u_floor
+    payload = t.payload_kg_min + (t.payload_kg_max - t.payload_kg_min) * u_payload if t.draws_payload else 0.0
+    latency = 0
+    if t.draws_latency:
+        latency_s = t.latency_s_min + (t.latency_s_max - t.latency_s_min) * u_latency
+        latency = round(latency_s * cfg.world.physics_hz)
+    return TrialCondition(seed, impulse, direction, width, attempt, friction, payload, latency)
+
+
+def set_condition(world: World, cond: TrialCondition) -> None:
+    """Put a condition's floor friction, torso payload and control latency into the world (before a
+    trial's rebuild or restore; the world keeps them across both)."""
+    world.set_trial_physics(cond.friction, cond.payload_kg, cond.latency_steps)
 
 
 def noise_seed(seed: int, attempt: int, phase: int) -> np.random.SeedSequence:
@@ -271,6 +293,7 @@ class TrialRunner:
         """Lower, balance and push under one condition; True if the robot fell before the walk."""
         cfg, world = self.cfg, self.world
         ctrl = self._controller(self.layout.zeros(), cond.width_offset_m)
+        set_condition(world, cond)
         world.rebuild()
         world.seed_noise(noise_seed(cond.seed, cond.attempt, 1))
         world.place(ctrl.walk.joints(-1.0), height_m=cfg.trial.drop_height_m)
@@ -318,6 +341,7 @@ class TrialRunner:
             return TrialResult(seed=seed, condition=cond.attempt, time_survived_s=0.0, test_length_s=test.end_s,
                                fell=True, diverged=False, terms=terms, total=total)
         t0 = time.perf_counter()
+        set_condition(world, cond)
         world.restore_snapshot(pre.snapshot)
         world.seed_noise(noise_seed(seed, cond.attempt, 2))
         ctrl = self._controller(genome, cond.width_offset_m)

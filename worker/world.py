@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -26,7 +27,7 @@ from pybullet_utils.bullet_client import BulletClient
 from demewalk.common.config import PneumaticConfig, WorldConfig
 from demewalk.common.cstdout import quiet_c_output
 from demewalk.common.networks import Topology
-from demewalk.common.robot import FOOT_LINK_INDICES, LINKS, N_JOINTS, joints_to_actuators
+from demewalk.common.robot import FOOT_LINK_INDICES, LINKS, N_ACTUATORS, N_JOINTS, joints_to_actuators
 from demewalk.worker import pneumatics as pn
 from demewalk.worker.actuators import ActuatorBank
 from demewalk.worker.c_calls import MAX_CONTACTS, SENSE_ORN, SENSE_POS, SENSE_VEL
@@ -138,6 +139,14 @@ class World:
         #: Whether restore_snapshot() may keep the loaded bodies when that is bit-exact; False rebuilds
         #: the world before every restore. Both give identical results.
         self.reuse_bodies = True
+        # A trial's drawn conditions (set_trial_physics); the defaults change nothing in the world.
+        self._floor_friction: float | None = None
+        self._payload_kg = 0.0
+        self._latency_steps = 0
+        self._nominal_torso: tuple[float, tuple[float, float, float]] | None = None
+        #: Commands on their way to the valves under latency: (physics step due, a_nom), by due step.
+        self._pending: deque[tuple[int, Vec]] = deque()
+        self._step_no = 0  # physics steps since the last rebuild, place or restore (for latency)
         self.rebuild()
 
     # -- construction -------------------------------------------------------------------------
@@ -177,6 +186,9 @@ class World:
             masses = [c.getDynamicsInfo(self.robot, i)[0] for i in range(-1, N_JOINTS)]
             self._masses = np.array(masses)
             self._inv_mass = 1.0 / float(self._masses.sum())
+        self._apply_trial_physics()
+        self._pending.clear()
+        self._step_no = 0
         self.time_s = 0.0
         self._last_vel = np.zeros(3)
         self._accel = np.zeros(3)
@@ -193,6 +205,49 @@ class World:
             # to them stays valid (and a benchmark's timer on it keeps counting).
             if old is None or (old.body, old.plane) != (self.robot, self.plane):
                 self._native = native_loop_for(self._cid, self.robot, self.plane, str(cfg.urdf), self.actuators)
+
+    def set_trial_physics(self, friction: float | None = None, payload_kg: float = 0.0,
+                          latency_steps: int = 0) -> None:
+        """A trial's drawn physics, kept across rebuilds and restores until set again: the combined floor
+        friction coefficient (ground x foot; None: world.ground_friction), a mass (kg) added to the
+        torso and spread as its own is, and the control latency in physics steps (set_command()).
+
+        At the defaults nothing in the world differs from one that never had this called (the bodies'
+        friction and masses are only written once a value was drawn). The masses measure() reads stay
+        the robot's own: the payload is the world's, not the controller's or the score's.
+        """
+        if latency_steps < 0:
+            raise ValueError(f"latency_steps must be >= 0, got {latency_steps}")
+        if latency_steps != self._latency_steps:
+            self._pending.clear()  # another trial's commands: a rebuild or restore follows
+        self._floor_friction, self._payload_kg, self._latency_steps = friction, payload_kg, latency_steps
+        self._apply_trial_physics()
+
+    def _apply_trial_physics(self) -> None:
+        """Write the drawn friction and payload into the bodies (the loaded ones: after a rebuild, or
+        kept ones before a restore, which leaves dynamics as they are)."""
+        drawn = self._floor_friction is not None or self._payload_kg != 0.0
+        if not drawn and self._nominal_torso is None:
+            return  # nothing was ever drawn: the bodies as loaded, bit for bit
+        c, cfg = self.client, self.cfg
+        if self._nominal_torso is None:  # read before any change: the robot's own torso
+            info = c.getDynamicsInfo(self.robot, -1)
+            self._nominal_torso = (float(info[0]), (float(info[2][0]), float(info[2][1]), float(info[2][2])))
+        # Bullet multiplies the two bodies' lateral frictions, and the soles' torsional friction by the
+        # ground's, so setting the ground's scales both with the drawn coefficient.
+        friction = self._floor_friction
+        ground = cfg.ground_friction if friction is None else friction / cfg.foot_friction
+        c.changeDynamics(self.plane, -1, lateralFriction=ground)
+        mass, inertia = self._nominal_torso
+        scale = (mass + self._payload_kg) / mass
+        if scale <= 0.0:
+            raise ValueError(f"a payload of {self._payload_kg} kg leaves the {mass} kg torso no mass")
+        c.changeDynamics(self.robot, -1, mass=mass * scale, localInertiaDiagonal=[x * scale for x in inertia])
+
+    @property
+    def latency_steps(self) -> int:
+        """Physics steps between set_command() and the command reaching the valves."""
+        return self._latency_steps
 
     def native_timer(self) -> NativeLoop | None:
         """The compiled loop, for benchmarks that time its stepSimulation calls (None if unused); the
@@ -224,6 +279,7 @@ class World:
         c.resetBasePositionAndOrientation(self.robot, [0.0, 0.0, 1.5 - drop], orn)
         self._forget_readings()
         self.actuators.reset(np.asarray(q, dtype=np.float64))
+        self._pending.clear()
         self._last_vel = np.zeros(3)
         self._accel = np.zeros(3)
 
@@ -286,8 +342,12 @@ class World:
 
     # -- acting -------------------------------------------------------------------------------
     def set_command(self, a_nom: Vec) -> None:
-        """Nominal positions of the 12 actuators (actuator coordinates, rad), held until changed."""
-        self.actuators.set_command(a_nom)
+        """Nominal positions of the 12 actuators (actuator coordinates, rad), held until changed; under
+        a control latency (set_trial_physics) they reach the valves that many physics steps later."""
+        if self._latency_steps == 0:
+            self.actuators.set_command(a_nom)
+            return
+        self._pending.append((self._step_no + self._latency_steps, np.array(a_nom, dtype=np.float64)))
 
     def push(self, force_n: Vec, duration_s: float) -> None:
         """Apply a horizontal force (N, world frame) to the torso COM for duration_s."""
@@ -296,7 +356,26 @@ class World:
         self._push_steps_left = max(1, round(duration_s / self.cfg.physics_dt_s))
 
     def step(self, n_steps: int = 1) -> None:
-        """Advance the world by n physics steps: actuator kernel, torques, stepSimulation."""
+        """Advance the world by n physics steps: actuator kernel, torques, stepSimulation; commands
+        delayed by a latency reach the valves at their physics step, within the n."""
+        if not self._pending:
+            self._step_block(n_steps)
+            self._step_no += n_steps
+            return
+        v0 = np.array(self._base_vel[0] if self._base_vel is not None else self._read_base_vel()[0])
+        left = n_steps
+        while left > 0:
+            while self._pending and self._pending[0][0] <= self._step_no:
+                self.actuators.set_command(self._pending.popleft()[1])
+            block = min(left, self._pending[0][0] - self._step_no) if self._pending else left
+            self._step_block(block)
+            self._step_no += block
+            left -= block
+        if n_steps > 0:  # the torso acceleration over the whole call, as without latency
+            self._accel = (self._last_vel - v0) / (n_steps * self.cfg.physics_dt_s)
+
+    def _step_block(self, n_steps: int) -> None:
+        """n physics steps under the command in force (step() without latency)."""
         q, qdot = self._joints if self._joints is not None else self._read_joints()
         vel_before = self._base_vel[0] if self._base_vel is not None else self._read_base_vel()[0]
         native = self.native_walk_loop()
@@ -372,7 +451,8 @@ class World:
         None if it must run in Python (see native_walk_loop()); afterwards the world holds the same
         time and readings as after the same ticks on the Python path."""
         native = self.native_walk_loop()
-        if native is None or self._joints is not None or self._base_vel is not None:
+        if (native is None or self._joints is not None or self._base_vel is not None
+                or self._latency_steps > 0):  # the compiled walk sets its commands at once
             return None
         out = tick.walk(native, self._noise, genome, tables, plan_i, plan_f, first_tick, n_ticks, self.time_s)
         self.time_s = out.time_s
@@ -520,6 +600,9 @@ class World:
                 self._push_force,
                 [float(self._push_steps_left)],
                 self.actuators.get_state(),
+                # Under latency, the commands still on their way (steps until due, a_nom): nothing
+                # without it, so the file is the one before latency existed.
+                *[[float(due - self._step_no), *cmd] for due, cmd in self._pending],
             ]
         )
         np.save(path.with_suffix(".npy"), extra)
@@ -551,7 +634,12 @@ class World:
         self._accel = extra[4:7].copy()
         self._push_force = extra[7:10].copy()
         self._push_steps_left = int(extra[10])
-        self.actuators.set_state(extra[11:])
+        n_state = self.actuators.get_state().size
+        self.actuators.set_state(extra[11:11 + n_state])
+        self._pending.clear()
+        self._step_no = 0
+        for row in extra[11 + n_state:].reshape(-1, 1 + N_ACTUATORS):
+            self._pending.append((int(row[0]), row[1:].copy()))
 
     def close(self) -> None:
         with contextlib.suppress(pb.error):
