@@ -32,26 +32,32 @@ def _genome_arg(args: argparse.Namespace) -> tuple[RunConfig, object | None, byt
     from demewalk.master.export import WALKER_NAME, controller_path, load_controller
 
     if args.genome == WALKER_NAME or args.genome.endswith(".json"):
-        from demewalk.common.config import apply_overrides
-        from demewalk.common.genome import GenomeLayout
-
         # An exported controller carries its own config: the walk is evaluated as it was evolved,
         # with --set changing fields of that config (never silently ignored).
         file_cfg, controller = load_controller(controller_path(args.genome))
         if getattr(args, "config", None):
             raise ConfigError(f"{args.genome!r} carries its own config; change fields of it with --set, "
                               "not --config")
-        overrides = getattr(args, "overrides", None) or []
-        cfg = apply_overrides(file_cfg, overrides)
-        if GenomeLayout.from_config(cfg.trajectory, cfg.network).sizes != \
-                GenomeLayout.from_config(file_cfg.trajectory, file_cfg.network).sizes:
-            raise ConfigError(f"the --set overrides change the genome layout of {args.genome!r}; its weights "
-                              "would not fit")
-        if overrides:
-            print(f"config: {args.genome}'s own ({file_cfg.digest()[:12]}) with {' '.join(overrides)} "
-                  f"-> {cfg.digest()[:12]}", file=sys.stderr)
+        cfg = controller_config(args.genome, file_cfg, getattr(args, "overrides", None) or [])
         return cfg, controller, None
     return cfg, None, _read_file(args.genome)
+
+
+def controller_config(name: str, file_cfg: RunConfig, overrides: list[str]) -> RunConfig:
+    """An exported controller's own config with --set overrides laid on it (a trial field, say), saying
+    so on stderr; ConfigError if they change the genome layout, which its weights would not fit."""
+    from demewalk.common.config import apply_overrides
+    from demewalk.common.genome import GenomeLayout
+
+    if not overrides:
+        return file_cfg
+    cfg = apply_overrides(file_cfg, overrides)
+    if GenomeLayout.from_config(cfg.trajectory, cfg.network).sizes != \
+            GenomeLayout.from_config(file_cfg.trajectory, file_cfg.network).sizes:
+        raise ConfigError(f"the --set overrides change the genome layout of {name!r}; its weights would not fit")
+    print(f"config: {name}'s own ({file_cfg.digest()[:12]}) with {' '.join(overrides)} -> {cfg.digest()[:12]}",
+          file=sys.stderr)
+    return cfg
 
 
 def _read_file(path: str) -> bytes:
@@ -64,8 +70,11 @@ def _read_file(path: str) -> bytes:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from demewalk.common.messages import EvalJob
+    import time
+
+    from demewalk.common.messages import EvalResult, mean_score
     from demewalk.common.seeding import trial_seeds
+    from demewalk.worker.foot_slip import measure_trial
     from demewalk.worker.trial import TrialRunner
 
     cfg, controller, raw = _genome_arg(args)
@@ -81,23 +90,33 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         seeds = tuple(args.seed) if args.seed else trial_seeds(
             cfg.seed, 0, args.deme, 0, common_random_numbers=True, n=cfg.trial.n_trials
         )
-        job = EvalJob(run_id="cli", job_id="cli", generation=0, deme=args.deme,
-                      genome=runner.layout.to_bytes(genome), trial_seeds=seeds,
-                      config_digest=cfg.digest())
-        result = runner.evaluate(job, worker="cli")
+        # The trials of runner.evaluate(), each with its stance feet's slip measured (the same results).
+        t0 = time.perf_counter()
+        genome = runner.layout.check(genome)
+        measured = [measure_trial(runner, genome, runner.tests[args.deme], s) for s in seeds]
+        trials = tuple(tr for tr, _ in measured)
+        result = EvalResult(run_id="cli", job_id="cli", score=mean_score(trials), trials=trials, worker="cli",
+                            wall_time_s=time.perf_counter() - t0)
     test = runner.tests[args.deme]
     print(f"deme {args.deme}: test {test.end_s:.1f} s, networks inhibited after {test.control_end_s:.1f} s "
           f"({test.after})")
     names = list(result.trials[0].terms)
     header = " ".join(f"{n:>8}" for n in names)
-    print(f"{'seed':>20} {'survived':>8} {'fell':>5} {header} {'total':>9}")
-    for tr in result.trials:
+    print(f"{'seed':>20} {'survived':>8} {'fell':>5} {header} {'total':>9} {'slip m':>7} {'max/st':>7}")
+    for tr, (_, slip) in zip(result.trials, measured, strict=True):
         print(f"{tr.seed:>20} {tr.time_survived_s:>8.2f} {tr.fell!s:>5} "
-              + " ".join(f"{tr.terms[n]:>8.3f}" for n in names) + f" {tr.total:>9.3f}")
+              + " ".join(f"{tr.terms[n]:>8.3f}" for n in names) + f" {tr.total:>9.3f}"
+              + f" {slip.total_m:>7.3f} {slip.max_stance_m:>7.3f}")
     print(f"score (mean of {len(result.trials)} totals): {result.score:.4f}   "
           f"wall {result.wall_time_s:.2f} s")
+    print("slip m: how far the stance feet slid over the walk, both feet; max/st: the most in one stance "
+          "phase (worker/foot_slip.py)")
     if args.json:
-        print(json.dumps(result.model_dump(mode="json")))
+        # The result as it travels, and beside it (not in it: TrialResult is the wire's and the
+        # store's form) each trial's slip.
+        out = result.model_dump(mode="json")
+        out["foot_slip"] = [slip.summary() for _, slip in measured]
+        print(json.dumps(out))
     return 0
 
 
@@ -124,12 +143,15 @@ def _cmd_ladder_check(args: argparse.Namespace) -> int:
         genome = GenomeLayout.from_config(cfg.trajectory, cfg.network).from_bytes(raw)
     print(f"genome {args.genome}, {args.conditions} held-out conditions (seed {args.seed}), config "
           f"{cfg.digest()[:12]}; reach = chance that the mean of {cfg.trial.n_trials} trials meets the threshold")
-    print(f"{'deme':>4} {'test s':>6} {'whole':>6} {'mean s':>6} {'errors':>7} {'total':>7} {'thresh':>7} {'reach':>6}")
+    print("slip/st = mean slip of a stance foot per stance phase, max/st = the most in one, m (worker/foot_slip.py)")
+    print(f"{'deme':>4} {'test s':>6} {'whole':>6} {'mean s':>6} {'errors':>7} {'total':>7} {'thresh':>7} {'reach':>6} "
+          f"{'slip/st':>7} {'max/st':>7}")
 
     def show(r: DemeCheck) -> None:
         thr = "-" if r.threshold is None else f"{r.threshold:.2f}"
         print(f"{r.deme:>4} {r.test_length_s:>6.1f} {r.survived_whole:>6.0%} {r.mean_time_s:>6.2f} "
-              f"{r.error_share:>7.1%} {r.mean_total:>7.2f} {thr:>7} {r.p_reach:>6.0%}", flush=True)
+              f"{r.error_share:>7.1%} {r.mean_total:>7.2f} {thr:>7} {r.p_reach:>6.0%} "
+              f"{r.stance_slip_m or 0.0:>7.4f} {r.stance_slip_max_m or 0.0:>7.4f}", flush=True)
 
     try:
         rows = check_ladder(cfg, genome, args.demes, args.conditions, args.seed, on_deme=show)  # type: ignore[arg-type]

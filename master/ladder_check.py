@@ -37,6 +37,12 @@ class DemeCheck:
     mean_total: float  # mean trial total, score units
     threshold: float | None  # None: the deme has none
     p_reach: float  # chance that the mean of n_trials conditions reaches the threshold
+    # How far the stance feet slid (worker/foot_slip.py), m: per stance phase over all conditions'
+    # walks pooled, the largest of one stance phase, and per trial's walk (both feet). None: not measured.
+    stance_slip_m: float | None = None
+    stance_slip_median_m: float | None = None  # the typical stance phase, which the mean's few large ones hide
+    stance_slip_max_m: float | None = None
+    walk_slip_m: float | None = None
 
 
 def reach_probability(totals: npt.ArrayLike, threshold: float | None, k: int, seed: int) -> float:
@@ -59,7 +65,9 @@ def check_ladder(
     seed: int = 0,
     on_deme: Callable[[DemeCheck], None] | None = None,
 ) -> list[DemeCheck]:
-    """The check of each deme test for genome (default zero) over n_conditions held-out conditions."""
+    """The check of each deme test for genome (default zero) over n_conditions held-out conditions,
+    with the stance feet's slip measured in each trial (the same trials as without)."""
+    from demewalk.worker.foot_slip import measure_trial
     from demewalk.worker.trial import TrialRunner
 
     if n_conditions < cfg.trial.n_trials:
@@ -76,7 +84,9 @@ def check_ladder(
         g = runner.layout.zeros() if genome is None else runner.layout.check(genome)
         w = cfg.score.time_weight_per_s
         for d in chosen:
-            trials = [runner.run_trial(g, tests[d], s) for s in seeds]
+            measured = [measure_trial(runner, g, tests[d], s) for s in seeds]
+            trials = [tr for tr, _ in measured]
+            stances = [st.slip_m for _, slip in measured for st in slip.stances]
             times = np.array([tr.time_survived_s for tr in trials])
             totals = np.array([tr.total for tr in trials])
             earned = w * float(times.sum())
@@ -90,6 +100,10 @@ def check_ladder(
                 mean_total=float(totals.mean()),
                 threshold=limit,
                 p_reach=reach_probability(totals, limit, cfg.trial.n_trials, seed),
+                stance_slip_m=float(np.mean(stances)) if stances else 0.0,
+                stance_slip_median_m=float(np.median(stances)) if stances else 0.0,
+                stance_slip_max_m=max(stances, default=0.0),
+                walk_slip_m=float(np.mean([slip.total_m for _, slip in measured])),
             )
             out.append(row)
             if on_deme is not None:
