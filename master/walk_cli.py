@@ -63,11 +63,13 @@ def _controller_walks(args: argparse.Namespace, demes: Sequence[int] | None) -> 
     trial seed, so that the file's own deme replays the trial it was scored on.
     """
     from demewalk.master.export import VizError, controller_path, read_controller
+    from demewalk.master.genome_cli import controller_config
     from demewalk.worker.render import RenderError, record_walk
     from demewalk.worker.trial import TrialRunner
 
     if args.db is not None:
         raise VizError("give a database or --controller FILE, not both")
+    overrides = getattr(args, "overrides", None) or []
     records: list[WalkRecord] = []
     labels: list[str] = []
     for name in args.controller:
@@ -76,7 +78,7 @@ def _controller_walks(args: argparse.Namespace, demes: Sequence[int] | None) -> 
         prov = ctrl.provenance
         seeds = prov.get("trial_seeds") or [0]
         seed = int(args.seed if args.seed is not None else seeds[0])
-        with TrialRunner(ctrl.config) as runner:
+        with TrialRunner(controller_config(name, ctrl.config, overrides)) as runner:
             last = len(runner.tests) - 1
             for deme in demes if demes else [last]:
                 if not 0 <= deme <= last:
@@ -96,12 +98,21 @@ def _one_controller(args: argparse.Namespace) -> None:
         raise VizError(f"{args.command} shows one controller; got {len(args.controller)} --controller files")
 
 
+def _no_set_with_db(args: argparse.Namespace) -> None:
+    from demewalk.master.export import VizError
+
+    if getattr(args, "overrides", None):
+        raise VizError("--set changes the config of a --controller file; a database's bests walk under the "
+                       "config their generation ran under")
+
+
 def _stored_best(args: argparse.Namespace) -> Best:
     """The deme's best from the database (--deme is required without --controller)."""
     from demewalk.master.export import VizError, pick_best
 
     if args.db is None:
         raise VizError("give the run's database, or --controller FILE")
+    _no_set_with_db(args)
     if str(args.db).endswith(".json"):
         raise VizError(f"{args.db!r} looks like a controller file; show it with --controller {args.db}")
     if args.deme is None:
@@ -128,6 +139,7 @@ def cmd_filmstrip(args: argparse.Namespace) -> int:
     if args.controller:
         records, labels = _controller_walks(args, args.deme)
     else:
+        _no_set_with_db(args)
         store, run = open_run(args)
         with store:
             demes = args.deme or _default_demes(store, run, 3)
@@ -213,6 +225,9 @@ def _walk_source(p: argparse.ArgumentParser) -> None:
                         "a database")
     p.add_argument("--seed", type=int, metavar="S",
                    help="with --controller: the trial condition (default: the file's first trial seed)")
+    p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest="overrides",
+                   help="with --controller: change one field of the file's config, e.g. --set trial.friction_min=0.4 "
+                        "--set trial.friction_max=0.4 (repeatable)")
 
 
 def _size(p: argparse.ArgumentParser, w: int, h: int) -> None:
