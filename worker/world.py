@@ -371,6 +371,8 @@ class World:
             self._step_block(block)
             self._step_no += block
             left -= block
+        while self._pending and self._pending[0][0] <= self._step_no:  # due now: in force from here on
+            self.actuators.set_command(self._pending.popleft()[1])
         if n_steps > 0:  # the torso acceleration over the whole call, as without latency
             self._accel = (self._last_vel - v0) / (n_steps * self.cfg.physics_dt_s)
 
