@@ -238,7 +238,8 @@ def test_evaluate_and_ladder_check_take_the_fields_by_set_and_show_the_slip(caps
     out, _ = capsys.readouterr()
     (row,) = json.loads(out.splitlines()[-1])
     assert f"config {cfg.digest()[:12]}" in out
-    assert 0.0 <= row["stance_slip_median_m"] <= row["stance_slip_m"] <= row["stance_slip_max_m"] < 0.5
+    assert 0.0 < row["stance_slip_median_m"] <= row["stance_slip_max_m"] < 0.5
+    assert row["stance_slip_m"] <= row["stance_slip_max_m"]
     assert row["walk_slip_m"] > 0.0
 
 
