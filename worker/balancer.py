@@ -24,7 +24,7 @@ from demewalk.common.ga_ops import mutate_weight
 from demewalk.common.networks import TOPO_BALANCE, make_topologies, save_network
 from demewalk.common.robot import joints_to_actuators
 from demewalk.worker.controller import balance_deviation
-from demewalk.worker.trial import push, trial_condition
+from demewalk.worker.trial import push, set_condition, trial_condition
 from demewalk.worker.world import World
 
 Vec = npt.NDArray[np.float64]
@@ -50,6 +50,7 @@ def balance_trial(
     topo = make_topologies(cfg.network)[TOPO_BALANCE]
     q0 = standing_pose(cfg.trajectory, width_offset_m=cond.width_offset_m)
     a0 = joints_to_actuators(q0)
+    set_condition(world, cond)  # the drawn floor, payload and latency, if any
     world.rebuild()
     world.place(q0, height_m=cfg.trial.drop_height_m)
     world.set_command(a0)
