@@ -1,25 +1,37 @@
 """The bad-input contract through the real `demewalk` entry point: one clear line on stderr, exit code 2.
 
-Every case the README lists, and a bad argument of each command, in a subprocess of the installed
-console script (the module's entry point where the script is not installed). Cases that name a
-file to write also check that nothing was created.
+Every case the README lists, and a bad argument of each command. A representative case of each
+command family (IN_A_PROCESS) runs in a subprocess of the installed console script (the module's
+entry point where the script is not installed): the real process path, its imports, exit code and
+stderr. The others run through the same entry, demewalk.master.cli.main(argv), in this process
+(a subprocess each cost a second of imports): its stdout and stderr captured at the file
+descriptors (what C code writes too), every log record and warning it emits counted as a line of
+stderr (in a process of its own they would print there), and any exception escaping main() a
+failure with its traceback, as the process would have printed it. Cases that name a file to
+write also check that nothing was created.
 """
 
 from __future__ import annotations
 
 import json
+import logging
+import os
 import shutil
 import sqlite3
 import subprocess
 import sys
+import traceback
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import pytest
 
 from demewalk.common.config import RunConfig, apply_overrides
 from demewalk.common.genome import GenomeLayout
+from demewalk.master.cli import main
 from demewalk.master.engine import start_run
 from demewalk.master.store import Store
 
@@ -137,22 +149,127 @@ CASES: list[tuple[tuple[str, ...], str, str | None]] = [
 ]
 
 
+#: The cases that also run as real processes, one of each command family: config, a genome's
+#: evaluation, a picture of a run, a run with local worker processes, a usage error, master, worker,
+#: a Zenoh client, archives, export, config-history.
+IN_A_PROCESS = frozenset({
+    ("config", "--set", "world.nonsense=1"),
+    ("evaluate", "--genome", "short.f32", "--deme", "0"),
+    ("plot", "text.db"),
+    ("run", "--db", "altered-robot.db", "--generations", "1", "--processes", "1"),
+    ("nonsense",),
+    ("master", "--db", "m.db", "--zenoh-config", "bad.json5"),
+    ("worker", "--connect", "bogus"),
+    ("best", "--deme", "0", "--out", "b.json", "--zenoh-config", "bad.json5"),
+    ("restore", "notes.dwa", "--db", "r.db"),
+    ("export", "two.db", "--deme", "0", "--out", "best.json"),
+    ("config-history", "text.db"),
+})
+
+
+class Outcome(NamedTuple):
+    returncode: int
+    stderr: str
+
+
 def _run(files: Path, argv: tuple[str, ...]) -> subprocess.CompletedProcess[str]:
     return subprocess.run([*ENTRY, *argv], cwd=files, capture_output=True, text=True, timeout=120,
                           env={"PATH": "/usr/bin:/bin", "PYTHONPATH": str(ROOT), "HOME": str(files)})
 
 
-def test_every_bad_input_gets_one_line_and_exit_2(files: Path) -> None:
-    with ThreadPoolExecutor(max_workers=4) as pool:
-        done = list(pool.map(lambda case: _run(files, case[0]), CASES))
+class _Records(logging.Handler):
+    """Every log record emitted, formatted: what a process's last-resort handler prints on stderr."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.DEBUG)
+        self.lines: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.lines.append(f"log {record.levelname}: {self.format(record)}")
+
+
+def _in_this_process(argv: tuple[str, ...], capfd: pytest.CaptureFixture[str]) -> Outcome:
+    """main(argv) here, as its process would end: its exit code, and all it put on stderr (the
+    captured descriptor, then the log records and warnings, then the traceback of an escaping error)."""
+    records = _Records()
+    root = logging.getLogger()
+    root.addHandler(records)
+    old_level = root.level
+    root.setLevel(logging.WARNING)  # a process's default: warnings and worse reach its stderr
+    tb = ""
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.resetwarnings()
+            warnings.simplefilter("default")  # Python's default filters: shown once per place
+            for quiet in (DeprecationWarning, PendingDeprecationWarning, ImportWarning, ResourceWarning):
+                warnings.simplefilter("ignore", quiet)
+            try:
+                code = main(list(argv))
+            except SystemExit as stop:  # the parser's usage error, or a sys.exit
+                code = stop.code if isinstance(stop.code, int) else (0 if stop.code is None else 1)
+            except BaseException:  # the process would have died of this, printing its traceback
+                code, tb = 1, traceback.format_exc()
+    finally:
+        root.removeHandler(records)
+        root.setLevel(old_level)
+    err = capfd.readouterr().err
+    extra = [*records.lines, *(f"warning: {w.category.__name__}: {w.message}" for w in caught)]
+    return Outcome(code, err + "".join(f"{ln}\n" for ln in extra) + tb)
+
+
+def _ok(argv: tuple[str, ...], words: str, created: str | None, res: Outcome, files: Path) -> bool:
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    return (res.returncode == 2 and len(lines) == 1 and words in lines[0] and "Traceback" not in res.stderr
+            and lines[0].startswith("demewalk") and (created is None or not (files / created).exists()))
+
+
+def test_every_bad_input_gets_one_line_and_exit_2(files: Path, capfd: pytest.CaptureFixture[str],
+                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    assert {argv for argv, _, _ in CASES} >= IN_A_PROCESS, "a process case that is no case"
+    monkeypatch.chdir(files)
+    monkeypatch.setenv("HOME", str(files))
+    for name in [k for k in os.environ if k.startswith("ZENOH")]:
+        monkeypatch.delenv(name)
+    outcomes: dict[tuple[str, ...], Outcome] = {}
+    with ThreadPoolExecutor(max_workers=2) as pool:  # the processes go on while the rest run here
+        procs = {argv: pool.submit(_run, files, argv) for argv, _, _ in CASES if argv in IN_A_PROCESS}
+        capfd.readouterr()
+        for argv, _, _ in CASES:
+            if argv not in IN_A_PROCESS:
+                outcomes[argv] = _in_this_process(argv, capfd)
+        for argv, fut in procs.items():
+            res = fut.result()
+            outcomes[argv] = Outcome(res.returncode, res.stderr)
     failures = []
-    for (argv, words, created), res in zip(CASES, done, strict=True):
-        lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
-        ok = (res.returncode == 2 and len(lines) == 1 and words in lines[0] and "Traceback" not in res.stderr
-              and lines[0].startswith("demewalk") and (created is None or not (files / created).exists()))
-        if not ok:
-            failures.append(f"{' '.join(argv)} -> exit {res.returncode}, stderr {res.stderr[-400:]!r}")
+    for argv, words, created in CASES:
+        res = outcomes[argv]
+        if not _ok(argv, words, created, res, files):
+            where = "process" if argv in IN_A_PROCESS else "in-process"
+            failures.append(f"{' '.join(argv)} ({where}) -> exit {res.returncode}, stderr {res.stderr[-400:]!r}")
     assert not failures, "\n".join(failures)
+
+
+def test_the_in_process_harness_sees_what_a_process_would_print(files: Path, capfd: pytest.CaptureFixture[str],
+                                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    # A positive control of _in_this_process: a traceback of an error escaping main, a log record,
+    # a warning and a write to the stderr descriptor all reach the stderr it returns.
+    monkeypatch.chdir(files)
+    res = _in_this_process(("config", "--set", "trial.n_trials=3"), capfd)
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert res.returncode == 0 and len(lines) == 1 and lines[0].startswith("# digest "), res
+
+    def noisy(argv: list[str]) -> int:
+        logging.getLogger("demewalk.somewhere").warning("a warning logged")
+        warnings.warn("a warning warned", UserWarning, stacklevel=1)
+        os.write(2, b"written at the descriptor\n")
+        raise RuntimeError("a bug")
+
+    monkeypatch.setattr(sys.modules[__name__], "main", noisy)
+    res = _in_this_process(("config",), capfd)
+    assert res.returncode == 1 and "Traceback" in res.stderr and "RuntimeError: a bug" in res.stderr
+    for words in ("a warning logged", "a warning warned", "written at the descriptor"):
+        assert words in res.stderr, (words, res.stderr)
+    assert not _ok(("config",), "", None, res, files)
 
 
 def test_the_contract_test_would_see_a_traceback(files: Path) -> None:
