@@ -17,6 +17,7 @@ import sys
 import tarfile
 import tomllib
 import zipfile
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -164,35 +165,54 @@ def installed(tmp_path_factory: pytest.TempPathFactory) -> Path:
     with tarfile.open(sdist) as tf:
         assert any(n.endswith("/urdf/dexter.urdf") for n in tf.getnames())
 
+    # A fresh environment without pip of its own (ensurepip costs seconds and the package needs no
+    # pip): the checkout's pip installs into it.
     venv = tmp / "venv"
-    _ok([sys.executable, "-m", "venv", str(venv)], tmp)
+    _ok([sys.executable, "-m", "venv", "--without-pip", str(venv)], tmp)
     # The checkout's versions of every dependency, so that the two runs compare like with like.
     freeze = _ok([sys.executable, "-m", "pip", "freeze", "--exclude", "demewalk"], tmp).stdout
     constraints = tmp / "constraints.txt"
     constraints.write_text("".join(ln + "\n" for ln in freeze.splitlines() if " @ " not in ln and "==" in ln))
-    _ok([str(venv / "bin" / "python"), "-m", "pip", "install", "--quiet", "-c", str(constraints), str(wheel)], tmp)
+    _ok([sys.executable, "-m", "pip", "--python", str(venv / "bin" / "python"), "install", "--quiet", "-c",
+         str(constraints), str(wheel)], tmp)
     return venv / "bin"
 
 
 def test_the_installed_wheel_runs_the_same_run_as_the_checkout(installed: Path, tmp_path: Path) -> None:
     demewalk = str(installed / "demewalk")
-    where = _ok([str(installed / "python"), "-c", "from demewalk.common.resources import ROBOT_FILE; "
-                 "import demewalk.worker.service as s; print(ROBOT_FILE); print(s.__file__)"], tmp_path).stdout.split()
-    assert all(Path(p).is_relative_to(installed.parent) for p in where), f"not the installed package: {where}"
-
-    config = _ok([demewalk, "config"], tmp_path)
-    assert config.stdout == _ok([*CHECKOUT_DEMEWALK, "config"], tmp_path).stdout
-    assert "usage: demewalk worker" in _ok([demewalk, "worker", "--help"], tmp_path).stdout
-
-    # One generation in this process, and one with local worker processes (`python -m` and spawned
-    # children of the installed package), against the same run from the checkout.
-    _ok([demewalk, "run", "--single-process", "--db", "wheel.db", *RUN], tmp_path)
+    with ThreadPoolExecutor(max_workers=3) as pool:
+        # One generation in this process from the installed package (its first run: numba compiles
+        # its kernels, the longest step) and the same run from the checkout, side by side; the
+        # quick checks of the installed commands beside them.
+        wheel = pool.submit(_ok, [demewalk, "run", "--single-process", "--db", "wheel.db", *RUN], tmp_path)
+        checkout = pool.submit(_ok, [*CHECKOUT_DEMEWALK, "run", "--single-process", "--db", "checkout.db", *RUN],
+                               tmp_path)
+        where = pool.submit(_ok, [str(installed / "python"), "-c", "from demewalk.common.resources import ROBOT_FILE; "
+                                  "import demewalk.worker.service as s; print(ROBOT_FILE); print(s.__file__)"],
+                            tmp_path)
+        config = pool.submit(_ok, [demewalk, "config"], tmp_path)
+        checkout_config = pool.submit(_ok, [*CHECKOUT_DEMEWALK, "config"], tmp_path)
+        worker_help = pool.submit(_ok, [demewalk, "worker", "--help"], tmp_path)
+        paths = where.result().stdout.split()
+        assert all(Path(p).is_relative_to(installed.parent) for p in paths), f"not the installed package: {paths}"
+        assert config.result().stdout == checkout_config.result().stdout
+        assert "usage: demewalk worker" in worker_help.result().stdout
+        wheel.result()
+        checkout.result()
+    # The same generation with local worker processes (`python -m` and spawned children of the
+    # installed package), once the first run has compiled the kernels they load.
     _ok([demewalk, "run", "--processes", "2", "--db", "workers.db", *RUN], tmp_path)
-    _ok([*CHECKOUT_DEMEWALK, "run", "--single-process", "--db", "checkout.db", *RUN], tmp_path)
     reference = tables(tmp_path / "checkout.db")
     assert len(reference["evaluations"]) == 10
     assert tables(tmp_path / "wheel.db") == reference
     assert tables(tmp_path / "workers.db") == reference
+
+
+def _run_all(demewalk: str, commands: list[list[str]], cwd: Path) -> list[subprocess.CompletedProcess[str]]:
+    """The installed command with each argv, two at a time."""
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        return list(pool.map(lambda argv: subprocess.run([demewalk, *argv], cwd=cwd, env=_env(), capture_output=True,
+                                                         text=True, timeout=120), commands))
 
 
 def test_a_missing_or_altered_installed_robot_is_one_line(installed: Path, tmp_path: Path) -> None:
@@ -204,14 +224,10 @@ def test_a_missing_or_altered_installed_robot_is_one_line(installed: Path, tmp_p
                 ["run", "--single-process", "--db", "new.db", *RUN], ["worker", "--connect", "tcp/127.0.0.1:9"]]
     try:
         robot.unlink()
-        for argv in commands:
-            res = subprocess.run([demewalk, *argv], cwd=tmp_path, env=_env(), capture_output=True, text=True,
-                                 timeout=120)
+        for res in _run_all(demewalk, commands, tmp_path):
             _one_line(res, str(robot), "does not exist")
         robot.write_bytes(original.replace(b'value="21.0000"', b'value="22.0000"'))
-        for argv in commands:
-            res = subprocess.run([demewalk, *argv], cwd=tmp_path, env=_env(), capture_output=True, text=True,
-                                 timeout=120)
+        for res in _run_all(demewalk, commands, tmp_path):
             _one_line(res, str(robot), "not the one this config was made with")
     finally:
         robot.write_bytes(original)
