@@ -3,7 +3,8 @@
 The master is the real `demewalk master` (a process) running a run with one fake-evaluating worker
 process over loopback. Which queryables it has is read from the master itself (its Zenoh admin
 space, turned on for this test), so a queryable added to it is fuzzed as soon as it exists. A
-hostile client sends each of them at least MESSAGES messages drawn by hypothesis: random bytes,
+hostile client sends each of them at least MESSAGES messages (PLAIN_MESSAGES to the three that read
+neither payload nor parameters, PLAIN) drawn by hypothesis: random bytes,
 valid msgpack of any shape, valid messages with fields deleted, retyped, added, inflated or of
 another protocol version, unknown run and job ids, and truncated frames; each on a selector whose
 wildcard chunks and parameters (those the master reads, master/dispatch/queries.py PARAMETERS, and
@@ -66,6 +67,11 @@ ROOT = Path(__file__).resolve().parents[1]
 RUN = "main"
 MESSAGES = 1000  # per queryable, and to the worker's config fetch
 BATCH = 10  # messages per hypothesis example, sent at once (an example costs ~3 ms of hypothesis' own time)
+#: The queryables whose answer depends on neither payload nor parameters (only their key, whose
+#: wildcard-free pattern leaves nothing to draw there): the run's config, its info and its status.
+#: The fuzz still gives each of them PLAIN_MESSAGES hostile payloads and selectors, checked as all.
+PLAIN_MESSAGES = 200
+PLAIN_BATCH = BATCH * PLAIN_MESSAGES // MESSAGES
 REPLY_TIMEOUT_S = 5.0
 CFG = cheap_config()
 HYPO = settings(max_examples=MESSAGES // BATCH, deadline=None, derandomize=True, database=None,
@@ -252,6 +258,10 @@ def _check_plain_reply(key: str, replies: list[zenoh.Reply]) -> None:
 
 
 _CONFIG_REPLY = wire.encode(ConfigReply.of(RUN, CFG))
+#: The queryables that answer as always, whatever is sent (_check_plain_reply).
+_PLAIN = frozenset({keys.config(RUN, CFG.digest()), keys.run_info(RUN), keys.status(RUN)})
+
+
 def _check_best_reply(deme: str, replies: list[zenoh.Reply]) -> None:
     (reply,) = replies
     if reply.ok is not None:
@@ -270,6 +280,7 @@ def declared(master: Master) -> list[str]:
     """What the master serves, read from the master; checked only to be a reading of it at all."""
     found = master.declared()
     assert keys.status(RUN) in found and keys.jobs(RUN) in found, found
+    assert not [k for k in _PLAIN if _reads(k)], "a key of _PLAIN reads parameters: fuzz it with MESSAGES"
     return found
 
 
@@ -341,7 +352,7 @@ def _asks(pattern: str) -> st.SearchStrategy[Ask]:
 @given(data=st.data())
 def test_every_queryable_the_master_declared(master: Master, declared: list[str], data: st.DataObject) -> None:
     master.alive()
-    asks = [data.draw(_asks(p), label=p) for p in declared for _ in range(BATCH)]
+    asks = [data.draw(_asks(p), label=p) for p in declared for _ in range(PLAIN_BATCH if p in _PLAIN else BATCH)]
     # A well-formed job request may be parked up to the master's longest wait (10 s) for a job.
     pending = [master.session.get(a.selector, payload=a.payload, timeout=REPLY_TIMEOUT_S + 10) for a in asks]
     for a, p in zip(asks, pending, strict=True):
@@ -363,7 +374,7 @@ def _check_reply(a: Ask, replies: list[zenoh.Reply]) -> None:
         _check_job_reply(a.payload, replies)
     elif a.pattern == keys.results(RUN):
         _check_result_reply(a.payload, replies)
-    elif a.pattern in (keys.config(RUN, CFG.digest()), keys.run_info(RUN), keys.status(RUN)):
+    elif a.pattern in _PLAIN:
         _check_plain_reply(a.pattern, replies)  # these ignore payload and parameters and answer as always
     elif a.pattern == keys.best_all(RUN):
         _check_best_reply(a.key.rsplit("/", 1)[1], replies)
@@ -386,7 +397,7 @@ def test_the_master_lived_logged_and_its_run_is_unchanged(master: Master, tmp_pa
     """After the barrage (the tests above run first, in file order): the run is still the undisturbed one."""
     master.alive()
     for key in master.declared():  # every queryable the master has, asked again now
-        assert master.sent[key] >= MESSAGES, (key, master.sent)
+        assert master.sent[key] >= (PLAIN_MESSAGES if key in _PLAIN else MESSAGES), (key, master.sent)
     # One of each kind the log must name, sent on purpose: whether the draws above held one is chance.
     for key, payload in ((keys.jobs(RUN), b"\xc1"), (keys.results(RUN), b"\xc1"),
                          (keys.results(RUN), _packb(_RESULTS))):
