@@ -113,7 +113,10 @@ def test_a_config_file_is_the_whole_config_and_set_is_laid_on_it(tmp_path):
 
 def test_a_file_of_one_run_is_resumed_without_run(tmp_path):
     db = tmp_path / "one.db"
-    run_local(db, _control(), name="control-r6", generations=1, processes=1, single_process=True, out=io.StringIO())
+    # The control run at a tenth of the physics (10 individuals, one trial each): which run is
+    # resumed, and that it goes on, do not depend on its size.
+    small = apply_overrides(_control(), ["evolution.max_alive=10", "evolution.deme_size=10", "trial.n_trials=1"])
+    run_local(db, small, name="control-r6", generations=1, processes=1, single_process=True, out=io.StringIO())
     (name, generation, digest, changes), = _runs(db)
     assert (name, generation) == ("control-r6", 1)
     with Store(db, create=False) as s:
