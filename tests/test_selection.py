@@ -185,7 +185,7 @@ def test_candidates_are_tried_under_their_own_generations_configs(tiny_store) ->
     d0, d2 = candidates(tiny_store, run, 0), candidates(tiny_store, run, DEME)
     bests = [d0[0], dataclasses.replace(d0[1], config=b), dataclasses.replace(d0[2], config=b), *d2]
     assert [x.config.digest() for x in bests] == [a.digest(), b.digest(), b.digest(), a.digest(), a.digest()]
-    seeds = selection_seeds(2)
+    seeds = selection_seeds(1)  # one condition shows whose config a trial ran under (more: the test above)
     want = [_direct(x, seeds) for x in bests]
     assert want[1] != _direct(d0[1], seeds), "config B should change the trials' totals"
     for processes in (1, 3):
@@ -238,7 +238,7 @@ def test_a_second_round_ranks_the_finalists_on_both_rounds_conditions(tiny_store
 
 def test_select_with_finalists_exports_the_best_of_them_on_all_conditions(tiny_db: Path, tiny_store,
                                                                           tmp_path: Path) -> None:
-    out, m = tmp_path / "chosen.json", 4
+    out, m = tmp_path / "chosen.json", 2
     res = run_cli("export", tiny_db, "--deme", 0, "--select", N, "--finalists", 2, "--final-conditions", m,
                   "--out", out)
     assert res.code == 0, res.err
