@@ -120,7 +120,7 @@ def _asked(m: Master, worker: subprocess.Popen[bytes]) -> bool:
 
 
 def test_two_honest_workers_checking_each_other_give_the_single_process_history(tmp_path: Path) -> None:
-    m = Master(tmp_path, 3, "--spot-check", "0.5")
+    m = Master(tmp_path, 2, "--spot-check", "0.5")  # two generations: checks across a generation boundary
     try:
         m.start()
         with WorkerProcs() as procs:
