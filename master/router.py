@@ -33,16 +33,21 @@ def run_router(
 ) -> int:
     """Serve as a router on these endpoints until stop is set or SIGTERM/SIGINT arrives; exit code."""
     stop = stop or threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(sig, lambda signum, frame: stop.set())
     # With a config file and no --listen, the file's own endpoints (e.g. tls/...) stand.
     endpoints = list(listen) if (listen or config_file) else list(DEFAULT_ROUTER_LISTEN)
     conf = make_config("router", listen=endpoints, connect=connect, config_file=config_file)
-    with zenoh.open(conf) as session:
-        print(json.dumps({"router": "ready", "zid": str(session.zid()), "listen": list(listen)}), flush=True)
-        while not stop.wait(1.0):  # wakes every second so a signal is handled promptly
-            pass
+    previous: dict[int, object] = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            previous[sig] = signal.signal(sig, lambda signum, frame: stop.set())
+    try:
+        with zenoh.open(conf) as session:
+            print(json.dumps({"router": "ready", "zid": str(session.zid()), "listen": list(listen)}), flush=True)
+            while not stop.wait(1.0):  # wakes every second so a signal is handled promptly
+                pass
+    finally:  # a caller in the same process (the tests, `demewalk` called as a function) keeps its own
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     log.info("router stopped")
     return 0
 

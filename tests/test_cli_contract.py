@@ -17,6 +17,7 @@ import json
 import logging
 import os
 import shutil
+import signal
 import sqlite3
 import subprocess
 import sys
@@ -188,10 +189,14 @@ class _Records(logging.Handler):
         self.lines.append(f"log {record.levelname}: {self.format(record)}")
 
 
+_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
 def _in_this_process(argv: tuple[str, ...], capfd: pytest.CaptureFixture[str]) -> Outcome:
     """main(argv) here, as its process would end: its exit code, and all it put on stderr (the
     captured descriptor, then the log records and warnings, then the traceback of an escaping error)."""
     records = _Records()
+    handlers = {sig: signal.getsignal(sig) for sig in _SIGNALS}
     root = logging.getLogger()
     root.addHandler(records)
     old_level = root.level
@@ -212,7 +217,12 @@ def _in_this_process(argv: tuple[str, ...], capfd: pytest.CaptureFixture[str]) -
     finally:
         root.removeHandler(records)
         root.setLevel(old_level)
+        left = [signal.Signals(sig).name for sig, h in handlers.items() if signal.getsignal(sig) is not h]
+        for sig, h in handlers.items():  # its process would take them along when it ends
+            signal.signal(sig, h)
     err = capfd.readouterr().err
+    if left:
+        tb += f"signal handlers left changed: {', '.join(left)}\n"
     extra = [*records.lines, *(f"warning: {w.category.__name__}: {w.message}" for w in caught)]
     return Outcome(code, err + "".join(f"{ln}\n" for ln in extra) + tb)
 

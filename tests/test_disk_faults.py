@@ -76,7 +76,7 @@ def test_a_full_disk_stops_the_master_with_one_line_and_the_same_command_resumes
         full = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
         assert full.returncode == 2, full.stderr[-3000:]
         assert "Traceback" not in full.stderr
-        lines = [ln for ln in full.stderr.splitlines() if ln.startswith("demewalk:")]
+        lines = [ln for ln in full.stderr.splitlines() if ln.startswith("demewalk master:")]
         assert len(lines) == 1, full.stderr[-3000:]
         assert str(db) in lines[0] and "disk is full" in lines[0], lines[0]
 
