@@ -6,16 +6,16 @@
 Restores the archive into a scratch file once per side and runs `demewalk run --processes P
 --spot-check 0` to the end of the generation after the archived one, in the order given (ABBA:
 2, 6, 6, 2, so that a drift in the machine's load falls on both sides). Each side's figure is the
-rate `demewalk run` prints for that whole generation; the histories of the sides are compared
-(they must be equal). Ends with one JSON line: per side the rates, and the ratio of the second
-side's median to the first's. Target (issue 26): 6 processes reach at least 0.95 of 2's on 2 cores.
+measured generation's individuals over its wall time as the store has it (its population's
+creation to its life cycle's commit); the histories of the sides are compared (they must be
+equal). Ends with one JSON line: per side the rates, and the ratio of the second side's median to
+the first's. Target (issue 26): 6 processes reach at least 0.95 of 2's on 2 cores.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import re
 import statistics
 import subprocess
 import sys
@@ -34,11 +34,16 @@ def run_side(archive: Path, run: str, processes: int, workdir: Path, tag: str) -
     db = workdir / f"{tag}.db"
     cmd = [sys.executable, "-m", "demewalk.master.cli", "run", "--db", str(db), "--from-archive", str(archive),
            "--run", run, "--generations", str(g + 2), "--spot-check", "0", "--processes", str(processes)]
-    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, check=True).stdout
-    m = re.search(rf"^gen +{g + 1} \| +(\d+) evals +([0-9.]+)/s", out, re.M)
-    if m is None:
-        raise RuntimeError(f"no progress line for generation {g + 1}:\n{out[-2000:]}")
-    return float(m.group(2)), g + 1, db
+    subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, check=True)
+    from demewalk.master.store import Store
+
+    with Store(db, create=False) as store:
+        run_id = store.run_by_name(run).id
+        (row,) = [r for r in store.generations(run_id) if r.generation == g + 1]
+        n = row.n_individuals
+    assert row.completed_at is not None
+    # From its population's creation to its life cycle's commit: the generation's whole wall time.
+    return n / (row.completed_at - row.created_at), g + 1, db
 
 
 def main() -> int:
