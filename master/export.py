@@ -87,17 +87,16 @@ def open_store(db: str | Path) -> Store:
 def pick_run(store: Store, name: str | None) -> RunRecord:
     """The run called name; without a name, the file's only run.
 
-    A file of several runs and no name is a VizError that lists them: shown the first run, the user
-    could take another run's figures, exports or checks for those of the run meant.
+    A file of several runs and no name is refused, naming them (Store.only_run, the rule every
+    command shares).
     """
+    if name is None:
+        only = store.only_run("name the one meant with --run NAME")
+        if only is not None:
+            return only
     runs = store.runs()
     if not runs:
         raise VizError(f"{str(store.path)!r} holds no runs yet; start one with demewalk run --db {store.path}")
-    if name is None:
-        if len(runs) == 1:
-            return runs[0]
-        raise VizError(f"{str(store.path)!r} holds {len(runs)} runs ({', '.join(repr(r.name) for r in runs)}); "
-                       "name the one meant with --run NAME")
     for r in runs:
         if r.name == name:
             return r

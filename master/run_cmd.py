@@ -113,20 +113,17 @@ class ProgressPrinter:
 
 def resolve_run_name(store: Store, name: str | None, out: TextIO = sys.stdout) -> str:
     """The run a command works on: `name` if given; else the file's only run, or DEFAULT_RUN in a
-    file that holds none. ConfigError, listing the names, for a file of several runs and no name: a
-    user who means one of them must not get a new run beside them. An only run of another name than
+    file that holds none. A file of several runs and no name is refused, naming them
+    (Store.only_run): a user who means one of them must not get a new run beside them. An only run of another name than
     DEFAULT_RUN is said in a line on out (for DEFAULT_RUN nothing is new to say)."""
     if name is not None:
         return name
-    runs = store.runs()
-    if not runs:
+    only = store.only_run("name the one to resume, or a new one to start, with --run NAME")
+    if only is None:
         return DEFAULT_RUN
-    if len(runs) == 1:
-        if runs[0].name != DEFAULT_RUN:
-            print(f"no --run given: resuming {runs[0].name!r}, the only run in {str(store.path)!r}", file=out)
-        return runs[0].name
-    raise ConfigError(f"{str(store.path)!r} holds {len(runs)} runs ({', '.join(repr(r.name) for r in runs)}); "
-                      "name the one to resume, or a new one to start, with --run NAME")
+    if only.name != DEFAULT_RUN:
+        print(f"no --run given: resuming {only.name!r}, the only run in {str(store.path)!r}", file=out)
+    return only.name
 
 
 def _laid_on(base: RunConfig, overrides: Sequence[str]) -> RunConfig:

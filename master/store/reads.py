@@ -69,6 +69,17 @@ class StoreReads(StoreFile):
         with self._tx() as s:
             return tuple(run_record(r) for r in s.scalars(select(RunRow).order_by(RunRow.id)))
 
+    def only_run(self, hint: str) -> RunRecord | None:
+        """The file's only run, None in a file of none: what a command given no run name works on.
+        For a file of several, a StoreError naming them all and then `hint` (what the user is to
+        do): every command refuses the same way, for shown one run of several, a user could take its
+        figures for those of the run meant, or start a new run beside them."""
+        runs = self.runs()
+        if len(runs) > 1:
+            raise StoreError(f"{str(self.path)!r} holds {len(runs)} runs "
+                             f"({', '.join(repr(r.name) for r in runs)}); {hint}")
+        return runs[0] if runs else None
+
     def config_changes(self, run_id: int) -> tuple[ConfigChangeRecord, ...]:
         """A run's config changes, oldest first."""
         with self._tx() as s:
