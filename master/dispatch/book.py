@@ -560,16 +560,22 @@ class JobBook:
             log.warning("ignored a failure of job %s from %s, which does not hold it", fail.job_id, worker)
             self._emit("dropped", fail.job_id, worker, "not-holder")
             return "rejected"
+        said = False  # the worker's exclusion line already says why this job failed
         if fail.incompatible:
-            if worker not in self._excluded:
+            said = worker in self._excluded
+            if not said:
                 self._excluded[worker] = fail.error
                 log.warning("worker %s cannot evaluate run %s and gets none of its jobs: %s", worker, self.run_id,
                             fail.error)
                 self._emit("worker-excluded", fail.job_id, worker, fail.error[:200])
+                said = True
             if self._accepted > 0:  # others build this config: the job is not at fault
                 self._requeue(e, worker, "incompatible-worker")
                 return "accepted"
-        log.warning("job %s failed on worker %s: %s", fail.job_id, worker, fail.error)
+        if said:
+            log.info("job %s failed on worker %s, which cannot evaluate this run", fail.job_id, worker)
+        else:
+            log.warning("job %s failed on worker %s: %s", fail.job_id, worker, fail.error)
         e.errors.append(f"{worker}: {fail.error}")
         if len(e.errors) >= self.max_failures:
             self._settle(e)
