@@ -183,13 +183,12 @@ def test_master_refuses_a_missing_or_read_only_volume(image: str) -> None:
 
 
 @pytest.mark.skipif(os.environ.get("DW_CHECK_OTHER_VERSION") != "1",
-                    reason="opt-in (DW_CHECK_OTHER_VERSION=1): it builds a second image; not yet run against "
-                           "the master's refusal of such workers")
+                    reason="opt-in (DW_CHECK_OTHER_VERSION=1): it builds a second image")
 def test_a_worker_of_another_version_is_refused_and_the_run_goes_on(cluster: Cluster, other_image: str,
                                                                     reference: Reference, tmp_path: Path) -> None:
-    """What the issue asks, not what the master does today: today each of the other version's jobs
-    fails on it and is issued again, a line per failure, and a job failed max_failures (3) times
-    stops the run (seen here: one job failed twice on it in a 3-generation run)."""
+    """A worker whose robot file differs (another version's image) reports the run's jobs as ones
+    it cannot evaluate: the master says so in one line, leases it no more jobs, and the run ends
+    with the history of a run without it."""
     cluster("up", "-d", "--scale", "worker=2", timeout=180)
     (master,) = cluster.ids("master")
     sh(["docker", "run", "-d", "--network", f"{cluster.project}_default", "--label", f"dwcheck={cluster.project}",
@@ -202,7 +201,7 @@ def test_a_worker_of_another_version_is_refused_and_the_run_goes_on(cluster: Clu
 
     wait_until("the master to end the run", done, 900, 2)
     said = [ln for ln in sh(["docker", "logs", master]).stderr.splitlines() if "robot" in ln or "refus" in ln]
-    assert len(said) == 1 and "refus" in said[0], said
+    assert len(said) == 1 and "cannot evaluate run main and gets none of its jobs" in said[0], said
     out = tmp_path / "volume"
     out.mkdir()
     sh(["docker", "cp", f"{master}:/data/.", str(out)])
