@@ -67,12 +67,12 @@ def fake_evaluate(jobs: list[EvalJob]) -> Iterator[EvalResult]:
 class LiveMaster:
     """A run's master on 127.0.0.1:port that the test advances a generation at a time, stops and restarts."""
 
-    def __init__(self, db: Path, port: int) -> None:
-        self.db, self.port = db, port
+    def __init__(self, db: Path, port: int, name: str = RUN) -> None:
+        self.db, self.port, self.name = db, port, name
         self.cfg = apply_overrides(RunConfig(), OVERRIDES)
         self.layout = GenomeLayout.from_config(self.cfg.trajectory, self.cfg.network)
         with Store(db) as store:
-            self.run_id = start_run(store, self.cfg, self.layout, RUN)
+            self.run_id = start_run(store, self.cfg, self.layout, name)
         self.board = StatusBoard(0, 0)
         self.session: zenoh.Session | None = None
         self.dispatcher: Dispatcher | None = None
@@ -81,9 +81,9 @@ class LiveMaster:
     def up(self) -> None:
         self.session = zenoh.open(loopback_master_config(self.port))
         self.reader = Store(self.db, create=False)  # the best queryable's own Store, as the master's is
-        self.dispatcher = Dispatcher(self.session, RUN, self.cfg, 60.0, status_fn=self.board.status,
-                                     best_fn=_best_fn(self.reader, self.run_id, RUN),
-                                     history_fn=HistorySource(self.db, self.run_id, RUN))
+        self.dispatcher = Dispatcher(self.session, self.name, self.cfg, 60.0, status_fn=self.board.status,
+                                     best_fn=_best_fn(self.reader, self.run_id, self.name),
+                                     history_fn=HistorySource(self.db, self.run_id, self.name))
 
     def down(self) -> None:
         assert self.dispatcher is not None and self.session is not None
@@ -188,6 +188,58 @@ def test_the_page_follows_a_live_master(master: LiveMaster, tmp_path: Path) -> N
         b.wait_for("window.dashboard.history.length === 5", what="the fifth generation")
         b.screenshot(tmp_path / "dashboard.png")
         assert b.errors == [], b.errors
+
+
+def test_the_page_shows_every_run_side_by_side(tmp_path: Path) -> None:
+    """Two masters, each with its run: one row and one climb per run, and a row opens its run."""
+    vf.need_chromium()
+    alpha = LiveMaster(tmp_path / "a.db", free_port(), "alpha")
+    beta = LiveMaster(tmp_path / "b.db", free_port(), "beta")
+    alpha.step(2)
+    beta.step(5)
+    want: dict[str, tuple[int, int, int]] = {}  # run: generation, evaluations, highest invaded deme
+    for m in (alpha, beta):
+        m.up()
+        with Store(m.db, create=False) as store:
+            done = [g.n_individuals for g in store.generations(m.run_id)][:-1]
+            want[m.name] = (store.run(m.run_id).generation, sum(done),
+                            max(i.deme for i in store.invasions(m.run_id)))
+    assert want["alpha"][2] != want["beta"][2], "the two climbs differ, so each line is its own run's"
+    sock = bind(free_port())
+    rows = "[...document.querySelectorAll('#runs-table tbody tr')]"
+    try:
+        with zenoh.open(make_config("peer", connect=[loopback_endpoint(m.port) for m in (alpha, beta)])) as s, \
+                Dashboard(s, sock, default_run="alpha", poll_s=0.3, animate_every=0, renderer=None) as dash, \
+                Browser(tmp_path / "profile") as b:
+            b.goto(dash.url)
+            b.wait_for(f"{rows}.length === 2 && !document.getElementById('runs-panel').hidden", what="two rows")
+            cells = f"{rows}.map(tr => [tr.dataset.run, ...[...tr.cells].map(td => td.textContent)])"
+            for run, (gen, _, _) in want.items():
+                b.wait_for(f"{cells}.some(c => c[0] === '{run}' && c[2] === 'live' && c[3] === '{gen}')",
+                           what=f"{run}'s live row")
+            got = {c[0]: c[1:] for c in b.evaluate(cells)}
+            for run, (gen, evals, top) in want.items():
+                assert got[run][0] == run and got[run][2:4] == [str(gen), f"{evals:,}"], got[run]
+                assert got[run][6] == str(top), got[run]
+            climbs = b.evaluate("[...document.querySelectorAll('#climb path.climb')]"
+                                ".map(p => [p.dataset.run, +p.dataset.top])")
+            assert sorted(map(tuple, climbs)) == [(run, w[2]) for run, w in sorted(want.items())]
+            assert b.evaluate(f"{rows}.find(tr => tr.dataset.run === 'alpha').className") == "chosen"
+            # A row opens its run below: beta's ladder and figures.
+            b.evaluate(f"{rows}.find(tr => tr.dataset.run === 'beta').click()")
+            b.wait_for(f"window.dashboard.run === 'beta' && document.getElementById('generation').textContent === "
+                       f"'{want['beta'][0]}'", what="beta's figures")
+            assert "run=beta" in b.evaluate("location.search")
+            # One master goes away: its row says so, the other stays live.
+            alpha.down()
+            b.wait_for(f"{cells}.some(c => c[0] === 'alpha' && c[2] === 'disconnected')", timeout_s=30,
+                       what="alpha's disconnected row")
+            assert [c[2] for c in b.evaluate(cells) if c[0] == "beta"] == ["live"]
+            assert b.errors == [], b.errors
+    finally:
+        for m in (alpha, beta):
+            if m.dispatcher is not None:
+                m.down()
 
 
 # -- bad input ----------------------------------------------------------------------------------

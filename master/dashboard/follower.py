@@ -94,6 +94,24 @@ class RunState:
             "animation_error": self.animation_error,
         }
 
+    def summary(self) -> dict[str, Any]:
+        """The run's line in the side-by-side view: JSON-ready figures and its first invasions."""
+        st = self.status
+        return {
+            "run_id": self.run_id,
+            "protocol": self.protocol,
+            "compatible": self.compatible,
+            "connected": self.connected,
+            "generation": None if st is None else st.generation,
+            "evaluations": self.evaluations(),
+            "evals_per_s": None if st is None else st.evals_per_s,
+            "workers_alive": None if st is None else st.workers_alive,
+            "highest_deme": None if st is None else st.highest_deme,
+            "n_demes": None if st is None else len(st.demes),
+            "climb": [{"deme": i.deme, "generation": i.generation, "evaluations": i.evaluations}
+                      for i in sorted(self.invasions.values(), key=lambda i: (i.evaluations, i.deme))],
+        }
+
     def evaluations(self) -> int:
         """Evaluations done so far: those of the completed generations and of the current batch."""
         done = self.history[-1].evaluations if self.history else 0
@@ -146,6 +164,12 @@ class Follower:
             return [{"run_id": r.run_id, "protocol": r.protocol, "compatible": r.compatible,
                      "connected": r.connected, "generation": r.status.generation if r.status else None}
                     for r in sorted(self._runs.values(), key=lambda r: r.run_id)]
+
+    def overview(self) -> list[dict[str, Any]]:
+        """Every run seen, side by side: its figures now and its climb (each deme's first invasion, with
+        the run's evaluations before it), by id. Reading it does not count as viewing a run."""
+        with self._lock:
+            return [r.summary() for r in sorted(self._runs.values(), key=lambda r: r.run_id)]
 
     def run(self, run_id: str, since: int = 0) -> dict[str, Any] | None:
         """The run's public state (history from `since` on), or None if it was never seen."""

@@ -7,6 +7,7 @@ ladder, Figure 6 and the run's figures itself as inline SVG. Routes:
     GET /                              the page (?run=ID picks a run)
     GET /static/<file>                 its script and style
     GET /api/runs                      every run seen: [{run_id, protocol, compatible, connected, generation}]
+    GET /api/overview                  every run side by side: figures now, first invasions (the climb)
     GET /api/run/<id>?since=G          one run: status, history from generation G, invasions, animation
     GET /api/run/<id>/animation.gif    the latest walk of the highest deme's best (404 until there is one)
 
@@ -85,6 +86,10 @@ def make_app(follower: Follower, default_run: str | None = None) -> web.Applicat
         return web.json_response({"protocol": PROTOCOL_VERSION, "default_run": default_run,
                                   "runs": follower.runs()})
 
+    async def overview(request: web.Request) -> web.Response:
+        return web.json_response({"protocol": PROTOCOL_VERSION, "runs": follower.overview()},
+                                 headers={"Cache-Control": "no-store"})
+
     async def run(request: web.Request) -> web.Response:
         run_id = request.match_info["run"]
         text = request.query.get("since", "0")
@@ -107,6 +112,7 @@ def make_app(follower: Follower, default_run: str | None = None) -> web.Applicat
     app.router.add_get("/", page)
     app.router.add_get("/static/{name}", static)
     app.router.add_get("/api/runs", runs)
+    app.router.add_get("/api/overview", overview)
     app.router.add_get("/api/run/{run}", run)
     app.router.add_get("/api/run/{run}/animation.gif", animation)
     return app

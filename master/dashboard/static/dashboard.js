@@ -8,7 +8,10 @@ const DARK = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", 
 const LIGHT = ["#aec7e8", "#ffbb78", "#98df8a", "#ff9896", "#c5b0d5", "#c49c94", "#f7b6d2", "#c7c7c7", "#dbdb8d", "#9edae5"];
 const colour = (d) => (d < 10 ? DARK[d] : LIGHT[(d - 10) % 10]);
 
-const state = { run: null, history: [], invasions: [], status: null, animation: 0, polls: 0, error: "" };
+// One colour per run in the side-by-side view, in the order of their ids.
+const RUN_COLOURS = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#17becf", "#8c564b", "#e377c2"];
+
+const state = { run: null, history: [], invasions: [], status: null, animation: 0, polls: 0, error: "", overview: [] };
 window.dashboard = state; // for tests and the curious
 
 const $ = (id) => document.getElementById(id);
@@ -63,10 +66,94 @@ function chooseRun(list) {
   if (run !== null && ids.includes(run)) sel.value = run;
 }
 
+function showRun(runId) {
+  const url = new URL(location.href);
+  url.searchParams.set("run", runId);
+  history.replaceState(null, "", url);
+  state.run = null;
+  poll();
+}
+
+// Every run in one table and one chart: the highest deme each has invaded against its evaluations.
+function drawOverview(runs) {
+  state.overview = runs;
+  $("runs-panel").hidden = runs.length < 2;
+  if (runs.length < 2) return;
+  const colourOf = new Map(runs.map((r, i) => [r.run_id, RUN_COLOURS[i % RUN_COLOURS.length]]));
+  const top = (r) => (r.climb.length ? Math.max(...r.climb.map((c) => c.deme)) : 0);
+  $("runs-table").tBodies[0].replaceChildren(...runs.map((r) => {
+    const tr = document.createElement("tr");
+    tr.dataset.run = r.run_id;
+    tr.className = r.run_id === state.run ? "chosen" : "";
+    const stateText = !r.compatible ? `protocol ${r.protocol}` : r.connected ? "live" : "disconnected";
+    const cells = [r.run_id, stateText, r.generation ?? "-", r.evaluations.toLocaleString("en"),
+      fmt(r.evals_per_s, 2), r.workers_alive ?? "-", r.climb.length ? top(r) : "-"];
+    cells.forEach((v, i) => {
+      const td = document.createElement("td");
+      if (i === 0) {
+        td.className = "l";
+        const sw = document.createElement("span");
+        sw.className = "swatch";
+        sw.style.background = colourOf.get(r.run_id);
+        td.append(sw);
+      }
+      td.append(String(v));
+      tr.append(td);
+    });
+    tr.addEventListener("click", () => showRun(r.run_id));
+    return tr;
+  }));
+  drawClimb(runs, colourOf, top);
+}
+
+function drawClimb(runs, colourOf, top) {
+  const svg = $("climb");
+  const W = 560, H = 260, L = 44, R = 12, T = 10, B = 34;
+  svg.setAttribute("viewBox", `0 0 ${W} ${H}`);
+  const e1 = Math.max(1, ...runs.map((r) => r.evaluations));
+  const d1 = Math.max(1, ...runs.map(top));
+  const x = (e) => L + (e / e1) * (W - L - R);
+  const y = (d) => T + (1 - d / d1) * (H - T - B);
+  const nodes = [];
+  for (const t of ticks(0, d1, 5).filter((t) => Number.isInteger(t))) {
+    nodes.push(el("line", { x1: L, x2: W - R, y1: y(t), y2: y(t), class: "grid" }));
+    nodes.push(el("text", { x: L - 5, y: y(t) + 4, "text-anchor": "end" }, `${t}`));
+  }
+  for (const t of ticks(0, e1, 5)) {
+    nodes.push(el("text", { x: x(t), y: H - B + 15, "text-anchor": "middle" }, t.toLocaleString("en")));
+  }
+  nodes.push(el("line", { x1: L, x2: W - R, y1: H - B, y2: H - B, class: "axis" }));
+  nodes.push(el("line", { x1: L, x2: L, y1: T, y2: H - B, class: "axis" }));
+  nodes.push(el("text", { x: (L + W - R) / 2, y: H - 4, "text-anchor": "middle" }, "evaluations"));
+  nodes.push(el("text", { x: 10, y: (T + H - B) / 2, "text-anchor": "middle",
+    transform: `rotate(-90 10 ${(T + H - B) / 2})` }, "highest invaded deme"));
+  for (const r of runs) {
+    let best = 0, path = `M${x(0).toFixed(1)},${y(0).toFixed(1)}`;
+    for (const c of r.climb) {
+      if (c.deme <= best) continue;
+      path += `H${x(c.evaluations).toFixed(1)}V${y(c.deme).toFixed(1)}`;
+      best = c.deme;
+    }
+    path += `H${x(r.evaluations).toFixed(1)}`;
+    nodes.push(el("path", { d: path, fill: "none", stroke: colourOf.get(r.run_id), "stroke-width": 2,
+      class: "climb", "data-run": r.run_id, "data-top": best }));
+  }
+  svg.replaceChildren(...nodes);
+}
+
+async function pollOverview() {
+  try {
+    drawOverview((await getJSON("/api/overview")).runs);
+  } catch (err) {
+    state.error = String(err);
+  }
+}
+
 async function poll() {
   try {
     const list = await getJSON("/api/runs");
     chooseRun(list);
+    await pollOverview();
     if (state.run === null) {
       setConn("waiting", "waiting for a master", "no run has been announced on the network yet");
       return;
@@ -245,13 +332,7 @@ function drawWalk(run) {
   }
 }
 
-$("run").addEventListener("change", (ev) => {
-  const url = new URL(location.href);
-  url.searchParams.set("run", ev.target.value);
-  history.replaceState(null, "", url);
-  state.run = null;
-  poll();
-});
+$("run").addEventListener("change", (ev) => showRun(ev.target.value));
 
 async function loop() {
   await poll();
