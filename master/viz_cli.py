@@ -28,6 +28,7 @@ from demewalk.master.cli_support import StderrProgress, add_deme_generation_args
 if TYPE_CHECKING:
     from demewalk.master.export import Best
     from demewalk.master.selection import Outcome, SelectOptions
+    from demewalk.master.store import RunRecord, Store
 
 #: How many more held-out conditions the finalists of `export --select N --finalists K` meet, by default.
 DEFAULT_FINAL_CONDITIONS = 100
@@ -137,12 +138,36 @@ def cmd_report(args: argparse.Namespace) -> int:
     from demewalk.master.report import build_report
 
     out = Path(args.out)
+    if len(args.db) > 1:
+        return _report_side_by_side(args, out)
+    args.db = args.db[0]
     store, run = open_run(args)
     with store:
         index, times = build_report(store, run, out, n_rows=args.rows, n_frames=args.frames,
                                     progress=StderrProgress())
     print(f"wrote {index} in {times.total_s:.1f} s (figure {times.figure_s:.1f} s, simulation "
           f"{times.record_s:.1f} s, filmstrip {times.filmstrip_s:.1f} s, animation {times.animation_s:.1f} s)")
+    return 0
+
+
+def _report_side_by_side(args: argparse.Namespace, out: Path) -> int:
+    """`report A.db B.db ...`: the runs compared on one page, each run's own report beside it."""
+    from contextlib import ExitStack
+
+    from demewalk.master.compare import build_comparison
+    from demewalk.master.export import open_store, pick_run
+    from demewalk.master.report import build_report
+
+    def one(store: Store, run: RunRecord, folder: Path) -> Path:
+        print(f"report of run {run.name!r} ({store.path.name})", file=sys.stderr, flush=True)
+        return build_report(store, run, folder, n_rows=args.rows, n_frames=args.frames,
+                            progress=StderrProgress())[0]
+
+    with ExitStack() as stack:
+        stores = [stack.enter_context(open_store(db)) for db in args.db]
+        runs = [pick_run(st, args.run) for st in stores]
+        index = build_comparison(stores, runs, out, one)
+    print(f"wrote {index}: {len(runs)} runs side by side, each run's own report in a folder beside it")
     return 0
 
 
@@ -263,8 +288,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                         "those after the first round's N")
     p.set_defaults(func=cmd_export)
 
-    p = sub.add_parser("report", help="an HTML report of the run: index.html and its images in DIR")
-    add_run_args(p)
+    p = sub.add_parser("report", help="an HTML report of the run: index.html and its images in DIR; of several "
+                       "runs, a page comparing them with each run's own report beside it")
+    p.add_argument("db", nargs="+", metavar="DB", help="the run's SQLite database; several: the runs side by side")
+    p.add_argument("--run", metavar="NAME", help="run name inside each file (default: its only run)")
     p.add_argument("--out", required=True, metavar="DIR", help="folder to write the report into")
     p.add_argument("--rows", type=positive_int, default=3, help="filmstrip rows: the highest demes with a best")
     p.add_argument("--frames", type=positive_int, default=8, help="filmstrip frames per row")

@@ -13,6 +13,7 @@ from PIL import Image
 
 from demewalk.master.export import demes_with_best, pick_best, pick_run
 from demewalk.master.report import ANIMATION_FILE, FIGURE_FILE, FILMSTRIP_FILE, build_report
+from demewalk.master.store import Store
 from demewalk.worker.render import Camera, filmstrip_size
 from tests import viz_fixtures as vf
 from tests.viz_fixtures import CHROMIUM, assert_clean_failure, need_chromium, pixel_std, run_cli
@@ -162,3 +163,53 @@ def test_the_score_terms_header_names_weights_only_when_every_best_shares_them(t
     assert header[-1] == "score weights of config"
     assert [r[-1] for r in rows] == [b.config.digest()[:12] for b in mixed]
     assert all(len(r) == len(header) for r in rows)
+
+
+# -- several runs side by side ------------------------------------------------------------------
+def test_runs_side_by_side(tiny_db: Path, empty_db: Path, tmp_path: Path) -> None:
+    """report A.db B.db: one page comparing the runs from their stores, each run's own report beside it;
+    a run with nothing to report yet keeps its row and says why."""
+    out = tmp_path / "both"
+    res = run_cli("report", tiny_db, empty_db, "--out", out, "--rows", 1, "--frames", 2)
+    assert res.code == 0, res.err
+    index = out / "index.html"
+    assert "2 runs side by side" in res.out and index.is_file()
+    assert (out / vf.TINY_RUN / "index.html").is_file() and not (out / "fresh").exists()
+    page = _Refs()
+    html = index.read_text()
+    page.feed(html)
+    assert sorted(page.refs) == sorted([f"{vf.TINY_RUN}/index.html", "climb.png"])
+    with Store(tiny_db, create=False) as st:
+        run = pick_run(st, None)
+        evals, invasions = st.count_evaluations(run.id), st.invasions(run.id)
+    assert invasions, "the tiny run climbs"
+    for cell in (vf.TINY_RUN, "fresh", f"{evals:,}", str(max(i.deme for i in invasions)), "0"):
+        assert cell in page.cells, cell
+    for inv in invasions:
+        assert f"{inv.generation} ({inv.evaluations_so_far:,})" in page.cells
+    assert "none: " in html and "no completed generation yet" in html, "the empty run's row says why"
+    assert "Their configs are the same." in html
+    assert Image.open(out / "climb.png").size == (900, 450)
+    need_chromium()
+    cmd = [str(CHROMIUM), "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
+           f"--user-data-dir={tmp_path / 'profile'}", "--virtual-time-budget=5000", "--dump-dom", index.as_uri()]
+    dom = subprocess.run(cmd, capture_output=True, text=True, timeout=60, check=True).stdout
+    assert "images: 1 loaded, 0 broken, 1 in all" in dom
+
+
+def test_side_by_side_names_the_config_fields_that_differ(tiny_db: Path, cheap_run, tmp_path: Path) -> None:
+    from demewalk.master.compare import build_comparison, differing_fields, summarize
+
+    with Store(tiny_db, create=False) as a, Store(cheap_run(), create=False) as b:
+        runs = [pick_run(a, None), pick_run(b, None)]
+        rows = dict(differing_fields([summarize(a, runs[0]), summarize(b, runs[1])]))
+        for name, (va, vb) in rows.items():
+            assert va != vb, name
+        # tests/viz_fixtures.TINY_OVERRIDES against tests/cluster_helpers.CHEAP
+        assert rows["trial.n_trials"] == [1, 2] and rows["evolution.max_alive"] == [20, 30]
+        assert rows["seed"] == [runs[0].config().seed, 4242]
+        assert "evolution.n_demes" not in rows
+        index = build_comparison([a, b], runs, tmp_path / "cmp", run_report=None)
+    html = index.read_text()
+    assert "Where their configs differ" in html and all(name in html for name in rows)
+    assert not (tmp_path / "cmp" / "main").exists(), "no run report was asked for"
