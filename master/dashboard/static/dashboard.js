@@ -127,17 +127,22 @@ function drawClimb(runs, colourOf, top) {
   nodes.push(el("text", { x: (L + W - R) / 2, y: H - 4, "text-anchor": "middle" }, "evaluations"));
   nodes.push(el("text", { x: 10, y: (T + H - B) / 2, "text-anchor": "middle",
     transform: `rotate(-90 10 ${(T + H - B) / 2})` }, "highest invaded deme"));
+  const marks = [];
   for (const r of runs) {
     let best = 0, path = `M${x(0).toFixed(1)},${y(0).toFixed(1)}`;
     for (const c of r.climb) {
       if (c.deme <= best) continue;
       path += `H${x(c.evaluations).toFixed(1)}V${y(c.deme).toFixed(1)}`;
       best = c.deme;
+      // A dot per new highest deme, so that runs whose lines overlap can still be told apart.
+      marks.push(el("circle", { cx: x(c.evaluations), cy: y(c.deme), r: 3, fill: colourOf.get(r.run_id),
+        class: "climb-mark", "data-run": r.run_id }));
     }
     path += `H${x(r.evaluations).toFixed(1)}`;
     nodes.push(el("path", { d: path, fill: "none", stroke: colourOf.get(r.run_id), "stroke-width": 2,
-      class: "climb", "data-run": r.run_id, "data-top": best }));
+      "stroke-opacity": 0.85, class: "climb", "data-run": r.run_id, "data-top": best }));
   }
+  nodes.push(...marks);
   svg.replaceChildren(...nodes);
 }
 
