@@ -17,7 +17,6 @@ references only files it writes, and writes into <pre id="check"> how many of it
 
 from __future__ import annotations
 
-import html
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
@@ -30,31 +29,13 @@ from matplotlib.ticker import MaxNLocator
 from demewalk.common.config import RunConfig
 from demewalk.master.config_history import changed_fields
 from demewalk.master.export import VizError
+from demewalk.master.html_page import IMAGE_CHECK, STYLE, esc, table
 from demewalk.master.store import InvasionRecord, RunRecord, Store
 
 CLIMB_FILE: Final = "climb.png"
 INDEX_FILE: Final = "index.html"
 #: Called with (store, run, folder) to write one run's own report into folder; returns its page.
 RunReport = Callable[[Store, RunRecord, Path], Path]
-
-_STYLE: Final = """<style>
-body { font-family: sans-serif; margin: 1.5em auto; max-width: 1100px; color: #222; }
-table { border-collapse: collapse; margin: 0.5em 0 1em; font-size: 0.9em; }
-th, td { border: 1px solid #ccc; padding: 0.2em 0.6em; text-align: right; }
-th { background: #f0f0f0; } td.l, th.l { text-align: left; }
-img { max-width: 100%; border: 1px solid #ddd; }
-.muted { color: #777; }
-</style>"""
-
-_CHECK_SCRIPT: Final = """<script>
-window.addEventListener("load", () => {
-  const imgs = Array.from(document.images);
-  const ok = imgs.filter((im) => im.complete && im.naturalWidth > 0).length;
-  document.getElementById("check").textContent =
-    `images: ${ok} loaded, ${imgs.length - ok} broken, ${imgs.length} in all`;
-});
-</script>"""
-
 
 @dataclass(frozen=True, slots=True)
 class RunSummary:
@@ -137,23 +118,8 @@ def _value(cfg: RunConfig, dotted: str) -> object:
     return node
 
 
-def _e(x: object) -> str:
-    return html.escape(str(x))
-
-
 def _hours(s: float | None) -> str:
     return "-" if s is None else f"{s / 3600:.2f} h"
-
-
-def _table(header: Sequence[str], rows: Sequence[Sequence[object]], left: int = 1, raw: int = 0) -> str:
-    """An HTML table; the first `left` columns left-aligned, the first `raw` cells of a row not escaped."""
-    def cell(tag: str, i: int, v: object, is_raw: bool) -> str:
-        cls = ' class="l"' if i < left else ""
-        return f"<{tag}{cls}>{v if is_raw else _e(v)}</{tag}>"
-
-    head = "".join(cell("th", i, h, False) for i, h in enumerate(header))
-    body = "".join("<tr>" + "".join(cell("td", i, v, i < raw) for i, v in enumerate(r)) + "</tr>" for r in rows)
-    return f"<table><tr>{head}</tr>{body}</table>"
 
 
 def build_comparison(stores: Sequence[Store], runs: Sequence[RunRecord], out_dir: Path,
@@ -171,9 +137,9 @@ def build_comparison(stores: Sequence[Store], runs: Sequence[RunRecord], out_dir
             continue
         try:
             run_report(st, s.run, out_dir / folder)
-            links.append(f'<a href="{_e(folder)}/{INDEX_FILE}">{_e(folder)}/</a>')
+            links.append(f'<a href="{esc(folder)}/{INDEX_FILE}">{esc(folder)}/</a>')
         except VizError as err:
-            links.append(f'<span class="muted">none: {_e(err)}</span>')
+            links.append(f'<span class="muted">none: {esc(err)}</span>')
     page = _page(summaries, links)
     index = out_dir / INDEX_FILE
     index.write_text(page, encoding="utf-8")
@@ -203,20 +169,20 @@ def _page(summaries: Sequence[RunSummary], links: Sequence[str]) -> str:
     differ = [[name, *values] for name, values in differing_fields(summaries)]
     parts = [
         "<!doctype html>", '<html lang="en"><head><meta charset="utf-8">',
-        f"<title>demewalk runs side by side: {_e(names)}</title>", _STYLE, "</head><body>",
-        f"<h1>demewalk runs side by side: {_e(names)}</h1>",
+        f"<title>demewalk runs side by side: {esc(names)}</title>", STYLE, "</head><body>",
+        f"<h1>demewalk runs side by side: {esc(names)}</h1>",
         f"<p>{len(summaries)} runs. Page made {made}.</p>",
         "<h2>The runs</h2>",
-        _table(["report", "run", "file", "root seed", "config", "generations done", "evaluations",
-                "highest deme invaded", "wall time"], run_rows, left=3, raw=1),
+        table(["report", "run", "file", "root seed", "config", "generations done", "evaluations",
+                "highest deme invaded", "wall time"], run_rows, left=3, markup=1),
         "<h2>Where their configs differ</h2>",
-        _table(["field", *(s.run.name for s in summaries)], differ) if differ
+        table(["field", *(s.run.name for s in summaries)], differ, left=1) if differ
         else "<p>Their configs are the same.</p>",
         "<h2>The climb: highest deme invaded against evaluations</h2>",
         f'<img src="{CLIMB_FILE}" alt="The highest deme invaded against evaluations, one line per run">',
         "<h2>First invasions: generation (evaluations before it)</h2>",
-        _table(["deme", *(s.run.name for s in summaries)], invasion_grid(summaries)),
-        '<pre id="check">images: not checked (scripts are off)</pre>', _CHECK_SCRIPT,
+        table(["deme", *(s.run.name for s in summaries)], invasion_grid(summaries)),
+        IMAGE_CHECK,
         "</body></html>",
     ]
     return "\n".join(parts) + "\n"

@@ -9,7 +9,6 @@ a headless browser can tell that nothing is broken.
 
 from __future__ import annotations
 
-import html
 import json
 import time
 from collections.abc import Callable, Sequence
@@ -22,6 +21,7 @@ import numpy as np
 
 from demewalk.master.config_history import changes
 from demewalk.master.export import Best, VizError, demes_with_best, pick_best
+from demewalk.master.html_page import IMAGE_CHECK, STYLE, esc, table
 from demewalk.master.plots import run_figure
 from demewalk.master.store import RunRecord, Store
 from demewalk.worker.render import (
@@ -44,26 +44,6 @@ FILMSTRIP_FILE: Final = "filmstrip.png"
 ANIMATION_FILE: Final = "walk.gif"
 INDEX_FILE: Final = "index.html"
 
-_CHECK_SCRIPT: Final = """<script>
-window.addEventListener("load", () => {
-  const imgs = Array.from(document.images);
-  const ok = imgs.filter((im) => im.complete && im.naturalWidth > 0).length;
-  document.getElementById("check").textContent =
-    `images: ${ok} loaded, ${imgs.length - ok} broken, ${imgs.length} in all`;
-});
-</script>"""
-
-_STYLE: Final = """<style>
-body { font-family: sans-serif; margin: 1.5em auto; max-width: 1100px; color: #222; }
-table { border-collapse: collapse; margin: 0.5em 0 1em; font-size: 0.9em; }
-th, td { border: 1px solid #ccc; padding: 0.2em 0.6em; text-align: right; }
-th { background: #f0f0f0; } td.l, th.l { text-align: left; }
-img { max-width: 100%; border: 1px solid #ddd; }
-.warn { color: #a00; }
-pre { background: #f7f7f7; padding: 0.5em; overflow-x: auto; font-size: 0.8em; }
-</style>"""
-
-
 @dataclass(frozen=True, slots=True)
 class ReportTimes:
     """Wall time (s) spent on each part of a report."""
@@ -75,22 +55,8 @@ class ReportTimes:
     total_s: float
 
 
-def _e(x: object) -> str:
-    return html.escape(str(x))
-
-
 def _num(x: float | None, digits: int = 2) -> str:
     return "-" if x is None or not np.isfinite(x) else f"{x:.{digits}f}"
-
-
-def _table(header: Sequence[str], rows: Sequence[Sequence[object]], left: int = 0) -> str:
-    """An HTML table; the first `left` columns are left-aligned."""
-    def cell(tag: str, i: int, v: object) -> str:
-        return f"<{tag}{' class=l' if i < left else ''}>{_e(v)}</{tag}>"
-
-    head = "".join(cell("th", i, h) for i, h in enumerate(header))
-    body = "".join("<tr>" + "".join(cell("td", i, v) for i, v in enumerate(r)) + "</tr>" for r in rows)
-    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
 
 
 def config_rows(run: RunRecord) -> list[tuple[str, object]]:
@@ -237,36 +203,36 @@ def _page(
     shown_txt = ", ".join(str(b.evaluation.deme) for b in shown)
     parts = [
         "<!doctype html>", '<html lang="en"><head><meta charset="utf-8">',
-        f"<title>demewalk run {_e(run.name)}</title>", _STYLE, "</head><body>",
-        f"<h1>demewalk run {_e(run.name)}</h1>",
-        f"<p>Database {_e(store.path.name)}, run id {run.id}: {n_gen} generations completed "
+        f"<title>demewalk run {esc(run.name)}</title>", STYLE, "</head><body>",
+        f"<h1>demewalk run {esc(run.name)}</h1>",
+        f"<p>Database {esc(store.path.name)}, run id {run.id}: {n_gen} generations completed "
         f"(generation {run.generation} current), {store.count_evaluations(run.id)} evaluations, "
         f"highest deme invaded (reproduced in) {invaded}, highest ever occupied {occupied}. "
         f"Report made {made}.</p>",
-        "<h2>Config</h2>", _table(["field", "value"], config_rows(run), left=2),
-        f"<details><summary>Full config (JSON)</summary><pre>{_e(cfg_json)}</pre></details>",
+        "<h2>Config</h2>", table(["field", "value"], config_rows(run), left=2),
+        f"<details><summary>Full config (JSON)</summary><pre>{esc(cfg_json)}</pre></details>",
         *(["<p>The run's config changed: the config above is the one since its last change; each best "
            "below walks under the config of its own generation.</p>",
-           _table(["from generation", "old config", "new config", "fields changed"], changed, left=4)]
+           table(["from generation", "old config", "new config", "fields changed"], changed, left=4)]
           if changed else []),
         "<h2>Progress through the demes (paper Figure 6)</h2>",
         f'<img src="{FIGURE_FILE}" alt="Mean score in each deme by generation, first invasions marked; '
         'highest deme reached">',
         "<h2>First invasions</h2>",
-        _table(["deme", "generation", "evaluations so far", "founder", "score"], inv) if inv
+        table(["deme", "generation", "evaluations so far", "founder", "score"], inv) if inv
         else "<p>No deme has been invaded yet.</p>",
-        f"<h2>Best walkers of the highest demes (paper Figure 7): demes {_e(shown_txt)}</h2>",
+        f"<h2>Best walkers of the highest demes (paper Figure 7): demes {esc(shown_txt)}</h2>",
         "<p>Each row: the best individual of a deme, at the latest generation whose best is stored, "
         "walking its deme's test from the first trial seed of its evaluation.</p>",
-        *(f'<p class="warn">Warning: {_e(d)}</p>' for d in differ),
+        *(f'<p class="warn">Warning: {esc(d)}</p>' for d in differ),
         f'<img src="{FILMSTRIP_FILE}" width="{strip_size[0]}" alt="Filmstrip of the best walkers">',
-        f"<h2>Animation: {_e(shown[0].label)}</h2>",
+        f"<h2>Animation: {esc(shown[0].label)}</h2>",
         f'<img src="{ANIMATION_FILE}" width="{anim_size[0]}" alt="Animation of the best walker">',
         "<h2>Score terms of each deme's best</h2>",
         "<p>Means over the stored trials of the raw terms (sums over 10 ms steps; time in s) with "
         "their weights; the score is the weighted sum.</p>",
-        _table(th, tr),
-        '<pre id="check">images: not checked (scripts are off)</pre>', _CHECK_SCRIPT,
+        table(th, tr),
+        IMAGE_CHECK,
         "</body></html>",
     ]
     return "\n".join(parts) + "\n"
