@@ -166,8 +166,9 @@ def _report_side_by_side(args: argparse.Namespace, out: Path) -> int:
     with ExitStack() as stack:
         stores = [stack.enter_context(open_store(db)) for db in args.db]
         runs = [pick_run(st, args.run) for st in stores]
-        index = build_comparison(stores, runs, out, one)
-    print(f"wrote {index}: {len(runs)} runs side by side, each run's own report in a folder beside it")
+        index = build_comparison(stores, runs, out, None if args.comparison_only else one)
+    beside = "" if args.comparison_only else ", each run's own report in a folder beside it"
+    print(f"wrote {index}: {len(runs)} runs side by side{beside}")
     return 0
 
 
@@ -295,6 +296,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--out", required=True, metavar="DIR", help="folder to write the report into")
     p.add_argument("--rows", type=positive_int, default=3, help="filmstrip rows: the highest demes with a best")
     p.add_argument("--frames", type=positive_int, default=8, help="filmstrip frames per row")
+    p.add_argument("--comparison-only", action="store_true",
+                   help="of several runs, only the page comparing them (no simulation), not each run's own report")
     p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("progress", help="the best individual's time survived in the whole task, over evaluations")

@@ -198,7 +198,7 @@ def test_runs_side_by_side(tiny_db: Path, empty_db: Path, tmp_path: Path) -> Non
 
 
 def test_side_by_side_names_the_config_fields_that_differ(tiny_db: Path, cheap_run, tmp_path: Path) -> None:
-    from demewalk.master.compare import build_comparison, differing_fields, summarize
+    from demewalk.master.compare import differing_fields, summarize
 
     with Store(tiny_db, create=False) as a, Store(cheap_run(), create=False) as b:
         runs = [pick_run(a, None), pick_run(b, None)]
@@ -209,7 +209,8 @@ def test_side_by_side_names_the_config_fields_that_differ(tiny_db: Path, cheap_r
         assert rows["trial.n_trials"] == [1, 2] and rows["evolution.max_alive"] == [20, 30]
         assert rows["seed"] == [runs[0].config().seed, 4242]
         assert "evolution.n_demes" not in rows
-        index = build_comparison([a, b], runs, tmp_path / "cmp", run_report=None)
-    html = index.read_text()
+    res = run_cli("report", tiny_db, cheap_run(), "--out", tmp_path / "cmp", "--comparison-only")
+    assert res.code == 0 and "2 runs side by side" in res.out and "own report" not in res.out, res
+    html = (tmp_path / "cmp" / "index.html").read_text()
     assert "Where their configs differ" in html and all(name in html for name in rows)
     assert not (tmp_path / "cmp" / "main").exists(), "no run report was asked for"
