@@ -5,7 +5,9 @@ DIR/<run>/index.html, each run's full report (master/report.py). The page holds 
 several seeds of one config asks first:
 
 - one row per run: its file, root seed, config, generations, evaluations, highest deme invaded and
-  the wall time from its first generation's start to its last one's end;
+  the time elapsed from its first generation's start to its last one's end (a run stopped and
+  resumed counts the time it was stopped: the store keeps when each generation began and ended,
+  and a stop falls inside a generation);
 - the config fields in which the runs differ;
 - each deme's first invasion in every run: the generation, and the evaluations before it;
 - one figure of the climb: the highest deme invaded against evaluations, a line per ladder run (a
@@ -174,7 +176,7 @@ def _page(summaries: Sequence[RunSummary], links: Sequence[str]) -> str:
         f"<p>{len(summaries)} runs. Page made {made}.</p>",
         "<h2>The runs</h2>",
         table(["report", "run", "file", "root seed", "config", "generations done", "evaluations",
-                "highest deme invaded", "wall time"], run_rows, left=3, markup=1),
+                "highest deme invaded", "elapsed (stops included)"], run_rows, left=3, markup=1),
         "<h2>Where their configs differ</h2>",
         table(["field", *(s.run.name for s in summaries)], differ, left=1) if differ
         else "<p>Their configs are the same.</p>",
