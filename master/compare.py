@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Final
 
 from matplotlib.figure import Figure
-from matplotlib.ticker import MaxNLocator
+from matplotlib.ticker import FuncFormatter, MaxNLocator
 
 from demewalk.common.config import RunConfig
 from demewalk.master.config_history import changed_fields
@@ -94,6 +94,7 @@ def climb_figure(summaries: Sequence[RunSummary]) -> Figure:
     ax.set_xlabel("evaluations")
     ax.set_ylabel("highest deme invaded")
     ax.yaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:,.0f}"))
     ax.set_xlim(left=0)
     ax.grid(alpha=0.3)
     if ax.get_lines():
