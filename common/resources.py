@@ -9,6 +9,7 @@ carries it as package data (pyproject.toml, [tool.setuptools.package-data]).
     common/data/balancer.json        the pre-evolved balance network (`demewalk balance evolve`)
     common/data/balancer.meta.json   how that network was made
     common/data/walker.json          the shipped walker, a controller exported from the ladder run ladder-r6
+    common/data/walker-robust.json   the walker for any floor and any distance (issue 28), once evolved
     master/dashboard/static/*        the dashboard's page, script and style
 """
 
@@ -46,6 +47,32 @@ BALANCER_FILE = data_file(_HERE, "data", "balancer.json")
 #: The shipped walker: deme 18's best of the ladder run `ladder-r6` (runs/README.md), exported with
 #: its config, run, generation and archive (`demewalk export`); the command line calls it 'walker'.
 WALKER_FILE = data_file(_HERE, "data", "walker.json")
+#: The walker for any floor and any distance (issue 28), evolved from the shipped one by the run that
+#: docs/walker-robust.toml starts; the command line calls it 'walker-robust'. Not shipped until that
+#: run has met the issue's targets, and until then naming it is a one-line error (named_controller).
+WALKER_ROBUST_FILE = data_file(_HERE, "data", "walker-robust.json")
+
+#: The names a command accepts for a shipped controller, wherever it asks for a controller file
+#: (--genome, --controller, --seed-from), and the file each means.
+CONTROLLER_NAMES: dict[str, Path] = {"walker": WALKER_FILE, "walker-robust": WALKER_ROBUST_FILE}
+
+
+class MissingControllerError(FileNotFoundError):
+    """A shipped controller's name whose file is not (yet) in the package."""
+
+
+def named_controller(name: str) -> Path | None:
+    """The file of a shipped controller's name, None if `name` is no such name (so it is a path).
+
+    Raises MissingControllerError, one line saying what the name is for, if the file is not shipped.
+    """
+    path = CONTROLLER_NAMES.get(name)
+    if path is not None and not path.is_file():
+        raise MissingControllerError(
+            f"{name!r} is not shipped yet: {path.name} does not exist in common/data (issue 28: it is "
+            f"exported from the run that docs/walker-robust.toml starts, once it meets its targets)"
+        )
+    return path
 
 
 def dashboard_file(name: str) -> Path:

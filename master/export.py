@@ -46,7 +46,7 @@ from demewalk.common.config import ConfigError, RunConfig
 from demewalk.common.errors import CliError
 from demewalk.common.genome import GenomeLayout
 from demewalk.common.networks import TOPO_BALANCE, make_topologies
-from demewalk.common.resources import WALKER_FILE
+from demewalk.common.resources import named_controller
 from demewalk.common.schedule import Schedule
 from demewalk.master.store import EvaluationRecord, IndividualRecord, RunRecord, Store, StoreError
 
@@ -301,8 +301,14 @@ WALKER_NAME = "walker"
 
 
 def controller_path(name: str | Path) -> Path:
-    """The controller file a command-line name means: 'walker' is the shipped walker, anything else a path."""
-    return WALKER_FILE if str(name) == WALKER_NAME else Path(name)
+    """The controller file a command-line name means: 'walker' is the shipped walker, 'walker-robust' the
+    robust one (common/resources.CONTROLLER_NAMES; a ControllerFileError while it is not shipped), anything
+    else a path."""
+    try:
+        named = named_controller(str(name))
+    except FileNotFoundError as err:
+        raise ControllerFileError(str(err)) from None
+    return Path(name) if named is None else named
 
 
 def read_controller(path: str | Path) -> ControllerFile:

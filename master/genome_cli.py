@@ -2,7 +2,8 @@
 
 `register(subparsers)` adds them to the `demewalk` parser (master/cli.py). --genome names an
 exported controller (`demewalk export`, read by master/export.py: it carries its own config), a
-raw float32 genome file, 'walker' (the shipped walker, common/data/walker.json) or 'zero' (the
+raw float32 genome file, 'walker' (the shipped walker, common/data/walker.json), 'walker-robust'
+(common/data/walker-robust.json, issue 28: a one-line error until it is shipped) or 'zero' (the
 suggested walk alone). A deme outside the ladder, a file that does not exist or does not fit the
 config is a ConfigError or FileNotFoundError, which the `demewalk` entry point prints as one line
 with exit code 2.
@@ -29,9 +30,10 @@ def _genome_arg(args: argparse.Namespace) -> tuple[RunConfig, object | None, byt
     cfg = config_from_args(args)
     if args.genome == "zero":
         return cfg, None, None
-    from demewalk.master.export import WALKER_NAME, controller_path, load_controller
+    from demewalk.common.resources import CONTROLLER_NAMES
+    from demewalk.master.export import controller_path, load_controller
 
-    if args.genome == WALKER_NAME or args.genome.endswith(".json"):
+    if args.genome in CONTROLLER_NAMES or args.genome.endswith(".json"):
         # An exported controller carries its own config: the walk is evaluated as it was evolved,
         # with --set changing fields of that config (never silently ignored).
         file_cfg, controller = load_controller(controller_path(args.genome))
@@ -169,7 +171,7 @@ def register(sub: Subparsers) -> None:
     p = sub.add_parser("evaluate", help="evaluate one genome on one deme's test and print the trials")
     p.add_argument("--genome", required=True,
                    help="exported controller (.json from `demewalk export`), raw float32 genome, 'walker' (the shipped "
-                        "walker) or 'zero'")
+                        "walker), 'walker-robust' or 'zero'")
     p.add_argument("--deme", type=int, required=True)
     p.add_argument("--seed", type=int, action="append", help="trial seed (repeatable); default: derived")
     p.add_argument("--json", action="store_true", help="end with the result as one JSON line")
@@ -178,8 +180,8 @@ def register(sub: Subparsers) -> None:
 
     p = sub.add_parser("ladder-check", help="how a genome's trial scores sit against each deme's threshold")
     p.add_argument("--genome", default="zero",
-                   help="exported controller (.json), raw float32 genome, 'walker' (the shipped walker) or 'zero' "
-                        "(default: the suggested walk)")
+                   help="exported controller (.json), raw float32 genome, 'walker' (the shipped walker), "
+                        "'walker-robust' or 'zero' (default: the suggested walk)")
     p.add_argument("--demes", type=_deme_list, metavar="LIST", help="deme tests to check, e.g. 0-7 (default all)")
     p.add_argument("--conditions", type=positive_int, default=60, metavar="N",
                    help="held-out trial conditions (default 60)")

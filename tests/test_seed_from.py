@@ -73,3 +73,33 @@ def test_the_command_line_seeds_a_run_from_the_shipped_walker(tmp_path):
     assert seeded, "the walker's genome is among the founders"
     assert len(seeded) < len(founders), "the other founders are its mutants"
     assert {f.deme for f in founders} == {walker.provenance["deme"]} == {18}
+
+
+def test_walker_robust_is_one_line_while_not_shipped_and_the_file_once_it_is(tmp_path, monkeypatch):
+    import shutil
+
+    import pytest
+
+    from demewalk.common import resources
+    from demewalk.common.resources import WALKER_FILE
+    from demewalk.master.export import ControllerFileError, controller_path
+    from tests.test_resume import _demewalk
+
+    missing = tmp_path / "walker-robust.json"
+    monkeypatch.setitem(resources.CONTROLLER_NAMES, "walker-robust", missing)
+    with pytest.raises(ControllerFileError, match="'walker-robust' is not shipped yet"):
+        controller_path("walker-robust")
+    # Once shipped, the name is its file (here a copy of the walker stands in for it).
+    shutil.copy(WALKER_FILE, missing)
+    assert controller_path("walker-robust") == missing
+    robust = read_controller(controller_path("walker-robust"))
+    assert robust.genome.tobytes() == read_controller(WALKER_FILE).genome.tobytes()
+
+    if not resources.WALKER_ROBUST_FILE.is_file():
+        # The command line, with the real (not yet shipped) file: one line, exit code 2, no database made.
+        db = tmp_path / "r.db"
+        res = _demewalk(tmp_path, "run", "--db", str(db), "--seed-from", "walker-robust", "--generations", "0",
+                        "--single-process")
+        assert res.returncode == 2, res.stderr
+        assert res.stderr.strip().count("\n") == 0 and "walker-robust" in res.stderr
+        assert not db.exists()
