@@ -30,8 +30,9 @@ from demewalk.common.messages import N_TRIALS, EvalJob, EvalResult
 from demewalk.common.seeding import founders_rng, lifecycle_rng, trial_seeds
 from demewalk.master import demes
 from demewalk.master.demes import Ladder
+from demewalk.master.growth import grow_if_due
 from demewalk.master.lifecycle import Advance, DemeStats, Individual, Invasion, Population, advance, found, found_from
-from demewalk.master.store import IndividualRecord, RunRecord, Store
+from demewalk.master.store import ConfigChangeRecord, IndividualRecord, RunRecord, Store
 
 EvaluateBatch = Callable[[list[EvalJob]], Iterator[EvalResult]]
 
@@ -128,7 +129,8 @@ class RunProgress:
 
     generation: int  # the current generation (life cycles completed so far)
     steps: int  # life cycles completed by this call
-    stopped: bool  # True if the stop event ended it early
+    stopped: bool  # True if the stop event (or a growth) ended it early
+    grown: bool = False  # True if the walk grew (master/growth.py): resume it under the stored config
 
 
 class Engine:
@@ -174,6 +176,9 @@ class Engine:
             cfg.evolution, resolve_thresholds(cfg) if thresholds is None else thresholds
         )
         self._test_length_s = [t.length_s for t in ladder(cfg)]
+        #: The growth this engine recorded (master/growth.py); its transports carry the old digest, so
+        #: it then does no more steps.
+        self.grown: ConfigChangeRecord | None = None
 
     def request_stop(self) -> None:
         """Ask the engine to stop after the result being committed (safe from a signal handler)."""
@@ -305,8 +310,12 @@ class Engine:
 
     def step(self) -> GenerationReport | None:
         """Evaluate the current generation and commit its life cycle; None if stopped first."""
-        if self.stop.is_set():
+        if self.stop.is_set() or self.grown is not None:
             return None
+        if self.cfg.evolution.grow_to_middle_steps:
+            self.grown = grow_if_due(self.store, self.run_id, self.cfg, self.ladder.thresholds)
+            if self.grown is not None:
+                return None
         run = self.store.run(self.run_id)
         g = run.generation
         t0 = time.perf_counter()
@@ -342,7 +351,7 @@ class Engine:
             if evaluations is not None and self.store.count_evaluations(self.run_id) >= evaluations:
                 break
             if self.step() is None:
-                return RunProgress(self.generation, steps, True)
+                return RunProgress(self.generation, steps, True, grown=self.grown is not None)
             steps += 1
         return RunProgress(self.generation, steps, False)
 

@@ -51,6 +51,9 @@ LEGACY_VALUES: dict[tuple[str, str], Any] = {
     ("trial", "payload_kg_max"): 0.0,
     ("trial", "latency_s_min"): 0.0,
     ("trial", "latency_s_max"): 0.0,
+    ("evolution", "grow_to_middle_steps"): 0,
+    ("evolution", "grow_by_middle_steps"): 2,
+    ("evolution", "grow_eligible_share"): 0.5,
 }
 
 
@@ -79,6 +82,20 @@ class RunConfig(Section):
                 f"evolution.n_demes={self.evolution.n_demes} but the walk and trial config give a ladder "
                 f"of {n} deme tests; set evolution.n_demes={n}"
             )
+        return self
+
+    @model_validator(mode="after")
+    def _growth_fits(self) -> RunConfig:
+        # A growing walk re-derives its ladder and thresholds at each growth (master/growth.py).
+        evo, n = self.evolution, self.trajectory.n_middle_steps
+        if evo.grow_to_middle_steps == 0:
+            return self
+        if evo.grow_to_middle_steps % 2 != 1 or evo.grow_to_middle_steps < n:
+            raise ValueError(f"evolution.grow_to_middle_steps={evo.grow_to_middle_steps} must be odd and at least "
+                             f"trajectory.n_middle_steps={n} (0: the walk never grows)")
+        if evo.thresholds is not None or evo.single_deme:
+            raise ValueError("a growing walk (evolution.grow_to_middle_steps) needs derived thresholds "
+                             "(evolution.thresholds=null) and the ladder (evolution.single_deme=false)")
         return self
 
     @model_validator(mode="after")

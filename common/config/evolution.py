@@ -59,6 +59,31 @@ class EvolutionConfig(Section):
         ),
     )
 
+    # --- growth of the walk (issue 28; master/growth.py says why it grows this way) ---------------
+    grow_to_middle_steps: int = Field(
+        default=0,
+        ge=0,
+        le=99,
+        description=(
+            "the longest walk the run grows to, in full middle steps (odd); 0: the walk never grows (the "
+            "paper's fixed walk). The walk grows by grow_by_middle_steps, with its demes, at the start of a "
+            "generation after one in which grow_eligible_share of deme_size residents of the top deme "
+            "reached its threshold; each growth is a recorded config change"
+        ),
+    )
+    grow_by_middle_steps: int = Field(
+        default=2, ge=2, le=98, description="full steps added per growth (even, so the walk stays odd)"
+    )
+    grow_eligible_share: float = Field(
+        default=0.5,
+        gt=0.0,
+        le=1.0,
+        description=(
+            "share of deme_size that must reach the top deme's threshold in one generation for the walk to "
+            "grow: a settled top deme, not one lucky invader"
+        ),
+    )
+
     # --- selection ---------------------------------------------------------------------------
     thresholds: tuple[float | None, ...] | None = Field(
         default=None,
@@ -168,6 +193,9 @@ class EvolutionConfig(Section):
     def _ordered(self) -> EvolutionConfig:
         if self.r_high < self.r_low:
             raise ValueError(f"r_high={self.r_high} must be at least r_low={self.r_low}")
+        if self.grow_by_middle_steps % 2:
+            raise ValueError(f"grow_by_middle_steps={self.grow_by_middle_steps} must be even: the walk's middle "
+                             "steps stay odd")
         if self.common_random_numbers and self.condition_pool_size > 0:
             raise ValueError(
                 "common_random_numbers=true and condition_pool_size>0 are two ways to draw trial seeds; "
