@@ -48,7 +48,7 @@ BALANCER_FILE = data_file(_HERE, "data", "balancer.json")
 #: its config, run, generation and archive (`demewalk export`); the command line calls it 'walker'.
 WALKER_FILE = data_file(_HERE, "data", "walker.json")
 #: The walker for any floor and any distance (issue 28), evolved from the shipped one by the run that
-#: docs/walker-robust.toml starts; the command line calls it 'walker-robust'. Not shipped until that
+#: docs/walker-robust.sh starts; the command line calls it 'walker-robust'. Not shipped until that
 #: run has met the issue's targets, and until then naming it is a one-line error (named_controller).
 WALKER_ROBUST_FILE = data_file(_HERE, "data", "walker-robust.json")
 
@@ -70,7 +70,7 @@ def named_controller(name: str) -> Path | None:
     if path is not None and not path.is_file():
         raise MissingControllerError(
             f"{name!r} is not shipped yet: {path.name} does not exist in common/data (issue 28: it is "
-            f"exported from the run that docs/walker-robust.toml starts, once it meets its targets)"
+            f"exported from the run that docs/walker-robust.sh starts, once it meets its targets)"
         )
     return path
 

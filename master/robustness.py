@@ -3,8 +3,9 @@
 Two measurements of one genome on held-out conditions (common/seeding.held_out_seeds: no run and no
 selection draws them), each a list of points:
 
-* floor: the paper's three-step task (the genome's own walk, its ladder's last test: the walk and
-  all its balance extensions) with the combined floor friction mu fixed at each listed value;
+* floor: the paper's three-step task (its ladder's last test: the walk and all its balance
+  extensions, whatever walk the genome's run had grown to) with the combined floor friction mu
+  fixed at each listed value;
 * walk: the same last test, the walk then balance to its end, on walks of each listed number of
   full middle steps (`trajectory.n_middle_steps`, with `evolution.n_demes` to match), at the genome's
   own floor. The middle networks repeat, so any walker can be asked to walk any odd length.
@@ -45,6 +46,8 @@ from demewalk.common.deme_tests import deme_tests
 #: The seed and number of the held-out conditions that judge the issue's targets.
 TARGET_SEED: Final = 555
 TARGET_CONDITIONS: Final = 20
+#: The paper's task: three full steps in the middle of the walk (1.2 m).
+TASK_MIDDLE_STEPS: Final = 3
 #: The JSON's format name, so a plot never reads another file by mistake.
 FORMAT: Final = "demewalk-robustness"
 
@@ -69,15 +72,17 @@ class Point:
 
 def plain_task(cfg: RunConfig) -> RunConfig:
     """cfg with nothing drawn per trial beyond the paper's push and stance: no friction range, payload
-    or latency (the conditions every genome is measured under)."""
+    or latency (the conditions every genome is measured under), and a walk that does not grow."""
     return apply_overrides(cfg, ["trial.friction_min=null", "trial.friction_max=null",
                                  "trial.payload_kg_min=0", "trial.payload_kg_max=0",
-                                 "trial.latency_s_min=0", "trial.latency_s_max=0"])
+                                 "trial.latency_s_min=0", "trial.latency_s_max=0",
+                                 "evolution.grow_to_middle_steps=0"])
 
 
 def on_floor(cfg: RunConfig, mu: float) -> RunConfig:
-    """cfg's plain task on a floor of combined friction mu (ground x foot)."""
-    base = plain_task(cfg)
+    """The paper's three-step task under cfg (whatever walk cfg's run had grown to) on a floor of
+    combined friction mu (ground x foot)."""
+    base = with_walk(cfg, TASK_MIDDLE_STEPS)
     return apply_overrides(base, [f"world.ground_friction={mu / base.world.foot_friction!r}"])
 
 

@@ -32,6 +32,11 @@ def test_a_point_is_the_plain_task_changed_in_the_one_way_it_names():
     # The last test is the whole walk and all its balance: 20.2 s of walk and 4 x 0.6 s.
     assert ladder(walk)[-1].end_s == pytest.approx(22.6) and ladder(walk)[-1].after == "balance"
     assert on_floor(robust, 0.81).digest() == RunConfig().digest()
+    # A grown run's walker is measured on the paper's three steps for floors, and any length for walks.
+    grown = apply_overrides(robust, ["evolution.grow_to_middle_steps=31", "trajectory.n_middle_steps=31",
+                                     "evolution.n_demes=103"])
+    assert on_floor(grown, 0.81).digest() == RunConfig().digest()
+    assert with_walk(grown, 51).trajectory.n_middle_steps == 51
 
 
 def test_points_merge_by_kind_value_and_conditions(tmp_path):

@@ -1,0 +1,44 @@
+#!/bin/sh
+# The run that evolves walker-robust (issue 28), for the lead to start once the cores are free:
+#
+#   sh docs/walker-robust.sh            # from the checkout, with .venv installed (make .venv/.installed)
+#
+# Its levers, each from a measurement in docs/results.md ("A walker for any floor and any distance"):
+# - --seed-from walker: the shipped walker founds deme 18 (with 29 mutants of it), so the run starts
+#   where ladder-r6 ended instead of 705 generations before it.
+# - trial.friction_min/max = 0.35 / 2.2: every trial draws its floor's combined friction from a range
+#   a little wider than the targets' {0.4 ... 2.0}; the walker walks 5 % of held-out conditions at 0.4
+#   and 10 % at 2.0, and 85-100 % from 0.7 to 1.25.
+# - evolution.grow_to_middle_steps = 31: the walk grows by two full steps (six demes) each time the top
+#   deme is settled (master/growth.py), from the paper's 3 middle steps (19 demes) to 31 (9.6 m, 103
+#   demes), the distance target. The walker walks 5 middle steps in 40-60 % of conditions and 7 in
+#   15 %: a longer walk must be selected for, one short stage at a time.
+# - a seed of its own, and everything else the paper's task (payload and latency are not drawn: no
+#   target asks for them, and each would make the friction harder to learn).
+#
+# Every growth stops the master at a generation boundary (the workers hold the old config's digest)
+# and the same command resumes it under the grown config, which the store holds: hence the loop. 14
+# growths take the walk to 31 steps; the loop ends at the budget, a Ctrl-C or an error. Archive and commit
+# every 30 minutes (issue 28's rule): demewalk archive --db runs/walker-robust.db --out runs/walker-robust.dwa
+#
+# Cost (docs/results.md has the measurements): see "Its cost" there. Then export the best of the top
+# deme as common/data/walker-robust.json (demewalk export), and check the targets with
+#   python -m demewalk.master.robustness measure --genome walker-robust --mu 0.4,0.5,0.7,1.0,1.25,1.6,2.0 \
+#       --steps 31 --out docs/robustness.json
+
+DB=runs/walker-robust.db
+GENERATIONS=${GENERATIONS:-3000}
+while :; do
+    nice -n 10 .venv/bin/demewalk run --db "$DB" --run walker-robust --seed-from walker --generations "$GENERATIONS" \
+        --set seed=20261228 --set trial.friction_min=0.35 --set trial.friction_max=2.2 \
+        --set evolution.grow_to_middle_steps=31 && break
+    # Stopped: go on only if it stopped to grow (its last config change is a growth at this generation),
+    # not for a Ctrl-C or an error.
+    .venv/bin/python -c "
+import sys
+from demewalk.master.store import Store
+with Store('$DB', create=False) as s:
+    run = s.run_by_name('walker-robust')
+    last = (s.config_changes(run.id) or [None])[-1]
+    sys.exit(0 if last and last.generation == run.generation and last.note.startswith('growth:') else 1)" || break
+done
