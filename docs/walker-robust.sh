@@ -7,12 +7,12 @@
 # - --seed-from walker: the shipped walker founds deme 18 (with 29 mutants of it), so the run starts
 #   where ladder-r6 ended instead of 705 generations before it.
 # - trial.friction_min/max = 0.35 / 2.2: every trial draws its floor's combined friction from a range
-#   a little wider than the targets' {0.4 ... 2.0}; the walker walks 5 % of held-out conditions at 0.4
-#   and 10 % at 2.0, and 85-100 % from 0.7 to 1.25.
+#   a little wider than the targets' {0.4 ... 2.0}; the walker survives the task in 5 % of held-out
+#   conditions (seed 555) at 0.4 and 20 % at 2.0, and 85-100 % from 0.7 to 1.25.
 # - evolution.grow_to_middle_steps = 31: the walk grows by two full steps (six demes) each time the top
 #   deme is settled (master/growth.py), from the paper's 3 middle steps (19 demes) to 31 (9.6 m, 103
-#   demes), the distance target. The walker walks 5 middle steps in 40-60 % of conditions and 7 in
-#   15 %: a longer walk must be selected for, one short stage at a time.
+#   demes), the distance target. The walker walks 5 middle steps in 50 % of held-out conditions, 7 in
+#   10 % and 11 or more in none: a longer walk must be selected for, one short stage at a time.
 # - a seed of its own, and everything else the paper's task (payload and latency are not drawn: no
 #   target asks for them, and each would make the friction harder to learn).
 #

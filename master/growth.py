@@ -6,12 +6,13 @@ of the longer walk, until it has grow_to_middle_steps. The rule, a pure function
 
 * **When.** At the start of a generation that has no evaluation yet, if in the generation before
   it at least grow_eligible_share x deme_size residents of the top deme reached that deme's
-  threshold. Counted from the stored scores, not from the life cycle's eligibility, which waives
-  the threshold when no deme reproduces. A settled top deme, not one lucky invader: in ladder-r6
-  (runs/ladder-r6.dwa) deme 18 had 5 or more eligible residents first in generation 415, and 15 or
-  more two generations later, so the rule waits about two generations past the invasion. A run
-  seeded into the top deme (`--seed-from walker`) grows as soon as its seeds meet the threshold
-  under the run's own conditions (a friction range, say), and not before.
+  threshold, as its deme statistics count them (a deme whose threshold the life cycle waived, with
+  no resident at it, does not count). A settled top deme, not one lucky invader: in ladder-r6
+  (runs/ladder-r6.dwa) deme 18 was first invaded in generation 383 and stayed thin, had 5 or more
+  eligible residents first in generation 415 and 15 or more (half of 30) in 417, and then in 307
+  of its 341 generations from 417 to 757; the rule would have grown its walk at generation 418.
+  A run seeded into the top deme (`--seed-from walker`) grows as soon as its seeds meet the
+  threshold under the run's own conditions (a friction range, say), and not before.
 * **What.** The config's trajectory.n_middle_steps grows, evolution.n_demes follows the longer
   walk's ladder (common/deme_tests.py: 2 more steps of 0.6 s are 6 more partial demes) and the
   thresholds are derived again. The change is recorded like `--allow-config-change` (the store's
@@ -61,35 +62,33 @@ def grown(cfg: RunConfig) -> RunConfig | None:
     return apply_overrides(cfg, [f"trajectory.n_middle_steps={longer}", f"evolution.n_demes={n_demes}"])
 
 
-def top_reached(cfg: RunConfig, threshold: float, scores: Sequence[float | None]) -> bool:
-    """Whether the scores of the top deme's residents in one generation (None: no score) settle it:
-    at least grow_eligible_share x deme_size of them reach its threshold (score units)."""
+def top_settled(cfg: RunConfig, n_eligible: int, best: float | None, threshold: float) -> bool:
+    """Whether the top deme's residents of one generation settle it: at least grow_eligible_share x
+    deme_size of them reached its threshold (n_eligible), and its best did (score units), so that the
+    count is not that of a deme whose threshold the life cycle waived because no deme reproduced."""
     need = cfg.evolution.grow_eligible_share * cfg.evolution.deme_size
-    return sum(1 for s in scores if s is not None and s >= threshold) >= need - 1e-9
+    return best is not None and best >= threshold and n_eligible >= need - 1e-9
 
 
 def growth_due(store: Store, run_id: int, cfg: RunConfig, thresholds: Sequence[float]) -> str | None:
     """Why the run's walk grows now (a note for the config change), or None if it does not.
 
     cfg must be the run's current config and thresholds its ladder's. Only at the start of a generation
-    without evaluations, judged on the generation before it.
+    without evaluations, judged on the generation before it by its deme statistics, which the store
+    keeps for every generation whatever its genome retention (the evaluations it may not keep).
     """
-    if grown(cfg) is None:
+    after = grown(cfg)
+    if after is None:
         return None
     run = store.run(run_id)
     g = run.generation
     if g == 0 or store.evaluations(run_id, g):
         return None
     top = cfg.evolution.n_demes - 1
-    residents = [r.id for r in store.population(run_id, g - 1) if r.deme == top]
-    by_id = {e.individual_id: e.score for e in store.evaluations(run_id, g - 1) if e.deme == top}
-    scores = [by_id.get(i) for i in residents]
-    if not top_reached(cfg, thresholds[top], scores):
+    stat = next((d for d in store.deme_stats(run_id, g - 1) if d.deme == top), None)
+    if stat is None or not top_settled(cfg, stat.n_eligible, stat.max, thresholds[top]):
         return None
-    reached = sum(1 for s in scores if s is not None and s >= thresholds[top])
-    after = grown(cfg)
-    assert after is not None
-    return (f"growth: {reached} of deme {top}'s {len(residents)} residents reached its threshold "
+    return (f"growth: {stat.n_eligible} of deme {top}'s {stat.occupancy} residents reached its threshold "
             f"{thresholds[top]:.2f} in generation {g - 1}, so the walk grows from {cfg.trajectory.n_middle_steps} "
             f"to {after.trajectory.n_middle_steps} middle steps ({cfg.evolution.n_demes} -> "
             f"{after.evolution.n_demes} demes)")

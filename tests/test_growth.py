@@ -15,11 +15,13 @@ from demewalk.common.genome import GenomeLayout
 from demewalk.common.messages import EvalJob, EvalResult, TrialResult
 from demewalk.common.trajectories import SuggestedWalk
 from demewalk.master.engine import Engine, start_run
-from demewalk.master.growth import grown, top_reached
+from demewalk.master.growth import grown, top_settled
 from demewalk.master.store import Store
 from tests.cluster_helpers import CHEAP, tables
 
-GROWING = [*CHEAP, "evolution.grow_to_middle_steps=7", "evolution.grow_eligible_share=0.2"]
+# A real run's retention, which keeps only each generation's best evaluation per deme.
+GROWING = [*CHEAP, "evolution.grow_to_middle_steps=7", "evolution.grow_eligible_share=0.2",
+           "evolution.genome_retention=population_and_best"]
 
 
 def _score(job: EvalJob) -> EvalResult:
@@ -91,11 +93,12 @@ def test_a_resumed_run_grows_the_same(tmp_path, grown_once):
     assert tables(tmp_path / "resumed.db") == tables(db)
 
 
-def test_growth_rule_counts_scores_at_the_threshold_not_the_waived_ones():
+def test_growth_rule_counts_residents_at_the_threshold_not_a_waived_deme():
     cfg = apply_overrides(RunConfig(), ["evolution.grow_to_middle_steps=5"])  # deme_size 30, share 0.5: 15
-    assert top_reached(cfg, 40.0, [40.0] * 15 + [None] * 15)
-    assert not top_reached(cfg, 40.0, [40.0] * 14 + [39.99] * 16)
-    assert not top_reached(cfg, 40.0, [None] * 30)
+    assert top_settled(cfg, 15, 40.0, 40.0)
+    assert not top_settled(cfg, 14, 45.0, 40.0)
+    # All 30 "eligible" with the best below the threshold: the life cycle waived it (nobody reproduced).
+    assert not top_settled(cfg, 30, 39.99, 40.0) and not top_settled(cfg, 30, None, 40.0)
 
 
 def test_grown_walks_keep_the_first_ten_tests_and_stop_at_the_end():
