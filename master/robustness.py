@@ -180,6 +180,7 @@ def _cmd_measure(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else None
     doc = _load_doc(out, args.seed) if out else {}
     load = os.getloadavg()[0]
+    command = " ".join(["nice -n 10 python -m demewalk.master.robustness", *sys.argv[1:]])
     print(f"genome {args.genome} (config {cfg.digest()[:12]}), {args.conditions} held-out conditions of seed "
           f"{args.seed}; load average {load:.2f}")
     print(f"{'kind':>5} {'mu':>5} {'steps':>5} {'dist m':>6} {'test s':>6} {'whole':>6} {'mean s':>7} "
@@ -189,8 +190,10 @@ def _cmd_measure(args: argparse.Namespace) -> int:
         print(_row(p), flush=True)
         if out is not None:
             merge(doc, args.genome, cfg, p)
-            doc.setdefault("commands", {})[args.genome] = " ".join(["python -m demewalk.master.robustness",
-                                                                     *sys.argv[1:]])
+            # Every command that measured into the file, once each: the file says how it was made.
+            commands = doc.setdefault("commands", [])
+            if command not in commands:
+                commands.append(command)
             tmp = out.with_suffix(".tmp")
             tmp.write_text(json.dumps(doc, indent=1) + "\n")
             tmp.replace(out)
