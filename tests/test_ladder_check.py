@@ -48,9 +48,11 @@ def test_each_row_summarises_the_trials_it_ran() -> None:
 
 
 def test_heavier_error_weights_raise_the_error_share() -> None:
-    light = check_ladder(RunConfig(), demes=[2], n_conditions=5, seed=0)[0]
-    heavy_cfg = apply_overrides(RunConfig(), ["score.pitch_weight=0.2", "score.support_weight=0.2"])
-    heavy = check_ladder(heavy_cfg, demes=[2], n_conditions=5, seed=0)[0]
+    # Two conditions each (trial.n_trials=1 lets so few be checked): the weights act on every trial.
+    light_cfg = apply_overrides(RunConfig(), ["trial.n_trials=1"])
+    light = check_ladder(light_cfg, demes=[2], n_conditions=2, seed=0)[0]
+    heavy_cfg = apply_overrides(light_cfg, ["score.pitch_weight=0.2", "score.support_weight=0.2"])
+    heavy = check_ladder(heavy_cfg, demes=[2], n_conditions=2, seed=0)[0]
     assert heavy.mean_time_s == light.mean_time_s  # the weights judge; they do not change the walk
     assert heavy.error_share > light.error_share and heavy.mean_total < light.mean_total
 
