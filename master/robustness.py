@@ -15,10 +15,11 @@ friction range, no payload, no latency. So every genome meets the same condition
 the task alone, changed in the one way the point names. mu is set as Bullet combines it: the
 ground's lateral friction mu / world.foot_friction, as the issue's table did.
 
-A point costs its conditions' trials: about 3.5 s of one core for the three-step task at today's
-floor (the pre-walk phase and a 5.8 s test), less for a walker that falls early and up to about 13 s
-for a 51-step walk walked whole. The command writes its JSON after every point, so a grid cut short
-keeps what it measured; a second call with other genomes or points merges into the same file.
+A point costs its conditions' trials, each a fresh pre-walk phase and the test: 20 conditions of
+the three-step task took 11-12 s of one core for the shipped walker on the floors it walks on and
+about 8 s for the zero genome, which falls at about 2 s (docs/robustness.json, cpu_s). The command
+writes its JSON after every point, so a grid cut short keeps what it measured; a second call with
+other genomes or points merges into the same file.
 
     python -m demewalk.master.robustness measure --genome walker --mu 0.3,0.81,2.0 --steps 3,5,7 \
         --conditions 20 --seed 555 --out docs/robustness.json
