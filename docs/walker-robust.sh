@@ -19,10 +19,12 @@
 # Every growth stops the master at a generation boundary (the workers hold the old config's digest)
 # and the same command resumes it under the grown config, which the store holds: hence the loop. 14
 # growths take the walk to 31 steps; the loop ends at the budget, a Ctrl-C or an error. Archive and commit
-# every 30 minutes (issue 28's rule): demewalk archive --db runs/walker-robust.db --out runs/walker-robust.dwa
+# every 30 minutes (issue 28's rule): demewalk archive runs/walker-robust.db --out runs/walker-robust.dwa
 #
-# Cost (docs/results.md has the measurements): see "Its cost" there. Then export the best of the top
-# deme as common/data/walker-robust.json (demewalk export), and check the targets with
+# Its cost, measured on a three-generation trial and estimated from it: docs/results.md, "The run, and
+# its cost" (6-29 hours on both cores with nothing else on them). Then export the best of the top deme
+#   demewalk export runs/walker-robust.db --run walker-robust --deme 102 --out common/data/walker-robust.json
+# (choosing it on held-out conditions of another seed than 555, as the walker was), and check the targets with
 #   python -m demewalk.master.robustness measure --genome walker-robust --mu 0.4,0.5,0.7,1.0,1.25,1.6,2.0 \
 #       --steps 31 --out docs/robustness.json
 
