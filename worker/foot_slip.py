@@ -27,9 +27,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
-import pybullet as pb
 
 from demewalk.common.robot import FOOT_LINK_INDICES
+from demewalk.worker.bullet import pb
 
 if TYPE_CHECKING:
     from demewalk.common.deme_tests import DemeTest

@@ -35,6 +35,7 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 
+import demewalk.worker.bullet  # noqa: F401  (first: PyBullet's banner stays off the screen)
 from demewalk.common.config import RunConfig
 from demewalk.common.deme_tests import DemeTest, ladder
 from demewalk.common.genome import GenomeLayout

@@ -20,9 +20,6 @@ from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
-import pybullet as pb
-import pybullet_data
-from pybullet_utils.bullet_client import BulletClient
 
 from demewalk.common.config import PneumaticConfig, WorldConfig
 from demewalk.common.cstdout import quiet_c_output
@@ -30,6 +27,7 @@ from demewalk.common.networks import Topology
 from demewalk.common.robot import FOOT_LINK_INDICES, LINKS, N_ACTUATORS, N_JOINTS, joints_to_actuators
 from demewalk.worker import pneumatics as pn
 from demewalk.worker.actuators import ActuatorBank
+from demewalk.worker.bullet import BulletClient, pb, pybullet_data
 from demewalk.worker.c_calls import MAX_CONTACTS, SENSE_ORN, SENSE_POS, SENSE_VEL
 from demewalk.worker.native_binding import NativeLoop, NativeTick, WalkOutcome, blas_api, native_loop_for
 from demewalk.worker.native_loop import (
