@@ -28,8 +28,7 @@ from demewalk.common.messages import EvalJob, EvalResult
 from demewalk.common.seeding import trial_seeds
 from demewalk.common.zconf import free_port, loopback_endpoint, loopback_master_config
 from demewalk.master.dispatch import Dispatcher, measure_dispatch_jobs_per_s
-from demewalk.master.local import LocalEvaluator
-from demewalk.worker.service import local_workers
+from demewalk.worker import simulate
 
 Evaluate = Callable[[Sequence[EvalJob]], Iterable[EvalResult]]
 
@@ -107,12 +106,12 @@ def bench_cluster(
     scores: dict[str, dict[str, float]] = {n: {} for n in names}
     by_round: list[dict[str, float]] = []
     port_a, port_b = free_port(), free_port()
-    with LocalEvaluator(cfg, workers) as plain, zenoh.open(loopback_master_config(port_a)) as sa, \
+    with simulate.JobPool(cfg, workers) as plain, zenoh.open(loopback_master_config(port_a)) as sa, \
             zenoh.open(loopback_master_config(port_b)) as sb, \
             Dispatcher(sa, "bench", cfg, 120.0) as shared, \
             Dispatcher(sb, "bench", cfg, 120.0, share_prewalks=False) as local, \
-            local_workers([loopback_endpoint(port_a)], workers, factory, *extra), \
-            local_workers([loopback_endpoint(port_b)], workers, factory, *extra):
+            simulate.local_workers([loopback_endpoint(port_a)], workers, factory, *extra), \
+            simulate.local_workers([loopback_endpoint(port_b)], workers, factory, *extra):
         sides: dict[str, Evaluate] = {"plain": plain, "shared": shared.evaluate_batch,
                                       "local": local.evaluate_batch}
         for name, evaluate in sides.items():

@@ -49,6 +49,7 @@ from demewalk.common.networks import TOPO_BALANCE, make_topologies
 from demewalk.common.resources import WALKER_FILE
 from demewalk.common.schedule import Schedule
 from demewalk.master.store import EvaluationRecord, IndividualRecord, RunRecord, Store, StoreError
+from demewalk.worker import simulate
 
 FORMAT: Final = "demewalk.controller"
 VERSION: Final = 1
@@ -274,9 +275,7 @@ def export_controller(
     provenance: more facts of where the individual came from (say, the run's archive), added to the file's.
     """
     if balancer is None:
-        from demewalk.worker.controller import load_balancer
-
-        balancer = load_balancer(best.config)
+        balancer = simulate.load_balancer(best.config)
     doc = controller_document(best, balancer)
     doc["provenance"].update(provenance or {})
     p = Path(path)
@@ -383,10 +382,8 @@ def load_controller(path: str | Path) -> tuple[RunConfig, Genome]:
 
     Warns (BalancerMismatchWarning) if the file's balancer is not the one this demewalk loads.
     """
-    from demewalk.worker.controller import load_balancer
-
     ctrl = read_controller(path)
-    here = load_balancer(ctrl.config)
+    here = simulate.load_balancer(ctrl.config)
     if here.shape != ctrl.balancer.shape or not np.array_equal(here, ctrl.balancer):
         warnings.warn(f"{str(path)!r} was exported with another balance network than this demewalk's; "
                       "its scores may not reproduce", BalancerMismatchWarning, stacklevel=2)

@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING
 from demewalk.common.argtypes import positive_int
 from demewalk.common.cli_args import config_args, config_from_args
 from demewalk.common.config import ConfigError, RunConfig
+from demewalk.worker import simulate
 
 if TYPE_CHECKING:
     from demewalk.common.cli_args import Subparsers
@@ -74,11 +75,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
     from demewalk.common.messages import EvalResult, mean_score
     from demewalk.common.seeding import trial_seeds
-    from demewalk.worker.foot_slip import measure_trial
-    from demewalk.worker.trial import TrialRunner
-
     cfg, controller, raw = _genome_arg(args)
-    with TrialRunner(cfg) as runner:
+    with simulate.trial_runner(cfg) as runner:
         if controller is not None:
             genome = controller
         elif raw is None:
@@ -93,7 +91,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         # The trials of runner.evaluate(), each with its stance feet's slip measured (the same results).
         t0 = time.perf_counter()
         genome = runner.layout.check(genome)
-        measured = [measure_trial(runner, genome, runner.tests[args.deme], s) for s in seeds]
+        measured = [simulate.measure_trial(runner, genome, runner.tests[args.deme], s) for s in seeds]
         trials = tuple(tr for tr, _ in measured)
         result = EvalResult(run_id="cli", job_id="cli", score=mean_score(trials), trials=trials, worker="cli",
                             wall_time_s=time.perf_counter() - t0)

@@ -20,6 +20,7 @@ import numpy.typing as npt
 from demewalk.common.config import RunConfig
 from demewalk.common.seeding import held_out_seeds
 from demewalk.master.demes import thresholds
+from demewalk.worker import simulate
 
 #: Draws of n_trials conditions used to estimate the chance of reaching a threshold.
 RESAMPLES: Final = 4000
@@ -67,14 +68,11 @@ def check_ladder(
 ) -> list[DemeCheck]:
     """The check of each deme test for genome (default zero) over n_conditions held-out conditions,
     with the stance feet's slip measured in each trial (the same trials as without)."""
-    from demewalk.worker.foot_slip import measure_trial
-    from demewalk.worker.trial import TrialRunner
-
     if n_conditions < cfg.trial.n_trials:
         raise ValueError(f"--conditions must be at least trial.n_trials={cfg.trial.n_trials}, got {n_conditions}")
     seeds = held_out_seeds(seed, n_conditions)
     out: list[DemeCheck] = []
-    with TrialRunner(cfg) as runner:
+    with simulate.trial_runner(cfg) as runner:
         tests = runner.tests
         chosen = list(range(len(tests))) if demes is None else list(demes)
         bad = [d for d in chosen if not 0 <= d < len(tests)]
@@ -84,7 +82,7 @@ def check_ladder(
         g = runner.layout.zeros() if genome is None else runner.layout.check(genome)
         w = cfg.score.time_weight_per_s
         for d in chosen:
-            measured = [measure_trial(runner, g, tests[d], s) for s in seeds]
+            measured = [simulate.measure_trial(runner, g, tests[d], s) for s in seeds]
             trials = [tr for tr, _ in measured]
             stances = [st.slip_m for _, slip in measured for st in slip.stances]
             times = np.array([tr.time_survived_s for tr in trials])

@@ -24,17 +24,7 @@ from demewalk.master.config_history import changes
 from demewalk.master.export import Best, VizError, demes_with_best, pick_best
 from demewalk.master.plots import run_figure
 from demewalk.master.store import RunRecord, Store
-from demewalk.worker.render import (
-    Camera,
-    FilmRow,
-    WalkRecord,
-    animation_frames,
-    filmstrip,
-    record_walk,
-    write_animation,
-)
-from demewalk.worker.scoring import TERMS, ScoreAccumulator
-from demewalk.worker.trial import TrialRunner
+from demewalk.worker import simulate
 
 #: Called as progress(what, done, total) while frames are drawn.
 StageProgress = Callable[[str, int, int], None]
@@ -126,18 +116,18 @@ def term_rows(bests: Sequence[Best]) -> tuple[list[str], list[list[object]]]:
     """Header and rows: each deme's best, its score and the mean of every stored score term."""
     if not bests:
         return [], []
-    weights = [ScoreAccumulator(b.config.score).weights() for b in bests]
+    weights = [simulate.score_weights(b.config) for b in bests]
     # A config change may have changed the weights between the bests' generations: the header can
     # name one weight per term only when they all share it; otherwise each row names its config.
     uniform = all(w == weights[0] for w in weights)
     header = ["deme", "generation", "individual", "score", "trials", "falls", "survived (s)"]
-    header += [f"{t} (weight {weights[0][t]:+g})" if uniform else t for t in TERMS]
+    header += [f"{t} (weight {weights[0][t]:+g})" if uniform else t for t in simulate.score_terms()]
     if not uniform:
         header.append("score weights of config")
     rows: list[list[object]] = []
     for b in bests:
         e = b.evaluation
-        means = [float(np.mean([tr.terms.get(t, np.nan) for tr in e.trials])) for t in TERMS]
+        means = [float(np.mean([tr.terms.get(t, np.nan) for tr in e.trials])) for t in simulate.score_terms()]
         rows.append([e.deme, e.generation, b.individual.id, _num(e.score), len(e.trials),
                      sum(tr.fell for tr in e.trials),
                      _num(float(np.mean([tr.time_survived_s for tr in e.trials]))),
@@ -147,19 +137,19 @@ def term_rows(bests: Sequence[Best]) -> tuple[list[str], list[list[object]]]:
     return header, rows
 
 
-def record_bests(bests: Sequence[Best]) -> list[WalkRecord]:
+def record_bests(bests: Sequence[Best]) -> list[simulate.WalkRecord]:
     """Each best's walk from its first trial seed; one TrialRunner per config among them."""
-    records: dict[int, WalkRecord] = {}
+    records: dict[int, simulate.WalkRecord] = {}
     for digest in dict.fromkeys(b.config.digest() for b in bests):
         mine = [i for i, b in enumerate(bests) if b.config.digest() == digest]
-        with TrialRunner(bests[mine[0]].config) as runner:
+        with simulate.trial_runner(bests[mine[0]].config) as runner:
             for i in mine:
                 b = bests[i]
-                records[i] = record_walk(runner, b.genome, b.evaluation.deme, b.first_seed)
+                records[i] = simulate.record_walk(runner, b.genome, b.evaluation.deme, b.first_seed)
     return [records[i] for i in range(len(bests))]
 
 
-def differences(bests: Sequence[Best], records: Sequence[WalkRecord]) -> list[str]:
+def differences(bests: Sequence[Best], records: Sequence[simulate.WalkRecord]) -> list[str]:
     """A line for every walk that did not score what its stored first trial did.
 
     The store does not keep the balance network or the code version; a different one changes
@@ -177,8 +167,8 @@ def build_report(
     *,
     n_rows: int = 3,
     n_frames: int = 8,
-    strip_camera: Camera | None = None,
-    anim_camera: Camera | None = None,
+    strip_camera: simulate.Camera | None = None,
+    anim_camera: simulate.Camera | None = None,
     progress: StageProgress | None = None,
 ) -> tuple[Path, ReportTimes]:
     """Write index.html and its images into out_dir; returns the page and the time each part took."""
@@ -193,19 +183,19 @@ def build_report(
     bests = [pick_best(store, run, d) for d in have]
     shown = bests[-n_rows:][::-1]  # the highest demes first, as the paper's rows go from the top
     records = record_bests(shown)
-    rows = [FilmRow(rec, b.label) for rec, b in zip(records, shown, strict=True)]
+    rows = [simulate.FilmRow(rec, b.label) for rec, b in zip(records, shown, strict=True)]
     t2 = time.perf_counter()
 
     def stage(what: str) -> Callable[[int, int], None] | None:
         return None if progress is None else (lambda done, total: progress(what, done, total))
 
-    strip = filmstrip(rows, strip_camera or Camera(240, 180), n_frames, stage("filmstrip"))
+    strip = simulate.filmstrip(rows, strip_camera or simulate.Camera(240, 180), n_frames, stage("filmstrip"))
     strip.save(out_dir / FILMSTRIP_FILE)
     t3 = time.perf_counter()
     top = shown[0]
-    frames, frame_ms = animation_frames(rows[0].record, anim_camera or Camera(), title=top.label,
+    frames, frame_ms = simulate.animation_frames(rows[0].record, anim_camera or simulate.Camera(), title=top.label,
                                         progress=stage("animation"))
-    write_animation(frames, out_dir / ANIMATION_FILE, frame_ms)
+    simulate.write_animation(frames, out_dir / ANIMATION_FILE, frame_ms)
     t4 = time.perf_counter()
     page = _page(store, run, bests, shown, strip.size, frames[0].size, differences(shown, records))
     index = out_dir / INDEX_FILE

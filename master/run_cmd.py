@@ -61,7 +61,7 @@ from demewalk.master.engine import (
 )
 from demewalk.master.history import HistorySource
 from demewalk.master.store import Store, StoreError
-from demewalk.worker.service import InProcessWorker, local_workers, trial_runner_factory
+from demewalk.worker import simulate
 
 #: The name of the run a command starts in a file that holds none, when --run does not name one.
 DEFAULT_RUN = "main"
@@ -474,11 +474,11 @@ def _run_local(
                            evaluations=evaluations, dispatch=dispatch)
         if single_process:
             with zenoh.open(embedded_config()) as session:
-                return _drive(opened, loop, session, InProcessWorker(session, trial_runner_factory), out, dashboard)
+                return _drive(opened, loop, session, simulate.in_process_worker(session), out, dashboard)
         port = free_port()
         print(f"  live status: demewalk status --connect {loopback_endpoint(port)} [--watch]", file=out, flush=True)
         with zenoh.open(loopback_master_config(port)) as session:
-            return _drive(opened, loop, session, local_workers([loopback_endpoint(port)], n), out, dashboard)
+            return _drive(opened, loop, session, simulate.local_workers([loopback_endpoint(port)], n), out, dashboard)
 
 
 def run_master(

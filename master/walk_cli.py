@@ -18,11 +18,11 @@ from typing import TYPE_CHECKING, Final
 
 from demewalk.common.argtypes import positive_float, positive_int
 from demewalk.master.cli_support import StderrProgress, add_deme_generation_args, open_run
+from demewalk.worker import simulate
 
 if TYPE_CHECKING:
     from demewalk.master.export import Best
     from demewalk.master.store import RunRecord, Store
-    from demewalk.worker.render import Camera, WalkRecord
 
 IMAGE_SUFFIXES: Final = (".png", ".jpg", ".jpeg", ".webp")
 
@@ -34,10 +34,8 @@ def _check_image_path(path: Path) -> None:
         raise VizError(f"cannot write a filmstrip as {path.name!r}: use one of {', '.join(IMAGE_SUFFIXES)}")
 
 
-def _camera(args: argparse.Namespace) -> Camera:
-    from demewalk.worker.render import Camera
-
-    return Camera(args.width, args.height)
+def _camera(args: argparse.Namespace) -> simulate.Camera:
+    return simulate.Camera(args.width, args.height)
 
 
 def _default_demes(store: Store, run: RunRecord, n: int) -> list[int]:
@@ -56,7 +54,9 @@ def _warn(lines: Sequence[str]) -> None:
         print(f"demewalk: warning: {line}", file=sys.stderr)
 
 
-def _controller_walks(args: argparse.Namespace, demes: Sequence[int] | None) -> tuple[list[WalkRecord], list[str]]:
+def _controller_walks(
+    args: argparse.Namespace, demes: Sequence[int] | None
+) -> tuple[list[simulate.WalkRecord], list[str]]:
     """Walk records and row labels for --controller files (no database): each file on each deme's test.
 
     demes None: the whole task (the last deme). The trial condition is --seed, or the file's first
@@ -64,13 +64,11 @@ def _controller_walks(args: argparse.Namespace, demes: Sequence[int] | None) -> 
     """
     from demewalk.master.export import VizError, controller_path, read_controller
     from demewalk.master.genome_cli import controller_config
-    from demewalk.worker.render import RenderError, record_walk
-    from demewalk.worker.trial import TrialRunner
 
     if args.db is not None:
         raise VizError("give a database or --controller FILE, not both")
     overrides = getattr(args, "overrides", None) or []
-    records: list[WalkRecord] = []
+    records: list[simulate.WalkRecord] = []
     labels: list[str] = []
     for name in args.controller:
         path = controller_path(name)
@@ -78,12 +76,12 @@ def _controller_walks(args: argparse.Namespace, demes: Sequence[int] | None) -> 
         prov = ctrl.provenance
         seeds = prov.get("trial_seeds") or [0]
         seed = int(args.seed if args.seed is not None else seeds[0])
-        with TrialRunner(controller_config(name, ctrl.config, overrides)) as runner:
+        with simulate.trial_runner(controller_config(name, ctrl.config, overrides)) as runner:
             last = len(runner.tests) - 1
             for deme in demes if demes else [last]:
                 if not 0 <= deme <= last:
-                    raise RenderError(f"deme {deme} is outside the ladder 0..{last} of {str(path)!r}")
-                records.append(record_walk(runner, ctrl.genome, deme, seed))
+                    raise simulate.RenderError(f"deme {deme} is outside the ladder 0..{last} of {str(path)!r}")
+                records.append(simulate.record_walk(runner, ctrl.genome, deme, seed))
                 origin = (f"run {prov.get('run')}, generation {prov.get('generation')}, deme {prov.get('deme')}"
                           if prov else Path(path).name)
                 labels.append(f"{Path(path).name} on deme {deme}" + (" (whole task)" if deme == last else "")
@@ -129,7 +127,6 @@ def _stored_best(args: argparse.Namespace) -> Best:
 def cmd_filmstrip(args: argparse.Namespace) -> int:
     from demewalk.master.export import pick_best
     from demewalk.master.report import differences, record_bests
-    from demewalk.worker.render import FilmRow, filmstrip
 
     out = Path(args.out)
     _check_image_path(out)
@@ -147,9 +144,9 @@ def cmd_filmstrip(args: argparse.Namespace) -> int:
         records = record_bests(bests)
         _warn(differences(bests, records))
         labels = [b.label for b in bests]
-    rows = [FilmRow(rec, label) for rec, label in zip(records, labels, strict=True)]
+    rows = [simulate.FilmRow(rec, label) for rec, label in zip(records, labels, strict=True)]
     t1 = time.perf_counter()
-    sheet = filmstrip(rows, camera, args.frames, functools.partial(StderrProgress(), "filmstrip"))
+    sheet = simulate.filmstrip(rows, camera, args.frames, functools.partial(StderrProgress(), "filmstrip"))
     t2 = time.perf_counter()
     out.parent.mkdir(parents=True, exist_ok=True)
     sheet.save(out)
@@ -161,10 +158,9 @@ def cmd_filmstrip(args: argparse.Namespace) -> int:
 
 def cmd_animate(args: argparse.Namespace) -> int:
     from demewalk.master.report import differences, record_bests
-    from demewalk.worker.render import animation_frames, check_animation_path, write_animation
 
     out = Path(args.out)
-    check_animation_path(out)
+    simulate.check_animation_path(out)
     camera = _camera(args)
     t0 = time.perf_counter()
     if args.controller:
@@ -177,10 +173,10 @@ def cmd_animate(args: argparse.Namespace) -> int:
         _warn(differences([best], [record]))
         label = best.label
     t1 = time.perf_counter()
-    frames, frame_ms = animation_frames(record, camera, args.frame_ms / 1000.0, label,
+    frames, frame_ms = simulate.animation_frames(record, camera, args.frame_ms / 1000.0, label,
                                         functools.partial(StderrProgress(), "animation"))
     t2 = time.perf_counter()
-    write_animation(frames, out, frame_ms)
+    simulate.write_animation(frames, out, frame_ms)
     print(f"wrote {out} ({len(frames)} frames of {frame_ms} ms, {camera.width_px}x{camera.height_px} px): "
           f"simulated in {t1 - t0:.2f} s, drawn in {t2 - t1:.2f} s "
           f"({1000 * (t2 - t1) / len(frames):.1f} ms a frame), written in {time.perf_counter() - t2:.2f} s")
@@ -189,21 +185,20 @@ def cmd_animate(args: argparse.Namespace) -> int:
 
 def cmd_replay(args: argparse.Namespace) -> int:
     from demewalk.master.report import differences, record_bests
-    from demewalk.worker.render import replay_gui, require_display
 
     # Checked before opening anything, so the advice is the same whatever the database holds.
     source = f"--controller {args.controller[0]}" if args.controller else args.db
-    require_display(f"demewalk animate {source} --deme {args.deme} --out walk.gif")
+    simulate.require_display(f"demewalk animate {source} --deme {args.deme} --out walk.gif")
     if args.controller:
         _one_controller(args)
         (record,), (label,) = _controller_walks(args, None if args.deme is None else [args.deme])
-        replay_gui(record, speed=args.speed)
+        simulate.replay_gui(record, speed=args.speed)
         print(f"{label}: this trial scored {record.result.total:.4f}")
         return 0
     best = _stored_best(args)
     (record,) = record_bests([best])
     _warn(differences([best], [record]))
-    replay_gui(record, speed=args.speed)
+    simulate.replay_gui(record, speed=args.speed)
     print(f"{best.label}: this trial scored {record.result.total:.4f} "
           f"(stored: {best.evaluation.trials[0].total:.4f})")
     return 0

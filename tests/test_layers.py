@@ -1,5 +1,8 @@
 """The ground floor stays the ground floor: nothing in common/ imports master/ or worker/, and no
-module of common/ needs another to be imported before it (no import circle inside common/).
+module of common/ needs another to be imported before it (no import circle inside common/). The
+master simulates through one door: it imports worker/ only as worker/simulate.py, at the top of
+its files (and the worker's command line and stand-ins where master/cli.py and bench_scale.py say),
+and importing its command line loads no physics.
 
 Every module of common/ is read as source (ast), so an import inside a function or under
 TYPE_CHECKING counts as much as one at the top.
@@ -36,6 +39,64 @@ def upward_imports(source: str, filename: str = "<source>") -> list[tuple[int, s
             continue
         found += [(node.lineno, n) for n in names if _package(n) in UPPER]
     return sorted(found)
+
+
+#: The worker modules master/ may import besides the door, and which of its files does: the worker's
+#: own commands, mounted on `demewalk` (master/cli.py), and the stand-in workers of a replay that
+#: simulates nothing (master/bench_scale.py).
+DOOR = f"{TOP}.worker.simulate"
+SIDE_IMPORTS = {("master/cli.py", f"{TOP}.worker.cli"), ("master/bench_scale.py", f"{TOP}.worker.stand_in")}
+
+
+def worker_imports(source: str, filename: str = "<source>") -> list[tuple[int, str, bool]]:
+    """(line, module, at the top) of every worker module a master module's source imports;
+    `from demewalk.worker import x` counts as importing demewalk.worker.x."""
+    tree = ast.parse(source, filename)
+    top = {id(node) for node in tree.body}
+    found: list[tuple[int, str, bool]] = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            names = [f"{node.module}.{a.name}" if node.module == f"{TOP}.worker" else node.module for a in node.names]
+        else:
+            continue
+        found += [(node.lineno, n, id(node) in top) for n in names if _package(n) == "worker"]
+    return sorted(found)
+
+
+def test_the_door_check_sees_imports_inside_functions_and_past_the_door() -> None:
+    source = ("from demewalk.worker import simulate\nimport demewalk.worker.trial\n"
+              "def f():\n    from demewalk.worker.render import Camera\nfrom demewalk.master import cli\n")
+    assert worker_imports(source) == [(1, DOOR, True), (2, f"{TOP}.worker.trial", True),
+                                      (4, f"{TOP}.worker.render", False)]
+
+
+def test_master_imports_worker_only_through_the_door_at_the_top_of_its_files() -> None:
+    modules = sorted((ROOT / "master").rglob("*.py"))
+    found = [(str(path.relative_to(ROOT)), line, name, at_top) for path in modules
+             for line, name, at_top in worker_imports(path.read_text(), str(path))]
+    assert sum(name == DOOR for _, _, name, _ in found) >= 10  # the walk found the master's simulating commands
+    bad = [f"{path}:{line} imports {name}" + ("" if at_top else " inside a block")
+           for path, line, name, at_top in found
+           if not at_top or (name != DOOR and (path, name) not in SIDE_IMPORTS)]
+    assert not bad, "\n".join(bad)
+
+
+_LOADED = """
+import sys
+import demewalk.master.cli
+heavy = ["pybullet", "demewalk.worker.trial", "demewalk.worker.world", "demewalk.worker.render"]
+print(" ".join(m for m in heavy if m in sys.modules))
+print("demewalk.worker.simulate" in sys.modules)
+"""
+
+
+def test_importing_the_command_line_loads_no_physics() -> None:
+    res = subprocess.run([sys.executable, "-c", _LOADED], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    heavy, door = res.stdout.splitlines()
+    assert (heavy, door) == ("", "True"), res.stdout  # the door is imported, nothing behind it
 
 
 def test_the_check_sees_every_kind_of_import() -> None:

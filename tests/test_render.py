@@ -1,4 +1,5 @@
-"""Rendering: records reproduce the stored trial, frames show the robot from the side, files are right."""
+"""Rendering (worker/walk_record.py, render.py, picture.py): records reproduce the stored trial, frames
+show the robot from the side, files are right."""
 
 from __future__ import annotations
 
@@ -13,23 +14,19 @@ from PIL import Image
 from demewalk.common.deme_tests import ladder
 from demewalk.common.schedule import Schedule
 from demewalk.master.export import demes_with_best, pick_best, pick_run
-from demewalk.worker import render
+from demewalk.worker import picture
+from demewalk.worker.picture import Camera, FilmRow, RenderError, write_animation
 from demewalk.worker.render import (
-    Camera,
-    FilmRow,
-    RenderError,
     Scene,
     animation_frames,
     annotate,
     filmstrip,
     filmstrip_size,
     frame_indices,
-    network_label,
-    record_walk,
     wrap_text,
-    write_animation,
 )
 from demewalk.worker.trial import TrialRunner
+from demewalk.worker.walk_record import network_label, record_walk
 from tests import viz_fixtures as vf
 from tests.viz_fixtures import assert_clean_failure, changed_mask, pixel_std, run_cli
 
@@ -185,16 +182,16 @@ def test_animation_plays_at_real_speed_with_its_overlay(records, scene, tmp_path
     for i in range(gif.n_frames):
         gif.seek(i)
         durations.append(gif.info["duration"])
-    assert durations[:-1] == [40] * (len(frames) - 1) and durations[-1] == render.HOLD_LAST_MS
+    assert durations[:-1] == [40] * (len(frames) - 1) and durations[-1] == picture.HOLD_LAST_MS
     assert animation_frames(rec, CAM, 0.05)[1] == 50
 
 
 def test_mp4_without_an_encoder_says_to_use_gif(monkeypatch, tmp_path: Path):
-    monkeypatch.setattr(render, "mp4_encoder", lambda: None)
+    monkeypatch.setattr(picture, "mp4_encoder", lambda: None)
     with pytest.raises(RenderError, match=r"\.gif"):
-        render.check_animation_path(tmp_path / "walk.mp4")
+        picture.check_animation_path(tmp_path / "walk.mp4")
     with pytest.raises(RenderError, match=r"\.gif"):
-        render.check_animation_path(tmp_path / "walk.avi")
+        picture.check_animation_path(tmp_path / "walk.avi")
 
 
 def test_cli_filmstrip_and_its_errors(tiny_db, tiny_store, tmp_path: Path):
@@ -220,7 +217,7 @@ def test_cli_animate_and_its_errors(tiny_db, tiny_store, tmp_path: Path, monkeyp
     res = run_cli("animate", tiny_db, "--deme", deme, "--width", 160, "--height", 120, "--out", out)
     assert res.code == 0, res.err
     assert Image.open(out).size == (160, 120) and "animation: frames" in res.err
-    monkeypatch.setattr(render, "mp4_encoder", lambda: None)
+    monkeypatch.setattr(picture, "mp4_encoder", lambda: None)
     assert_clean_failure(run_cli("animate", tiny_db, "--deme", deme, "--out", tmp_path / "w.mp4"),
                          "ffmpeg", "w.gif")
     assert_clean_failure(run_cli("animate", tiny_db, "--deme", deme, "--generation", 99, "--out", out),

@@ -25,7 +25,7 @@ from demewalk.common.seeding import trial_seeds
 from demewalk.common.zconf import free_port, loopback_endpoint, loopback_master_config, loopback_worker_config
 from demewalk.master.dispatch import Dispatcher
 from demewalk.master.dispatch.prewalks import PrewalkBook
-from demewalk.worker.service import local_workers
+from demewalk.worker.simulate import local_workers
 from demewalk.worker.trial import TrialRunner
 from tests.cluster_helpers import cheap_config
 

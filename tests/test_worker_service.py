@@ -85,7 +85,7 @@ def test_ctrl_c_mid_job_exits_and_the_job_is_issued_again(master, procs) -> None
 #: A master stand-in: a process that holds local_workers (the fake evaluator's) open until it is killed.
 _HOLDS_LOCAL_WORKERS = """
 import sys, threading
-from demewalk.worker.service import local_workers
+from demewalk.worker.simulate import local_workers
 with local_workers([sys.argv[1]], int(sys.argv[2]), "fake_eval:make"):
     threading.Event().wait()
 """

@@ -3,14 +3,14 @@
 A balance trial uses the trial protocol's conditions (push size and direction, stance width) but
 never starts the walk: the robot is lowered, the balancer alone holds the standing pose, the push
 hits it at push_time_s, and the trial lasts duration_s. The balancer is evolved with the project's
-own GA operators (segregation and the paper's point mutation) on a single chromosome.
+own GA operators (segregation and the paper's point mutation) on a single chromosome. Its trials
+run in worker/simulate.py's LocalPool (local processes each holding one World, or this process).
 """
 
 from __future__ import annotations
 
 import json
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -24,6 +24,7 @@ from demewalk.common.ga_ops import mutate_weight
 from demewalk.common.networks import TOPO_BALANCE, make_topologies, save_network
 from demewalk.common.robot import joints_to_actuators
 from demewalk.worker.controller import balance_deviation
+from demewalk.worker.simulate import LocalPool
 from demewalk.worker.trial import push, set_condition, trial_condition
 from demewalk.worker.world import World
 
@@ -85,25 +86,30 @@ def _fitness(trials: list[BalanceTrial], duration_s: float) -> float:
     return float(np.mean([t.survived_s / duration_s - 0.5 * t.mean_abs_pitch_rad for t in trials]))
 
 
-_WORLD: World | None = None
+@dataclass(frozen=True, slots=True)
+class _Stand:
+    """A pool process's state: the config and the one World its balance trials run in."""
+
+    cfg: RunConfig
+    world: World
+
+    def close(self) -> None:
+        self.world.close()
 
 
-def _eval_worker(args: tuple[str, Vec | None, tuple[int, ...], float]) -> list[BalanceTrial]:
-    global _WORLD
-    cfg_json, weights, seeds, duration = args
-    cfg = RunConfig.from_stored(cfg_json)
-    if _WORLD is None:
-        _WORLD = World(cfg.world, cfg.pneumatics)
-    return [balance_trial(_WORLD, cfg, weights, s, duration) for s in seeds]
+def _stand(cfg: RunConfig) -> _Stand:
+    return _Stand(cfg, World(cfg.world, cfg.pneumatics))
 
 
-def _map(jobs: list[Any], processes: int, pool: ProcessPoolExecutor | None = None) -> list[list[BalanceTrial]]:
-    if pool is not None:
-        return list(pool.map(_eval_worker, jobs))
-    if processes <= 1:
-        return [_eval_worker(j) for j in jobs]
-    with ProcessPoolExecutor(processes) as fresh:
-        return list(fresh.map(_eval_worker, jobs))
+def _balance_trials(stand: _Stand, task: tuple[Vec | None, tuple[int, ...], float]) -> list[BalanceTrial]:
+    """The standing trials of one weight vector (None: the fixed pose) on seeds, each duration_s (s) long."""
+    weights, seeds, duration_s = task
+    return [balance_trial(stand.world, stand.cfg, weights, s, duration_s) for s in seeds]
+
+
+def _pool(cfg: RunConfig, processes: int) -> LocalPool[_Stand]:
+    """processes local processes for the balance trials; one (or fewer) is this process."""
+    return LocalPool(_stand, cfg, processes, in_process=processes <= 1)
 
 
 def evolve_balancer(
@@ -133,12 +139,10 @@ def evolve_balancer(
     for g in pop[1:]:
         _mutate_in_place(g, rng, cfg, passes=3)
     history: list[dict[str, float]] = []
-    cfg_json = cfg.model_dump_json()
-    pool = ProcessPoolExecutor(processes) if processes > 1 else None
-    try:
+    with _pool(cfg, processes) as pool:
         for gen in range(generations):
             seeds = tuple(int(s) for s in rng.integers(0, 2**62, size=trials))
-            results = _map([(cfg_json, w, seeds, duration_s) for w in pop], processes, pool)
+            results = pool.map(_balance_trials, [(w, seeds, duration_s) for w in pop])
             fits = np.array([_fitness(r, duration_s) for r in results])
             order = np.argsort(-fits, kind="stable")
             survival = float(np.mean([not t.fell for t in results[order[0]]]))
@@ -155,9 +159,6 @@ def evolve_balancer(
                 child = parents[int(rng.integers(len(parents)))].copy()
                 _mutate_in_place(child, rng, cfg, passes=1 + int(rng.integers(5)))
                 pop.append(child)
-    finally:
-        if pool is not None:
-            pool.shutdown()
     return pop[0], history
 
 
@@ -174,10 +175,10 @@ def check_balancer(
 ) -> dict[str, Any]:
     """Survival rate over seeded pushes, with the balancer and with the fixed standing pose."""
     seeds = check_seeds(seed, trials)
-    cfg_json = cfg.model_dump_json()
     chunks = [seeds[i::max(1, processes)] for i in range(max(1, processes))]
-    jobs = [(cfg_json, weights, c, duration_s) for c in chunks] + [(cfg_json, None, c, duration_s) for c in chunks]
-    done = _map(jobs, processes)
+    tasks = [(weights, c, duration_s) for c in chunks] + [(None, c, duration_s) for c in chunks]
+    with _pool(cfg, processes) as pool:
+        done = pool.map(_balance_trials, tasks)
     with_net = [t for r in done[: len(chunks)] for t in r]
     fixed = [t for r in done[len(chunks):] for t in r]
     return {

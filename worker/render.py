@@ -1,15 +1,11 @@
-"""Pictures of one trial's walk: a side camera that follows the torso, frames, filmstrip, animation.
+"""Drawing a recorded walk: frames from a side camera that follows the torso, a filmstrip, an animation, the GUI.
 
-A walk is first recorded: during TrialRunner.run_trial a tick hook keeps the robot's pose (base
-pose and true joint angles read from the simulation), the network in control and the running
-score at every 10 ms control tick. Frames are then drawn from those poses in a separate
-render-only scene (its own DIRECT BulletClient, never stepped) with PyBullet's TinyRenderer, so
-drawing cannot disturb the scored simulation and any frame can be drawn in any order. The camera
-looks along +y from the robot's right side (so the walk goes left to right), at a fixed height
-and distance, its target following the torso's x.
-
-Recording and drawing stay in one module: they share one data model (Pose, WalkRecord), and what
-is recorded at a tick is exactly what a frame of it draws and labels.
+Frames are drawn from a walk's recorded poses (worker/walk_record.py) in a separate render-only
+scene (its own DIRECT BulletClient, never stepped) with PyBullet's TinyRenderer, so drawing cannot
+disturb the scored simulation and any frame can be drawn in any order. The camera
+(worker/picture.py) looks along +y from the robot's right side (so the walk goes left to right),
+at a fixed height and distance, its target following the torso's x. Writing the frames to a file
+is worker/picture.py's.
 """
 
 from __future__ import annotations
@@ -17,32 +13,20 @@ from __future__ import annotations
 import contextlib
 import math
 import os
-import shutil
-import subprocess
 import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Final
 
 import numpy as np
 import numpy.typing as npt
-import pybullet as pb
-import pybullet_data
 from PIL import Image, ImageDraw, ImageFont
-from pybullet_utils.bullet_client import BulletClient
 
-from demewalk.common.config import RunConfig
 from demewalk.common.cstdout import quiet_c_output
-from demewalk.common.deme_tests import DemeTest
-from demewalk.common.messages import TrialResult
-from demewalk.common.robot import N_JOINTS
-from demewalk.common.schedule import Schedule
-from demewalk.worker.controller import Controller
-from demewalk.worker.scoring import ScoreAccumulator
-from demewalk.worker.trial import TrialRunner
-from demewalk.worker.world import Measurement, World
+from demewalk.worker.bullet import BulletClient, pb, pybullet_data
+from demewalk.worker.picture import Camera, FilmRow, RenderError
+from demewalk.worker.walk_record import JOINTS, Pose, WalkRecord
 
 Rgb = npt.NDArray[np.uint8]
 #: Called as progress(frames done, frames in all) while frames are drawn.
@@ -50,145 +34,10 @@ Progress = Callable[[int, int], None]
 
 #: Animation frame period (s) asked for by default: 25 frames a second.
 DEFAULT_FRAME_S: Final = 0.04
-#: After a fall the world is simulated on (last command held) this long (s), so the fall shows.
-DEFAULT_TAIL_S: Final = 0.5
-#: The last animation frame is held this long (ms) before a GIF loops.
-HOLD_LAST_MS: Final = 1000
-ANIMATION_SUFFIXES: Final = (".gif", ".mp4")
-_JOINTS: Final = list(range(N_JOINTS))
-
-
-class RenderError(ValueError):
-    """A picture that cannot be made as asked: bad size, unknown format, no encoder, no display."""
-
-
-# --------------------------------------------------------------------------------------------
-# Recording a walk
-
-
-@dataclass(frozen=True, slots=True)
-class Pose:
-    """The robot at one control tick and what its frame says (m, quaternion xyzw, rad, s)."""
-
-    time_s: float  # walk time
-    base_pos: tuple[float, float, float]
-    base_orn: tuple[float, float, float, float]
-    q: tuple[float, ...]
-    network: str  # "step-off 2", "walk-right 7", "balance", "inhibited", "fallen"
-    score: float  # the trial's score so far
-
-
-@dataclass(frozen=True, slots=True)
-class WalkRecord:
-    """A recorded trial: one pose per 10 ms tick (plus the tail after a fall) and its result."""
-
-    deme: int
-    seed: int
-    control_dt_s: float
-    urdf: str  # the robot drawn
-    poses: tuple[Pose, ...]
-    result: TrialResult
-
-
-def network_label(schedule: Schedule, test: DemeTest, t_s: float) -> str:
-    """The network in primary control at walk time t_s (s), as people read it: "walk-right 7"."""
-    if test.after == "inhibited" and t_s >= test.control_end_s - 1e-9:
-        return "inhibited"
-    k = schedule.slice_index(t_s)
-    if not 0 <= k < schedule.n_slices:
-        return "balance"
-    chromosome, topology = schedule.slices[k]
-    return f"{topology.replace('_', '-')} {chromosome}"
-
-
-def _pose_of(world: World, t_s: float, network: str, score: float) -> Pose:
-    c = world.client
-    pos, orn = c.getBasePositionAndOrientation(world.robot)
-    q = tuple(float(s[0]) for s in c.getJointStates(world.robot, _JOINTS))
-    return Pose(t_s, (pos[0], pos[1], pos[2]), (orn[0], orn[1], orn[2], orn[3]), q, network, score)
-
-
-class WalkRecorder:
-    """The tick hook: keeps a Pose per tick and mirrors the trial's score as it accumulates."""
-
-    def __init__(self, world: World, cfg: RunConfig, test: DemeTest) -> None:
-        self.world, self.test = world, test
-        self.schedule = Schedule(cfg.trajectory)
-        self.score = ScoreAccumulator(cfg.score)
-        self.poses: list[Pose] = []
-        self._com0: npt.NDArray[np.float64] | None = None
-
-    def __call__(self, t_s: float, m: Measurement, ctrl: Controller) -> None:
-        # The same sums as TrialRunner.run_trial: the score shown at tick t covers the ticks before
-        # it, so the last frame's score is the trial's total.
-        if self._com0 is None:
-            self._com0 = m.com - ctrl.walk.com(0.0)
-        running = self.score.finish(round(t_s, 9))[1]
-        self.poses.append(_pose_of(self.world, t_s, network_label(self.schedule, self.test, t_s), running))
-        if not m.fallen and t_s < self.test.end_s - 1e-9:
-            self.score.add_tick(m.torso_rpy, m.com, self._com0, ctrl.walk.com(t_s), m.torso_pos, m.feet_centre, m.q,
-                                ctrl.walk.joints(t_s))
-
-
-def record_walk(
-    runner: TrialRunner,
-    genome: npt.NDArray[np.float32],
-    deme: int,
-    seed: int,
-    tail_s: float = DEFAULT_TAIL_S,
-) -> WalkRecord:
-    """Run one trial of genome on a deme's test and record it; after a fall, tail_s (s) more."""
-    if not 0 <= deme < len(runner.tests):
-        raise RenderError(f"deme {deme} is outside the ladder 0..{len(runner.tests) - 1}")
-    test = runner.tests[deme]
-    rec = WalkRecorder(runner.world, runner.cfg, test)
-    result = runner.run_trial(genome, test, seed, on_tick=rec)
-    world, dt = runner.world, runner.cfg.world.control_dt_s
-    if not rec.poses:
-        # It fell before the walk, so no tick was recorded: show where the pre-walk phase ended.
-        world.restore_snapshot(runner.prewalk(seed).snapshot)
-        rec.poses.append(_pose_of(world, 0.0, "fell before the walk", result.total))
-    if result.fell:
-        last = rec.poses[-1]
-        for k in range(1, round(tail_s / dt) + 1):
-            world.step_control()  # the last command stays in force while the robot goes down
-            pose = _pose_of(world, round(last.time_s + k * dt, 9), "fallen", result.total)
-            if not all(math.isfinite(v) for v in pose.base_pos):
-                break
-            rec.poses.append(pose)
-    return WalkRecord(deme, seed, dt, str(runner.cfg.world.urdf), tuple(rec.poses), result)
 
 
 # --------------------------------------------------------------------------------------------
 # Drawing frames
-
-
-@dataclass(frozen=True, slots=True)
-class Camera:
-    """A side view following the torso's x: from distance_m along -y, aimed target_height_m up (m)."""
-
-    width_px: int = 320
-    height_px: int = 240
-    distance_m: float = 3.0
-    target_height_m: float = 0.7
-    eye_above_target_m: float = 0.3
-    fov_deg: float = 40.0  # vertical
-
-    def __post_init__(self) -> None:
-        if not (16 <= self.width_px <= 4096 and 16 <= self.height_px <= 4096):
-            raise RenderError(f"frame size {self.width_px}x{self.height_px} px is outside 16..4096 px")
-
-    def eye(self, x_m: float) -> tuple[float, float, float]:
-        """Camera position (m) when the torso is at x_m."""
-        return (x_m, -self.distance_m, self.target_height_m + self.eye_above_target_m)
-
-    def view(self, x_m: float) -> list[float]:
-        """View matrix for a torso at x_m (m)."""
-        return list(pb.computeViewMatrix(self.eye(x_m), [x_m, 0.0, self.target_height_m], [0.0, 0.0, 1.0]))
-
-    def projection(self) -> list[float]:
-        """Projection matrix (near 0.1 m, far 50 m)."""
-        return list(pb.computeProjectionMatrixFOV(self.fov_deg, self.width_px / self.height_px, 0.1, 50.0))
 
 
 class Scene:
@@ -217,7 +66,7 @@ class Scene:
         c = self.client
         c.resetBasePositionAndOrientation(self.robot, pose.base_pos, pose.base_orn)
         # One call for all joints: each call is a round trip to the GUI's thread when there is one.
-        c.resetJointStatesMultiDof(self.robot, _JOINTS, [[a] for a in pose.q])
+        c.resetJointStatesMultiDof(self.robot, JOINTS, [[a] for a in pose.q])
 
     def image(self, camera: Camera, x_m: float) -> Rgb:
         """(height, width, 3) uint8 picture from the camera aimed at x_m (m)."""
@@ -295,14 +144,6 @@ def frame_indices(n_poses: int, n_frames: int) -> list[int]:
 # Filmstrip (paper Figure 7) and animation
 
 
-@dataclass(frozen=True, slots=True)
-class FilmRow:
-    """One row of a filmstrip: a recorded walk and its label (deme, generation, score)."""
-
-    record: WalkRecord
-    label: str
-
-
 def filmstrip_size(camera: Camera, n_rows: int, n_frames: int) -> tuple[int, int]:
     """(width, height) px of a filmstrip: rows of frames under label bands, 2 px gaps."""
     return (n_frames * camera.width_px + (n_frames - 1) * _GAP_PX,
@@ -361,51 +202,6 @@ def animation_frames(
             if progress is not None:
                 progress(n, len(indices))
     return frames, frame_ms
-
-
-def mp4_encoder() -> str | None:
-    """Path of an ffmpeg that can write MP4 (on PATH, or imageio-ffmpeg's), or None."""
-    found = shutil.which("ffmpeg")
-    if found:
-        return found
-    try:
-        import imageio_ffmpeg  # type: ignore[import-not-found]
-    except ImportError:
-        return None
-    return str(imageio_ffmpeg.get_ffmpeg_exe())
-
-
-def check_animation_path(path: Path) -> None:
-    """Refuse, before any simulation, an animation file that cannot be written."""
-    suffix = path.suffix.lower()
-    if suffix not in ANIMATION_SUFFIXES:
-        raise RenderError(f"cannot write an animation as {path.name!r}: use a .gif (or .mp4) file name")
-    if suffix == ".mp4" and mp4_encoder() is None:
-        raise RenderError("writing MP4 needs an ffmpeg encoder and none is installed (no ffmpeg on PATH, "
-                          f"no imageio-ffmpeg); write a GIF instead, e.g. --out {path.with_suffix('.gif')}")
-
-
-def write_animation(frames: Sequence[Image.Image], path: Path, frame_ms: int) -> Path:
-    """Write frames played every frame_ms (ms) as a looping GIF (the last frame held) or an MP4."""
-    check_animation_path(path)
-    if not frames:
-        raise RenderError("an animation needs at least one frame")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if path.suffix.lower() == ".gif":
-        durations = [frame_ms] * (len(frames) - 1) + [max(frame_ms, HOLD_LAST_MS)]
-        frames[0].save(path, save_all=True, append_images=list(frames[1:]), duration=durations, loop=0)
-        return path
-    ffmpeg = mp4_encoder()
-    assert ffmpeg is not None  # checked above
-    w, h = frames[0].size
-    cmd = [ffmpeg, "-loglevel", "error", "-y", "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{w}x{h}",
-           "-framerate", f"{1000.0 / frame_ms:g}", "-i", "-", "-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2",
-           "-pix_fmt", "yuv420p", "-c:v", "libx264", str(path)]
-    data = b"".join(f.convert("RGB").tobytes() for f in frames)
-    proc = subprocess.run(cmd, input=data, capture_output=True, check=False)
-    if proc.returncode != 0:
-        raise RenderError(f"ffmpeg failed writing {str(path)!r}: {proc.stderr.decode(errors='replace').strip()}")
-    return path
 
 
 # --------------------------------------------------------------------------------------------

@@ -26,14 +26,11 @@ import multiprocessing
 import multiprocessing.connection
 import os
 import signal
-import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Sequence
 from dataclasses import replace
-from pathlib import Path
 from typing import Any
 
 import zenoh
@@ -221,7 +218,7 @@ def run_worker(
     return _supervise(opts, processes, parent)
 
 
-# -- local runs ----------------------------------------------------------------------------------
+# -- local runs (run's local worker processes are started by worker/simulate.py local_workers) ----
 class InProcessWorker:
     """A worker loop on a thread over an existing session (the single-process mode's embedded one)."""
 
@@ -246,35 +243,6 @@ class InProcessWorker:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
-
-
-@contextmanager
-def local_workers(
-    connect: Sequence[str], processes: int, evaluate_factory: str = DEFAULT_FACTORY, *extra_args: str
-) -> Iterator[subprocess.Popen[bytes]]:
-    """`demewalk run`'s local workers: a `python -m demewalk.worker.service` child, stopped (SIGTERM) on
-    exit, and by the kernel if this process dies first (--parent: a SIGKILLed master runs no `finally`).
-
-    The kernel's signal follows the thread that started the child, which the block keeps alive.
-    """
-    cmd = [sys.executable, "-m", "demewalk.worker.service", "--processes", str(processes), "--factory",
-           evaluate_factory, "--parent", str(os.getpid()), *extra_args]
-    for ep in connect:
-        cmd += ["--connect", ep]
-    root = Path(__file__).resolve().parents[1]
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")]))
-    # The workers report on stderr; their stdout only carries PyBullet's connect chatter, which
-    # would break into the master's progress lines.
-    proc = subprocess.Popen(cmd, cwd=root, env=env, stdout=subprocess.DEVNULL)
-    try:
-        yield proc
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
 
 
 # -- main -----------------------------------------------------------------------------------------

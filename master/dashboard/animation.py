@@ -13,6 +13,9 @@ from typing import Final
 
 import numpy as np
 
+from demewalk.common.config import RunConfig
+from demewalk.worker import simulate
+
 #: The animation's size (px): small enough to draw a long deme's walk in seconds.
 ANIMATION_WIDTH_PX: Final = 320
 ANIMATION_HEIGHT_PX: Final = 240
@@ -21,14 +24,10 @@ ANIMATION_HEIGHT_PX: Final = 240
 def render_walk_gif(config_json: str, genome: bytes, deme: int, seed: int, title: str,
                     width_px: int = ANIMATION_WIDTH_PX, height_px: int = ANIMATION_HEIGHT_PX) -> bytes:
     """The GIF (bytes) of genome (raw little-endian float32) walking deme's test on trial `seed`."""
-    from demewalk.common.config import RunConfig
-    from demewalk.worker.render import Camera, animation_frames, record_walk, write_animation
-    from demewalk.worker.trial import TrialRunner
-
     cfg = RunConfig.from_stored(config_json, "the run's config")
-    with TrialRunner(cfg) as runner:
-        record = record_walk(runner, np.frombuffer(genome, dtype="<f4").copy(), deme, seed)
-    frames, frame_ms = animation_frames(record, Camera(width_px, height_px), title=title)
+    with simulate.trial_runner(cfg) as runner:
+        record = simulate.record_walk(runner, np.frombuffer(genome, dtype="<f4").copy(), deme, seed)
+    frames, frame_ms = simulate.animation_frames(record, simulate.Camera(width_px, height_px), title=title)
     with tempfile.TemporaryDirectory(prefix="demewalk-dashboard-") as tmp:
-        path = write_animation(frames, Path(tmp) / "walk.gif", frame_ms)
+        path = simulate.write_animation(frames, Path(tmp) / "walk.gif", frame_ms)
         return path.read_bytes()
