@@ -23,9 +23,9 @@ from demewalk.common.config.controller import BALANCER_FILE
 from demewalk.common.ga_ops import mutate_weight
 from demewalk.common.networks import TOPO_BALANCE, make_topologies, save_network
 from demewalk.common.robot import joints_to_actuators
+from demewalk.worker.conditions import push, set_condition, trial_condition
 from demewalk.worker.controller import balance_deviation
 from demewalk.worker.simulate import LocalPool
-from demewalk.worker.trial import push, set_condition, trial_condition
 from demewalk.worker.world import World
 
 Vec = npt.NDArray[np.float64]

@@ -17,12 +17,16 @@ walk from them is too.
 The walk's control tick runs in compiled code when nothing needs Python between ticks
 (worker/native_binding.NativeTick: a whole trial in one call); the loop in run_trial() is the reference
 it reproduces bit for bit, and runs with an on_tick hook, in a GUI, or without a trusted C API.
+
+Why one module of this length: it is one class, TrialRunner, whose parts share its world and its
+pre-walk cache (the snapshot files, the shared snapshots, the condition retried after a fall before
+the walk), and one trial's story reads top to bottom in run_trial. What stands apart, the trial's
+randomised conditions, is worker/conditions.py.
 """
 
 from __future__ import annotations
 
 import logging
-import math
 import tempfile
 import time
 import zlib
@@ -45,6 +49,7 @@ from demewalk.common.protocol import PrewalkSnapshot, snapshot_digest
 from demewalk.common.robot import joints_to_actuators
 from demewalk.common.schedule import BALANCE, Schedule
 from demewalk.common.trajectories import SuggestedWalk
+from demewalk.worker.conditions import TrialCondition, noise_seed, push, set_condition, trial_condition
 from demewalk.worker.controller import Controller, load_balancer
 from demewalk.worker.native_binding import NativeTick, WalkOutcome
 from demewalk.worker.native_loop import (
@@ -78,64 +83,6 @@ PREWALK_CACHE_SIZE = 64
 
 #: The snapshot is taken this long (s) before the walk starts, ahead of the first cross-fade.
 PREWALK_MARGIN_S = 0.05
-
-@dataclass(frozen=True, slots=True)
-class TrialCondition:
-    """The randomised conditions of one trial, all drawn from its seed."""
-
-    seed: int
-    push_impulse_n_s: float
-    push_direction_rad: float
-    width_offset_m: float
-    attempt: int = 0
-    #: Combined floor friction coefficient (ground x foot); None: the world's fixed friction.
-    friction: float | None = None
-    payload_kg: float = 0.0  # added to the torso, kg
-    latency_steps: int = 0  # control latency, whole physics steps
-
-
-def trial_condition(cfg: RunConfig, seed: int, attempt: int = 0) -> TrialCondition:
-    """The conditions of the trial with this seed: push size and direction, stance width offset,
-    and (trial.friction_*, payload_kg_*, latency_s_*) the floor friction, torso payload and latency.
-
-    attempt > 0 draws a fresh condition from the same seed (see PREWALK_ATTEMPTS). The floor, payload
-    and latency come from three uniforms drawn after the others, always, so neither the older draws
-    nor each other depend on which ranges are set; each is uniform on its [min, max].
-    """
-    t = cfg.trial
-    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(attempt,)))
-    impulse = float(rng.uniform(t.push_impulse_min_n_s, t.push_impulse_max_n_s))
-    direction = float(rng.uniform(-math.pi, math.pi))
-    width = float(rng.uniform(-t.foot_spacing_range_m, t.foot_spacing_range_m))
-    u_floor, u_payload, u_latency = (float(u) for u in rng.random(3))
-    friction = None
-    if t.friction_min is not None and t.friction_max is not None:
-        friction = t.friction_min + (t.friction_max - t.friction_min) * u_floor
-    payload = t.payload_kg_min + (t.payload_kg_max - t.payload_kg_min) * u_payload if t.draws_payload else 0.0
-    latency = 0
-    if t.draws_latency:
-        latency_s = t.latency_s_min + (t.latency_s_max - t.latency_s_min) * u_latency
-        latency = round(latency_s * cfg.world.physics_hz)
-    return TrialCondition(seed, impulse, direction, width, attempt, friction, payload, latency)
-
-
-def set_condition(world: World, cond: TrialCondition) -> None:
-    """Put a condition's floor friction, torso payload and control latency into the world (before a
-    trial's rebuild or restore; the world keeps them across both)."""
-    world.set_trial_physics(cond.friction, cond.payload_kg, cond.latency_steps)
-
-
-def noise_seed(seed: int, attempt: int, phase: int) -> np.random.SeedSequence:
-    """The sensor-noise stream of one phase (1: before the walk, 2: the walk) of a trial."""
-    return np.random.SeedSequence(seed, spawn_key=(attempt, phase))
-
-
-def push(world: World, cfg: RunConfig, cond: TrialCondition) -> None:
-    """Start the condition's push: its impulse (N s) spread over push_duration_s, horizontally."""
-    f = cond.push_impulse_n_s / cfg.trial.push_duration_s
-    d = cond.push_direction_rad
-    world.push(np.array([f * math.cos(d), f * math.sin(d), 0.0]), cfg.trial.push_duration_s)
-
 
 @dataclass(frozen=True, slots=True)
 class Prewalk:
