@@ -83,6 +83,14 @@ def test_master_imports_worker_only_through_the_door_at_the_top_of_its_files() -
     assert not bad, "\n".join(bad)
 
 
+def test_every_name_of_the_door_is_there() -> None:
+    from demewalk.worker import simulate
+
+    missing = [name for name in simulate.__all__ if not hasattr(simulate, name)]
+    assert not missing and len(simulate.__all__) > 15, missing
+    assert simulate.TrialRunner.__module__ == f"{TOP}.worker.trial"  # looked up in its own module, when asked
+
+
 _LOADED = """
 import sys
 import demewalk.master.cli

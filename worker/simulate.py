@@ -37,9 +37,6 @@ from __future__ import annotations
 
 import contextlib
 import importlib
-import multiprocessing as mp
-import multiprocessing.pool
-import multiprocessing.util
 import os
 import subprocess
 import sys
@@ -51,6 +48,8 @@ from demewalk.common.messages import EvalJob, EvalResult
 from demewalk.worker.picture import Camera, FilmRow, RenderError, check_animation_path, write_animation
 
 if TYPE_CHECKING:
+    import multiprocessing.pool
+
     import zenoh
 
     from demewalk.worker.controller import load_balancer as load_balancer
@@ -67,8 +66,8 @@ if TYPE_CHECKING:
 __all__ = [
     "Camera", "FilmRow", "FootSlip", "JobPool", "LocalPool", "RenderError", "TrialRunner", "WalkRecord",
     "animation_frames", "check_animation_path", "filmstrip", "in_process_worker", "load_balancer", "local_workers",
-    "measure_trial",
-    "record_walk", "replay_gui", "require_display", "score_terms", "score_weights", "trial_runner", "write_animation",
+    "measure_trial", "record_walk", "replay_gui", "require_display", "score_terms", "score_weights", "trial_runner",
+    "write_animation",
 ]
 
 #: The names looked up when first used, and the module each comes from (each loads PyBullet or numba).
@@ -131,6 +130,8 @@ def _start_process(make: Callable[[RunConfig], Any], cfg_json: str) -> None:
     _IN_POOL = True
     close = getattr(_STATE, "close", None)
     if callable(close):
+        import multiprocessing.util
+
         # A process that ends normally (the pool closed) closes its state (world, snapshot folder)
         # here, before the interpreter exits; a terminated one (SIGTERM) leaves the folder behind.
         multiprocessing.util.Finalize(None, close, exitpriority=10)
@@ -161,7 +162,9 @@ class LocalPool(Generic[S]):
         if in_process:
             self._state = make(cfg)
         else:
-            ctx = mp.get_context("spawn")
+            import multiprocessing  # here: a command that evaluates nothing in processes does not load it
+
+            ctx = multiprocessing.get_context("spawn")
             self._pool = ctx.Pool(self.processes, initializer=_start_process, initargs=(make, cfg.model_dump_json()))
 
     def imap(self, fn: Callable[[S, T], R], items: Iterable[T], ordered: bool = True) -> Iterator[R]:
