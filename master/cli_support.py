@@ -32,7 +32,7 @@ if TYPE_CHECKING:
 #: render, a dispatcher's job book), which is why they do not derive from CliError.
 _OTHERS: Final = (
     ("builtins", "FileNotFoundError", ""),
-    ("demewalk.worker.render", "RenderError", ""),
+    ("demewalk.worker.picture", "RenderError", ""),
     ("demewalk.master.dispatch.book", "SpotCheckMismatch",
      "; the run stopped (--on-mismatch stop), its committed results are kept (find the worker that computes "
      "other numbers, take it out, and run the same command to resume)"),
