@@ -1,4 +1,5 @@
-"""master/local.py: jobs of trials on given seeds, evaluated here or in real spawned worker processes."""
+"""master/local.py and worker/simulate.py's JobPool: jobs of trials on given seeds, evaluated here or in real
+spawned worker processes."""
 
 from __future__ import annotations
 
@@ -64,9 +65,13 @@ def test_split_jobs_in_workers_give_the_trials_of_one_job_here(tmp_path: Path,
     before = set(mp.active_children())
     with LocalEvaluator(CFG, 2) as there:
         got = list(there.trials("r", cases, seeds, per_job=2))  # 6 jobs of 2 and 1 seeds, finishing in any order
+        jobs = seed_jobs("r", CFG, cases, seeds, per_job=2)
+        in_order = list(there.evaluate(jobs, worker="verify", ordered=True))  # as `verify` asks for them
         workers = _new_children(before)
         assert _snapshot_folders(tmp_path), "the workers should keep their snapshots under TMPDIR"
     assert got == want
+    assert [r.job_id for r in in_order] == [j.job_id for j in jobs] and {r.worker for r in in_order} == {"verify"}
+    assert [t for r in in_order for t in r.trials] == [t for trials in want for t in trials]
     # Closed normally, every worker ended by itself and deleted its snapshot folder.
     assert len(workers) == 2 and [p.exitcode for p in workers] == [0, 0]
     assert _snapshot_folders(tmp_path) == []

@@ -15,16 +15,13 @@ from tests.viz_fixtures import assert_clean_failure, run_cli
 tiny_db, tiny_store, empty_db = vf.tiny_db, vf.tiny_store, vf.empty_db
 
 
-def test_every_stored_evaluation_with_a_genome_reproduces_in_worker_processes(tiny_store) -> None:
-    # Two spawned processes (worker/simulate.py's pool); the command line's checks below run in this one.
+def test_every_stored_evaluation_with_a_genome_reproduces(tiny_store) -> None:
     run = pick_run(tiny_store, None)
-    checks = verify_run(tiny_store, run, every=1, processes=2)
+    checks = verify_run(tiny_store, run, every=1)
     with_genome = [e for g in range(vf.TINY_GENERATIONS) for e in tiny_store.evaluations(run.id, g)
                    if tiny_store.individual(run.id, e.individual_id).genome is not None]
     assert len(checks) == len(with_genome) > 0
     assert all(c.same and c.new_score == c.stored_score for c in checks)
-    assert [(c.generation, c.individual_id) for c in checks] == sorted((e.generation, e.individual_id)
-                                                                        for e in with_genome)
 
 
 def test_a_tampered_trial_is_found_and_the_command_fails(tiny_db: Path, tmp_path: Path) -> None:
