@@ -40,7 +40,10 @@ def test_a_network_file_of_the_wrong_topology_is_refused():
 
 
 def test_balancer_survives_pushes_that_topple_the_fixed_pose():
-    report = check_balancer(STRONG, load_balancer(STRONG), trials=20, duration_s=10.0, seed=2024,
+    # In two spawned processes (worker/simulate.py's pool). 6 s, not 10: every fall of these seeds,
+    # with the balancer or the fixed pose, comes before 5.4 s, so the survival figures are those of
+    # 10 s trials (a shorter trial is the start of a longer one) for 60 % of the simulation.
+    report = check_balancer(STRONG, load_balancer(STRONG), trials=20, duration_s=6.0, seed=2024,
                             processes=2)
     assert report["trials"] == 20
     assert report["survival"] >= 0.9
