@@ -25,7 +25,7 @@
 # its cost" (6-29 hours on both cores with nothing else on them). Then export the best of the top deme
 #   demewalk export runs/walker-robust.db --run walker-robust --deme 102 --out common/data/walker-robust.json
 # (choosing it on held-out conditions of another seed than 555, as the walker was), and check the targets with
-#   python -m demewalk.master.robustness measure --genome walker-robust --mu 0.4,0.5,0.7,1.0,1.25,1.6,2.0 \
+#   demewalk robustness measure --genome walker-robust --mu 0.4,0.5,0.7,1.0,1.25,1.6,2.0 \
 #       --steps 31 --out docs/robustness.json
 
 DB=runs/walker-robust.db

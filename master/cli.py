@@ -31,7 +31,7 @@ from typing import Any, Final
 from demewalk.common.argtypes import nonnegative_int, positive_int
 from demewalk.common.cli_args import OneLineParser, config_args, config_from_args
 from demewalk.common.config import ConfigError, RunConfig
-from demewalk.master import archive_cli, campaign_cli, client_cli, genome_cli, run_cli, viz_cli
+from demewalk.master import archive_cli, campaign_cli, client_cli, genome_cli, robustness, run_cli, viz_cli
 from demewalk.master.cli_support import run_command
 from demewalk.master.run_cli import INTERRUPTED
 from demewalk.worker import cli as worker_cli
@@ -113,6 +113,7 @@ def build_parser() -> argparse.ArgumentParser:
     genome_cli.register(sub)
     viz_cli.register(sub)
     archive_cli.register(sub)
+    robustness.register(sub)
     return parser
 
 

@@ -43,6 +43,7 @@ import numpy.typing as npt
 
 from demewalk.common.config import RunConfig, apply_overrides
 from demewalk.common.deme_tests import deme_tests
+from demewalk.master.export import VizError
 
 #: The seed and number of the held-out conditions that judge the issue's targets.
 TARGET_SEED: Final = 555
@@ -176,12 +177,27 @@ def _row(p: Point) -> str:
             f"{p.wall_s:>7.1f} {p.cpu_s:>7.1f}")
 
 
+def _measure_argv(args: argparse.Namespace) -> list[str]:
+    """The measure command's arguments as given, in one canonical order (for the file's record)."""
+    out = ["--genome", args.genome]
+    if args.mu:
+        out += ["--mu", ",".join(f"{m:g}" for m in args.mu)]
+    if args.steps:
+        out += ["--steps", ",".join(str(n) for n in args.steps)]
+    out += ["--conditions", str(args.conditions), "--seed", str(args.seed)]
+    for kv in args.overrides:
+        out += ["--set", kv]
+    if args.out:
+        out += ["--out", args.out]
+    return out
+
+
 def _cmd_measure(args: argparse.Namespace) -> int:
     cfg, genome = _genome(args.genome, args.overrides)
     out = Path(args.out) if args.out else None
     doc = _load_doc(out, args.seed) if out else {}
     load = os.getloadavg()[0]
-    command = " ".join(["nice -n 10 python -m demewalk.master.robustness", *sys.argv[1:]])
+    command = " ".join(["nice -n 10 demewalk robustness measure", *_measure_argv(args)])
     print(f"genome {args.genome} (config {cfg.digest()[:12]}), {args.conditions} held-out conditions of seed "
           f"{args.seed}; load average {load:.2f}")
     print(f"{'kind':>5} {'mu':>5} {'steps':>5} {'dist m':>6} {'test s':>6} {'whole':>6} {'mean s':>7} "
@@ -199,6 +215,8 @@ def _cmd_measure(args: argparse.Namespace) -> int:
             tmp.write_text(json.dumps(doc, indent=1) + "\n")
             tmp.replace(out)
 
+    if args.conditions < cfg.trial.n_trials:  # a point's conditions are its trials, n_trials at a time
+        raise VizError(f"--conditions must be at least trial.n_trials={cfg.trial.n_trials}, got {args.conditions}")
     points = measure(cfg, genome, args.mu, args.steps, args.conditions, args.seed, on_point=show)
     if args.json:
         print(json.dumps([asdict(p) for p in points]))
@@ -241,19 +259,23 @@ def plot(doc: dict[str, Any], out_dir: Path) -> list[Path]:
 
 
 def _cmd_plot(args: argparse.Namespace) -> int:
-    doc = json.loads(Path(args.file).read_text())
+    try:
+        doc = json.loads(Path(args.file).read_text())
+    except (OSError, ValueError) as err:
+        raise VizError(f"cannot read {args.file}: {err}") from None
     if doc.get("format") != FORMAT:
-        raise SystemExit(f"{args.file} is not a {FORMAT} file")
+        raise VizError(f"{args.file} is not a {FORMAT} file")
     for path in plot(doc, Path(args.out_dir)):
         print(path)
     return 0
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """`python -m demewalk.master.robustness measure|plot ...`."""
-    parser = argparse.ArgumentParser(prog="python -m demewalk.master.robustness", description=__doc__.split("\n")[0])
-    sub = parser.add_subparsers(dest="command", required=True)
-    p = sub.add_parser("measure", help="survival across floors and walk lengths, as a table and JSON")
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add `robustness measure|plot` to demewalk's command line."""
+    top = sub.add_parser("robustness", help="a walker's whole-task survival across floors and walk lengths, on "
+                         "held-out conditions: measure (a table and JSON), plot (docs/results.md's two plots)")
+    rsub = top.add_subparsers(dest="robustness_command", required=True)
+    p = rsub.add_parser("measure", help="survival across floors and walk lengths, as a table and JSON")
     p.add_argument("--genome", default="walker", help="controller file or name ('walker', 'walker-robust'), or 'zero'")
     p.add_argument("--mu", type=_floats, default=[], metavar="LIST", help="floor frictions, e.g. 0.3,0.81,2.0")
     p.add_argument("--steps", type=_ints, default=[], metavar="LIST", help="middle step counts (odd), e.g. 3,5,31")
@@ -264,12 +286,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="change a field of the genome's config (repeatable)")
     p.set_defaults(func=_cmd_measure)
-    p = sub.add_parser("plot", help="draw the two plots of docs/results.md from a measurement file")
+    p = rsub.add_parser("plot", help="draw the two plots of docs/results.md from a measurement file")
     p.add_argument("file")
     p.add_argument("--out-dir", default="docs/img")
     p.set_defaults(func=_cmd_plot)
-    args = parser.parse_args(argv)
-    return int(args.func(args))
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """`demewalk robustness measure|plot ...`, also `python -m demewalk.master.robustness measure|plot ...`."""
+    from demewalk.common.cli_args import OneLineParser
+    from demewalk.master.cli_support import run_command
+
+    parser = OneLineParser(prog="demewalk")
+    register(parser.add_subparsers(dest="command", required=True))
+    return run_command(parser.parse_args(["robustness", *(sys.argv[1:] if argv is None else argv)]))
 
 
 if __name__ == "__main__":

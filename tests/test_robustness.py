@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -70,3 +71,16 @@ def test_the_plots_are_drawn_from_the_file(tmp_path):
     for name in ("robustness-friction.png", "robustness-steps.png"):
         png = (tmp_path / "img" / name).read_bytes()
         assert png[:8] == b"\x89PNG\r\n\x1a\n" and 5_000 < len(png) < 200_000
+
+
+def test_bad_input_is_one_line(tmp_path: Path, capsys) -> None:
+    """demewalk robustness: a file that is not a measurement, or too few conditions, is one line and code 2."""
+    other = tmp_path / "other.json"
+    other.write_text('{"format": "something else"}')
+    for argv, fragment in ((["plot", str(tmp_path / "missing.json")], "cannot read"),
+                           (["plot", str(other)], "is not a"),
+                           (["measure", "--genome", "zero", "--mu", "0.81", "--conditions", "2"],
+                            "at least trial.n_trials")):
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert len(err.strip().splitlines()) == 1 and fragment in err and "Traceback" not in err, err

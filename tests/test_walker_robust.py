@@ -1,6 +1,6 @@
 """Issue 28's targets for walker-robust (common/data/walker-robust.json), on held-out conditions.
 
-20 conditions of seed 555 a point, measured as `python -m demewalk.master.robustness measure` measures
+20 conditions of seed 555 a point, measured as `demewalk robustness measure` measures
 them (the paper's task with nothing drawn but its push and stance). Skipped while the walker is not
 shipped. By the CPU the shipped walker's points took (docs/robustness.json, cpu_s), they will cost
 about 160 s of one core, which the suite's budget must make room for when it ships.
