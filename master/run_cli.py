@@ -135,9 +135,9 @@ def register(sub: Subparsers) -> None:
                         "the stored config, --config FILE replaces it")
     p.add_argument("--lease", type=positive_float, default=DEFAULT_LEASE_S, metavar="S",
                    help=f"seconds before a silent worker's job is re-issued (default {DEFAULT_LEASE_S:g})")
-    p.add_argument("--seed-from", action="append", default=[], metavar="FILE|walker",
-                   help="start a new run from an exported controller (demewalk export) or the shipped walker, "
-                        "in its deme (repeatable)")
+    p.add_argument("--seed-from", action="append", default=[], metavar="FILE|walker|walker-robust",
+                   help="start a new run from an exported controller (demewalk export) or a shipped walker "
+                        "('walker', 'walker-robust'), in its deme (repeatable)")
     spot_args(p)
     config_args(p)
     p.set_defaults(func=_cmd_run)

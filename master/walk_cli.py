@@ -213,8 +213,8 @@ def _walk_source(p: argparse.ArgumentParser) -> None:
     p.add_argument("db", nargs="?", metavar="DB", help="the run's SQLite database (or give --controller)")
     p.add_argument("--run", metavar="NAME", help="run name inside the file (default: its only run)")
     p.add_argument("--controller", action="append", default=[], metavar="FILE",
-                   help="an exported controller (demewalk export), or 'walker' for the shipped walker, instead of "
-                        "a database")
+                   help="an exported controller (demewalk export), or 'walker' (the shipped walker) or "
+                        "'walker-robust' (issue 28's, once shipped), instead of a database")
     p.add_argument("--seed", type=int, metavar="S",
                    help="with --controller: the trial condition (default: the file's first trial seed)")
     p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest="overrides",
