@@ -2,18 +2,22 @@
 workers run a short run to the end while a worker container is killed and the master container is
 stopped mid-generation; the stored history equals a single-process run's, and it outlives `down`.
 
-Needs the image (deploy/build-image.sh) and a Docker daemon (deploy/start-dockerd.sh). Compose v2
-(`docker compose`) is used where it is installed, else v1 (`docker-compose`); COMPOSE overrides.
+The cluster scenario runs once with Compose v1 and once with Compose v2: v1 is `docker-compose`
+(Debian 12's 1.29), v2 is `docker compose`, installed or fetched into build/compose-v2 by
+deploy/get-compose-v2.sh. A check fails when either is missing. Needs the image
+(deploy/build-image.sh) and a Docker daemon (deploy/start-dockerd.sh).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import shlex
 import shutil
 import subprocess
 import time
 from collections.abc import Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
@@ -38,24 +42,56 @@ IMAGE = "demewalk:latest"
 OTHER_IMAGE = "demewalk:other-version"
 
 
-def _compose_cmd() -> list[str]:
-    if os.environ.get("COMPOSE"):
-        return shlex.split(os.environ["COMPOSE"])
-    if subprocess.run(["docker", "compose", "version"], capture_output=True).returncode == 0:
-        return ["docker", "compose"]
-    if shutil.which("docker-compose"):
-        return ["docker-compose"]
-    pytest.fail("neither `docker compose` (v2) nor `docker-compose` (v1) is installed")
+#: Where deploy/get-compose-v2.sh puts Compose v2: a Docker client config whose cli-plugins/ has it.
+COMPOSE_V2_CONFIG = ROOT / "build" / "compose-v2" / "docker"
+
+
+@dataclass(frozen=True)
+class Compose:
+    """One Compose command line and the environment it needs."""
+
+    argv: tuple[str, ...]
+    env: dict[str, str] = field(default_factory=dict)
+    major: str = ""
+
+    def version(self) -> str | None:
+        out = subprocess.run([*self.argv, "version", "--short"], capture_output=True, text=True,
+                             env={**os.environ, **self.env})
+        return out.stdout.strip() if out.returncode == 0 else None
+
+
+def composes() -> dict[str, Compose]:
+    """The installed Compose of each major version ("v1", "v2"), first found first: `docker-compose`,
+    `docker compose`, then deploy/get-compose-v2.sh's plugin."""
+    found: dict[str, Compose] = {}
+    candidates = [Compose(("docker-compose",)), Compose(("docker", "compose")),
+                  Compose(("docker", "compose"), {"DOCKER_CONFIG": str(COMPOSE_V2_CONFIG)})]
+    for c in candidates:
+        if shutil.which(c.argv[0]) and (v := c.version()):
+            major = f"v{v.split('.')[0]}"
+            found.setdefault(major, dataclasses.replace(c, major=major))
+    return found
+
+
+@pytest.fixture(scope="module", params=["v1", "v2"])
+def compose(request: pytest.FixtureRequest) -> Compose:
+    got = composes().get(request.param)
+    if got is None:
+        hint = "apt-get install docker-compose" if request.param == "v1" else "deploy/get-compose-v2.sh"
+        pytest.fail(f"no Compose {request.param} installed ({hint})")
+    where = "".join(f"{k}={v} " for k, v in got.env.items())
+    log(f"compose {request.param}: {where}{shlex.join(got.argv)} {got.version()}")
+    return got
 
 
 class Cluster:
     """One compose project (its own name, port and volume), driven with the compose command."""
 
-    def __init__(self, project: str, port: int, *overrides: Path) -> None:
+    def __init__(self, compose: Compose, project: str, port: int, *overrides: Path) -> None:
         self.project, self.port = project, port
         files = [COMPOSE_DIR / "compose.yaml", *overrides]
-        self.base = [*_compose_cmd(), "-p", project, *[a for f in files for a in ("-f", str(f))]]
-        self.env = {"DEMEWALK_PORT": str(port), "DW_CHECK_GENERATIONS": str(GENERATIONS)}
+        self.base = [*compose.argv, "-p", project, *[a for f in files for a in ("-f", str(f))]]
+        self.env = {**compose.env, "DEMEWALK_PORT": str(port), "DW_CHECK_GENERATIONS": str(GENERATIONS)}
         self.volume = f"{project}_demewalk-data"
 
     def __call__(self, *args: str, timeout: float = 300, check: bool = True) -> subprocess.CompletedProcess[str]:
@@ -84,8 +120,8 @@ def other_image(image: str) -> str:
 
 
 @pytest.fixture
-def cluster(image: str) -> Iterator[Cluster]:
-    c = Cluster(f"dwcheck{os.getpid()}", free_port(), CHECKS / "compose.check.yaml")
+def cluster(image: str, compose: Compose) -> Iterator[Cluster]:
+    c = Cluster(compose, f"dwcheck{os.getpid()}{compose.major}", free_port(), CHECKS / "compose.check.yaml")
     try:
         yield c
     finally:
@@ -100,14 +136,12 @@ def test_compose_files_agree_with_the_check_config() -> None:
     assert tuple(argv[i + 1] for i, a in enumerate(argv) if a == "--set") == CHECK_SETS
 
 
-def test_compose_config_parses_with_every_installed_compose() -> None:
-    cmds = [c for c in (["docker-compose"], ["docker", "compose"])
-            if subprocess.run([*c, "version"], capture_output=True).returncode == 0]
-    assert cmds, "no compose installed"
-    for cmd in cmds:
-        out = sh([*cmd, "-f", str(COMPOSE_DIR / "compose.yaml"), "config", "-q"], check=False)
-        assert out.returncode == 0, f"{shlex.join(cmd)}: {out.stderr}"
-    log(f"compose.yaml parses with: {', '.join(shlex.join(c) for c in cmds)}")
+def test_compose_config_parses_with_both_compose_versions(compose: Compose) -> None:
+    for files in (["compose.yaml"], ["compose.yaml", "../checks/compose.check.yaml"],
+                  ["compose.yaml", "../checks/compose.readonly.yaml"]):
+        argv = [*compose.argv, *[a for f in files for a in ("-f", str(COMPOSE_DIR / f))], "config", "-q"]
+        out = sh(argv, check=False, env=compose.env)
+        assert out.returncode == 0 and out.stderr.strip() == "", f"{shlex.join(argv)}: {out.stderr}"
 
 
 def test_compose_run_survives_kills_and_equals_a_single_process_run(cluster: Cluster, reference: Reference,
@@ -161,7 +195,7 @@ def test_compose_run_survives_kills_and_equals_a_single_process_run(cluster: Clu
     log(f"compose: the volume's run equals the single-process run ({time.monotonic() - t0:.0f} s in all)")
 
 
-def test_master_refuses_a_missing_or_read_only_volume(image: str) -> None:
+def test_master_refuses_a_missing_or_read_only_volume(image: str, compose: Compose) -> None:
     # Without the volume: the run would vanish with the container.
     out = sh(["docker", "run", "--rm", image, "master", "--db", "/data/demewalk.db",
               "--connect", "tcp/router:7447"], check=False, timeout=60)
@@ -170,7 +204,7 @@ def test_master_refuses_a_missing_or_read_only_volume(image: str) -> None:
     assert "/data is not a mounted volume" in line, line
 
     # compose.yaml with the volume read-only: one line, and nothing written to the volume.
-    c = Cluster(f"dwcheckro{os.getpid()}", free_port(), CHECKS / "compose.readonly.yaml")
+    c = Cluster(compose, f"dwcheckro{os.getpid()}{compose.major}", free_port(), CHECKS / "compose.readonly.yaml")
     try:
         got = c("run", "--rm", "--no-deps", "master", check=False, timeout=120)
         assert got.returncode == 2, (got.returncode, got.stdout, got.stderr)
