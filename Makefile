@@ -18,9 +18,9 @@ run: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
-# The deployments run for real (deploy/README.md): the image, a compose cluster, a Slurm job, the
-# Kubernetes schemas, systemd-analyze. Needs root, Docker, Slurm, debootstrap (.ci/run installs
-# them); kept out of `make test`. IMAGE_OPTS: deploy/build-image.sh's (--base python:3.11-slim
+# The deployments run for real (deploy/README.md): the image, a compose cluster (Compose v1 and v2),
+# a Slurm job, the Kubernetes schemas, the systemd units (systemd-analyze, and run in a container).
+# Needs root, Docker, Slurm, debootstrap (.ci/run installs them); kept out of `make test`. IMAGE_OPTS: deploy/build-image.sh's (--base python:3.11-slim
 # where a registry can be reached).
 IMAGE_OPTS ?= --local-base
 image: $(STAMP)
@@ -28,6 +28,7 @@ image: $(STAMP)
 	deploy/build-image.sh $(IMAGE_OPTS)
 
 deploy-check: image
+	deploy/get-compose-v2.sh
 	$(BIN)/python -c 'import kubernetes_validate' 2>/dev/null || $(BIN)/pip install --quiet 'kubernetes-validate>=1.35,<2'
 	$(BIN)/python -m pytest -q -s -rs -p no:cacheprovider deploy/checks
 

@@ -5,7 +5,9 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 need=()
 command -v dockerd >/dev/null || need+=(docker.io)
-command -v docker-compose >/dev/null || docker compose version >/dev/null 2>&1 || need+=(docker-compose)
+# Compose v1 is Debian 12's docker-compose; v2 comes from Debian 13 (make deploy-check runs deploy/get-compose-v2.sh).
+command -v docker-compose >/dev/null || need+=(docker-compose)
+command -v dpkg-deb >/dev/null && [ -r /usr/share/keyrings/debian-archive-keyring.gpg ] || need+=(dpkg debian-archive-keyring)
 command -v debootstrap >/dev/null || need+=(debootstrap)
 command -v slurmctld >/dev/null || need+=(slurm-wlm)
 command -v systemd-analyze >/dev/null || need+=(systemd)

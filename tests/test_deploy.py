@@ -313,6 +313,11 @@ def test_systemd_units() -> None:
     assert "demewalk-router.service" in master["Unit"]["After"]
     assert "143" in master["Service"]["SuccessExitStatus"].split(), "a stop (SIGTERM, exit 143) is no failure"
     assert parsed["demewalk-worker@.service"].connect == [f"tcp/router.example.org:{DEFAULT_PORT}"]
+    # A system user has no home: numba's cache must be a directory the unit brings (else every import
+    # of a compiled kernel fails), and the user that deploy/checks/test_systemd.py runs them as has none.
+    for name, unit in units.items():
+        service = unit["Service"]
+        assert service["Environment"] == f"NUMBA_CACHE_DIR=%C/{service['CacheDirectory']}/numba", name
 
 
 # -- Dockerfile -----------------------------------------------------------------------------------
@@ -362,7 +367,8 @@ def test_dockerfile_installs_from_the_wheelhouse_alone() -> None:
 
 def test_build_script_and_entrypoint_are_valid_shell() -> None:
     for script, shell in ((DEPLOY / "build-image.sh", "bash"), (DEPLOY / "start-dockerd.sh", "bash"),
-                          (DEPLOY / "ci.sh", "bash"), (DEPLOY / "entrypoint.sh", "sh")):
+                          (DEPLOY / "ci.sh", "bash"), (DEPLOY / "entrypoint.sh", "sh"),
+                          (DEPLOY / "get-compose-v2.sh", "bash"), (DEPLOY / "checks" / "systemd-image.sh", "bash")):
         out = subprocess.run([shell, "-n", str(script)], capture_output=True, text=True, timeout=30)
         assert out.returncode == 0, f"{script.name}: {out.stderr}"
 

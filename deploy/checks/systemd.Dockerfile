@@ -7,10 +7,12 @@ ARG APP=demewalk:latest
 FROM ${APP} AS app
 
 FROM ${BASE}
-# The venv's scripts name /opt/demewalk/venv (where the image made it); the units name .venv.
+# The venv's scripts name /opt/demewalk/venv (where the image made it); the units name .venv. The
+# units' user is made as Debian's adduser --system makes one: no home, so the units must bring every
+# directory they write (the database's, numba's cache).
 COPY --from=app /opt/demewalk/venv /opt/demewalk/venv
 RUN ln -s venv /opt/demewalk/.venv \
- && useradd --system --home-dir /var/lib/demewalk --no-create-home --shell /usr/sbin/nologin demewalk
+ && adduser --system --group --no-create-home --home /nonexistent demewalk
 COPY systemd/*.service /etc/systemd/system/
 COPY checks/systemd-check.conf /etc/systemd/system/demewalk-master.service.d/check.conf
 # The worker's instance is the router's host: here the same container.

@@ -148,6 +148,15 @@ def machine(systemd_image: str) -> Iterator[tuple[Machine, int]]:
 def test_units_run_a_run_under_systemd_and_it_equals_a_single_process_run(
         machine: tuple[Machine, int], reference: Reference, tmp_path: Path) -> None:
     m, port = machine
+    try:
+        _run_under_systemd(m, port, reference, tmp_path)
+    except AssertionError as e:
+        tails = "\n".join(f"--- journal of {u}:\n" + "\n".join(m.journal(u).splitlines()[-15:])
+                          for u in (ROUTER, MASTER, WORKER))
+        raise AssertionError(f"{e}\n{tails}") from e
+
+
+def _run_under_systemd(m: Machine, port: int, reference: Reference, tmp_path: Path) -> None:
     t0 = time.monotonic()
 
     def booted() -> str | None:
