@@ -17,12 +17,20 @@ RUN python3 -m venv /opt/demewalk/venv \
 COPY build/dist /dist
 RUN /opt/demewalk/venv/bin/pip install --no-cache-dir --no-index --no-deps /dist/demewalk-*.whl \
  && /opt/demewalk/venv/bin/demewalk --help >/dev/null
+# numba compiles the kernels on first use, some 20 s of CPU in every new container; a tiny run here
+# compiles them once into a cache that the image keeps. A machine of another CPU model misses it
+# and compiles as before (numba keys its cache on the CPU).
+RUN NUMBA_CACHE_DIR=/opt/demewalk/numba-cache /opt/demewalk/venv/bin/demewalk run --single-process \
+      --db /tmp/warm-up.db --generations 1 --set evolution.deme_size=2 --set evolution.max_alive=2 \
+      --set trial.n_trials=1 >/dev/null \
+ && rm -f /tmp/warm-up.db*
 
 FROM ${BASE}
 COPY --from=build /opt/demewalk/venv /opt/demewalk/venv
 COPY deploy/entrypoint.sh /usr/local/bin/demewalk-entrypoint
+COPY --from=build /opt/demewalk/numba-cache /opt/demewalk/numba-cache
 ENV PATH=/opt/demewalk/venv/bin:$PATH
-# numba compiles the actuator kernel on first use; a writable cache keeps later starts fast.
-ENV NUMBA_CACHE_DIR=/tmp/numba-cache
+# The compiled kernels (numba needs its cache directory writable, as it is for the image's root).
+ENV NUMBA_CACHE_DIR=/opt/demewalk/numba-cache
 WORKDIR /opt/demewalk
 ENTRYPOINT ["demewalk-entrypoint"]

@@ -46,7 +46,9 @@ t0=$SECONDS
 mkdir -p build/wheelhouse
 rm -rf build/dist build/wheelhouse/demewalk-*.whl
 # setuptools' warnings about data folders are noise here: the log is shown only on a failure.
-if ! "$PYTHON" -m pip wheel --quiet --wheel-dir build/wheelhouse --find-links build/wheelhouse . \
+# SOURCE_DATE_EPOCH: the wheel's own entries get a fixed time, so the same code makes the same wheel
+# byte for byte, and a rebuild reuses demewalk's layer (and the compiled kernels') too.
+if ! SOURCE_DATE_EPOCH=946684800 "$PYTHON" -m pip wheel --quiet --wheel-dir build/wheelhouse --find-links build/wheelhouse . \
     >build/wheelhouse.log 2>&1; then
   grep -v "WARNING: Location" build/wheelhouse.log >&2
   echo "build-image: pip wheel failed (log above, and in build/wheelhouse.log)" >&2
@@ -56,7 +58,7 @@ mkdir build/dist
 mv build/wheelhouse/demewalk-*.whl build/dist/
 # pip writes the reused wheels again, and the classic builder's cache key of a COPY counts file
 # times: one fixed time lets a rebuild reuse the dependencies' layer while their wheels are the same.
-touch -m -d "2000-01-01 00:00:00 UTC" build/wheelhouse build/wheelhouse/*.whl
+touch -m -d "2000-01-01 00:00:00 UTC" build/wheelhouse build/wheelhouse/*.whl build/dist build/dist/*.whl
 echo "build-image: wheels in build/wheelhouse and build/dist: $(ls build/wheelhouse | wc -l) + 1, $(du -sh build/wheelhouse | cut -f1), $((SECONDS - t0)) s"
 [ "$WHEELS_ONLY" = 1 ] && exit 0
 

@@ -350,12 +350,15 @@ def test_dockerfile_installs_from_the_wheelhouse_alone() -> None:
     assert build["FROM"] == ["${BASE} AS build"] and image["FROM"] == ["${BASE}"]
     wheels, dist = [c.split() for c in build["COPY"]]
     assert [wheels[0], dist[0]] == ["build/wheelhouse", "build/dist"], build["COPY"]
-    deps, own = build["RUN"]
+    deps, own, warm_up = build["RUN"]
+    assert "NUMBA_CACHE_DIR=/opt/demewalk/numba-cache" in warm_up and "--single-process" in warm_up, warm_up
     assert "--no-index" in deps and f"--find-links {wheels[1]} {wheels[1]}/*.whl" in deps, deps
     assert "--no-index --no-deps" in own and f"{dist[1]}/demewalk-*.whl" in own, own
     assert not any(re.search(r"(-e|--editable)\b", run) for run in build["RUN"])
     assert image["COPY"][0].split() == ["--from=build", "/opt/demewalk/venv", "/opt/demewalk/venv"]
     assert "RUN" not in image, "the image is the venv and the entrypoint, nothing run on top"
+    assert image["COPY"][2].split() == ["--from=build", "/opt/demewalk/numba-cache", "/opt/demewalk/numba-cache"]
+    assert "NUMBA_CACHE_DIR=/opt/demewalk/numba-cache" in image["ENV"], image["ENV"]
     (entry,) = image["ENTRYPOINT"]
     (_, src, dest) = ["", *image["COPY"][1].split()]
     assert entry == f'["{Path(dest).name}"]' and (ROOT / src).is_file()

@@ -27,11 +27,16 @@ if ! docker image inspect "$BASE" >/dev/null 2>&1; then
   echo "systemd-image: $BASE made in $((SECONDS - t0)) s"
 fi
 t0=$SECONDS
+previous=$(docker image inspect -f '{{.Id}}' "$TAG" 2>/dev/null || true)
 # The classic builder (like deploy/build-image.sh): it never pulls a base it already has.
 if ! env DOCKER_BUILDKIT=0 docker build --quiet -f checks/systemd.Dockerfile --build-arg "BASE=$BASE" \
     --build-arg "APP=$APP" -t "$TAG" . >/tmp/demewalk-systemd-build.log 2>&1; then
   cat /tmp/demewalk-systemd-build.log >&2
   echo "systemd-image: docker build failed (log above)" >&2
   exit 1
+fi
+# The image the tag named before goes once replaced (most of a GB), unless a container uses it.
+if [ -n "$previous" ] && [ "$previous" != "$(docker image inspect -f '{{.Id}}' "$TAG")" ]; then
+  docker rmi "$previous" >/dev/null 2>&1 || true
 fi
 echo "systemd-image: $TAG built in $((SECONDS - t0)) s"

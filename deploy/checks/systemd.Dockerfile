@@ -13,6 +13,9 @@ FROM ${BASE}
 COPY --from=app /opt/demewalk/venv /opt/demewalk/venv
 RUN ln -s venv /opt/demewalk/.venv \
  && adduser --system --group --no-create-home --home /nonexistent demewalk
+# The kernels the image compiled (deploy/Dockerfile), where the units' NUMBA_CACHE_DIR is: as on a
+# machine where the units ran before. The empty directory works too, only some 20 s of CPU slower.
+COPY --from=app --chown=demewalk:demewalk /opt/demewalk/numba-cache /var/cache/demewalk/numba
 COPY systemd/*.service /etc/systemd/system/
 COPY checks/systemd-check.conf /etc/systemd/system/demewalk-master.service.d/check.conf
 # The worker's instance is the router's host: here the same container.
