@@ -21,8 +21,10 @@ DEMEWALK = str(Path(sys.executable).with_name("demewalk"))
 #: The check runs' config: one deme of 20 (of at most 20), two trials each, every genome kept (for the comparison).
 CHECK_SETS = ("evolution.deme_size=20", "evolution.max_alive=20", "trial.n_trials=2", "seed=4242",
               "evolution.genome_retention=all")
-#: Generations of every check run (and of the reference).
-GENERATIONS = 3
+#: Generations of every check run (and of the reference): four, so that a stop mid-run (mid_run) has
+#: a whole generation after it; with three and the kernels' compile gone from the image, the third
+#: generation was the one caught, and the run could end before the stop reached it.
+GENERATIONS = 4
 T = TypeVar("T")
 
 
@@ -66,6 +68,17 @@ def status(port: int, host: str = "127.0.0.1") -> dict[str, object] | None:
     if out.returncode != 0 or not out.stdout.strip():
         return None
     return dict(json.loads(out.stdout.strip().splitlines()[-1]))
+
+
+def mid_run(s: dict[str, object] | None) -> dict[str, object] | None:
+    """s (a status) if it shows the run mid-generation with at least one generation to go after the
+    one in flight, so that a stop sent now cannot find the run already ended; None if not yet. An
+    AssertionError once the run is past that window."""
+    if s is None:
+        return None
+    gen = int(str(s["generation"]))
+    assert gen <= GENERATIONS - 2, f"the run was at generation {gen} of {GENERATIONS} before a status showed it mid-run"
+    return s if gen >= 1 and int(str(s["jobs_in_flight"])) > 0 else None
 
 
 class Reference:

@@ -31,6 +31,7 @@ from deploy.checks.support import (
     assert_same_history,
     free_port,
     log,
+    mid_run,
     sh,
     status,
     wait_until,
@@ -166,13 +167,13 @@ def test_compose_run_survives_kills_and_equals_a_single_process_run(cluster: Clu
     def mid_generation() -> dict[str, object] | None:
         st, code = cluster.state(master)
         assert st in ("running", "restarting") or code == 0, sh(["docker", "logs", master]).stderr[-2000:]
-        s = status(cluster.port)
-        return s if s and int(s["generation"]) >= 1 and int(s["jobs_in_flight"]) > 0 else None
+        return mid_run(status(cluster.port))
 
-    mid = wait_until("the master mid-generation (generation >= 1, jobs in flight)", mid_generation, 600, 0.5)
+    mid = wait_until("the master mid-run (generation 1 or later, jobs in flight)", mid_generation, 600, 0.5)
     log(f"compose: stop the master mid-generation ({mid['generation']}, {mid['jobs_in_flight']} in flight)")
     cluster("stop", "master", timeout=120)
-    assert cluster.state(master) == ("exited", 143), "SIGTERM is a clean stop: exit code 143"
+    stopped = cluster.state(master)
+    assert stopped == ("exited", 143), f"SIGTERM is a clean stop: exit code 143, not {stopped}"
     cluster("start", "master")
 
     def done() -> bool | None:

@@ -30,6 +30,7 @@ from deploy.checks.support import (
     free_port,
     have,
     log,
+    mid_run,
     sh,
     status,
     wait_until,
@@ -141,9 +142,7 @@ def test_batch_job_runs_to_the_end_and_a_cancelled_one_resumes_identical(slurm: 
     # 2. A job cancelled mid-generation, then the same submission again.
     port = free_port()
     job = slurm.submit("resumed", port, data / "resumed.db")
-    wait_until("job's master mid-generation",
-               lambda: (s if (s := status(port)) and int(s["generation"]) >= 1 and int(s["jobs_in_flight"]) > 0
-                        else None), 600, 0.5)
+    wait_until("job's master mid-run (generation 1 or later, jobs in flight)", lambda: mid_run(status(port)), 600, 0.5)
     slurm("scancel", str(job))
     info = slurm.wait_ended(job, 120)
     assert info["JobState"] == "CANCELLED", info

@@ -29,6 +29,7 @@ from deploy.checks.support import (
     assert_same_history,
     free_port,
     log,
+    mid_run,
     sh,
     status,
     wait_until,
@@ -184,10 +185,9 @@ def _run_under_systemd(m: Machine, port: int, reference: Reference, tmp_path: Pa
     def mid_generation() -> dict[str, object] | None:
         u = m.unit(MASTER)
         assert u["ActiveState"] == "active", (u, m.journal(MASTER)[-2000:])
-        s = status(port)
-        return s if s and int(s["generation"]) >= 1 and int(s["jobs_in_flight"]) > 0 else None
+        return mid_run(status(port))
 
-    mid = wait_until("the master mid-generation (generation >= 1, jobs in flight)", mid_generation, 600, 0.5)
+    mid = wait_until("the master mid-run (generation 1 or later, jobs in flight)", mid_generation, 600, 0.5)
     log(f"systemd: systemctl stop the master mid-generation ({mid['generation']}, {mid['jobs_in_flight']} in flight)")
     m("systemctl", "stop", MASTER, timeout=120)
     stopped = m.unit(MASTER)
