@@ -90,8 +90,15 @@ build=(env DOCKER_BUILDKIT=0 docker build --quiet -f deploy/Dockerfile --build-a
 # The images these tags named before are removed once replaced (each is most of a GB); one still
 # in use (a container, or another image built on it) stays.
 previous=$(docker image inspect -f '{{.Id}}' "${TAG%:*}:build-stage" "$TAG" 2>/dev/null || true)
-"${build[@]}" --target build -t "${TAG%:*}:build-stage" . >/dev/null
-"${build[@]}" -t "$TAG" . >/dev/null
+# The builder's output (and its notice that the classic builder is deprecated) only on a failure.
+for target in build image; do
+  if [ "$target" = build ]; then args=(--target build -t "${TAG%:*}:build-stage"); else args=(-t "$TAG"); fi
+  if ! "${build[@]}" "${args[@]}" . >build/docker-build.log 2>&1; then
+    cat build/docker-build.log >&2
+    echo "build-image: docker build failed (log above, and in build/docker-build.log)" >&2
+    exit 1
+  fi
+done
 current=$(docker image inspect -f '{{.Id}}' "${TAG%:*}:build-stage" "$TAG")
 for id in $previous; do
   case "$current" in *"$id"*) ;; *) docker rmi "$id" >/dev/null 2>&1 || true ;; esac
