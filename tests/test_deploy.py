@@ -313,6 +313,11 @@ def test_systemd_units() -> None:
     assert "demewalk-router.service" in master["Unit"]["After"]
     assert "143" in master["Service"]["SuccessExitStatus"].split(), "a stop (SIGTERM, exit 143) is no failure"
     assert parsed["demewalk-worker@.service"].connect == [f"tcp/router.example.org:{DEFAULT_PORT}"]
+    # A system user has no home: numba's cache must be a directory the unit brings (else every import
+    # of a compiled kernel fails), and the user that deploy/checks/test_systemd.py runs them as has none.
+    for name, unit in units.items():
+        service = unit["Service"]
+        assert service["Environment"] == f"NUMBA_CACHE_DIR=%C/{service['CacheDirectory']}/numba", name
 
 
 # -- Dockerfile -----------------------------------------------------------------------------------
@@ -345,12 +350,15 @@ def test_dockerfile_installs_from_the_wheelhouse_alone() -> None:
     assert build["FROM"] == ["${BASE} AS build"] and image["FROM"] == ["${BASE}"]
     wheels, dist = [c.split() for c in build["COPY"]]
     assert [wheels[0], dist[0]] == ["build/wheelhouse", "build/dist"], build["COPY"]
-    deps, own = build["RUN"]
+    deps, own, warm_up = build["RUN"]
+    assert "NUMBA_CACHE_DIR=/opt/demewalk/numba-cache" in warm_up and "--single-process" in warm_up, warm_up
     assert "--no-index" in deps and f"--find-links {wheels[1]} {wheels[1]}/*.whl" in deps, deps
     assert "--no-index --no-deps" in own and f"{dist[1]}/demewalk-*.whl" in own, own
     assert not any(re.search(r"(-e|--editable)\b", run) for run in build["RUN"])
     assert image["COPY"][0].split() == ["--from=build", "/opt/demewalk/venv", "/opt/demewalk/venv"]
     assert "RUN" not in image, "the image is the venv and the entrypoint, nothing run on top"
+    assert image["COPY"][2].split() == ["--from=build", "/opt/demewalk/numba-cache", "/opt/demewalk/numba-cache"]
+    assert "NUMBA_CACHE_DIR=/opt/demewalk/numba-cache" in image["ENV"], image["ENV"]
     (entry,) = image["ENTRYPOINT"]
     (_, src, dest) = ["", *image["COPY"][1].split()]
     assert entry == f'["{Path(dest).name}"]' and (ROOT / src).is_file()
@@ -362,7 +370,8 @@ def test_dockerfile_installs_from_the_wheelhouse_alone() -> None:
 
 def test_build_script_and_entrypoint_are_valid_shell() -> None:
     for script, shell in ((DEPLOY / "build-image.sh", "bash"), (DEPLOY / "start-dockerd.sh", "bash"),
-                          (DEPLOY / "ci.sh", "bash"), (DEPLOY / "entrypoint.sh", "sh")):
+                          (DEPLOY / "ci.sh", "bash"), (DEPLOY / "entrypoint.sh", "sh"),
+                          (DEPLOY / "get-compose-v2.sh", "bash"), (DEPLOY / "checks" / "systemd-image.sh", "bash")):
         out = subprocess.run([shell, "-n", str(script)], capture_output=True, text=True, timeout=30)
         assert out.returncode == 0, f"{script.name}: {out.stderr}"
 
