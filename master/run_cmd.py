@@ -71,6 +71,7 @@ class RunOutcome:
     run_id: int
     generation: int
     stopped: bool
+    grown: bool = False  # stopped because the walk grew (master/growth.py), not by a signal or a target
 
 
 def _fmt(x: float | None) -> str:
@@ -230,9 +231,14 @@ def _drive(
         print(f"pre-walks: {pw.stored} simulated once and shared ({pw.hinted} ahead of their generation), "
               f"{pw.served} served, {pw.claimed - pw.stored} claimed but not delivered, {pw.rejected} refused",
               file=out)
-    if progress.stopped:
+    grown = progress.grown and not engine.stop.is_set()  # a Ctrl-C at the same time wins: it stops
+    if grown:
+        note = store.config_changes(run_id)[-1].note
+        print(f"the walk grew at generation {progress.generation} ({note.removeprefix('growth: ')}); "
+              "resuming under the grown config", file=out, flush=True)
+    elif progress.stopped:
         print(f"stopped at generation {progress.generation}; run the same command again to resume", file=out)
-    return RunOutcome(Path(store.path), name, run_id, progress.generation, progress.stopped)
+    return RunOutcome(Path(store.path), name, run_id, progress.generation, progress.stopped, grown)
 
 
 @contextlib.contextmanager
@@ -284,6 +290,7 @@ def run_local(
     if name is not None:
         _check_name(name)
     dispatch = _dispatch_options(spot_check, on_mismatch, share_prewalks, trial_jobs)
+    given = tuple(overrides)
     cfg, overrides = _new_file_config(db, cfg, overrides)
     with contextlib.ExitStack() as stack:
         sock = None
@@ -291,10 +298,17 @@ def run_local(
             from demewalk.master.dashboard.server import bind
 
             sock = stack.enter_context(bind(dashboard_port))  # before anything starts: a taken port stops here
-        return _run_local(db, cfg, name=name, generations=generations, processes=processes,
-                          single_process=single_process, overrides=overrides, lease_s=lease_s,
-                          allow_change=allow_change, seed_from=seed_from, evaluations=evaluations, dashboard=sock,
-                          dispatch=dispatch, out=out)
+        while True:
+            outcome = _run_local(db, cfg, name=name, generations=generations, processes=processes,
+                                 single_process=single_process, overrides=overrides, lease_s=lease_s,
+                                 allow_change=allow_change, seed_from=seed_from, evaluations=evaluations,
+                                 dashboard=sock, dispatch=dispatch, out=out)
+            if not outcome.grown:
+                return outcome
+            # The workers and the dispatcher hold the old config's digest: the same run is opened again
+            # on the config the growth stored, with the --set values laid on it, as the same command
+            # given again would open it (a --config file is the walk before the growth: not again).
+            name, cfg, overrides = outcome.run_name, None, given
 
 
 def _run_local(
