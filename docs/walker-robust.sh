@@ -16,10 +16,10 @@
 # - a seed of its own, and everything else the paper's task (payload and latency are not drawn: no
 #   target asks for them, and each would make the friction harder to learn).
 #
-# Every growth stops the master at a generation boundary (the workers hold the old config's digest)
-# and the same command resumes it under the grown config, which the store holds: hence the loop. 14
-# growths take the walk to 31 steps; the loop ends at the budget, a Ctrl-C or an error. Archive and commit
-# every 30 minutes (issue 28's rule): demewalk archive runs/walker-robust.db --out runs/walker-robust.dwa
+# Every growth ends the engine at a generation boundary (the workers hold the old config's digest);
+# `demewalk run` then opens the run again under the grown config, which the store holds, and goes on
+# by itself. 14 growths take the walk to 31 steps. Archive and commit every 30 minutes (issue 28's
+# rule): demewalk archive runs/walker-robust.db --out runs/walker-robust.dwa
 #
 # Its cost, measured on a three-generation trial and estimated from it: docs/results.md, "The run, and
 # its cost" (6-29 hours on both cores with nothing else on them). Then export the best of the top deme
@@ -30,17 +30,6 @@
 
 DB=runs/walker-robust.db
 GENERATIONS=${GENERATIONS:-3000}
-while :; do
-    nice -n 10 .venv/bin/demewalk run --db "$DB" --run walker-robust --seed-from walker --generations "$GENERATIONS" \
-        --set seed=20261228 --set trial.friction_min=0.35 --set trial.friction_max=2.2 \
-        --set evolution.grow_to_middle_steps=31 && break
-    # Stopped: go on only if it stopped to grow (its last config change is a growth at this generation),
-    # not for a Ctrl-C or an error.
-    .venv/bin/python -c "
-import sys
-from demewalk.master.store import Store
-with Store('$DB', create=False) as s:
-    run = s.run_by_name('walker-robust')
-    last = (s.config_changes(run.id) or [None])[-1]
-    sys.exit(0 if last and last.generation == run.generation and last.note.startswith('growth:') else 1)" || break
-done
+exec nice -n 10 .venv/bin/demewalk run --db "$DB" --run walker-robust --seed-from walker --generations "$GENERATIONS" \
+    --processes 2 --set seed=20261228 --set trial.friction_min=0.35 --set trial.friction_max=2.2 \
+    --set evolution.grow_to_middle_steps=31

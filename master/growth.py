@@ -27,8 +27,9 @@ of the longer walk, until it has grow_to_middle_steps. The rule, a pure function
   master that dies between a generation's commit and its growth grows at its restart: the rule
   reads the store only.
 * **Then.** The transports carry the run's config digest, fixed for a master's life, so the engine
-  stops at a growth (RunProgress.grown) and the same command resumes the run under the grown
-  config, which the store now holds. `demewalk run` and `demewalk campaign` resume on the stored
+  stops at a growth (RunProgress.grown). `demewalk run` then opens the run again under the grown
+  config, which the store now holds, and goes on by itself (master/run_cmd.run_local); for
+  `demewalk master` and `demewalk campaign` the same command resumes it. `demewalk run` and `demewalk campaign` resume on the stored
   config when no --config is given; --set values laid on it must not name the walk's length.
 
 Why grow the walk rather than evolve on the paper's walk alone, or start on the long one: a
