@@ -29,8 +29,9 @@ of the longer walk, until it has grow_to_middle_steps. The rule, a pure function
 * **Then.** The transports carry the run's config digest, fixed for a master's life, so the engine
   stops at a growth (RunProgress.grown). `demewalk run` then opens the run again under the grown
   config, which the store now holds, and goes on by itself (master/run_cmd.run_local); for
-  `demewalk master` and `demewalk campaign` the same command resumes it. `demewalk run` and `demewalk campaign` resume on the stored
-  config when no --config is given; --set values laid on it must not name the walk's length.
+  `demewalk master` (and a campaign's run) the same command resumes it. `demewalk run` and
+  `demewalk campaign` resume on the stored config when no --config is given; --set values laid on
+  it must not name the walk's length.
 
 Why grow the walk rather than evolve on the paper's walk alone, or start on the long one: a
 walker evolved on three middle steps does not walk far. The shipped walker survives 5 middle steps

@@ -234,8 +234,8 @@ def _drive(
     grown = progress.grown and not engine.stop.is_set()  # a Ctrl-C at the same time wins: it stops
     if grown:
         note = store.config_changes(run_id)[-1].note
-        print(f"the walk grew at generation {progress.generation} ({note.removeprefix('growth: ')}); "
-              "resuming under the grown config", file=out, flush=True)
+        print(f"the walk grew at generation {progress.generation}: {note.removeprefix('growth: ')}",
+              file=out, flush=True)
     elif progress.stopped:
         print(f"stopped at generation {progress.generation}; run the same command again to resume", file=out)
     return RunOutcome(Path(store.path), name, run_id, progress.generation, progress.stopped, grown)
@@ -309,6 +309,7 @@ def run_local(
             # on the config the growth stored, with the --set values laid on it, as the same command
             # given again would open it (a --config file is the walk before the growth: not again).
             name, cfg, overrides = outcome.run_name, None, given
+            print("  going on under the grown config", file=out, flush=True)
 
 
 def _run_local(
@@ -386,7 +387,10 @@ def run_master(
         loop = LoopOptions(generations=generations, lease_s=lease_s, allow_change=allow_change,
                            evaluations=evaluations, dispatch=dispatch)
         with open_session(session_cfg, retry_s=None) as session:
-            return _drive(OpenRun(store, run_id, name, run_cfg), loop, session, contextlib.nullcontext(), out)
+            outcome = _drive(OpenRun(store, run_id, name, run_cfg), loop, session, contextlib.nullcontext(), out)
+    if outcome.grown:  # its workers, wherever they are, hold the old config: a new master serves the new one
+        print("  run the same command again to go on under the grown config", file=out, flush=True)
+    return outcome
 
 
 def write_demo_pictures(outcome: RunOutcome, out: TextIO = sys.stdout) -> tuple[Path, Path]:
