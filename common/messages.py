@@ -9,7 +9,9 @@ from __future__ import annotations
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-PROTOCOL_VERSION = 1
+#: 2: jobs carry their individual's id; a job request may carry results, a job batch their acks
+#: and the ready pre-walks of its jobs' seeds.
+PROTOCOL_VERSION = 2
 N_TRIALS = 5
 #: The most trial seeds one job carries.
 MAX_TRIAL_SEEDS = 64
@@ -32,6 +34,9 @@ class EvalJob(Message):
     genome: bytes
     trial_seeds: tuple[int, ...] = Field(min_length=1, max_length=MAX_TRIAL_SEEDS)
     config_digest: str = Field(min_length=64, max_length=64)
+    #: The engine's individual whose genome this is (the id stored with its evaluation); None for a
+    #: job of no individual (benchmarks, checks). A trial job of split.py keeps its parent's.
+    individual_id: int | None = Field(default=None, ge=0)
 
 
 class TrialResult(Message):

@@ -47,7 +47,7 @@ from demewalk.common.seeding import trial_seeds
 from demewalk.common.zconf import free_port, loopback_endpoint, master_config
 from demewalk.master.bench_master import measure_lifecycle_ms
 from demewalk.master.dispatch import Dispatcher, DispatchOptions
-from demewalk.master.engine import COMMIT_EVERY_S, COMMIT_MAX, job_id_individual
+from demewalk.master.engine import COMMIT_EVERY_S, COMMIT_MAX, individual_of
 from demewalk.master.store import Store
 from demewalk.worker.stand_in import Costs, encode_times
 
@@ -213,17 +213,18 @@ def _jobs(replay: Replay, g: int, jobs: Sequence[ReplayJob], longest_first: bool
                    else (lambda j: j.individual_id))
     return [EvalJob(run_id=replay.run_name, job_id=f"{replay.run_name}:{g}:{j.individual_id}", generation=g,
                     deme=j.deme, genome=encode_times(j.survived_s, n_weights), trial_seeds=j.seeds,
-                    config_digest=digest) for j in order]
+                    config_digest=digest, individual_id=j.individual_id) for j in order]
 
 
 def _commit_all(store: Store, replay: Replay, g: int, results: Iterator[Any], jobs: list[EvalJob]) -> int:
     """Commit the results as the engine does (groups per COMMIT_EVERY_S or COMMIT_MAX); the commits."""
-    deme_of = {j.job_id: j.deme for j in jobs}
+    by_id = {j.job_id: j for j in jobs}
     buffer: list[tuple[int, int, Any]] = []
     last = time.monotonic()
     commits = 0
     for n, res in enumerate(results, start=1):
-        buffer.append((job_id_individual(res.job_id), deme_of[res.job_id], res))
+        job = by_id[res.job_id]
+        buffer.append((individual_of(job), job.deme, res))
         if n == len(jobs) or len(buffer) >= COMMIT_MAX or time.monotonic() - last >= COMMIT_EVERY_S:
             store.add_evaluations(replay.run_id, g, buffer)
             buffer.clear()

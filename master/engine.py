@@ -41,13 +41,15 @@ COMMIT_EVERY_S = 0.05
 COMMIT_MAX = 512
 
 
-def job_id_individual(job_id: str) -> int:
-    """The individual id in an engine job id ("run:generation:individual")."""
-    return int(job_id.rsplit(":", 1)[1])
-
-
 class EngineError(RuntimeError):
     """The run cannot go on as asked (config mismatch, missing results, unresolvable thresholds)."""
+
+
+def individual_of(job: EvalJob) -> int:
+    """The individual id of an engine job (set by Engine._job; every job the engine issues has one)."""
+    if job.individual_id is None:
+        raise EngineError(f"job {job.job_id} carries no individual id")
+    return job.individual_id
 
 
 def resolve_thresholds(cfg: RunConfig) -> tuple[float, ...]:
@@ -198,7 +200,7 @@ class Engine:
         )
         return EvalJob(
             run_id=self.name, job_id=self.job_id(generation, rec.id), generation=generation,
-            deme=rec.deme, genome=rec.genome, trial_seeds=seeds, config_digest=self.digest,
+            deme=rec.deme, genome=rec.genome, trial_seeds=seeds, config_digest=self.digest, individual_id=rec.id,
         )
 
     def pending_jobs(self) -> list[EvalJob]:
@@ -268,7 +270,7 @@ class Engine:
                     ignored += 1  # a duplicate, or a result for someone else's job
                     continue
                 arrived.add(res.job_id)
-                buffer.append((job_id_individual(res.job_id), job.deme, res))
+                buffer.append((individual_of(job), job.deme, res))
                 everything = len(arrived) == len(jobs)
                 if everything or len(buffer) >= COMMIT_MAX or time.monotonic() - last_commit >= COMMIT_EVERY_S:
                     commit()

@@ -26,7 +26,7 @@ from fake_eval import (
 )
 
 from demewalk.common import keys, wire
-from demewalk.common.messages import EvalJob
+from demewalk.common.messages import PROTOCOL_VERSION, EvalJob
 from demewalk.common.protocol import (
     BestGenome,
     DemeStatus,
@@ -297,8 +297,8 @@ def test_status_best_and_discovery_answer_any_client(master) -> None:
         assert str(r.ok.encoding) == "application/json"
         data = json.loads(r.ok.payload.to_string())
         assert data["run_id"] == RUN and data["generation"] == 7 and data["highest_deme"] == 1
-        assert data["demes"][1] == {"protocol": 1, "deme": 1, "occupancy": 12, "threshold": 3.2, "best": 5.0,
-                                    "mean": 3.5}
+        assert data["demes"][1] == {"protocol": PROTOCOL_VERSION, "deme": 1, "occupancy": 12, "threshold": 3.2,
+                                    "best": 5.0, "mean": 3.5}
         assert data["demes"][0]["threshold"] is None
         assert data["config_digest"] == CFG.digest() and data["jobs_in_flight"] == 0
         assert fetch_status(c, RUN).generation == 7

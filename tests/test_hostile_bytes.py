@@ -44,7 +44,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from demewalk.common import keys, wire
-from demewalk.common.messages import EvalJob, EvalResult, TrialResult
+from demewalk.common.messages import PROTOCOL_VERSION, EvalJob, EvalResult, TrialResult
 from demewalk.common.protocol import (
     BestGenome,
     ConfigReply,
@@ -84,7 +84,7 @@ _tree = st.recursive(_scalar, lambda c: st.lists(c, max_size=4) | st.dictionarie
                      max_leaves=10)
 #: A few messages far from the usual sizes: 4 MB of zeros, headers that promise gigabytes, deep nesting.
 _HUGE = (b"\x00" * (4 << 20), b"\xc6\xff\xff\xff\xff" + b"x" * 16, b"\xdd\xff\xff\xff\xff\x90",
-         b"\x91" * 100_000, msgpack.packb({"protocol": 1, "worker_id": "w" * (1 << 20)}))
+         b"\x91" * 100_000, msgpack.packb({"protocol": PROTOCOL_VERSION, "worker_id": "w" * (1 << 20)}))
 
 
 def _packb(obj: Any) -> bytes:

@@ -57,9 +57,10 @@ def _result(job_id: str, seed: int, total: float, worker: str = "w") -> EvalResu
 
 def test_the_merger_puts_an_individual_back_in_seed_order_whatever_order_its_trials_arrive() -> None:
     job = EvalJob(run_id="r", job_id="r:4:17", generation=4, deme=2, genome=b"\0" * 8, trial_seeds=(11, 12, 13),
-                  config_digest="c" * 64)
+                  config_digest="c" * 64, individual_id=17)
     parts = split([job])
     assert [p.job_id for p in parts] == ["r:4:17#0", "r:4:17#1", "r:4:17#2"]
+    assert [p.individual_id for p in parts] == [17, 17, 17]  # what the engine stores its result under
     assert [p.trial_seeds for p in parts] == [(11,), (12,), (13,)]
     totals = [0.1, 0.7, 0.2]
     for order in ([2, 0, 1], [0, 1, 2], [1, 2, 0]):

@@ -20,7 +20,7 @@ DIGEST = "ab" * 32
 def job(i: int = 0) -> EvalJob:
     genome = np.arange(100, dtype="<f4") * (i + 1)
     return EvalJob(run_id="r1", job_id=f"r1:0:{i}", generation=0, deme=2, genome=genome.tobytes(),
-                   trial_seeds=(11, 12, 13), config_digest=DIGEST)
+                   trial_seeds=(11, 12, 13), config_digest=DIGEST, individual_id=i)
 
 
 def result(score: float = 1.5) -> EvalResult:
@@ -37,6 +37,8 @@ def test_job_round_trip_keeps_genome_as_raw_float32_bin() -> None:
     assert isinstance(raw["genome"], bytes)  # msgpack bin, not a list of numbers or base64 text
     assert np.array_equal(np.frombuffer(raw["genome"], "<f4"), np.arange(100, dtype="<f4") * 4)
     assert raw["protocol"] == PROTOCOL_VERSION
+    assert raw["individual_id"] == 3 and wire.decode(wire.encode(j.model_copy(update={"individual_id": None})),
+                                                     EvalJob).individual_id is None
 
 
 def test_result_round_trip_including_nan_score() -> None:
