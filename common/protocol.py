@@ -1,7 +1,8 @@
 """The transport's own messages, besides EvalJob and EvalResult (common.messages).
 
 Exchanges (keys in common/keys.py; all payloads msgpack via common/wire.py except status):
-    worker -> jobs queryable      JobRequest         -> JobBatch (empty when nothing came within wait_s)
+    worker -> jobs queryable      JobRequest         -> JobBatch (empty when nothing came within wait_s;
+                                  (+ its results)       + the results' acks and the jobs' ready pre-walks)
     worker -> results queryable   ResultBatch        -> ResultAck (one status per job id)
     worker -> config queryable    (no payload)       -> ConfigReply
     anyone -> runs/* queryable    (no payload)       -> RunInfo
@@ -25,47 +26,6 @@ from demewalk.common.messages import MAX_TRIAL_SEEDS, EvalJob, EvalResult, Messa
 
 _ID = Field(min_length=1, max_length=200)
 _DIGEST = Field(min_length=64, max_length=64)
-
-
-class JobRequest(Message):
-    """A worker asks for up to `capacity` jobs, and is willing to wait up to wait_s (s) for them."""
-
-    worker_id: str = _ID
-    capacity: int = Field(default=1, ge=0, le=4096)
-    wait_s: float = Field(default=0.0, ge=0.0, le=60.0)
-
-
-class JobBatch(Message):
-    """The jobs leased to the asking worker; empty means none are waiting.
-
-    precompute: trial seeds (under the run's config, config_digest) whose pre-walks this worker is
-    asked to compute and offer while it has no job, claimed for it at the master: the conditions
-    of the next generation, done in this one's idle tail.
-    """
-
-    run_id: str = _ID
-    jobs: tuple[EvalJob, ...] = ()
-    precompute: tuple[int, ...] = Field(default=(), max_length=MAX_TRIAL_SEEDS)
-    config_digest: str = Field(default="", max_length=64)
-
-
-class JobFailure(Message):
-    """A job the worker could not evaluate: the job failed (an exception in its evaluation), or, with
-    incompatible, this worker cannot evaluate any job of the run (it cannot build the run's config:
-    another robot, genome layout or demewalk version), which says nothing about the job."""
-
-    run_id: str = _ID
-    job_id: str = _ID
-    error: str = Field(max_length=4000)
-    incompatible: bool = False
-
-
-class ResultBatch(Message):
-    """Results (and failures) a worker delivers in one query; results are keyed by their job id."""
-
-    worker_id: str = _ID
-    results: tuple[EvalResult, ...] = ()
-    failures: tuple[JobFailure, ...] = ()
 
 
 #: accepted: this copy was taken; duplicate: the job already had a result; unknown-job/unknown-run:
@@ -257,6 +217,64 @@ class PrewalkSnapshot(Message):
             raise ValueError(f"pre-walk of seed {self.seed}: its bytes have digest {got[:12]}, "
                              f"it claims {self.digest[:12]} (damaged, or not this condition's)")
         return bullet
+
+
+class JobFailure(Message):
+    """A job the worker could not evaluate: the job failed (an exception in its evaluation), or, with
+    incompatible, this worker cannot evaluate any job of the run (it cannot build the run's config:
+    another robot, genome layout or demewalk version), which says nothing about the job."""
+
+    run_id: str = _ID
+    job_id: str = _ID
+    error: str = Field(max_length=4000)
+    incompatible: bool = False
+
+
+class ResultBatch(Message):
+    """Results (and failures) a worker delivers in one query; results are keyed by their job id."""
+
+    worker_id: str = _ID
+    results: tuple[EvalResult, ...] = ()
+    failures: tuple[JobFailure, ...] = ()
+
+
+class JobRequest(Message):
+    """A worker asks for up to `capacity` jobs, and is willing to wait up to wait_s (s) for them.
+
+    results, failures: outcomes of this run delivered with the request (as a ResultBatch would
+    carry them), taken as it arrives and acked in the JobBatch that answers it, which saves a
+    query per delivery. prewalks: this worker's evaluator takes shared pre-walks, so the master
+    may send the snapshots it holds for the seeds of the jobs it leases.
+    """
+
+    worker_id: str = _ID
+    capacity: int = Field(default=1, ge=0, le=4096)
+    wait_s: float = Field(default=0.0, ge=0.0, le=60.0)
+    results: tuple[EvalResult, ...] = Field(default=(), max_length=4096)
+    failures: tuple[JobFailure, ...] = Field(default=(), max_length=4096)
+    prewalks: bool = False
+
+    def outcomes(self) -> ResultBatch:
+        """The outcomes it carries, as the ResultBatch they would otherwise travel in."""
+        return ResultBatch(worker_id=self.worker_id, results=self.results, failures=self.failures)
+
+
+class JobBatch(Message):
+    """The jobs leased to the asking worker; empty means none are waiting.
+
+    precompute: trial seeds (under the run's config, config_digest) whose pre-walks this worker is
+    asked to compute and offer while it has no job, claimed for it at the master: the conditions
+    of the next generation, done in this one's idle tail. acks: one status per outcome the request
+    carried (none for those the master did not take: they are sent again). prewalks: snapshots of
+    the leased jobs' seeds that the master holds and has not sent this worker before.
+    """
+
+    run_id: str = _ID
+    jobs: tuple[EvalJob, ...] = ()
+    precompute: tuple[int, ...] = Field(default=(), max_length=MAX_TRIAL_SEEDS)
+    config_digest: str = Field(default="", max_length=64)
+    acks: dict[str, AckStatus] = Field(default_factory=dict)
+    prewalks: tuple[PrewalkSnapshot, ...] = Field(default=(), max_length=4096)
 
 
 class PrewalkRequest(Message):

@@ -270,9 +270,11 @@ def replay_once(replay: Replay, n_workers: int, costs: Costs, opts: DispatchOpti
         cpu = _cpu_s() - cpu0
         pw = disp.prewalk_stats()
         stats = disp.stats()
+        queries = dict(disp.queries)
     db.unlink(missing_ok=True)
     work = one_process_s(replay, costs)
     n_jobs = sum(len(j) for _, j in replay.generations)
+    jobs_done = stats.accepted_total if stats.accepted_total else n_jobs
     return {
         "efficiency": round(work / (n_workers * total), 3),
         "wall_s": round(total, 2),
@@ -281,8 +283,13 @@ def replay_once(replay: Replay, n_workers: int, costs: Costs, opts: DispatchOpti
         "generation_ideal_s_median": round(statistics.median(
             one_process_s(Replay(replay.run_name, replay.cfg, (gj,), replay.walk_s_per_sim_s, replay.db, 0), costs)
             for gj in replay.generations) / n_workers, 3),
-        "jobs_per_s": round((stats.accepted_total if stats.accepted_total else n_jobs) / total, 1),
+        "jobs_per_s": round(jobs_done / total, 1),
         "master_cpu_share": round(cpu / total, 3),
+        # CPU (s) of the master's process per generation and queries per job done: what the master
+        # pays, less dependent on the machine's load than the shares of wall time
+        "master_cpu_s_per_generation": round(cpu / len(walls), 3),
+        "queries_per_job": round(sum(queries.values()) / jobs_done, 2),
+        "queries_by_kind": queries,
         "commits_per_generation": round(commits / len(walls), 1),
         "bytes_per_generation": round((job_bytes + (pw.bytes_out + pw.bytes_in if pw else 0)) / len(walls)),
         "prewalk_bytes_per_generation": round((pw.bytes_out + pw.bytes_in) / len(walls)) if pw else 0,

@@ -7,7 +7,7 @@ ConfigUnavailableError (the job is left to be issued again); one that fails to d
 an evaluator is BadConfigError (the job fails, and the config is not tried again for a minute).
 An evaluator with a share_prewalks(share) method (TrialRunner) is given the run's shared pre-walks
 (worker/shared_prewalks.py), and one with precompute(seeds) computes the pre-walks a master hands
-an idle worker.
+an idle worker; snapshots that came with jobs are stocked with the share of their config.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import importlib
 import logging
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import zenoh
@@ -25,7 +25,7 @@ import zenoh
 from demewalk.common import keys, wire
 from demewalk.common.config import RunConfig
 from demewalk.common.messages import EvalJob, EvalResult
-from demewalk.common.protocol import ConfigReply
+from demewalk.common.protocol import ConfigReply, PrewalkSnapshot
 from demewalk.common.wire import WireError
 from demewalk.worker.shared_prewalks import SharedPrewalks
 
@@ -72,6 +72,7 @@ class EvaluatorCache:
             collections.OrderedDict()
         )
         self._bad: dict[str, tuple[float, str]] = {}  # digest -> (retry after, error)
+        self._shares: dict[str, SharedPrewalks] = {}  # digest -> its evaluator's share
 
     def get(self, run_id: str, digest: str) -> EvaluateFn:
         """The evaluate function for run_id's config of this digest, built on first use.
@@ -102,10 +103,12 @@ class EvaluatorCache:
         closer = getattr(obj, "close", None)
         attach = getattr(obj, "share_prewalks", None)
         if callable(attach) and self.worker_id:
-            attach(SharedPrewalks(self.session, run_id, self.worker_id, self.stop))
+            self._shares[digest] = SharedPrewalks(self.session, run_id, self.worker_id, self.stop)
+            attach(self._shares[digest])
         self._cache[digest] = (fn, closer if callable(closer) else None, obj)
         while len(self._cache) > self.size:
-            _, (_, old_close, _) = self._cache.popitem(last=False)
+            old, (_, old_close, _) = self._cache.popitem(last=False)
+            self._shares.pop(old, None)
             if old_close is not None:
                 old_close()
         log.info("built an evaluator for config %s of run %s", digest[:12], run_id)
@@ -128,6 +131,18 @@ class EvaluatorCache:
                 break
             delay *= 2
         raise ConfigUnavailableError(f"no master answered for config {digest[:12]} of run {run_id}")
+
+    def shares(self, run_id: str) -> bool:
+        """Whether an evaluator built here for this run takes shared pre-walks (then its jobs may
+        come with their snapshots)."""
+        return any(sh.run_id == run_id for sh in self._shares.values())
+
+    def stock(self, snaps: Sequence[PrewalkSnapshot]) -> None:
+        """Hand snapshots that came with jobs to the share of their config (none: they are let go)."""
+        for snap in snaps:
+            share = self._shares.get(snap.config_digest)
+            if share is not None:
+                share.stock(snap)
 
     def precompute(self, run_id: str, digest: str, seeds: tuple[int, ...]) -> bool:
         """Compute and offer these pre-walks with the evaluator of this config; False when it has none
@@ -152,3 +167,4 @@ class EvaluatorCache:
                 except Exception:
                     log.exception("closing an evaluator failed")
         self._cache.clear()
+        self._shares.clear()

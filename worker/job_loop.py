@@ -1,14 +1,17 @@
 """One evaluating process's loop: pull jobs from the masters, evaluate them, deliver the results.
 
 Per process: discover runs (get demewalk/runs/*, or the runs given), long-poll a run's jobs
-queryable, fetch each config once by its digest (worker/evaluators.py keeps the evaluator built
-from it), evaluate, deliver results keyed by job id and retry until the master acks them. A
-process holds its next job while it evaluates one (a prefetch sized to its measured speed, at
-least one; worker/prefetch.py), so it never waits for work while the master has some, and it takes
-no more than that, so work spreads over processes and machines by itself. The loop keeps nothing
-the master cannot lose: a job it dies with, held or under evaluation, is leased to it and issued
-again; a held job past its lease is issued again like any other, and the copy this worker may
-still deliver is acked as a duplicate and dropped. worker/service.py runs the loop in processes.
+queryable, fetch each config once by its digest (worker/evaluators.py keeps the evaluator built from
+it), evaluate, deliver results keyed by job id and retry until the master acks them. Results ride on
+the next job request to their run when one is due (its reply carries their acks, and the ready
+pre-walks of the jobs it leases), which saves the master a query per delivery; those a request did
+not deliver are sent on their own, with retries. A process holds its next job while it evaluates one
+(a prefetch sized to its measured speed, at least one; worker/prefetch.py), so it never waits for
+work while the master has some, and it takes no more than that, so work spreads over processes and
+machines by itself. The loop keeps nothing the master cannot lose: a job it dies with, held or under
+evaluation, is leased to it and issued again; a held job past its lease is issued again like any
+other, and the copy this worker may still deliver is acked as a duplicate and dropped.
+worker/service.py runs the loop in processes.
 """
 
 from __future__ import annotations
@@ -102,6 +105,11 @@ class _RunState:
     cooldown_until: float = 0.0
 
 
+Outcome = EvalResult | JobFailure
+#: The most outcomes one job request carries (the rest go in the next, or on their own).
+MAX_CARRIED = 256
+
+
 @dataclass
 class _Pull:
     """A job request on its way: the master leases the jobs when it answers."""
@@ -114,6 +122,8 @@ class _Pull:
     hints: list[tuple[str, str, tuple[int, ...]]] = field(default_factory=list)
     answered: bool = False
     refused: bool = False
+    carried: list[Outcome] = field(default_factory=list)  # outcomes sent with the request
+    acked: set[str] = field(default_factory=set)  # job ids of those the reply acked
 
 
 @dataclass
@@ -129,8 +139,6 @@ class _Delivery:
     delay: float = 0.2
     replies: list[zenoh.Reply] = field(default_factory=list)
 
-
-Outcome = EvalResult | JobFailure
 
 
 @dataclass
@@ -178,10 +186,12 @@ class WorkerLoop:
         log.info("worker %s serving", self.worker_id)
         try:
             while not self.stop.is_set():
-                if self._held:
-                    self._work_one()
-                elif self._hints:
+                # A hint first: its seeds are claimed for this worker, and jobs of other workers
+                # (or its own held ones) may wait for them, while it would wait for theirs.
+                if self._hints:
                     self._precompute_one()
+                elif self._held:
+                    self._work_one()
                 else:
                     self._idle()
             self._flush()
@@ -193,16 +203,21 @@ class WorkerLoop:
     # -- the two states: holding work, and not ------------------------------------------------------
     def _work_one(self) -> None:
         job = self._held.popleft()
-        self._top_up(evaluating=True)  # the next job comes while this one runs
+        self._top_up(evaluating=True)  # the next job comes while this one runs (with the last results)
+        self._send_pending(force=False)  # what that request did not carry
         out = self._evaluate(job)
         if out is not None:
             self._pending.append(out)
         self._poll_pull(block=False)
-        self._send_pending(force=not self._held)
+        # Held jobs left: the next one's start sends a request that carries these results at once,
+        # or, when none is due, they go by the flush rule. None left: the idle turn next sends them
+        # with its request for work, or on their own (a request is already on its way).
+        if self._held and not self._pull_due():
+            self._send_pending(force=False)
         self._poll_deliveries(block=False)
 
     def _precompute_one(self) -> None:
-        """Compute the pre-walks of one hint (jobs held or arriving meanwhile come first next turn)."""
+        """Compute the pre-walks of one hint (a pre-walk's time: a held job waits no longer than that)."""
         run, digest, seeds = self._hints.popleft()
         try:
             self._evaluators.precompute(run, digest, seeds)
@@ -213,13 +228,14 @@ class WorkerLoop:
         self._poll_deliveries(block=False)
 
     def _idle(self) -> None:
-        self._dry.clear()
-        self._send_pending(force=True)
         # Acks first: the master may be waiting for these results to close its generation, and the
-        # jobs of the next one come only then.
+        # jobs of the next one come only then. The results not yet sent go with the request for
+        # those jobs (the master takes them as it arrives), or on their own.
         self._poll_deliveries(block=True)
+        self._dry.clear()
         if self._pull is None:
             self._top_up(evaluating=False)
+        self._send_pending(force=True)
         retrying = any(d.handler is None for d in self._deliveries)
         if self._pull is not None and not retrying:
             self._poll_pull(block=True)
@@ -230,8 +246,12 @@ class WorkerLoop:
             self.stop.wait(0.05 if retrying else 0.5)  # nothing to ask: look again shortly
 
     def _flush(self) -> None:
-        """On stop: send what is computed once and wait for those acks (no retries)."""
+        """On stop: send what is computed once and wait for those acks (no retries); outcomes that a
+        request in flight carries are sent again (a copy the master already has is a duplicate)."""
         with suppress(Exception):  # the session may be closing
+            if self._pull is not None:
+                self._pending.extend(self._pull.carried)
+                self._pull = None
             self._send_pending(force=True)
             self._poll_deliveries(block=True)
 
@@ -268,23 +288,31 @@ class WorkerLoop:
         return ready[self._turn]
 
     # -- pull -----------------------------------------------------------------------------------
+    def _wants_pull(self, have: int) -> bool:
+        """Whether holding `have` jobs (with the one being evaluated) calls for a pull: they have
+        fallen to half the target (half full or more: one larger pull later, not one per job)."""
+        target = 1 + self.prefetch()
+        return have < target and have <= target - max(1, target // 2)
+
+    def _pull_due(self) -> bool:
+        """Whether the next evaluation's start sends a pull (which then carries the results so far)."""
+        return self._pull is None and bool(self._held) and self._wants_pull(len(self._held))
+
     def _top_up(self, evaluating: bool) -> None:
         """Send a pull if the jobs held (with the one being evaluated) have fallen to half the target."""
         if self._pull is not None:
             return
         target = 1 + self.prefetch()
         have = len(self._held) + int(evaluating)
-        if have >= target or have > target - max(1, target // 2):
-            return  # half full or more: one larger pull later, not one per job
+        if not self._wants_pull(have):
+            return
         run = self._next_run(self._dry if evaluating else frozenset())
         if run is None:
             return
         if have == 0:
-            # Idle: half the target, so that when a batch arrives, every parked worker takes its
-            # share of the first jobs (asking for the whole target, the first to ask would take two
-            # slow jobs and leave the last to ask none of a small batch). The rest follows as the
-            # first evaluation starts.
-            self._start_pull(run, max(1, target // 2), prefetching=False)
+            # Idle: the whole target in one request (a parked request takes no more than its fair
+            # share of a batch that arrives, so the last to ask is not left without a job).
+            self._start_pull(run, target, prefetching=False)
         else:
             self._start_pull(run, target - have, prefetching=evaluating)
 
@@ -296,9 +324,19 @@ class WorkerLoop:
             # With several runs, ask each without waiting; long-poll only after a round found nothing.
             wait = self.opts.wait_s if n_ready <= 1 else (0.0 if self._empty_pulls < n_ready else 1.0)
             wait = min(wait, self.opts.wait_s)
-        req = wire.encode(JobRequest(worker_id=self.worker_id, capacity=capacity, wait_s=wait))
+        carried = [o for o in self._pending if o.run_id == run][:MAX_CARRIED]
+        if carried:
+            ids = {id(o) for o in carried}
+            self._pending = [o for o in self._pending if id(o) not in ids]
+            self._last_delivery = time.monotonic()
+        req = wire.encode(JobRequest(
+            worker_id=self.worker_id, capacity=capacity, wait_s=wait,
+            results=tuple(o for o in carried if isinstance(o, EvalResult)),
+            failures=tuple(o for o in carried if isinstance(o, JobFailure)),
+            prewalks=self._evaluators.shares(run),
+        ))
         handler = self.session.get(keys.jobs(run), payload=req, timeout=wait + REPLY_MARGIN_S)
-        self._pull = _Pull(run, handler, capacity, prefetching)
+        self._pull = _Pull(run, handler, capacity, prefetching, carried=carried)
 
     def _poll_pull(self, block: bool) -> None:
         p = self._pull
@@ -318,6 +356,11 @@ class WorkerLoop:
                 p.jobs.extend(batch.jobs)
                 if batch.precompute and batch.config_digest:
                     p.hints.append((p.run, batch.config_digest, batch.precompute))
+                self._evaluators.stock(batch.prewalks)
+                for job_id, status in batch.acks.items():
+                    p.acked.add(job_id)
+                    if status != "accepted":
+                        log.info("result of job %s: %s", job_id, status)
             except WireError as err:
                 log.warning("dropped a job batch from run %s: %s", p.run, err)
         if done:
@@ -337,6 +380,9 @@ class WorkerLoop:
                 st.misses = 0
         self._held.extend(p.jobs)
         self._hints.extend(p.hints)
+        unacked = [o for o in p.carried if o.job_id not in p.acked]
+        if unacked:  # the request did not deliver them: on their own now, retried like any delivery
+            self._deliver(p.run, unacked, time.monotonic())
         if p.prefetching:
             if p.jobs:
                 self._dry.discard(p.run)
@@ -382,14 +428,17 @@ class WorkerLoop:
         self._pending = []
         self._last_delivery = now
         for run, its in by_run.items():
-            batch = ResultBatch(
-                worker_id=self.worker_id,
-                results=tuple(i for i in its if isinstance(i, EvalResult)),
-                failures=tuple(i for i in its if isinstance(i, JobFailure)),
-            )
-            d = _Delivery(run, wire.encode(batch), len(its), now + self.opts.result_retry_s)
-            self._send(d)
-            self._deliveries.append(d)
+            self._deliver(run, its, now)
+
+    def _deliver(self, run: str, its: list[Outcome], now: float) -> None:
+        batch = ResultBatch(
+            worker_id=self.worker_id,
+            results=tuple(i for i in its if isinstance(i, EvalResult)),
+            failures=tuple(i for i in its if isinstance(i, JobFailure)),
+        )
+        d = _Delivery(run, wire.encode(batch), len(its), now + self.opts.result_retry_s)
+        self._send(d)
+        self._deliveries.append(d)
 
     def _send(self, d: _Delivery) -> None:
         d.replies = []

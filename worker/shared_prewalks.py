@@ -4,10 +4,13 @@ The master's side and the rules are in master/dispatch/prewalks.py. This end nev
 evaluation depend on the master: whatever is not answered, not valid or not sent in time, the
 TrialRunner computes itself, with the same bits. A master that serves no pre-walks (an older one,
 or one started with sharing off) answers nothing; the worker then stops asking it for a minute.
+Snapshots that came with the jobs (worker/job_loop.py) are stocked here and answer a request
+without a query; they are checked against their digest when installed, like any other.
 """
 
 from __future__ import annotations
 
+import collections
 import logging
 import threading
 import time
@@ -28,6 +31,8 @@ REPLY_MARGIN_S = 3.0
 SILENT_BACKOFF_S = 60.0
 #: Offers whose acks are not yet read, at most (older ones are let go unread).
 MAX_OPEN_OFFERS = 64
+#: Snapshots that came with jobs kept at most, waiting for their jobs (older ones are let go).
+MAX_STOCK = 256
 #: How long (s) a job waits, in all, for pre-walks that other workers are computing before it
 #: computes them itself.
 SHARED_WAIT_S = 20.0
@@ -78,15 +83,38 @@ class SharedPrewalks:
         self.stop = stop
         self._silent_until = 0.0
         self._offers: list[Any] = []
+        self._stock: collections.OrderedDict[int, PrewalkSnapshot] = collections.OrderedDict()
         #: Counts, for tests and benchmarks.
         self.asked = 0
         self.received = 0
         self.offered = 0
         self.refused = 0
 
+    def stock(self, snap: PrewalkSnapshot) -> None:
+        """Keep a snapshot that came with a job, to answer the request its job makes."""
+        self._stock[snap.seed] = snap
+        self._stock.move_to_end(snap.seed)
+        while len(self._stock) > MAX_STOCK:
+            self._stock.popitem(last=False)
+
     def ask(self, config_digest: str, seeds: Sequence[int], wait_s: float = 0.0) -> PrewalkReply | None:
-        """The master's answer for these seeds (held up to wait_s s when all are pending), or None
-        when no master answered, the answer was an error, or sharing is paused."""
+        """The answer for these seeds: the stocked snapshots, and for the rest the master's (held up
+        to wait_s s when all are pending); None when nothing is stocked and no master answered, the
+        answer was an error, or sharing is paused."""
+        stocked = tuple(snap for s in dict.fromkeys(seeds)
+                        if (snap := self._stock.pop(s, None)) is not None and snap.config_digest == config_digest)
+        self.received += len(stocked)
+        rest = tuple(s for s in seeds if s not in {snap.seed for snap in stocked})
+        if not rest:
+            return PrewalkReply(run_id=self.run_id, ready=stocked)
+        out = self._ask(config_digest, rest, wait_s)
+        if not stocked:
+            return out
+        if out is None:
+            return PrewalkReply(run_id=self.run_id, ready=stocked)
+        return out.model_copy(update={"ready": stocked + out.ready})
+
+    def _ask(self, config_digest: str, seeds: Sequence[int], wait_s: float) -> PrewalkReply | None:
         self._read_acks()
         if time.monotonic() < self._silent_until or (self.stop is not None and self.stop.is_set()):
             return None

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import collections
 import logging
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import zenoh
@@ -60,6 +61,10 @@ class PrewalkService:
     def hint(self, worker: str, now: float) -> tuple[int, ...]:
         """A foreseen seed for an idle worker to compute, claimed for it (empty when none is left)."""
         return self.book.hint(worker, 1, now)
+
+    def for_jobs(self, worker: str, seeds: Iterable[int]) -> tuple[PrewalkSnapshot, ...]:
+        """The snapshots to send with jobs of these seeds leased to `worker` (PrewalkBook.for_jobs)."""
+        return self.book.for_jobs(worker, seeds)
 
     # -- queries ----------------------------------------------------------------------------------
     def on_request(self, query: zenoh.Query, now: float) -> None:

@@ -17,6 +17,9 @@ the snapshot back, and every other worker is served those bytes. The rules:
   when its worker leaves, or when claim_s passes, and the seed can then be claimed again;
 * a worker that has no job may be handed the foreseen seeds nobody holds or claims (`hint`): the
   next generation's pre-walks, done in this generation's idle tail;
+* with the jobs it leases, a worker may be sent the snapshots held for their seeds (`for_jobs`),
+  leaving out those the book has reason to think it has: served or claimed for it, or offered by
+  it, in this run's expected seeds (a worker that dropped one asks for it like any other);
 * the snapshots of seeds no longer expected are forgotten when a new batch comes, and at most
   `capacity` are kept in any case.
 
@@ -91,6 +94,8 @@ class PrewalkBook:
         self._current: set[int] = set()  # seeds of the current batch
         self._past: set[int] = set()  # seeds of the batch before, whose snapshots may still come in
         self._foreseen: dict[int, None] = {}  # seeds of the next generation, in the engine's order
+        #: worker -> expected seeds it was sent, claimed or offered (it need not be sent them again)
+        self._had: dict[str, set[int]] = {}
         self.stats = PrewalkStats()
 
     # -- what is expected -----------------------------------------------------------------------
@@ -107,6 +112,8 @@ class PrewalkBook:
             del self._ready[s]
         for s in [s for s in self._claims if not self.expected(s)]:
             del self._claims[s]
+        keep = self._current | self._foreseen.keys()
+        self._had = {w: had & keep for w, had in self._had.items()}
 
     def expected(self, seed: int) -> bool:
         """Whether a snapshot of this seed would be kept."""
@@ -131,10 +138,7 @@ class PrewalkBook:
         for seed in dict.fromkeys(int(s) for s in seeds):
             snap = self._ready.get(seed)
             if snap is not None:
-                self._ready.move_to_end(seed)
-                ready.append(snap)
-                self.stats.served += 1
-                self.stats.bytes_out += len(snap.bullet_z) + len(snap.extra)
+                ready.append(self._serve(worker, snap))
                 continue
             claim = self._claims.get(seed)
             mine = claim is not None and claim.worker == worker
@@ -142,10 +146,33 @@ class PrewalkBook:
                 if claim is None and self.expected(seed):
                     self._claims[seed] = _Claim(worker, now + self.claim_s)
                     self.stats.claimed += 1
+                    self._note_had(worker, seed)
                 compute.append(seed)
             else:
                 pending.append(seed)
         return Answer(tuple(ready), tuple(compute), tuple(pending))
+
+    def for_jobs(self, worker: str, seeds: Iterable[int]) -> tuple[PrewalkSnapshot, ...]:
+        """The snapshots held of these seeds (of jobs leased to `worker`) that it was not sent,
+        claimed or offered before: sent with the jobs, they spare it a request. Claims nothing."""
+        had = self._had.get(worker, set())
+        out = []
+        for seed in dict.fromkeys(int(s) for s in seeds):
+            snap = self._ready.get(seed)
+            if snap is not None and seed not in had:
+                out.append(self._serve(worker, snap))
+        return tuple(out)
+
+    def _serve(self, worker: str, snap: PrewalkSnapshot) -> PrewalkSnapshot:
+        self._ready.move_to_end(snap.seed)
+        self.stats.served += 1
+        self.stats.bytes_out += len(snap.bullet_z) + len(snap.extra)
+        self._note_had(worker, snap.seed)
+        return snap
+
+    def _note_had(self, worker: str, seed: int) -> None:
+        if self.expected(seed):
+            self._had.setdefault(worker, set()).add(seed)
 
     def hint(self, worker: str, n: int, now: float) -> tuple[int, ...]:
         """Up to n foreseen seeds that nobody holds or claims, now claimed for `worker` (an idle one)."""
@@ -159,6 +186,7 @@ class PrewalkBook:
             self._claims[seed] = _Claim(worker, now + self.claim_s)
             self.stats.claimed += 1
             self.stats.hinted += 1
+            self._note_had(worker, seed)
             out.append(seed)
         return tuple(out)
 
@@ -187,6 +215,7 @@ class PrewalkBook:
         claim = self._claims.get(snap.seed)
         if claim is not None:
             del self._claims[snap.seed]
+        self._note_had(worker, snap.seed)
         if snap.seed in self._ready:
             self.stats.known += 1
             return "known", ""
@@ -208,6 +237,7 @@ class PrewalkBook:
 
     def worker_left(self, worker: str) -> tuple[int, ...]:
         """End every claim of a worker that left; the seeds freed."""
+        self._had.pop(worker, None)
         gone = tuple(s for s, c in self._claims.items() if c.worker == worker)
         for s in gone:
             del self._claims[s]

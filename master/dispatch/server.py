@@ -64,6 +64,8 @@ class _Parked:
     worker: str
     capacity: int
     deadline: float
+    acks: dict[str, AckStatus]  # of the outcomes its request carried, sent with whatever answers it
+    prewalks: bool  # the worker takes the ready pre-walks of its jobs' seeds with them
 
 
 class Dispatcher:
@@ -132,10 +134,14 @@ class Dispatcher:
         self._prewalks = (PrewalkService(self.run_id, self.digest, cfg.world.urdf_sha256, claim_s=claim_s,
                                          max_wait_s=max_wait_s) if share_prewalks else None)
         self._stats = DispatchStats()
+        #: Queries taken from the workers by kind ("jobs", "results", "prewalks", "offer"): what the
+        #: dispatcher's thread pays per query (a reply and a drop) is its main cost at scale.
+        self.queries: collections.Counter[str] = collections.Counter()
         self._closed = threading.Event()
         # Results that arrive before the first batch (a restarted master whose engine is still
         # loading) are held, so the retries of workers that finished before the restart count.
-        self._early: collections.deque[tuple[float, zenoh.Query, ResultBatch]] = collections.deque()
+        # Those that came with a job request are held without their query (they are acked when sent again).
+        self._early: collections.deque[tuple[float, zenoh.Query | None, ResultBatch]] = collections.deque()
 
         self._config_reply = wire.encode(ConfigReply.of(self.run_id, cfg))
         self._info_reply = wire.encode(
@@ -317,6 +323,8 @@ class Dispatcher:
 
     def _handle(self, ev: tuple[Any, ...]) -> None:
         kind = ev[0]
+        if kind in _QUERIES:
+            self.queries[kind] += 1
         if kind == "jobs":
             self._on_job_request(ev[1])
         elif kind == "results":
@@ -340,10 +348,11 @@ class Dispatcher:
         if self._prewalks is not None:
             self._prewalks.shutdown()
         for p in self._parked:
-            self._reply_batch(p.query, p.worker, [])
+            self._reply_batch(p.query, p.worker, [], acks=p.acks)
         self._parked.clear()
         for _, q, _ in self._early:
-            drop(q)  # unanswered: the worker sends again to whichever master comes next
+            if q is not None:
+                drop(q)  # unanswered: the worker sends again to whichever master comes next
         self._early.clear()
         while True:  # queries still waiting in the inbox: end their gets now
             try:
@@ -370,7 +379,7 @@ class Dispatcher:
             keep: collections.deque[_Parked] = collections.deque()
             for p in self._parked:
                 if p.deadline <= now:
-                    self._reply_batch(p.query, p.worker, [])
+                    self._reply_batch(p.query, p.worker, [], acks=p.acks)
                 else:
                     keep.append(p)
             self._parked = keep
@@ -380,19 +389,27 @@ class Dispatcher:
             return
         # A worker for whom the queue holds only spot checks of its own results stays parked:
         # answering it with nothing would only bring its request straight back.
+        # Each takes at most its fair share of what is queued, so that the first parked of many,
+        # asking for a whole prefetch, does not leave the last none of a small batch.
+        share = max(1, self._book.n_queued // len(self._parked))
         keep: collections.deque[_Parked] = collections.deque()
         for p in self._parked:
             if self._book.n_queued > 0 and self._book.available_to(p.worker):
-                self._reply_batch(p.query, p.worker, self._book.take(p.worker, p.capacity, now))
+                self._reply_batch(p.query, p.worker, self._book.take(p.worker, min(p.capacity, share), now),
+                                  acks=p.acks, prewalks=p.prewalks)
             else:
                 keep.append(p)
         self._parked = keep
 
-    def _reply_batch(self, query: zenoh.Query, worker: str, jobs: list[EvalJob],
-                     precompute: tuple[int, ...] = ()) -> None:
+    def _reply_batch(self, query: zenoh.Query, worker: str, jobs: list[EvalJob], precompute: tuple[int, ...] = (),
+                     acks: dict[str, AckStatus] | None = None, prewalks: bool = False) -> None:
+        """Answer a job request (and end its query): the jobs leased, the acks of the outcomes it
+        carried, and, asked for, the ready pre-walks of the jobs' seeds this worker was not sent."""
         try:
+            snaps = (self._prewalks.for_jobs(worker, (s for j in jobs for s in j.trial_seeds))
+                     if prewalks and jobs and self._prewalks is not None else ())
             batch = JobBatch(run_id=self.run_id, jobs=jobs, precompute=precompute,
-                             config_digest=self.digest if precompute else "")
+                             config_digest=self.digest if precompute else "", acks=acks or {}, prewalks=snaps)
             query.reply(keys.jobs(self.run_id), wire.encode(batch), encoding=MSGPACK)
         except Exception as err:
             # The worker never got these jobs: put them back rather than wait for the lease.
@@ -411,6 +428,9 @@ class Dispatcher:
             reply_err(query, f"bad job request: {err}")
             return
         now = time.monotonic()
+        acks: dict[str, AckStatus] = {}
+        if req.results or req.failures:
+            acks = self._take_outcomes(None, req.outcomes(), now)
         why = self._book.excluded(req.worker_id)
         if why is not None:
             reply_err(query, f"worker {req.worker_id} cannot evaluate run {self.run_id} ({why[:300]}); "
@@ -421,14 +441,13 @@ class Dispatcher:
             # Nothing to evaluate: the idle tail of a generation computes the next one's pre-walks.
             hint = self._prewalks.hint(req.worker_id, now)
             if hint:
-                self._reply_batch(query, req.worker_id, [], hint)
+                self._reply_batch(query, req.worker_id, [], hint, acks=acks)
                 return
         if jobs or req.wait_s <= 0 or req.capacity == 0:
-            self._reply_batch(query, req.worker_id, jobs)
+            self._reply_batch(query, req.worker_id, jobs, acks=acks, prewalks=req.prewalks)
         else:
-            self._parked.append(
-                _Parked(query, req.worker_id, req.capacity, now + min(req.wait_s, self.max_wait_s))
-            )
+            self._parked.append(_Parked(query, req.worker_id, req.capacity, now + min(req.wait_s, self.max_wait_s),
+                                        acks, req.prewalks))
             self._emit("parked", worker=req.worker_id)
 
     def _on_results(self, query: zenoh.Query) -> None:
@@ -439,19 +458,26 @@ class Dispatcher:
             self._emit("dropped", detail=f"results: {err}")
             reply_err(query, f"bad result batch: {err}")
             return
-        if not self._book.ever_submitted and self.early_hold_s > 0:
-            self._early.append((time.monotonic() + self.early_hold_s, query, rb))
-            self._emit("held", worker=rb.worker_id, detail=str(len(rb.results) + len(rb.failures)))
-            return
-        self._answer_results(query, rb)
+        self._take_outcomes(query, rb, time.monotonic())
 
-    def _answer_results(self, query: zenoh.Query, rb: ResultBatch) -> None:
+    def _take_outcomes(self, query: zenoh.Query | None, rb: ResultBatch, now: float) -> dict[str, AckStatus]:
+        """Take a worker's outcomes, from a result delivery (query) or a job request (None, and the
+        acks returned go in the job batch); held, unacked, when they come before the first batch."""
+        if not self._book.ever_submitted and self.early_hold_s > 0:
+            self._early.append((now + self.early_hold_s, query, rb))
+            self._emit("held", worker=rb.worker_id, detail=str(len(rb.results) + len(rb.failures)))
+            return {}
+        return self._answer_results(query, rb)
+
+    def _answer_results(self, query: zenoh.Query | None, rb: ResultBatch) -> dict[str, AckStatus]:
         acks: dict[str, AckStatus] = {}
         now = time.monotonic()
         for res in rb.results:
             acks[res.job_id] = self._book.accept(res, rb.worker_id, now)
         for fail in rb.failures:
             acks[fail.job_id] = self._book.fail(fail, rb.worker_id)
+        if query is None:
+            return acks
         try:
             query.reply(keys.results(self.run_id), wire.encode(ResultAck(run_id=self.run_id, acks=acks)),
                         encoding=MSGPACK)
@@ -459,6 +485,7 @@ class Dispatcher:
             log.warning("ack to %s failed: %s", rb.worker_id, err)  # the worker will send again
         finally:
             drop(query)
+        return acks
 
     def _on_liveliness(self, key: str, alive: bool) -> None:
         worker = keys.worker_of(key)
