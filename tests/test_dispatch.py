@@ -112,6 +112,54 @@ def test_bad_input_is_dropped_and_a_normal_job_still_served(master) -> None:
         assert results[0].worker == "tester"
 
 
+def test_results_ride_on_a_job_request_and_are_acked_in_its_reply_even_when_it_is_parked(master) -> None:
+    s, _, port = master
+    ev = Events()
+    fake = FakeEvaluator(CFG, 0.0)
+    with Dispatcher(s, RUN, CFG, lease_s=120, observer=ev) as d, zenoh.open(loopback_worker_config(port)) as c:
+        jobs = make_jobs(RUN, 3)
+        col = Collector(d, jobs)
+        ev.wait(kind("submitted"))
+        (r,) = _get(c, keys.jobs(RUN), wire.encode(JobRequest(worker_id="w", capacity=2)))
+        first = wire.decode(r.ok.payload, JobBatch)
+        assert [j.job_id for j in first.jobs] == [jobs[0].job_id, jobs[1].job_id] and first.acks == {}
+        # The next request carries the first result (twice: the second copy is a duplicate) and
+        # takes the last job; the one after carries the other two and, nothing being queued, waits.
+        again = fake.evaluate(first.jobs[0], "w")
+        req = JobRequest(worker_id="w", capacity=1, results=(again,))
+        (r,) = _get(c, keys.jobs(RUN), wire.encode(req))
+        second = wire.decode(r.ok.payload, JobBatch)
+        assert second.jobs == (jobs[2],) and second.acks == {jobs[0].job_id: "accepted"}
+        (r,) = _get(c, keys.jobs(RUN), wire.encode(req))
+        assert wire.decode(r.ok.payload, JobBatch).acks == {jobs[0].job_id: "duplicate"}
+        rest = (fake.evaluate(first.jobs[1], "w"), fake.evaluate(second.jobs[0], "w"))
+        pull = c.get(keys.jobs(RUN), payload=wire.encode(JobRequest(worker_id="w", capacity=1, wait_s=30,
+                                                                    results=rest)), timeout=40)
+        results = col.join()  # taken as the request came, while it is parked
+        check_results(jobs, results)
+        assert d.queries["results"] == 0 and ev.matching(kind("parked", "w"))
+        d.evaluate_batch(make_jobs(RUN, 1, generation=1))  # the parked request gets it, with the acks
+        (r,) = list(pull)
+        last = wire.decode(r.ok.payload, JobBatch)
+        assert [j.generation for j in last.jobs] == [1]
+        assert last.acks == {jobs[1].job_id: "accepted", jobs[2].job_id: "accepted"}
+
+
+def test_parked_workers_each_take_their_fair_share_of_a_batch_that_arrives(master) -> None:
+    s, _, port = master
+    ev = Events()
+    with Dispatcher(s, RUN, CFG, lease_s=120, observer=ev) as d, zenoh.open(loopback_worker_config(port)) as c:
+        pulls = [c.get(keys.jobs(RUN), payload=wire.encode(JobRequest(worker_id=f"w{i}", capacity=4, wait_s=30)),
+                       timeout=40) for i in range(3)]
+        ev.wait(kind("parked"), count=3)
+        jobs = make_jobs(RUN, 4)
+        d.evaluate_batch(jobs)
+        got = [len(wire.decode(r.ok.payload, JobBatch).jobs) for p in pulls for r in p]
+        # four jobs for three workers: one each (the fourth goes to whoever asks next), not all four
+        # to the first parked, which asked for four
+        assert got == [1, 1, 1]
+
+
 def test_killed_worker_jobs_are_reissued_when_its_token_goes(master, procs) -> None:
     s, ep, _ = master
     ev = Events()

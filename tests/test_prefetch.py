@@ -69,14 +69,18 @@ def test_a_worker_is_leased_its_next_job_while_it_evaluates_one(master, procs) -
         ev.wait(kind("worker-joined", pid_tag(w)))
         jobs = make_jobs(RUN, 6)
         check_results(jobs, Collector(d, jobs).join())
+        # Each result rode on the request for a job (an evaluation is four times the worker's flush
+        # time, so alone each would be a query of its own), but perhaps the last: its worker, idle,
+        # sends it alone when the request for another job is still on its way.
+        assert d.queries["results"] <= 1
     seen = Holdings()
     held_at_lease: list[int] = []
     for e in ev.events:
         if e.kind == "leased":
             held_at_lease.append(seen.held_by(e.worker))
         seen.apply(e)
-    # Its first pull takes the job to evaluate, the second the next one. Every later job was leased
-    # while it still held one it had not delivered (without prefetch: while it held none).
+    # Its first pull takes the job to evaluate and the next one. Every later job was leased while it
+    # still held one it had not delivered (without prefetch: while it held none).
     assert held_at_lease[:2] == [0, 1]
     assert len(held_at_lease) == 6 and all(n >= 1 for n in held_at_lease[2:])
     assert ev.matching(kind("reissued")) == [] and ev.matching(kind("duplicate")) == []

@@ -15,17 +15,27 @@ from pathlib import Path
 
 import pytest
 import zenoh
+from fake_eval import CFG, make_jobs
 
 from demewalk.common import keys, wire
 from demewalk.common.config import RunConfig, apply_overrides
 from demewalk.common.genome import GenomeLayout
 from demewalk.common.messages import EvalJob
-from demewalk.common.protocol import PrewalkAck, PrewalkReply, PrewalkRequest, PrewalkSnapshot, snapshot_digest
+from demewalk.common.protocol import (
+    JobBatch,
+    JobRequest,
+    PrewalkAck,
+    PrewalkReply,
+    PrewalkRequest,
+    PrewalkSnapshot,
+    snapshot_digest,
+)
 from demewalk.common.seeding import trial_seeds
 from demewalk.common.zconf import free_port, loopback_endpoint, loopback_master_config, loopback_worker_config
 from demewalk.master.dispatch import Dispatcher
 from demewalk.master.dispatch.prewalks import PrewalkBook
 from demewalk.worker.service import local_workers
+from demewalk.worker.shared_prewalks import SharedPrewalks
 from demewalk.worker.trial import TrialRunner
 from tests.cluster_helpers import cheap_config
 
@@ -128,6 +138,52 @@ def test_idle_workers_are_handed_the_foreseen_seeds_once_each_and_a_new_batch_ke
     book.expect([6], foreseen=True)  # the generation after: 5 was a wrong guess
     book.expect({3, 4})
     assert book.claimed_by(5) is None and book.claimed_by(4) == "B"
+
+
+def test_jobs_come_with_the_snapshots_held_of_their_seeds_that_their_worker_was_not_sent_or_claimed() -> None:
+    book = PrewalkBook(DIGEST, ROBOT)
+    book.expect({1, 2, 3, 4})
+    assert book.ask("A", [1], now=0.0).compute == (1,)
+    for seed in (1, 2, 3):
+        book.offer("B", _snap(seed))
+    assert [s.seed for s in book.for_jobs("A", [1, 2, 3, 4])] == [2, 3], "1 it computed, 4 nobody has"
+    assert book.for_jobs("A", [2, 3]) == (), "sent once"
+    assert book.for_jobs("B", [1, 2]) == (), "its own offers"
+    assert book.ask("A", [2, 4], now=0.1).compute == (4,), "asking still works as before"
+    book.worker_left("A")
+    assert [s.seed for s in book.for_jobs("A", [2])] == [2]
+    book.expect({2})  # a new batch: what C was sent of seeds no longer expected is forgotten too
+    assert [s.seed for s in book.for_jobs("C", [2, 3])] == [2]
+
+
+def test_a_job_batch_carries_its_seeds_snapshots_and_the_worker_asks_no_more_for_them(master) -> None:
+    s, _, port = master
+    digest, robot = CFG.digest(), CFG.world.urdf_sha256
+    with Dispatcher(s, "t", CFG, lease_s=60.0) as disp, zenoh.open(loopback_worker_config(port)) as c:
+        jobs = make_jobs("t", 2)  # seeds 0-2 and 1-3
+        disp.evaluate_batch(jobs)
+        for seed in (1, 2):
+            (r,) = list(c.get(keys.prewalk_offer("t"), payload=wire.encode(_snap(seed, digest, robot, worker="x")),
+                              timeout=10))
+            assert wire.decode(r.ok.payload, PrewalkAck).status == "stored"
+
+        def pull(worker: str, prewalks: bool) -> JobBatch:
+            req = JobRequest(worker_id=worker, capacity=1, prewalks=prewalks)
+            (r,) = list(c.get(keys.jobs("t"), payload=wire.encode(req), timeout=10))
+            return wire.decode(r.ok.payload, JobBatch)
+
+        first = pull("w", prewalks=True)
+        assert first.jobs == (jobs[0],) and [p.seed for p in first.prewalks] == [1, 2]
+        assert pull("v", prewalks=False).prewalks == ()  # a worker that did not ask gets none
+        share = SharedPrewalks(c, "t", "w")
+        for snap in first.prewalks:
+            share.stock(snap)
+        reply = share.ask(digest, [1, 2])
+        assert reply is not None and [p.seed for p in reply.ready] == [1, 2] and share.asked == 0
+        reply = share.ask(digest, [0, 1])  # 1 was taken from the stock: both are asked of the master now
+        assert reply is not None and reply.compute == (0,) and [p.seed for p in reply.ready] == [1]
+        assert share.asked == 1
+        assert disp.queries["prewalks"] == 1
 
 
 # -- snapshots between worlds --------------------------------------------------------------------

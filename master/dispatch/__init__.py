@@ -2,10 +2,16 @@
 
 `Dispatcher(session, run_id, cfg, lease_s)` declares the run's queryables (keys in common/keys.py):
 
-* jobs: a worker sends JobRequest{worker_id, capacity, wait_s} and gets a JobBatch of at most
-  `capacity` jobs, each leased to it. With none waiting the request is parked up to wait_s (a long
-  poll), so a worker gets work the moment the engine submits it. Workers pull, so work spreads by
-  itself to whoever is free, and a job is with one worker at a time in normal operation.
+* jobs: a worker sends JobRequest{worker_id, capacity, wait_s, results, failures, prewalks} and gets
+  a JobBatch of at most `capacity` jobs, each leased to it. With none waiting the request is parked
+  up to wait_s (a long poll), so a worker gets work the moment the engine submits it; a batch that
+  comes then is shared out, each parked request taking at most its fair share. Workers pull, so work
+  spreads by itself to whoever is free, and a job is with one worker at a time in normal operation.
+  The outcomes a request carries are taken as it arrives, as a ResultBatch's would be, and acked in
+  the JobBatch (`acks`); with `prewalks`, the JobBatch carries the snapshots the master holds of its
+  jobs' trial seeds that this worker was not sent, claimed or offered before (shared pre-walks).
+  Each query costs the dispatcher's thread a reply and a drop, so a job costs about one and a half
+  queries at scale (its pull, and now and then a pre-walk or result query of its own).
 * results: a ResultBatch is answered with a ResultAck (status per job id). The first valid result of
   a job wins; later copies are acked "duplicate" and dropped. The worker retries until acked.
 * leases: a leased job is issued again (at the front of the queue) when its worker's liveliness
