@@ -26,7 +26,7 @@ from PIL import Image
 from demewalk.common import keys
 from demewalk.common.config import RunConfig, apply_overrides
 from demewalk.common.genome import GenomeLayout
-from demewalk.common.messages import EvalJob, EvalResult, TrialResult
+from demewalk.common.messages import PROTOCOL_VERSION, EvalJob, EvalResult, TrialResult
 from demewalk.common.protocol import HistoryReport
 from demewalk.common.zconf import free_port, loopback_endpoint, loopback_master_config, make_config
 from demewalk.master import history as history_mod
@@ -283,7 +283,7 @@ def test_a_master_of_another_protocol_version_is_named(capsys: pytest.CaptureFix
         try:
             assert main(["dashboard", "--port", str(free_port()), "--connect", loopback_endpoint(port),
                          "--run", "future"]) == 2
-            _one_line(capsys, "'future'", "protocol version 99", "speaks version 1")
+            _one_line(capsys, "'future'", "protocol version 99", f"speaks version {PROTOCOL_VERSION}")
             assert main(["dashboard", "--port", str(free_port()), "--connect", loopback_endpoint(port)]) == 2
             _one_line(capsys, "another protocol version", "'future' (protocol 99)")
         finally:

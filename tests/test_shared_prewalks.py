@@ -113,6 +113,28 @@ def test_a_sound_snapshot_of_the_batch_before_is_dropped_as_late_not_refused() -
     assert book.offer("slow", _snap(7))[0] == "rejected"
 
 
+@pytest.mark.parametrize("order", ["foreseen first", "batch first"])
+def test_a_hinted_seed_the_next_generation_did_not_need_is_late_not_refused(order: str) -> None:
+    """An idle worker hinted a foreseen seed that the next generation then did not need (its demes came
+    out otherwise) offers it after that generation began: dropped as late, whichever of the engine's
+    two calls came first; a generation later it is refused like any seed of no batch."""
+    book = PrewalkBook(DIGEST, ROBOT)
+    book.expect({7})
+    book.expect({8, 9}, foreseen=True)
+    assert book.hint("idle", 2, now=0.0) == (8, 9)
+    calls = [lambda: book.expect({10}, foreseen=True), lambda: book.expect({8})]
+    for call in calls if order == "foreseen first" else calls[::-1]:
+        call()
+    assert book.offer("idle", _snap(9))[0] == "late" and not book.has(9)
+    assert book.offer("idle", _snap(8))[0] == "stored"
+    assert (book.stats.late, book.stats.rejected) == (1, 0)
+    book.expect({11}, foreseen=True)
+    book.expect({10})
+    book.expect({12}, foreseen=True)
+    book.expect({11})
+    assert book.offer("idle", _snap(9))[0] == "rejected"
+
+
 def test_truncated_or_oversized_compressed_bytes_are_refused() -> None:
     book = PrewalkBook(DIGEST, ROBOT)
     book.expect({7})

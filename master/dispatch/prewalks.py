@@ -93,6 +93,9 @@ class PrewalkBook:
         self._claims: dict[int, _Claim] = {}
         self._current: set[int] = set()  # seeds of the current batch
         self._past: set[int] = set()  # seeds of the batch before, whose snapshots may still come in
+        # Seeds foreseen for a generation that turned out not to need them (its demes came out other
+        # than foreseen): an idle worker hinted one may still offer it, and is no more at fault.
+        self._unneeded: set[int] = set()
         self._foreseen: dict[int, None] = {}  # seeds of the next generation, in the engine's order
         #: worker -> expected seeds it was sent, claimed or offered (it need not be sent them again)
         self._had: dict[str, set[int]] = {}
@@ -104,10 +107,13 @@ class PrewalkBook:
         replaces the set of its kind given before. Snapshots and claims of seeds in neither set are
         forgotten when a batch comes (the two calls may come in either order)."""
         if foreseen:
-            self._foreseen = dict.fromkeys(int(s) for s in seeds)
+            ahead = dict.fromkeys(int(s) for s in seeds)
+            self._unneeded |= self._foreseen.keys() - ahead.keys()
+            self._foreseen = ahead
             return
         new = {int(s) for s in seeds}
-        self._past, self._current = self._current - new, new
+        self._past = (self._current | self._foreseen.keys() | self._unneeded) - new
+        self._current, self._unneeded = new, set()
         for s in [s for s in self._ready if not self.expected(s)]:
             del self._ready[s]
         for s in [s for s in self._claims if not self.expected(s)]:
@@ -201,7 +207,8 @@ class PrewalkBook:
         if not reason and not self.expected(snap.seed):
             if snap.seed in self._past:
                 # A worker finished a pre-walk of the batch before after that batch ended (a lease
-                # or a check the other copy settled): expected in a busy cluster, so not a warning.
+                # or a check the other copy settled), or one foreseen for a generation that did not
+                # need it: expected in a busy cluster, so not a warning.
                 self.stats.late += 1
                 log.debug("dropped a late pre-walk of seed %d from worker %s", snap.seed, worker)
                 return "late", f"seed {snap.seed} is of a batch that has ended"
