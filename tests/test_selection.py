@@ -96,18 +96,23 @@ def _rerun(store, run) -> dict[int, tuple[int, float, float, float]]:
     """Deme DEME's stored best of each generation tried here: generation -> (id, share, mean time, mean score)."""
     seeds = held_out_seeds(DEFAULT_SEED, N)
     out = {}
-    for s in store.deme_stats(run.id):
-        if s.deme != DEME or s.best_individual is None:
-            continue
-        cfg = config_at(store, run, s.generation)
-        genome = GenomeLayout.from_config(cfg.trajectory, cfg.network).from_bytes(
-            store.individual(run.id, s.best_individual).genome)
-        with TrialRunner(cfg) as runner:
+    runners: dict[str, TrialRunner] = {}  # one per config: its world and pre-walks made once
+    try:
+        for s in store.deme_stats(run.id):
+            if s.deme != DEME or s.best_individual is None:
+                continue
+            cfg = config_at(store, run, s.generation)
+            genome = GenomeLayout.from_config(cfg.trajectory, cfg.network).from_bytes(
+                store.individual(run.id, s.best_individual).genome)
+            runner = runners.get(cfg.digest()) or runners.setdefault(cfg.digest(), TrialRunner(cfg))
             test = runner.tests[DEME]
             trials = [runner.run_trial(genome, test, seed) for seed in seeds]
-        times = np.array([t.time_survived_s for t in trials])
-        out[s.generation] = (s.best_individual, float(np.mean(times >= test.end_s)), float(np.mean(times)),
-                             float(np.mean([t.total for t in trials])))
+            times = np.array([t.time_survived_s for t in trials])
+            out[s.generation] = (s.best_individual, float(np.mean(times >= test.end_s)), float(np.mean(times)),
+                                 float(np.mean([t.total for t in trials])))
+    finally:
+        for runner in runners.values():
+            runner.close()
     return out
 
 
@@ -169,11 +174,27 @@ def test_bad_select_arguments_get_one_line(tiny_db: Path, tmp_path: Path) -> Non
     assert not out.exists()
 
 
-def _direct(b, seeds) -> tuple[tuple[float, ...], tuple[float, ...]]:
-    """A candidate's times and totals under seeds, from a TrialRunner of its own config."""
-    with TrialRunner(b.config) as runner:
+class _Direct:
+    """Candidates' times and totals under seeds, each from a TrialRunner of its own config, one runner
+    per config for the whole test: its world and its pre-walk of each seed are made once, as a
+    worker's are (tests/test_trial.py holds a reused runner to a fresh one's results)."""
+
+    def __init__(self) -> None:
+        self._runners: dict[str, TrialRunner] = {}
+
+    def __call__(self, b, seeds) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        runner = self._runners.get(b.config.digest())
+        if runner is None:
+            runner = self._runners[b.config.digest()] = TrialRunner(b.config)
         trials = [runner.run_trial(b.genome, runner.tests[b.evaluation.deme], s) for s in seeds]
-    return tuple(t.time_survived_s for t in trials), tuple(t.total for t in trials)
+        return tuple(t.time_survived_s for t in trials), tuple(t.total for t in trials)
+
+    def __enter__(self) -> _Direct:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for runner in self._runners.values():
+            runner.close()
 
 
 def test_candidates_are_tried_under_their_own_generations_configs(tiny_store) -> None:
@@ -186,8 +207,9 @@ def test_candidates_are_tried_under_their_own_generations_configs(tiny_store) ->
     bests = [d0[0], dataclasses.replace(d0[1], config=b), dataclasses.replace(d0[2], config=b), *d2]
     assert [x.config.digest() for x in bests] == [a.digest(), b.digest(), b.digest(), a.digest(), a.digest()]
     seeds = selection_seeds(1)  # one condition shows whose config a trial ran under (more: the test above)
-    want = [_direct(x, seeds) for x in bests]
-    assert want[1] != _direct(d0[1], seeds), "config B should change the trials' totals"
+    with _Direct() as direct:
+        want = [direct(x, seeds) for x in bests]
+        assert want[1] != direct(d0[1], seeds), "config B should change the trials' totals"
     for processes in (1, 3):
         got = try_candidates(bests, seeds, processes=processes)
         assert [(o.generation, o.individual_id) for o in got] == [
@@ -247,13 +269,14 @@ def test_select_with_finalists_exports_the_best_of_them_on_all_conditions(tiny_d
     assert len(bests) == 3, "deme 0 of the tiny run should give three candidates"
     seeds = held_out_seeds(DEFAULT_SEED, N + m)
 
-    def outcome(b, ss) -> Outcome:
-        times, totals = _direct(b, ss)
-        return Outcome(b.evaluation.generation, b.individual.id, b.evaluation.score, 1.0, times, totals)
+    with _Direct() as direct:
+        def outcome(b, ss) -> Outcome:
+            times, totals = direct(b, ss)
+            return Outcome(b.evaluation.generation, b.individual.id, b.evaluation.score, 1.0, times, totals)
 
-    top2 = rank([outcome(b, seeds[:N]) for b in bests])[:2]
-    by_gen = {b.evaluation.generation: b for b in bests}
-    best = rank([outcome(by_gen[o.generation], seeds) for o in top2])[0]
+        top2 = rank([outcome(b, seeds[:N]) for b in bests])[:2]
+        by_gen = {b.evaluation.generation: b for b in bests}
+        best = rank([outcome(by_gen[o.generation], seeds) for o in top2])[0]
     prov = read_controller(out).provenance
     assert prov["generation"] == best.generation and prov["individual_id"] == best.individual_id
     sel = prov["selection"]
