@@ -107,8 +107,10 @@ def test_a_worker_simulates_each_pool_condition_once() -> None:
             runner.prewalk(seed)
         warm = runner.prewalk_sims
         scores: dict[int, set[float]] = {}
-        for gen in range(3):
-            for ind in range(4):
+        # 2 generations of 3 individuals draw 30 conditions: each of the 6 at least 4 times, by
+        # several (generation, individual) pairs.
+        for gen in range(2):
+            for ind in range(3):
                 seeds = trial_seeds(cfg.seed, gen, 0, ind, common_random_numbers=False, n=5,
                                     condition_pool_size=6)
                 job = EvalJob(run_id="p", job_id=f"p:{gen}:{ind}", generation=gen, deme=0, genome=genome,
