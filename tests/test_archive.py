@@ -15,6 +15,7 @@ import struct
 import subprocess
 import sys
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import msgpack
@@ -239,9 +240,13 @@ def test_commands_move_a_real_run_and_every_viewer_reads_it(tmp_path: Path, chea
 def test_bad_archives_get_one_line_and_exit_2(tmp_path: Path, archived: Path) -> None:
     bad = tmp_path / "bad.dwa"
     bad.write_bytes(archived.read_bytes()[:-10])
-    for argv in (["restore", str(bad), "--db", "x.db"], ["run", "--db", "x.db", "--from-archive", str(bad)],
-                 ["restore", "--check", str(bad)], ["archive", str(archived), "--out", "y.dwa"]):
-        done = _demewalk(*argv, cwd=tmp_path)
+    argvs = (["restore", str(bad), "--db", "x.db"], ["run", "--db", "x.db", "--from-archive", str(bad)],
+             ["restore", "--check", str(bad)], ["archive", str(archived), "--out", "y.dwa"])
+    # Two processes at a time: each is mostly its interpreter's start and imports. Each must create
+    # nothing, so that they share a folder changes nothing (the listing below would show it).
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        results = list(pool.map(lambda argv: _demewalk(*argv, cwd=tmp_path), argvs))
+    for argv, done in zip(argvs, results, strict=True):
         assert done.returncode == 2, (argv, done.stdout, done.stderr)
         lines = done.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("demewalk"), (argv, done.stderr)
