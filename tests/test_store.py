@@ -323,6 +323,10 @@ BIG_CFG = RunConfig.model_validate(
 )
 BIG_LADDER = Ladder.from_config(BIG_CFG.evolution, (NO_THRESHOLD,) * 4)
 GENOME_BYTES = 4 * 2452
+#: The growth is measured over the second half of this many generations. At 30 (from 15 to 30) every
+#: ratio the test bounds is within 2 % of what 60 (from 30 to 60) gave: 20 born per genome kept when
+#: pruned, 1.35 (1.33) kept genomes' bytes grown, 662 (650) bytes per individual born.
+GROWTH_GENERATIONS = 30
 
 
 def file_size(path: Path) -> int:
@@ -343,16 +347,16 @@ def test_the_file_grows_with_the_genomes_it_keeps(tmp_path: Path, retention: str
     points = {}
     with Store(path) as store:
         rid = store.create_run("r", BIG_CFG, pop)
-        for g in range(60):
+        for g in range(GROWTH_GENERATIONS):
             scores = score_all(store, rid, pop)
             adv = advance(pop, scores, BIG_LADDER, BIG_LAYOUT, BIG_CFG.evolution, lifecycle_rng(BIG_CFG.seed, g))
             store.commit_generation(rid, adv, retention=retention)
             pop = adv.population
-            if g + 1 in (30, 60):
+            if g + 1 in (GROWTH_GENERATIONS // 2, GROWTH_GENERATIONS):
                 born = pop.next_id
                 kept = sum(r.genome is not None for h in range(g + 2) for r in store.population(rid, h))
                 points[g + 1] = (file_size(path), born, kept)
-    (size_a, born_a, kept_a), (size_b, born_b, kept_b) = points[30], points[60]
+    (size_a, born_a, kept_a), (size_b, born_b, kept_b) = points[GROWTH_GENERATIONS // 2], points[GROWTH_GENERATIONS]
     grown, born, kept = size_b - size_a, born_b - born_a, kept_b - kept_a
     if retention == "all":
         assert kept == born
