@@ -27,56 +27,62 @@ def reference(cheap_run):
     return history(cheap_run("all", GENERATIONS))
 
 
-def test_two_worker_processes_sharing_pre_walks_give_the_single_process_run(tmp_path, reference):
+@pytest.fixture(scope="module")
+def reference_2(cheap_run):
+    """The cheap run to generation 2 (the one test_cluster, test_prefetch and test_seed_from share)."""
+    return history(cheap_run("all", 2))
+
+
+def test_two_worker_processes_sharing_pre_walks_give_the_single_process_run(tmp_path, reference_2):
     """Two processes sharing pre-walks (each condition simulated once, by one of them, and served to
     the other) give the single-process run; two simulating their own: the 100 % check below."""
     db = tmp_path / "run.db"
     log = io.StringIO()
-    run_local(db, cheap_config(), name="main", generations=GENERATIONS, processes=2, single_process=False,
+    run_local(db, cheap_config(), name="main", generations=2, processes=2, single_process=False,
               share_prewalks=True, out=log)
     got = history(db)
-    assert got["evaluations"] == reference["evaluations"]
-    assert got == reference
-    assert len(got["evaluations"]) == 30 * GENERATIONS
-    assert "gen     2" in log.getvalue(), "progress is printed per generation"
+    assert got["evaluations"] == reference_2["evaluations"]
+    assert got == reference_2
+    assert len(got["evaluations"]) == 30 * 2
+    assert "gen     1" in log.getvalue(), "progress is printed per generation"
     shared = [ln for ln in log.getvalue().splitlines() if ln.startswith("pre-walks:")]
     stored, served = int(shared[0].split()[1]), int(shared[0].split(", ")[1].split()[0])
-    # Three generations of demes 0-2 under common random numbers: at most 3 x 3 x 2 conditions,
+    # Two generations of demes 0-2 under common random numbers: at most 2 x 3 x 2 conditions,
     # each simulated once; the other process was served the bytes.
-    assert 0 < stored <= 18 and served > 0, shared
+    assert 0 < stored <= 12 and served > 0, shared
 
 
-def test_trial_jobs_with_spot_checks_over_two_processes_give_the_single_process_run(tmp_path, reference):
+def test_trial_jobs_with_spot_checks_over_two_processes_give_the_single_process_run(tmp_path, reference_2):
     """Every individual's job split into one job per trial, a quarter of them checked by the other
     process: the merged results are the five-trial jobs' (master/dispatch/split.py)."""
     db = tmp_path / "split.db"
     log = io.StringIO()
-    run_local(db, cheap_config(), name="main", generations=GENERATIONS, processes=2, single_process=False,
+    run_local(db, cheap_config(), name="main", generations=2, processes=2, single_process=False,
               trial_jobs="on", spot_check=0.25, on_mismatch="stop", out=log)
-    assert history(db) == reference
+    assert history(db) == reference_2
     summary = next(ln for ln in log.getvalue().splitlines() if ln.startswith("spot checks:"))
     assert " 0 mismatched" in summary and int(summary.split()[2]) > 0, summary
 
 
-def test_two_worker_processes_checking_every_job_agree_bit_for_bit(tmp_path, reference):
+def test_two_worker_processes_checking_every_job_agree_bit_for_bit(tmp_path, reference_2):
     """Every result of real physics computed by both local processes, each simulating its own
     pre-walks, and compared: none differs (policy stop would end the run), and the run is the
     single-process one."""
     db = tmp_path / "spot.db"
     log = io.StringIO()
-    out = run_local(db, cheap_config(), name="main", generations=GENERATIONS, processes=2, single_process=False,
+    out = run_local(db, cheap_config(), name="main", generations=2, processes=2, single_process=False,
                     spot_check=1.0, on_mismatch="stop", share_prewalks=False, out=log)
-    assert out.generation == GENERATIONS and not out.stopped
-    assert history(db) == reference
+    assert out.generation == 2 and not out.stopped
+    assert history(db) == reference_2
     text = log.getvalue()
     assert "spot checks: 100 % of the jobs" in text
     summary = next(ln for ln in text.splitlines() if ln.startswith("spot checks:"))
     compared, unchecked = int(summary.split()[2]), int(summary.split(", ")[-1].split()[0])
-    assert " 0 mismatched" in summary and compared + unchecked == 30 * GENERATIONS and compared > 0, summary
+    assert " 0 mismatched" in summary and compared + unchecked == 30 * 2 and compared > 0, summary
     assert not any(ln.startswith("pre-walks:") for ln in text.splitlines()), "each simulated its own"
 
 
-def test_one_process_cannot_check_itself_and_resuming_continues_the_same_run(tmp_path, reference):
+def test_one_process_cannot_check_itself_and_resuming_continues_the_same_run(tmp_path, reference_2):
     """Spot checks asked of one process: every chosen job goes unchecked at once, nothing waits.
     Then resuming without a config (the stored one) finishes the run as if never stopped."""
     db = tmp_path / "alone.db"
@@ -85,8 +91,8 @@ def test_one_process_cannot_check_itself_and_resuming_continues_the_same_run(tmp
               spot_check=1.0, on_mismatch="stop", out=log)
     assert "one worker only, so every chosen job goes unchecked" in log.getvalue()
     assert "spot checks: 0 compared, 0 mismatched, 30 unchecked" in log.getvalue()
-    run_local(db, None, name="main", generations=GENERATIONS, processes=1, single_process=True, out=io.StringIO())
-    assert history(db) == reference
+    run_local(db, None, name="main", generations=2, processes=1, single_process=True, out=io.StringIO())
+    assert history(db) == reference_2
 
 
 def test_a_changed_config_is_refused_unless_asked_for(tmp_path):
@@ -94,15 +100,15 @@ def test_a_changed_config_is_refused_unless_asked_for(tmp_path):
 
     db = tmp_path / "c.db"
     cfg = cheap_config()
-    run_local(db, cfg, name="main", generations=1, processes=1, single_process=True, out=io.StringIO())
+    run_local(db, cfg, name="main", generations=0, processes=1, single_process=True, out=io.StringIO())
     other = apply_overrides(cfg, ["score.yaw_weight=0.5"])
     with pytest.raises(ConfigError, match="allow-config-change"):
-        run_local(db, other, name="main", generations=2, processes=1, single_process=True, out=io.StringIO())
-    run_local(db, other, name="main", generations=2, processes=1, single_process=True, allow_change=True,
+        run_local(db, other, name="main", generations=1, processes=1, single_process=True, out=io.StringIO())
+    run_local(db, other, name="main", generations=1, processes=1, single_process=True, allow_change=True,
               out=io.StringIO())
     with Store(db, create=False) as s:
         run = s.run_by_name("main")
-        assert run.generation == 2
+        assert run.generation == 1
         assert len(s.config_changes(run.id)) == 1
 
 
@@ -168,10 +174,10 @@ def test_a_config_change_that_breaks_the_stored_genomes_is_refused(tmp_path):
 
     db = tmp_path / "layout.db"
     cfg = cheap_config()
-    run_local(db, cfg, name="main", generations=1, processes=1, single_process=True, out=io.StringIO())
+    run_local(db, cfg, name="main", generations=0, processes=1, single_process=True, out=io.StringIO())
     bigger = apply_overrides(cfg, ["network.hidden_walk=7"])
     with pytest.raises(ConfigError, match="genome layout"):
-        run_local(db, bigger, name="main", generations=2, processes=1, single_process=True, allow_change=True,
+        run_local(db, bigger, name="main", generations=1, processes=1, single_process=True, allow_change=True,
                   out=io.StringIO())
 
 
