@@ -10,7 +10,8 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-from typing import TYPE_CHECKING, Final
+from pathlib import Path
+from typing import TYPE_CHECKING, Final, TextIO
 
 from demewalk.common.argtypes import fraction, nonnegative_int, positive_float, positive_int
 from demewalk.common.cli_args import config_args, config_from_args, endpoints_arg, zenoh_config_arg
@@ -20,6 +21,7 @@ from demewalk.master.dispatch.spot import DEFAULT_SPOT_FRACTION
 
 if TYPE_CHECKING:
     from demewalk.common.cli_args import Subparsers
+    from demewalk.master.run_cmd import RunOutcome
 
 #: The exit code of a command stopped by Ctrl-C: 128 + SIGINT, what a shell reports for it.
 INTERRUPTED: Final = 130
@@ -61,7 +63,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from demewalk.master.export import controller_path
-    from demewalk.master.run_cmd import DEMO_GENERATIONS, run_local, write_demo_pictures
+    from demewalk.master.run_cmd import DEMO_GENERATIONS, run_local
 
     cfg, overrides = _config_request(args)
     generations = args.generations if args.generations is not None else (DEMO_GENERATIONS if args.demo else 50)
@@ -159,3 +161,24 @@ def register(sub: Subparsers) -> None:
     config_args(p)
     zenoh_config_arg(p)
     p.set_defaults(func=_cmd_master)
+
+
+def write_demo_pictures(outcome: RunOutcome, out: TextIO = sys.stdout) -> tuple[Path, Path]:
+    """After the demo: Figure 6 as PNG and the HTML report, beside its database; their paths."""
+    import time
+
+    from demewalk.master.export import pick_run
+    from demewalk.master.plots import plot_run
+    from demewalk.master.report import build_report
+    from demewalk.master.store import Store
+
+    fig = outcome.db.with_name(f"{outcome.db.stem}-fig6.png")
+    report_dir = outcome.db.with_name(f"{outcome.db.stem}-report")
+    print("writing Figure 6 and the HTML report (it simulates and draws the best walks) ...", file=out, flush=True)
+    t0 = time.perf_counter()
+    with Store(outcome.db, create=False) as store:
+        run = pick_run(store, outcome.run_name)
+        plot_run(store, run, fig)
+        index, _ = build_report(store, run, report_dir)
+    print(f"  written in {time.perf_counter() - t0:.0f} s", file=out, flush=True)
+    return fig, index

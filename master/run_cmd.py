@@ -391,21 +391,3 @@ def run_master(
     if outcome.grown:  # its workers, wherever they are, hold the old config: a new master serves the new one
         print("  run the same command again to go on under the grown config", file=out, flush=True)
     return outcome
-
-
-def write_demo_pictures(outcome: RunOutcome, out: TextIO = sys.stdout) -> tuple[Path, Path]:
-    """After the demo: Figure 6 as PNG and the HTML report, beside its database; their paths."""
-    from demewalk.master.export import pick_run
-    from demewalk.master.plots import plot_run
-    from demewalk.master.report import build_report
-
-    fig = outcome.db.with_name(f"{outcome.db.stem}-fig6.png")
-    report_dir = outcome.db.with_name(f"{outcome.db.stem}-report")
-    print("writing Figure 6 and the HTML report (it simulates and draws the best walks) ...", file=out, flush=True)
-    t0 = time.perf_counter()
-    with Store(outcome.db, create=False) as store:
-        run = pick_run(store, outcome.run_name)
-        plot_run(store, run, fig)
-        index, _ = build_report(store, run, report_dir)
-    print(f"  written in {time.perf_counter() - t0:.0f} s", file=out, flush=True)
-    return fig, index

@@ -35,7 +35,8 @@ from demewalk.master.dashboard.server import Dashboard, bind, default_renderer
 from demewalk.master.dispatch import Dispatcher, StatusBoard
 from demewalk.master.engine import Engine, start_run
 from demewalk.master.history import HistorySource
-from demewalk.master.run_cmd import RunOutcome, _best_fn, _with_ticker, write_demo_pictures
+from demewalk.master.run_cli import write_demo_pictures
+from demewalk.master.run_cmd import RunOutcome, _best_fn, _with_ticker
 from demewalk.master.status_client import fetch_history
 from demewalk.master.store import Store
 from tests import viz_fixtures as vf
