@@ -21,10 +21,12 @@ DEMEWALK = str(Path(sys.executable).with_name("demewalk"))
 #: The check runs' config: one deme of 20 (of at most 20), two trials each, every genome kept (for the comparison).
 CHECK_SETS = ("evolution.deme_size=20", "evolution.max_alive=20", "trial.n_trials=2", "seed=4242",
               "evolution.genome_retention=all")
-#: Generations of every check run (and of the reference): four, so that a stop mid-run (mid_run) has
-#: a whole generation after it; with three and the kernels' compile gone from the image, the third
-#: generation was the one caught, and the run could end before the stop reached it.
-GENERATIONS = 4
+#: Generations of every check run (and of the reference): eight, so that a stop mid-run (mid_run)
+#: finds the run with a whole generation after it. With the kernels compiled into the image a
+#: generation takes a few seconds, and one `demewalk status` from the host takes about as long: with
+#: three the run could end before the stop reached it, and with four, on a quiet machine, a worker
+#: container's kill and restart took the run to generation 3 before a status showed it mid-run.
+GENERATIONS = 8
 T = TypeVar("T")
 
 
