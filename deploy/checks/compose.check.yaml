@@ -3,7 +3,7 @@
 services:
   master:
     command: ["master", "--db", "/data/demewalk.db", "--connect", "tcp/router:7447",
-              "--generations", "${DW_CHECK_GENERATIONS:-4}",
+              "--generations", "${DW_CHECK_GENERATIONS:-8}",
               "--set", "evolution.deme_size=20", "--set", "evolution.max_alive=20", "--set", "trial.n_trials=2",
               "--set", "seed=4242",
               "--set", "evolution.genome_retention=all"]
