@@ -12,6 +12,10 @@ machines by itself. The loop keeps nothing the master cannot lose: a job it dies
 evaluation, is leased to it and issued again; a held job past its lease is issued again like any
 other, and the copy this worker may still deliver is acked as a duplicate and dropped.
 worker/service.py runs the loop in processes.
+
+One module, though near 500 lines: one loop on one thread, whose pulls, deliveries and pre-walk
+hints share the same held jobs and pending results (a result rides on a pull; a pull's reply acks
+a delivery and brings snapshots), so each rule's code sits beside the others it must agree with.
 """
 
 from __future__ import annotations
