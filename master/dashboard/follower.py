@@ -73,14 +73,16 @@ class RunState:
     def compatible(self) -> bool:
         return self.protocol == PROTOCOL_VERSION
 
+    def _identity(self) -> dict[str, Any]:
+        """Which run, and whether the page can follow it: the fields both views start with."""
+        return {"run_id": self.run_id, "protocol": self.protocol, "compatible": self.compatible,
+                "connected": self.connected}
+
     def public(self, since: int = 0) -> dict[str, Any]:
         """The run as the page reads it: JSON-ready, history from generation `since` on."""
         st = self.status
         return {
-            "run_id": self.run_id,
-            "protocol": self.protocol,
-            "compatible": self.compatible,
-            "connected": self.connected,
+            **self._identity(),
             "error": self.error,
             "seen_at": self.seen_at,
             "status": None if st is None else st.model_dump(mode="json", exclude={"workers"}),
@@ -98,16 +100,11 @@ class RunState:
         """The run's line in the side-by-side view: JSON-ready figures and its first invasions."""
         st = self.status
         return {
-            "run_id": self.run_id,
-            "protocol": self.protocol,
-            "compatible": self.compatible,
-            "connected": self.connected,
+            **self._identity(),
             "generation": None if st is None else st.generation,
             "evaluations": self.evaluations(),
             "evals_per_s": None if st is None else st.evals_per_s,
             "workers_alive": None if st is None else st.workers_alive,
-            "highest_deme": None if st is None else st.highest_deme,
-            "n_demes": None if st is None else len(st.demes),
             "climb": [{"deme": i.deme, "generation": i.generation, "evaluations": i.evaluations}
                       for i in sorted(self.invasions.values(), key=lambda i: (i.evaluations, i.deme))],
         }
