@@ -49,7 +49,11 @@ class RunSummary:
     evaluations: int
     invasions: tuple[InvasionRecord, ...]
     wall_s: float | None  # first generation's start to the last completed one's end (s); None: none done
-    single_deme: bool
+
+    @property
+    def single_deme(self) -> bool:
+        """A single-deme control: it lives in its one deme from the start."""
+        return self.run.config().evolution.single_deme
 
     @property
     def highest_invaded(self) -> int:
@@ -64,7 +68,7 @@ def summarize(store: Store, run: RunRecord) -> RunSummary:
     done = [g for g in gens if g.completed_at is not None]
     wall = (max(g.completed_at for g in done if g.completed_at is not None) - gens[0].created_at) if done else None
     return RunSummary(store.path.name, run, len(done), store.count_evaluations(run.id),
-                      tuple(store.invasions(run.id)), wall, run.config().evolution.single_deme)
+                      tuple(store.invasions(run.id)), wall)
 
 
 def folder_names(summaries: Sequence[RunSummary]) -> list[str]:
